@@ -1,0 +1,228 @@
+"""The ball-and-beam model, written once as pure, batch-shaped functions.
+
+State ``x = [z, dz, theta, dtheta]`` (m, m/s, rad, rad/s), input ``u`` (V). Every function takes
+arrays of any leading batch shape: ``x`` of shape ``(..., 4)`` and ``u`` of shape ``(...)``, so the
+single env (batch shape ``()``), the vector env, the EKF and the controllers' design all call the
+same code.
+
+The plant is the report's eq. (1)::
+
+    dz/dt      = dz
+    ddz/dt     = (5 g / 7)(r_g / L) sin(theta) - (5/7)(L/2 - z)(r_g / L)^2 dtheta^2 cos^2(theta)
+    dtheta/dt  = dtheta
+    ddtheta/dt = -dtheta / tau + (K / tau) u
+
+The servo subsystem is linear, so :func:`step` integrates it exactly under the zero-order-held
+input and integrates the ball with classical Runge-Kutta 4 driven by the exact servo trajectory.
+This matches an adaptive RK4(5) solution of eq. (1) at rtol 1e-10 to well below a micrometre
+over 2 s (``tests/test_dynamics.py``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from ballbeam_env.params import PlantParams
+
+__all__ = [
+    "PLANTS",
+    "ball_acceleration",
+    "ball_acceleration_friction",
+    "friction_scale",
+    "continuous_dynamics",
+    "jacobian",
+    "linearize",
+    "euler_step",
+    "euler_jacobian",
+    "servo_response",
+    "step",
+]
+
+PLANTS = ("ideal", "friction")
+
+_FIVE_SEVENTHS = 5.0 / 7.0
+
+
+def ball_acceleration(z: ArrayLike, theta: ArrayLike, dtheta: ArrayLike, p: PlantParams) -> NDArray:
+    """Ball acceleration of the frictionless model, eq. (1), in m/s^2."""
+    ratio = p.r_g / p.L
+    c = np.cos(theta)
+    return (
+        _FIVE_SEVENTHS * p.g * ratio * np.sin(theta)
+        - _FIVE_SEVENTHS * (0.5 * p.L - z) * ratio * ratio * dtheta * dtheta * c * c
+    )
+
+
+def friction_scale(theta: ArrayLike, p: PlantParams) -> NDArray:
+    """(5 g / 7)(r_g / L) cos(theta): the normal-force factor of eqs. (17)-(18), in m/s^2."""
+    return _FIVE_SEVENTHS * p.g * (p.r_g / p.L) * np.cos(theta)
+
+
+def ball_acceleration_friction(
+    z: ArrayLike,
+    dz: ArrayLike,
+    theta: ArrayLike,
+    dtheta: ArrayLike,
+    p: PlantParams,
+    v_stick: float = 1e-6,
+) -> NDArray:
+    """Ball acceleration with static and rolling friction, eqs. (17)-(18), in m/s^2.
+
+    A ball with ``|dz| <= v_stick`` is stationary: it starts to roll only when the frictionless
+    acceleration exceeds the static-friction threshold, by the excess (eq. 17). A rolling ball is
+    slowed by rolling friction opposite to its velocity (eq. 18).
+    """
+    a = ball_acceleration(z, theta, dtheta, p)
+    n = np.abs(friction_scale(theta, p))
+    stationary = np.sign(a) * np.maximum(0.0, np.abs(a) - p.mu_s * n)
+    rolling = a - np.sign(dz) * p.mu_r * n
+    return np.where(np.abs(dz) <= v_stick, stationary, rolling)
+
+
+def continuous_dynamics(x: ArrayLike, u: ArrayLike, p: PlantParams, plant: str = "ideal") -> NDArray:
+    """The right-hand side dx/dt = F(x, u) of eq. (1) (``plant="friction"``: eqs. 17-18)."""
+    x = np.asarray(x, dtype=float)
+    z, dz, th, dth = x[..., 0], x[..., 1], x[..., 2], x[..., 3]
+    if plant == "ideal":
+        a = ball_acceleration(z, th, dth, p)
+    elif plant == "friction":
+        a = ball_acceleration_friction(z, dz, th, dth, p)
+    else:
+        raise ValueError(f"unknown plant {plant!r}; known: {PLANTS}")
+    ddth = (-dth + p.K * np.asarray(u, dtype=float)) / p.tau
+    return np.stack(np.broadcast_arrays(dz, a, dth, ddth), axis=-1)
+
+
+def jacobian(x: ArrayLike, p: PlantParams) -> tuple[NDArray, NDArray]:
+    """Partial derivatives of eq. (1): ``A = dF/dx`` of shape (..., 4, 4) and ``B = dF/du`` (..., 4).
+
+    These are the report's Appendix A entries alpha, beta, gamma (with the gravity term of beta
+    written as 5 g r_g / (7 L) cos(theta), the derivative of eq. 1).
+    """
+    x = np.asarray(x, dtype=float)
+    z, th, dth = x[..., 0], x[..., 2], x[..., 3]
+    ratio2 = (p.r_g / p.L) ** 2
+    c, s = np.cos(th), np.sin(th)
+    arm = 0.5 * p.L - z
+    alpha = _FIVE_SEVENTHS * ratio2 * dth * dth * c * c
+    beta = p.gain * c + _FIVE_SEVENTHS * arm * ratio2 * dth * dth * 2.0 * s * c
+    gamma = -2.0 * _FIVE_SEVENTHS * arm * ratio2 * dth * c * c
+    A = np.zeros(x.shape[:-1] + (4, 4))
+    A[..., 0, 1] = 1.0
+    A[..., 1, 0] = alpha
+    A[..., 1, 2] = beta
+    A[..., 1, 3] = gamma
+    A[..., 2, 3] = 1.0
+    A[..., 3, 3] = -1.0 / p.tau
+    B = np.zeros(x.shape[:-1] + (4,))
+    B[..., 3] = p.K / p.tau
+    return A, B
+
+
+def linearize(p: PlantParams, x0: ArrayLike = (0.0, 0.0, 0.0, 0.0)) -> tuple[NDArray, NDArray]:
+    """Continuous-time linearisation (A, B) of eq. (1) at ``x0`` (the origin by default).
+
+    At the origin ``A = [[0,1,0,0],[0,0,g',0],[0,0,0,1],[0,0,0,-1/tau]]``, ``B = [0,0,0,K/tau]``
+    with ``g' = 5 g r_g / (7 L)``: a chain of four integrators (the last one leaky).
+    """
+    A, B = jacobian(np.asarray(x0, dtype=float), p)
+    return A, B.reshape(4, 1)
+
+
+def euler_step(x: ArrayLike, u: ArrayLike, dt: float, p: PlantParams) -> NDArray:
+    """One explicit Euler step of eq. (1): the report's eq. (2), the EKF's prediction model.
+
+    (Eq. (2) as printed has the sign of the input term flipped; this is the Euler step of eq. (1).)
+    """
+    x = np.asarray(x, dtype=float)
+    return x + dt * continuous_dynamics(x, u, p)
+
+
+def euler_jacobian(x: ArrayLike, dt: float, p: PlantParams) -> NDArray:
+    """``d euler_step / dx = I + dt A(x)``: the matrix A of the report's Appendix A."""
+    A, _ = jacobian(x, p)
+    return np.eye(4) + dt * A
+
+
+def servo_response(
+    theta0: ArrayLike, dtheta0: ArrayLike, u: ArrayLike, s: ArrayLike, p: PlantParams
+) -> tuple[NDArray, NDArray]:
+    """Exact servo angle and rate a time ``s`` after (theta0, dtheta0) under a constant input ``u``.
+
+    ``theta0``, ``dtheta0`` and ``u`` broadcast together (batch shape ``S``); ``s`` is a 1-D array
+    of times (shape ``(m,)``); the result has shape ``S + (m,)``.
+    """
+    s = np.asarray(s, dtype=float)
+    w = (p.K * np.asarray(u, dtype=float))[..., None]  # steady-state rate, rad/s
+    d = np.asarray(dtheta0, dtype=float)[..., None] - w
+    e = np.exp(-s / p.tau)
+    theta = np.asarray(theta0, dtype=float)[..., None] + w * s + d * p.tau * (1.0 - e)
+    dtheta = w + d * e
+    return theta, dtheta
+
+
+def step(
+    x: ArrayLike,
+    u: ArrayLike,
+    dt: float,
+    p: PlantParams,
+    plant: str = "ideal",
+    substeps: int = 2,
+) -> NDArray:
+    """Advance the state by ``dt`` seconds with the input ``u`` held (zero-order hold).
+
+    The servo is integrated exactly; the ball by RK4 with ``substeps`` steps driven by the exact
+    servo trajectory. With ``plant="friction"`` a rolling ball whose velocity would change sign
+    within a substep, while static friction can hold it, stops (its velocity is set to 0).
+
+    Parameters
+    ----------
+    x : array_like, shape (..., 4)
+        State at the start of the interval.
+    u : array_like, shape (...)
+        Voltage held over the interval (already saturated).
+    dt : float
+        Interval length, s.
+    p : PlantParams
+        Plant parameters.
+    plant : {"ideal", "friction"}
+        Eq. (1), or eq. (1) with eqs. (17)-(18).
+    substeps : int
+        RK4 steps for the ball over the interval.
+
+    Returns
+    -------
+    ndarray, shape (..., 4)
+        State at the end of the interval.
+    """
+    if plant not in PLANTS:
+        raise ValueError(f"unknown plant {plant!r}; known: {PLANTS}")
+    x = np.asarray(x, dtype=float)
+    h = dt / substeps
+    # Servo angle and rate at every RK4 node: s = 0, h/2, h, 3h/2, ..., dt.
+    nodes = np.arange(2 * substeps + 1) * (0.5 * h)
+    th, dth = servo_response(x[..., 2], x[..., 3], u, nodes, p)
+    z, dz = x[..., 0], x[..., 1]
+    friction = plant == "friction"
+    for i in range(substeps):
+        j = 2 * i
+        if friction:
+            def acc(zz, vv, k):
+                return ball_acceleration_friction(zz, vv, th[..., k], dth[..., k], p)
+        else:
+            def acc(zz, vv, k):
+                return ball_acceleration(zz, th[..., k], dth[..., k], p)
+        k1z, k1v = dz, acc(z, dz, j)
+        k2z, k2v = dz + 0.5 * h * k1v, acc(z + 0.5 * h * k1z, dz + 0.5 * h * k1v, j + 1)
+        k3z, k3v = dz + 0.5 * h * k2v, acc(z + 0.5 * h * k2z, dz + 0.5 * h * k2v, j + 1)
+        k4z, k4v = dz + h * k3v, acc(z + h * k3z, dz + h * k3v, j + 2)
+        z_new = z + (h / 6.0) * (k1z + 2.0 * k2z + 2.0 * k3z + k4z)
+        dz_new = dz + (h / 6.0) * (k1v + 2.0 * k2v + 2.0 * k3v + k4v)
+        if friction:
+            a_free = ball_acceleration(z_new, th[..., j + 2], dth[..., j + 2], p)
+            holds = np.abs(a_free) <= p.mu_s * np.abs(friction_scale(th[..., j + 2], p))
+            reversed_ = (np.sign(dz_new) != np.sign(dz)) & (dz != 0.0)
+            dz_new = np.where(holds & reversed_, 0.0, dz_new)
+        z, dz = z_new, dz_new
+    return np.stack(np.broadcast_arrays(z, dz, th[..., -1], dth[..., -1]), axis=-1)

@@ -1,0 +1,307 @@
+"""``BallBeam-v0``: the ball and beam of the course benchmark as a Gymnasium environment."""
+
+from __future__ import annotations
+
+import math
+from typing import Any, SupportsFloat
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from numpy.typing import NDArray
+
+from ballbeam_env.backends.base import Backend
+from ballbeam_env.backends.sim import SimBackend
+from ballbeam_env.config import EnvConfig, check_x0
+from ballbeam_env.observer import EKF
+from ballbeam_env.references import Reference, make_reference
+
+__all__ = ["BallBeamEnv"]
+
+
+class BallBeamEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
+    """
+    ## Description
+
+    A steel ball rolls on a beam that a servo tilts through a lever arm (Quanser BB01 on an SRV02).
+    The agent sets the servo's motor voltage so that the ball follows a reference trajectory
+    ``z_ref(t)``, with little energy and without leaving the safe region. This is the benchmark of
+    a university nonlinear-control course; the plant is eq. (1) of the course report::
+
+        ddz      = (5 g / 7)(r_g / L) sin(theta) - (5/7)(L/2 - z)(r_g / L)^2 dtheta^2 cos^2(theta)
+        ddtheta  = -dtheta / tau + (K / tau) u
+
+    with g = 9.81 m/s^2, r_g = 0.0254 m, L = 0.4255 m, K = 1.5 rad/(s V), tau = 0.025 s,
+    integrated over each dt = 10 ms with the input held. As on the rig, only the ball position
+    and the servo angle are measured: the agent sees the estimate of the report's Extended
+    Kalman Filter, not the true state.
+
+    ## Action Space
+
+    ``Box(-10, 10, (1,), float32)``: the motor voltage in volts. Values outside are clipped (the
+    course saturates at 10 V). A NaN or infinite action raises ``ValueError``.
+
+    ## Observation Space
+
+    ``Box(low, high, (9 + n,), float64)`` (generous finite bounds, ``ObservationSpec.bounds``) with ``n = preview_points`` (default 40, so 49):
+
+    | index      | unit                   | entry                                                     |
+    |------------|------------------------|-----------------------------------------------------------|
+    | 0          | m                      | EKF estimate of the ball position z                       |
+    | 1          | m/s                    | EKF estimate of the ball velocity                         |
+    | 2          | rad                    | EKF estimate of the servo angle theta                     |
+    | 3          | rad/s                  | EKF estimate of the servo rate                            |
+    | 4, 5, 6    | m, m/s, m/s^2          | z_ref(t) and its first two derivatives                    |
+    | 7 .. 6+n   | m                      | preview z_ref(t + i h / n), i = 1..n (h = preview_horizon, default 2 s) |
+    | 7+n        | V                      | voltage applied over the last interval (0 at reset)       |
+    | 8+n        | s                      | time since the start of the episode                       |
+
+    ``observation="measurement"`` replaces entries 0-3 by the measured ``[z, theta]`` (the vector is
+    two shorter); ``observation="state"`` by the true state. :class:`ObservationSpec` (in
+    ``env.unwrapped.obs_spec``) gives the slices by name.
+
+    ## Rewards
+
+    The reward is the negative of each sample's share of the course score
+    ``J_total = 1800 J_tracking + 5 J_energy + 10 J_safety``::
+
+        r_k = -(1800 (z_{k+1} - zr_{k+1})^2 + 5 u_k^2) dt / T  -  10 [first unsafe sample]
+
+    where a sample with t > 1 s is unsafe if |z| >= 0.19 m or |theta| >= 60 deg. The first step
+    also carries the tracking share of sample 0, the last one the energy of sample N (the held
+    input, u_N = u_{N-1}), so the rewards of a complete episode sum to
+    ``-info["episode_cost"]["total"]``. A run that stops early scores infinity in the course;
+    its last reward carries a finite ``termination_penalty`` (default 100) instead, so that
+    learning still works.
+
+    ## Starting State
+
+    ``x0 = [0, 0, -55 deg, 0]``: the ball at rest at the centre, the servo at its lower stop
+    (``x0=`` or ``reset(options={"x0": ...})`` change it; the course's tester starts at
+    ``[-0.19, 0, 0, 0]``). The EKF starts at the first measurement with zero rates and
+    ``P0 = 0.1 I``.
+
+    ## Episode End
+
+    - Termination: the ball leaves the beam (|z| > 0.25 m) or the servo passes its range
+      (|theta| > pi/2 - 0.01 rad), where the course simulator stops.
+    - Truncation: at the horizon, ``duration`` / ``dt`` steps (90 s = 9000 steps by default).
+
+    At the end, ``info["episode_cost"]`` holds ``tracking`` (1800 J_tracking), ``energy``
+    (5 J_energy), ``safety`` (10 J_safety) and ``total`` (``inf`` for a run that stopped early).
+
+    ## Information
+
+    At every step and at reset: ``state`` (true state, absent on a rig), ``time`` (s),
+    ``reference`` (z_ref, m), ``voltage`` (the input applied, after saturation, V; 0 at reset),
+    ``estimate`` (EKF state), ``measurement`` (``[z, theta]``) and ``safe`` (the sample is inside
+    |z| < 0.19 m and |theta| < 60 deg).
+
+    ## Arguments
+
+    ``gym.make("BallBeam-v0", reference="sine", amplitude=0.1)`` and so on; every option is a field
+    of :class:`~ballbeam_env.config.EnvConfig`: ``reference`` (``"random"`` by default, or
+    ``"sine"``, ``"square"``, ``"tester"``, ``"constant"``, a mapping, a callable), ``amplitude``,
+    ``period``, ``level``, ``duration``, ``dt``, ``x0``, ``plant`` (``"ideal"``/``"friction"``),
+    ``plant_params``, ``ekf``, ``weights``, ``limits``, ``hardware`` (sensor noise, encoder,
+    input delay), ``randomize`` (per-episode K, tau, friction), ``observation``,
+    ``preview_horizon``, ``preview_points``, ``termination_penalty``, ``substeps``; and
+    ``backend`` (a :class:`~ballbeam_env.backends.Backend`, the simulator by default).
+
+    ## Version History
+
+    - v0: initial release.
+    """
+
+    metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 50}
+
+    def __init__(self, render_mode: str | None = None, backend: Backend | None = None, **kwargs: Any):
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode = {render_mode!r}; allowed: {self.metadata['render_modes']}")
+        self.config = cfg = EnvConfig.from_kwargs(**kwargs)
+        self.render_mode = render_mode
+        self.obs_spec = cfg.observation
+        self.dt = cfg.dt
+        self.n_steps = cfg.n_steps
+        self.backend = backend if backend is not None else SimBackend(
+            cfg.plant_params, cfg.plant, cfg.dt, cfg.hardware, cfg.randomize, cfg.substeps
+        )
+        self.ekf = EKF(cfg.plant_params, cfg.ekf, cfg.dt)
+        u_max = cfg.limits.u_max
+        self.action_space = spaces.Box(-u_max, u_max, shape=(1,), dtype=np.float32)
+        low, high = cfg.observation.bounds(u_max, cfg.duration)
+        self.observation_space = spaces.Box(low, high, dtype=np.float64)
+        # Per-sample weights of the score: w dt / T.
+        span = self.n_steps * cfg.dt
+        self._wt = cfg.weights.tracking * cfg.dt / span
+        self._we = cfg.weights.energy * cfg.dt / span
+        self._times = np.concatenate(([0.0], cfg.observation.preview_offsets))
+        self._obs = np.zeros(cfg.observation.size)
+        self._k = -1  # -1: reset() not called yet
+        self._done = False
+        self.reference: Reference | None = None
+        self._renderer = None
+
+    # ------------------------------------------------------------------ gymnasium API
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        cfg = self.config
+        options = dict(options or {})
+        x0 = cfg.x0
+        if "x0" in options:
+            x0 = check_x0(options.pop("x0"), "options['x0']")
+        if options:
+            raise ValueError(f"unknown reset option(s) {sorted(options)}; allowed: ['x0']")
+        horizon = cfg.duration + cfg.observation.preview_horizon
+        self.reference = make_reference(cfg.reference, self.np_random, horizon, cfg.reference_params)
+        y = np.asarray(self.backend.reset(np.asarray(x0, dtype=float), self.np_random), dtype=float)
+        self._check_measurement(y)
+        x_hat = self.ekf.reset(y)
+        self._k = 0
+        self._done = False
+        self._u = 0.0
+        self._tracking_sum = 0.0
+        self._energy_sum = 0.0
+        self._unsafe = False
+        z_ref = self._fill_obs(x_hat, y, 0.0)
+        z, th = self._scored(y)
+        e = z - z_ref
+        self._e0 = e * e
+        return self._obs.copy(), self._info(x_hat, y, z_ref, z, th)
+
+    def step(self, action: Any) -> tuple[NDArray[np.float64], SupportsFloat, bool, bool, dict[str, Any]]:
+        if self._k < 0:
+            raise RuntimeError("call reset() before step()")
+        if self._done:
+            raise RuntimeError("the episode has ended; call reset() before step()")
+        u = self._voltage(action)
+        cfg = self.config
+        y = np.asarray(self.backend.apply(u), dtype=float)
+        self._check_measurement(y)
+        self._k += 1
+        k = self._k
+        t = k * cfg.dt
+        x_hat = self.ekf.step(u, y)
+        self._u = u
+        z_ref = self._fill_obs(x_hat, y, t)
+        z, th = self._scored(y)
+        e2 = (z - z_ref) ** 2
+        u2 = u * u
+        if k == 1:
+            e2 += self._e0
+        if k == self.n_steps:
+            u2 += u * u  # the sample k = N holds the last input
+        self._tracking_sum += e2
+        self._energy_sum += u2
+        cost = self._wt * e2 + self._we * u2
+        w = cfg.weights
+        safe = abs(z) < w.z_unsafe and abs(th) < w.theta_unsafe
+        if not safe and t > w.safety_after and not self._unsafe:
+            self._unsafe = True
+            cost += w.safety
+        lim = cfg.limits
+        terminated = not (abs(z) <= lim.z_stop and abs(th) <= lim.theta_stop)
+        truncated = not terminated and k >= self.n_steps
+        reward = -cost
+        info = self._info(x_hat, y, z_ref, z, th, safe)
+        if terminated:
+            reward -= cfg.termination_penalty
+            info["stop_reason"] = "ball off the beam" if abs(z) > lim.z_stop else "servo past its range"
+        if terminated or truncated:
+            self._done = True
+            info["episode_cost"] = self.episode_cost(completed=not terminated)
+        if self.render_mode == "human":
+            self.render()
+        return self._obs.copy(), float(reward), terminated, truncated, info
+
+    def episode_cost(self, completed: bool = True) -> dict[str, float]:
+        """The score of the episode so far: tracking, energy, safety and total (inf if not completed)."""
+        tracking = self._wt * self._tracking_sum
+        energy = self._we * self._energy_sum
+        safety = self.config.weights.safety if self._unsafe else 0.0
+        total = tracking + energy + safety if completed else math.inf
+        return {"tracking": tracking, "energy": energy, "safety": safety, "total": total}
+
+    def render(self):
+        if self.render_mode is None:
+            gym.logger.warn(
+                "You are calling render method without specifying any render mode. "
+                'You can specify the render_mode at initialization, e.g. gym.make("BallBeam-v0", render_mode="rgb_array")'
+            )
+            return None
+        if self._renderer is None:
+            from ballbeam_env.render import Renderer
+
+            self._renderer = Renderer(self.config.plant_params, self.render_mode, self.metadata["render_fps"])
+        state = self.backend.state if self.backend.provides_state else None
+        if state is None:
+            state = self.ekf.x
+        z_ref = float(self._obs[self.obs_spec.ref][0]) if self._k >= 0 else 0.0
+        return self._renderer.draw(state, z_ref, self._u if self._k > 0 else 0.0)
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+        self.backend.close()
+
+    # ------------------------------------------------------------------ helpers
+    def _voltage(self, action: Any) -> float:
+        try:
+            a = np.asarray(action, dtype=float)
+        except (TypeError, ValueError):
+            raise ValueError(f"action must be a voltage of shape (1,), got {action!r}") from None
+        if a.size != 1 or a.ndim > 1:
+            raise ValueError(f"action must be a voltage of shape (1,), got shape {a.shape}: {action!r}")
+        u = float(a.reshape(()))
+        if not math.isfinite(u):
+            raise ValueError(f"action must be a finite voltage, got {action!r}")
+        u_max = self.config.limits.u_max
+        return min(max(u, -u_max), u_max)
+
+    def _check_measurement(self, y: NDArray) -> None:
+        if y.shape != (2,) or not np.all(np.isfinite(y)):
+            raise RuntimeError(f"the backend returned an invalid measurement {y!r}; expected finite [z, theta]")
+
+    def _scored(self, y: NDArray) -> tuple[float, float]:
+        """Ball position and servo angle the score uses: the true ones, or the measured on a rig."""
+        if self.backend.provides_state:
+            x = self.backend.state
+            return float(x[0]), float(x[2])
+        return float(y[0]), float(y[1])
+
+    def _fill_obs(self, x_hat: NDArray, y: NDArray, t: float) -> float:
+        spec = self.obs_spec
+        obs = self._obs
+        if spec.kind == "estimate":
+            obs[0:4] = x_hat
+        elif spec.kind == "measurement":
+            obs[0:2] = y
+        else:
+            obs[0:4] = self.backend.state
+        zr, dzr, ddzr = self.reference(t + self._times)
+        s = spec.n_state
+        obs[s] = zr[0]
+        obs[s + 1] = dzr[0]
+        obs[s + 2] = ddzr[0]
+        obs[spec.preview] = zr[1:]
+        obs[spec.u_prev] = self._u
+        obs[spec.time] = t
+        return float(zr[0])
+
+    def _info(self, x_hat, y, z_ref, z, th, safe=None) -> dict[str, Any]:
+        w = self.config.weights
+        info = {
+            "time": self._k * self.config.dt,
+            "reference": z_ref,
+            "voltage": self._u if self._k > 0 else 0.0,
+            "estimate": x_hat.copy(),
+            "measurement": y.copy(),
+            "safe": bool(abs(z) < w.z_unsafe and abs(th) < w.theta_unsafe) if safe is None else safe,
+        }
+        if self.backend.provides_state:
+            info["state"] = self.backend.state
+        extra = self.backend.info()
+        if extra:
+            info.update(extra)
+        return info
