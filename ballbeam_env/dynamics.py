@@ -65,19 +65,25 @@ def ball_acceleration_friction(
     theta: ArrayLike,
     dtheta: ArrayLike,
     p: PlantParams,
+    direction: ArrayLike | None = None,
     v_stick: float = 1e-6,
 ) -> NDArray:
     """Ball acceleration with static and rolling friction, eqs. (17)-(18), in m/s^2.
 
-    A ball with ``|dz| <= v_stick`` is stationary: it starts to roll only when the frictionless
-    acceleration exceeds the static-friction threshold, by the excess (eq. 17). A rolling ball is
-    slowed by rolling friction opposite to its velocity (eq. 18).
+    A stationary ball (``|dz| <= v_stick``) starts to roll only when the frictionless acceleration
+    exceeds the static-friction threshold, and then by the excess (eq. 17). A rolling ball is
+    slowed by rolling friction opposite to its velocity (eq. 18). ``direction`` (-1, 0 or +1 per
+    ball) overrides ``sign(dz)``, 0 meaning stationary: :func:`step` fixes it over a substep so
+    that each RK4 stage sees the same, smooth, branch of the model.
     """
     a = ball_acceleration(z, theta, dtheta, p)
     n = np.abs(friction_scale(theta, p))
+    if direction is None:
+        dz = np.asarray(dz, dtype=float)
+        direction = np.where(np.abs(dz) <= v_stick, 0.0, np.sign(dz))
     stationary = np.sign(a) * np.maximum(0.0, np.abs(a) - p.mu_s * n)
-    rolling = a - np.sign(dz) * p.mu_r * n
-    return np.where(np.abs(dz) <= v_stick, stationary, rolling)
+    rolling = a - direction * p.mu_r * n
+    return np.where(direction == 0, stationary, rolling)
 
 
 def continuous_dynamics(x: ArrayLike, u: ArrayLike, p: PlantParams, plant: str = "ideal") -> NDArray:
@@ -173,8 +179,9 @@ def step(
     """Advance the state by ``dt`` seconds with the input ``u`` held (zero-order hold).
 
     The servo is integrated exactly; the ball by RK4 with ``substeps`` steps driven by the exact
-    servo trajectory. With ``plant="friction"`` a rolling ball whose velocity would change sign
-    within a substep, while static friction can hold it, stops (its velocity is set to 0).
+    servo trajectory. With ``plant="friction"`` the friction branch of eqs. (17)-(18) is fixed
+    over each substep (from the velocity at its start), and a rolling ball whose velocity crosses
+    zero stops there (its velocity is set to 0; static friction decides whether it starts again).
 
     Parameters
     ----------
@@ -208,21 +215,25 @@ def step(
     for i in range(substeps):
         j = 2 * i
         if friction:
+            # The friction branch (stationary, rolling forward or back) is fixed over the substep.
+            direction = np.where(np.abs(dz) <= 1e-6, 0.0, np.sign(dz))
+
             def acc(zz, vv, k):
-                return ball_acceleration_friction(zz, vv, th[..., k], dth[..., k], p)
+                return ball_acceleration_friction(zz, vv, th[..., k], dth[..., k], p, direction)
         else:
+
             def acc(zz, vv, k):
                 return ball_acceleration(zz, th[..., k], dth[..., k], p)
+
         k1z, k1v = dz, acc(z, dz, j)
         k2z, k2v = dz + 0.5 * h * k1v, acc(z + 0.5 * h * k1z, dz + 0.5 * h * k1v, j + 1)
         k3z, k3v = dz + 0.5 * h * k2v, acc(z + 0.5 * h * k2z, dz + 0.5 * h * k2v, j + 1)
         k4z, k4v = dz + h * k3v, acc(z + h * k3z, dz + h * k3v, j + 2)
-        z_new = z + (h / 6.0) * (k1z + 2.0 * k2z + 2.0 * k3z + k4z)
+        z = z + (h / 6.0) * (k1z + 2.0 * k2z + 2.0 * k3z + k4z)
         dz_new = dz + (h / 6.0) * (k1v + 2.0 * k2v + 2.0 * k3v + k4v)
         if friction:
-            a_free = ball_acceleration(z_new, th[..., j + 2], dth[..., j + 2], p)
-            holds = np.abs(a_free) <= p.mu_s * np.abs(friction_scale(th[..., j + 2], p))
-            reversed_ = (np.sign(dz_new) != np.sign(dz)) & (dz != 0.0)
-            dz_new = np.where(holds & reversed_, 0.0, dz_new)
-        z, dz = z_new, dz_new
+            # A rolling ball whose velocity crossed zero has stopped; whether it starts again is
+            # decided by static friction in the next substep.
+            dz_new = np.where((direction != 0) & (np.sign(dz_new) != direction), 0.0, dz_new)
+        dz = dz_new
     return np.stack(np.broadcast_arrays(z, dz, th[..., -1], dth[..., -1]), axis=-1)
