@@ -152,7 +152,9 @@ class ClassicalAgent(Agent):
                 for c in self._clones:
                     c._clones = None
                     c.reset_state()
-            starts = np.zeros(n, bool) if episode_start is None else np.asarray(episode_start, bool).reshape(n)
+            starts = (
+                np.zeros(n, bool) if episode_start is None else np.asarray(episode_start, bool).reshape(n)
+            )
             out = np.empty((n, 1), dtype=np.float32)
             for i, c in enumerate(self._clones):
                 if starts[i]:
@@ -175,7 +177,9 @@ class ClassicalAgent(Agent):
             return 0.0
         u = float(self.act(obs))
         if not math.isfinite(u):
-            warnings.warn(f"{self.name}: computed a non-finite voltage; commanding 0 V", RuntimeWarning, stacklevel=3)
+            warnings.warn(
+                f"{self.name}: computed a non-finite voltage; commanding 0 V", RuntimeWarning, stacklevel=3
+            )
             return 0.0
         return min(max(u, -self.context.u_max), self.context.u_max)
 

@@ -62,8 +62,10 @@ class ObservationSpec:
     def __post_init__(self) -> None:
         if self.kind not in OBSERVATIONS:
             raise ConfigError(f"observation = {self.kind!r}; allowed: {list(OBSERVATIONS)}")
-        if isinstance(self.preview_points, bool) or not isinstance(self.preview_points, int) or not (
-            0 <= self.preview_points <= 10_000
+        if (
+            isinstance(self.preview_points, bool)
+            or not isinstance(self.preview_points, int)
+            or not (0 <= self.preview_points <= 10_000)
         ):
             raise ConfigError(f"preview_points = {self.preview_points!r}; allowed an integer in [0, 10000]")
         h = self.preview_horizon
@@ -174,7 +176,11 @@ class EnvConfig:
         """
         kw = dict(kw)
         known = {f.name for f in dataclasses.fields(cls)} | {
-            "amplitude", "period", "level", "preview_horizon", "preview_points"
+            "amplitude",
+            "period",
+            "level",
+            "preview_horizon",
+            "preview_points",
         }
         unknown = sorted(set(kw) - known)
         if unknown:
@@ -201,9 +207,14 @@ class EnvConfig:
                 preview_points=obs.preview_points if pp is None else pp,
             )
         out: dict[str, Any] = {"reference_params": rparams, "observation": obs}
-        for name, typ in (("plant_params", PlantParams), ("ekf", EKFParams), ("weights", ScoreParams),
-                          ("limits", LimitParams), ("hardware", HardwareParams),
-                          ("randomize", RandomizationParams)):
+        for name, typ in (
+            ("plant_params", PlantParams),
+            ("ekf", EKFParams),
+            ("weights", ScoreParams),
+            ("limits", LimitParams),
+            ("hardware", HardwareParams),
+            ("randomize", RandomizationParams),
+        ):
             if name in kw:
                 out[name] = from_mapping(typ, kw.pop(name), name)
         if "duration" in kw:

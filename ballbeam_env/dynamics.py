@@ -219,7 +219,7 @@ def step(
             direction = np.where(np.abs(dz) <= 1e-6, 0.0, np.sign(dz))
 
             def acc(zz, vv, k):
-                return ball_acceleration_friction(zz, vv, th[..., k], dth[..., k], p, direction)
+                return ball_acceleration_friction(zz, vv, th[..., k], dth[..., k], p, direction)  # noqa: B023
         else:
 
             def acc(zz, vv, k):

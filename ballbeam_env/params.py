@@ -8,8 +8,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any
 
 __all__ = [
     "PlantParams",
@@ -27,8 +28,9 @@ class ConfigError(ValueError):
     """A configuration key is unknown, of the wrong type or out of its allowed range."""
 
 
-def _check_range(owner: str, name: str, value: float, lo: float, hi: float, *,
-                 lo_open: bool = False, hi_open: bool = False) -> None:
+def _check_range(
+    owner: str, name: str, value: float, lo: float, hi: float, *, lo_open: bool = False, hi_open: bool = False
+) -> None:
     """Raise :class:`ConfigError` naming ``owner.name`` unless ``lo <= value <= hi``."""
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise ConfigError(f"{owner}.{name} must be a number, got {type(value).__name__} {value!r}")
@@ -167,12 +169,15 @@ class HardwareParams:
     @property
     def active(self) -> bool:
         return bool(
-            self.z_std or self.z_std_servo_end or self.theta_std or self.encoder_counts
+            self.z_std
+            or self.z_std_servo_end
+            or self.theta_std
+            or self.encoder_counts
             or self.input_delay_steps
         )
 
     @classmethod
-    def rig_like(cls) -> "HardwareParams":
+    def rig_like(cls) -> HardwareParams:
         """Illustrative rig-like settings: 1 mm ball-sensor noise rising by 4 mm at the servo end,
         the SRV02's 4096-count encoder and one step of input delay."""
         return cls(z_std=0.001, z_std_servo_end=0.004, encoder_counts=4096, input_delay_steps=1)
@@ -213,7 +218,9 @@ def _tuple_of(owner: str, name: str, value: Any, n: int) -> tuple[float, ...]:
     try:
         out = tuple(float(v) for v in value)
     except (TypeError, ValueError):
-        raise ConfigError(f"{owner}.{name} must be a number or a list of {n} numbers, got {value!r}") from None
+        raise ConfigError(
+            f"{owner}.{name} must be a number or a list of {n} numbers, got {value!r}"
+        ) from None
     if len(out) != n:
         raise ConfigError(f"{owner}.{name} must have {n} entries, got {len(out)}")
     return out
@@ -235,5 +242,3 @@ def from_mapping(cls: type, data: Mapping[str, Any] | Any, owner: str) -> Any:
     if unknown:
         raise ConfigError(f"unknown key(s) {unknown} in {owner}; allowed: {sorted(known)}")
     return cls(**dict(data))
-
-

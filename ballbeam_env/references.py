@@ -100,7 +100,9 @@ class SegmentReference(Reference):
         return z, dz, ddz
 
     @classmethod
-    def from_segments(cls, segments: Sequence[Mapping[str, Any]], where: str = "reference") -> SegmentReference:
+    def from_segments(
+        cls, segments: Sequence[Mapping[str, Any]], where: str = "reference"
+    ) -> SegmentReference:
         """Build from a list of mappings with keys ``kind``, ``amplitude``, ``period``, ``level``,
         ``duration`` (default: one period, or forever for the last segment) and ``phase``
         (``"local"``: time restarts at 0 in the segment, the default; ``"global"``)."""
@@ -168,7 +170,9 @@ class CallableReference(Reference):
                     f"the reference callable must return (z, dz, ddz); at t = {ti} it returned {v.tolist()}"
                 )
             if not np.all(np.isfinite(v)):
-                raise ValueError(f"the reference callable returned a non-finite value at t = {ti}: {v.tolist()}")
+                raise ValueError(
+                    f"the reference callable returned a non-finite value at t = {ti}: {v.tolist()}"
+                )
             out[:, i] = v
         return tuple(o.reshape(t.shape) for o in out)  # type: ignore[return-value]
 
@@ -246,8 +250,9 @@ def random_segments(
         is_sine = rng.random() < 0.5
         amp = rng.uniform(0.0, sine_amplitude_max if is_sine else square_amplitude_max)
         period = rng.uniform(period_min, period_max)
-        segs.append({"kind": "sine" if is_sine else "square", "amplitude": amp, "period": period,
-                     "duration": period})
+        segs.append(
+            {"kind": "sine" if is_sine else "square", "amplitude": amp, "period": period, "duration": period}
+        )
         t += period
     return SegmentReference.from_segments(segs, "random")
 
@@ -299,18 +304,22 @@ def make_reference(
                 raise ConfigError(f"unknown key(s) {extra or sorted(params)} beside reference.segments")
             return SegmentReference.from_segments(spec["segments"])
         if "kind" not in spec:
-            raise ConfigError("a reference mapping needs 'kind' (one of "
-                              f"{list(REFERENCE_NAMES)}) or 'segments'")
+            raise ConfigError(
+                f"a reference mapping needs 'kind' (one of {list(REFERENCE_NAMES)}) or 'segments'"
+            )
         name = spec.pop("kind")
         return make_reference(name, rng, duration, {**spec, **params})
     if isinstance(spec, str):
         if spec not in _PARAMS:
-            raise ConfigError(f"unknown reference {spec!r}; known: {list(REFERENCE_NAMES)}, "
-                              "a mapping with 'segments', or a callable t -> (z, dz, ddz)")
+            raise ConfigError(
+                f"unknown reference {spec!r}; known: {list(REFERENCE_NAMES)}, "
+                "a mapping with 'segments', or a callable t -> (z, dz, ddz)"
+            )
         unknown = sorted(set(params) - _PARAMS[spec])
         if unknown:
-            raise ConfigError(f"unknown parameter(s) {unknown} for reference {spec!r}; "
-                              f"allowed: {sorted(_PARAMS[spec])}")
+            raise ConfigError(
+                f"unknown parameter(s) {unknown} for reference {spec!r}; allowed: {sorted(_PARAMS[spec])}"
+            )
         if spec == "sine":
             return sine(**params)
         if spec == "square":
@@ -324,4 +333,6 @@ def make_reference(
         if params:
             raise ConfigError(f"reference parameters {sorted(params)} given with a callable")
         return CallableReference(spec)
-    raise ConfigError(f"reference must be a name {list(REFERENCE_NAMES)}, a mapping or a callable, got {spec!r}")
+    raise ConfigError(
+        f"reference must be a name {list(REFERENCE_NAMES)}, a mapping or a callable, got {spec!r}"
+    )

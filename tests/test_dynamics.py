@@ -18,8 +18,14 @@ def _reference_solution(x0, inputs, plant="ideal"):
     x = np.array(x0, float)
     out = [x.copy()]
     for u in inputs:
-        sol = solve_ivp(lambda t, s: D.continuous_dynamics(s, u, P, plant), (0.0, DT), x,
-                        method="RK45", rtol=1e-10, atol=1e-12)
+        sol = solve_ivp(
+            lambda t, s, u=u: D.continuous_dynamics(s, u, P, plant),
+            (0.0, DT),
+            x,
+            method="RK45",
+            rtol=1e-10,
+            atol=1e-12,
+        )
         x = sol.y[:, -1]
         out.append(x.copy())
     return np.array(out)
@@ -98,7 +104,12 @@ def test_euler_step_is_report_eq2():
     nxt = D.euler_step(x, 2.0, DT, P)
     r = P.r_g / P.L
     acc = 5 * P.g / 7 * r * math.sin(x[2]) - 5 / 7 * (P.L / 2 - x[0]) * r**2 * x[3] ** 2 * math.cos(x[2]) ** 2
-    expected = [x[0] + x[1] * DT, x[1] + acc * DT, x[2] + x[3] * DT, x[3] + (-x[3] / P.tau + P.K / P.tau * 2.0) * DT]
+    expected = [
+        x[0] + x[1] * DT,
+        x[1] + acc * DT,
+        x[2] + x[3] * DT,
+        x[3] + (-x[3] / P.tau + P.K / P.tau * 2.0) * DT,
+    ]
     np.testing.assert_allclose(nxt, expected, rtol=1e-14)
 
 

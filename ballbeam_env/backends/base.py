@@ -48,5 +48,5 @@ class Backend(abc.ABC):
         """Extra per-step diagnostics merged into the env's ``info`` (e.g. deadline misses)."""
         return {}
 
-    def close(self) -> None:
+    def close(self) -> None:  # noqa: B027 - optional hook, a no-op by default
         """Release the plant (a rig: command 0 V). Safe to call more than once."""

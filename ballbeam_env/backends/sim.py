@@ -96,7 +96,9 @@ class SimBackend(Backend):
 
     def reset(self, x0: NDArray, rng: np.random.Generator) -> NDArray:
         self._rng = rng
-        self.params = randomized_params(self.nominal, self.randomize, rng) if self.randomize.active else self.nominal
+        self.params = (
+            randomized_params(self.nominal, self.randomize, rng) if self.randomize.active else self.nominal
+        )
         self._x = np.array(x0, dtype=float)
         self._delay = deque([0.0] * self.hardware.input_delay_steps)
         return self._measure()
