@@ -12,13 +12,15 @@ from ballbeam_env.params import PlantParams
 __all__ = ["Renderer"]
 
 WIDTH, HEIGHT = 600, 400
+EXAGGERATION = 2.0  # the lever arm and the beam's tilt are drawn this many times larger
 
 
 class Renderer:
     """Draws the beam, the ball, the reference marker and the servo arm with its link.
 
     The servo is at the beam's left end (negative z, where the report's sensor is noisiest); the
-    beam pivots at the right end. The lever arm is drawn 4x its length so that it can be seen.
+    beam pivots at the right end. The lever arm, and with it the beam's tilt, is drawn
+    ``EXAGGERATION`` times larger than life so that it can be seen.
     """
 
     def __init__(self, params: PlantParams, mode: str, fps: int):
@@ -33,7 +35,7 @@ class Renderer:
         self.fps = fps
         self.window = None
         self.clock = None
-        self.scale = 0.8 * WIDTH / params.L  # pixels per metre
+        self.scale = 0.7 * WIDTH / params.L  # pixels per metre
         if mode == "human":
             pygame.init()
             pygame.display.init()
@@ -48,9 +50,11 @@ class Renderer:
         surf = self.surf
         surf.fill((255, 255, 255))
         half = 0.5 * p.L * s
-        pivot = np.array([WIDTH / 2 + half, HEIGHT * 0.55])
-        # Beam angle from the lever geometry: the servo end rises by r_g sin(theta).
-        alpha = math.asin(max(-1.0, min(1.0, p.r_g * math.sin(theta) / p.L)))
+        cx = WIDTH / 2 + 40  # beam centre, shifted right to leave room for the servo
+        pivot = np.array([cx + half, HEIGHT * 0.55])
+        # Beam angle from the lever geometry: the servo end rises by r_g sin(theta) (exaggerated).
+        arm = EXAGGERATION * p.r_g * s
+        alpha = math.asin(max(-1.0, min(1.0, EXAGGERATION * p.r_g * math.sin(theta) / p.L)))
         direction = np.array([-math.cos(alpha), -math.sin(alpha)])  # pivot -> servo end (screen y down)
         left = pivot + direction * p.L * s
 
@@ -67,20 +71,20 @@ class Renderer:
             normal = -normal
         thick = 6
         poly([pivot, left, left - normal * thick, pivot - normal * thick], (120, 120, 120))
-        # Servo gear below the left end, its arm (drawn 4x) and the link to the beam.
-        gear = np.array([WIDTH / 2 - half, HEIGHT * 0.55 + 70])
-        arm = 4 * p.r_g * s
+        # Servo gear below the left end, its arm and the link up to the beam.
+        gear = np.array([cx - half - arm, HEIGHT * 0.55 + 90])
         tip = gear + arm * np.array([math.cos(theta), -math.sin(theta)])
         gfx.filled_circle(surf, int(gear[0]), int(gear[1]), 16, (70, 70, 160))
         gfx.aacircle(surf, int(gear[0]), int(gear[1]), 16, (40, 40, 120))
         pg.draw.line(surf, (40, 40, 120), gear, tip, 5)
         pg.draw.line(surf, (90, 90, 90), tip, left, 3)
+        poly([pivot, pivot + np.array([-12, 90]), pivot + np.array([12, 90])], (200, 200, 200))
         gfx.filled_circle(surf, int(pivot[0]), int(pivot[1]), 6, (60, 60, 60))
         # Reference marker (a triangle under the beam) and the ball on top of it.
-        r = along(z_ref) + normal * 0.0
+        r = along(z_ref)
         poly([r + np.array([0, 8]), r + np.array([-7, 20]), r + np.array([7, 20])], (220, 60, 60))
         ball_r = 0.0127 * s
-        c = along(z) - normal * (thick + ball_r)
+        c = along(z) + normal * (ball_r + 1)
         gfx.filled_circle(surf, int(c[0]), int(c[1]), int(ball_r), (30, 30, 30))
         gfx.aacircle(surf, int(c[0]), int(c[1]), int(ball_r), (0, 0, 0))
         # Voltage bar at the bottom: green right for positive, left for negative, 10 V full scale.

@@ -355,3 +355,14 @@ def test_bad_backend_measurement_is_reported():
     env.reset(seed=0)
     with pytest.raises(RuntimeError, match="invalid measurement"):
         env.step(np.zeros(1))
+
+
+def test_render_human_opens_a_window_on_a_dummy_display(monkeypatch):
+    monkeypatch.setenv("SDL_VIDEODRIVER", "dummy")
+    env = gym.make("BallBeam-v0", render_mode="human", reference="sine", duration=0.05)
+    env.reset(seed=0)
+    for _ in range(3):
+        env.step(np.array([1.0]))  # "human" draws at every step
+    assert env.unwrapped._renderer.window is not None
+    env.close()
+    assert env.unwrapped._renderer is None
