@@ -1,5 +1,6 @@
 """Agents for BallBeam-v0: classical controllers and learned policies behind one protocol."""
 
 from agents.base import Agent, AgentContext, ClassicalAgent, available, make, register_agent
+from agents.learned import load
 
-__all__ = ["Agent", "AgentContext", "ClassicalAgent", "available", "make", "register_agent"]
+__all__ = ["Agent", "AgentContext", "ClassicalAgent", "available", "make", "register_agent", "load"]
