@@ -1,0 +1,194 @@
+"""Training envs: ``BallBeam-v0`` with a start-state distribution, policy features and scaled rewards.
+
+Each training env is ``gym.make("BallBeam-v0", **env_kwargs)`` wrapped by :class:`TrainingWrapper`,
+which draws the initial state of each episode (:class:`~ballbeam_train.config.StartStates`), turns
+observations into the policy's features and the policy's action in [-1, 1] into volts (the same
+:class:`~ballbeam_train.features.PolicyInterface` the loaded agent uses), multiplies the reward by
+``reward_scale`` and, for residual policies, runs the classical agent beside the policy.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import signal
+from collections.abc import Callable
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+import ballbeam_env  # noqa: F401  (registers BallBeam-v0)
+from ballbeam_env.params import ConfigError
+from ballbeam_train.config import ENV_ID, TRAINING_ONLY_ENV_KEYS, StartStates, TrainConfig
+from ballbeam_train.features import PolicyInterface
+
+__all__ = [
+    "TrainingWrapper",
+    "make_interface",
+    "make_base_agent",
+    "agent_env_kwargs",
+    "make_train_env",
+    "make_vec_env",
+    "TRAIN_SEED_OFFSET",
+    "VEC_KINDS",
+]
+
+TRAIN_SEED_OFFSET = 10**6  # training envs draw references from seeds >= 1e6: disjoint from evaluation
+TESTER_X0 = (-0.19, 0.0, 0.0, 0.0)
+VEC_KINDS = ("auto", "subproc", "dummy", "native")
+
+
+def agent_env_kwargs(env_kwargs: dict[str, Any]) -> dict[str, Any]:
+    """The env a trained agent expects: its training settings minus the training-only ones.
+
+    The horizon, start, reference and termination penalty are left out, so that
+    ``gym.make("BallBeam-v0", **agent.env_kwargs)`` is the course's 90 s run from
+    ``[0, 0, -55 deg, 0]`` with the observation, plant and noise the agent was trained with.
+    """
+    return {k: v for k, v in env_kwargs.items() if k not in TRAINING_ONLY_ENV_KEYS}
+
+
+def make_interface(cfg: TrainConfig) -> PolicyInterface:
+    """The policy interface of a config (observation layout from its env_kwargs)."""
+    env_cfg = ballbeam_env.EnvConfig.from_kwargs(**cfg.env_kwargs)
+    res = cfg.ballbeam.residual
+    return PolicyInterface(
+        obs=env_cfg.observation,
+        u_max=env_cfg.limits.u_max,
+        preview_stride=cfg.ballbeam.features.preview_stride,
+        relative=cfg.ballbeam.features.relative,
+        residual_scale=None if res is None else res.scale,
+    )
+
+
+def make_base_agent(name: str, env_config: ballbeam_env.EnvConfig):
+    """The classical agent under a residual policy (no safety filter: it would hide the correction)."""
+    import agents
+    from agents.base import AgentContext
+
+    known = agents.available()
+    if name not in known:
+        raise ConfigError(f"residual agent {name!r} is not a classical agent preset; available: {known}")
+    return agents.make(name, context=AgentContext.from_env_config(env_config), safety=False)
+
+
+class TrainingWrapper(gym.Wrapper):
+    """One training env: start states, features, action scaling, reward scale, residual agent."""
+
+    def __init__(
+        self,
+        env: gym.Env,
+        iface: PolicyInterface,
+        start: StartStates | None = None,
+        reward_scale: float = 1.0,
+        base_agent: Any = None,
+    ):
+        super().__init__(env)
+        if iface.residual and base_agent is None:
+            raise ValueError("a residual interface needs a base agent")
+        self.iface = iface
+        self.start = start
+        self.reward_scale = float(reward_scale)
+        self.base_agent = base_agent
+        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(iface.size,), dtype=np.float32)
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
+        self._start_rng: np.random.Generator | None = None
+        self._u_agent = np.zeros(1)
+
+    def _draw_x0(self) -> tuple[float, float, float, float] | None:
+        s = self.start
+        rng = self._start_rng
+        p = rng.random()
+        if p < s.course:
+            return tuple(ballbeam_env.DEFAULT_X0)
+        if p < s.course + s.tester:
+            return TESTER_X0
+        hi = np.array([s.z, s.dz, s.theta, s.dtheta])
+        return tuple(float(v) for v in rng.uniform(-hi, hi))
+
+    def _features(self, obs: np.ndarray, start: bool) -> np.ndarray:
+        batch = obs[None, :]
+        u_agent = None
+        if self.base_agent is not None:
+            act, _ = self.base_agent.predict(obs, episode_start=np.array([start]), deterministic=True)
+            u_agent = np.asarray(act, dtype=float).reshape(1)
+            self._u_agent = u_agent
+        return self.iface.features(batch, u_agent)[0]
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        options = dict(options or {})
+        if seed is not None or self._start_rng is None:
+            # the start states follow the env's seed (a stream of their own)
+            self._start_rng = np.random.default_rng(None if seed is None else [seed, 0x5EED])
+        if "x0" not in options and self.start is not None:
+            options["x0"] = self._draw_x0()
+        obs, info = self.env.reset(seed=seed, options=options or None)
+        if self.base_agent is not None:
+            self.base_agent.reset()
+        return self._features(obs, True), info
+
+    def step(self, action):
+        a = np.asarray(action, dtype=np.float64).reshape(-1)
+        nonfinite = not np.all(np.isfinite(a))
+        if nonfinite:
+            a = np.zeros(1)
+        u = self.iface.volts(a[None, :], self._u_agent if self.base_agent is not None else None)
+        obs, reward, terminated, truncated, info = self.env.step(np.array([u[0]], dtype=np.float32))
+        if nonfinite:
+            info["nonfinite_action"] = True
+        return self._features(obs, False), float(reward) * self.reward_scale, terminated, truncated, info
+
+
+def make_train_env(cfg: TrainConfig, residual: str | None = None) -> Callable[[], gym.Env]:
+    """A picklable thunk building one training env (for SubprocVecEnv / DummyVecEnv)."""
+    iface = make_interface(cfg)
+    kwargs = dict(cfg.env_kwargs)
+    env_cfg = ballbeam_env.EnvConfig.from_kwargs(**kwargs)
+    n_steps = env_cfg.n_steps
+    start = cfg.ballbeam.start
+    scale = cfg.ballbeam.reward_scale
+    res_name = (
+        residual if residual is not None else (cfg.ballbeam.residual.agent if cfg.ballbeam.residual else None)
+    )
+
+    def thunk() -> gym.Env:
+        from stable_baselines3.common.monitor import Monitor
+
+        if multiprocessing.current_process().name != "MainProcess":
+            # Ctrl-C is the main process's business: it saves a checkpoint, then closes the workers.
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
+            import torch
+
+            torch.set_num_threads(1)
+        env = gym.make(ENV_ID, max_episode_steps=n_steps, **kwargs)
+        base = make_base_agent(res_name, env.unwrapped.config) if res_name else None
+        env = TrainingWrapper(env, iface, start, scale, base)
+        return Monitor(env)
+
+    return thunk
+
+
+def make_vec_env(cfg: TrainConfig, seed: int, vec: str = "auto", residual: str | None = None):
+    """The SB3 VecEnv of ``cfg.n_envs`` training envs, seeded from ``TRAIN_SEED_OFFSET + 1000 seed``."""
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+
+    if vec not in VEC_KINDS:
+        raise ConfigError(f"--vec {vec!r}; allowed: {list(VEC_KINDS)}")
+    n = cfg.n_envs
+    if vec == "native":
+        from ballbeam_train.native import make_native_vec_env
+
+        venv = make_native_vec_env(cfg, residual)
+    else:
+        fns = [make_train_env(cfg, residual) for _ in range(n)]
+        if vec == "dummy" or (vec == "auto" and n == 1):
+            venv = DummyVecEnv(fns)
+        else:
+            venv = SubprocVecEnv(fns, start_method="forkserver" if _has_forkserver() else "spawn")
+    venv.seed(TRAIN_SEED_OFFSET + 1000 * seed)
+    return venv
+
+
+def _has_forkserver() -> bool:
+    return "forkserver" in multiprocessing.get_all_start_methods()
