@@ -20,6 +20,8 @@ over 2 s (``tests/test_dynamics.py``).
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -37,6 +39,13 @@ __all__ = [
     "euler_jacobian",
     "servo_response",
     "step",
+    "step_components",
+    "euler_step_components",
+    "jacobian_terms",
+    "accel_terms",
+    "friction_acceleration",
+    "friction_direction",
+    "ops_for",
 ]
 
 PLANTS = ("ideal", "friction")
@@ -44,14 +53,67 @@ PLANTS = ("ideal", "friction")
 _FIVE_SEVENTHS = 5.0 / 7.0
 
 
+class _ScalarOps:
+    """Elementwise functions for Python floats (one env): the ``math`` module, with the same
+    results as NumPy's ufuncs on this platform for sin and cos (checked in the tests)."""
+
+    sin = staticmethod(math.sin)
+    cos = staticmethod(math.cos)
+    sqrt = staticmethod(math.sqrt)
+
+    @staticmethod
+    def where(cond, a, b):
+        return a if cond else b
+
+    @staticmethod
+    def sign(v):
+        return 1.0 if v > 0 else (-1.0 if v < 0 else 0.0)
+
+    @staticmethod
+    def maximum(a, b):
+        return a if a >= b else b
+
+    @staticmethod
+    def logical_not(a):
+        return not a
+
+
+class _ArrayOps:
+    """Elementwise functions for arrays (a batch of envs): NumPy's ufuncs."""
+
+    sin = np.sin
+    cos = np.cos
+    sqrt = np.sqrt
+    where = np.where
+    sign = np.sign
+    maximum = np.maximum
+    logical_not = np.logical_not
+
+
+def ops_for(*values) -> type:
+    """The elementwise namespace for ``values``: :class:`_ArrayOps` if any is an ndarray,
+    else the (much faster for one env) scalar one. Both give the same numbers."""
+    for v in values:
+        if isinstance(v, np.ndarray):
+            return _ArrayOps
+    return _ScalarOps
+
+
+def accel_terms(s, c2, dtheta, p: PlantParams):
+    """Eq. (1)'s ball acceleration split as ``ddz = G - (L/2 - z) C`` at a servo state.
+
+    ``s`` = sin(theta), ``c2`` = cos^2(theta); returns ``G = (5 g / 7)(r_g / L) sin(theta)`` and
+    ``C = (5/7)(r_g / L)^2 dtheta^2 cos^2(theta)``. Elementwise (floats or arrays).
+    """
+    ratio = p.r_g / p.L
+    return _FIVE_SEVENTHS * p.g * ratio * s, _FIVE_SEVENTHS * ratio * ratio * dtheta * dtheta * c2
+
+
 def ball_acceleration(z: ArrayLike, theta: ArrayLike, dtheta: ArrayLike, p: PlantParams) -> NDArray:
     """Ball acceleration of the frictionless model, eq. (1), in m/s^2."""
-    ratio = p.r_g / p.L
     c = np.cos(theta)
-    return (
-        _FIVE_SEVENTHS * p.g * ratio * np.sin(theta)
-        - _FIVE_SEVENTHS * (0.5 * p.L - z) * ratio * ratio * dtheta * dtheta * c * c
-    )
+    G, C = accel_terms(np.sin(theta), c * c, dtheta, p)
+    return G - (0.5 * p.L - z) * C
 
 
 def friction_scale(theta: ArrayLike, p: PlantParams) -> NDArray:
@@ -79,11 +141,21 @@ def ball_acceleration_friction(
     a = ball_acceleration(z, theta, dtheta, p)
     n = np.abs(friction_scale(theta, p))
     if direction is None:
-        dz = np.asarray(dz, dtype=float)
-        direction = np.where(np.abs(dz) <= v_stick, 0.0, np.sign(dz))
-    stationary = np.sign(a) * np.maximum(0.0, np.abs(a) - p.mu_s * n)
+        direction = friction_direction(np.asarray(dz, dtype=float), _ArrayOps, v_stick)
+    return friction_acceleration(a, n, direction, p, _ArrayOps)
+
+
+def friction_direction(dz, ops: type = _ArrayOps, v_stick: float = 1e-6):
+    """The friction branch of a ball: 0 if stationary (``|dz| <= v_stick``), else ``sign(dz)``."""
+    return ops.where(abs(dz) <= v_stick, 0.0, ops.sign(dz))
+
+
+def friction_acceleration(a, n, direction, p: PlantParams, ops: type = _ArrayOps):
+    """Eqs. (17)-(18) from the frictionless acceleration ``a``, the normal-force factor
+    ``n = |(5 g / 7)(r_g / L) cos(theta)|`` and the branch ``direction``; elementwise."""
+    stationary = ops.sign(a) * ops.maximum(0.0, abs(a) - p.mu_s * n)
     rolling = a - direction * p.mu_r * n
-    return np.where(direction == 0, stationary, rolling)
+    return ops.where(direction == 0, stationary, rolling)
 
 
 def continuous_dynamics(x: ArrayLike, u: ArrayLike, p: PlantParams, plant: str = "ideal") -> NDArray:
@@ -108,12 +180,7 @@ def jacobian(x: ArrayLike, p: PlantParams) -> tuple[NDArray, NDArray]:
     """
     x = np.asarray(x, dtype=float)
     z, th, dth = x[..., 0], x[..., 2], x[..., 3]
-    ratio2 = (p.r_g / p.L) ** 2
-    c, s = np.cos(th), np.sin(th)
-    arm = 0.5 * p.L - z
-    alpha = _FIVE_SEVENTHS * ratio2 * dth * dth * c * c
-    beta = p.gain * c + _FIVE_SEVENTHS * arm * ratio2 * dth * dth * 2.0 * s * c
-    gamma = -2.0 * _FIVE_SEVENTHS * arm * ratio2 * dth * c * c
+    alpha, beta, gamma = jacobian_terms(z, np.sin(th), np.cos(th), dth, p)
     A = np.zeros(x.shape[:-1] + (4, 4))
     A[..., 0, 1] = 1.0
     A[..., 1, 0] = alpha
@@ -124,6 +191,17 @@ def jacobian(x: ArrayLike, p: PlantParams) -> tuple[NDArray, NDArray]:
     B = np.zeros(x.shape[:-1] + (4,))
     B[..., 3] = p.K / p.tau
     return A, B
+
+
+def jacobian_terms(z, s, c, dtheta, p: PlantParams):
+    """The non-trivial entries ``alpha = dF_2/dz``, ``beta = dF_2/dtheta``, ``gamma = dF_2/ddtheta``
+    of :func:`jacobian` from ``z``, ``s`` = sin(theta), ``c`` = cos(theta); elementwise."""
+    ratio2 = (p.r_g / p.L) ** 2
+    arm = 0.5 * p.L - z
+    alpha = _FIVE_SEVENTHS * ratio2 * dtheta * dtheta * c * c
+    beta = p.gain * c + _FIVE_SEVENTHS * arm * ratio2 * dtheta * dtheta * 2.0 * s * c
+    gamma = -2.0 * _FIVE_SEVENTHS * arm * ratio2 * dtheta * c * c
+    return alpha, beta, gamma
 
 
 def linearize(p: PlantParams, x0: ArrayLike = (0.0, 0.0, 0.0, 0.0)) -> tuple[NDArray, NDArray]:
@@ -143,6 +221,13 @@ def euler_step(x: ArrayLike, u: ArrayLike, dt: float, p: PlantParams) -> NDArray
     """
     x = np.asarray(x, dtype=float)
     return x + dt * continuous_dynamics(x, u, p)
+
+
+def euler_step_components(z, dz, th, dth, u, dt: float, p: PlantParams, s, c):
+    """:func:`euler_step` on components (floats or arrays), given ``s`` = sin(th), ``c`` = cos(th)."""
+    G, C = accel_terms(s, c * c, dth, p)
+    a = G - (0.5 * p.L - z) * C
+    return z + dt * dz, dz + dt * a, th + dt * dth, dth + dt * ((-dth + p.K * u) / p.tau)
 
 
 def euler_jacobian(x: ArrayLike, dt: float, p: PlantParams) -> NDArray:
@@ -206,34 +291,84 @@ def step(
     if plant not in PLANTS:
         raise ValueError(f"unknown plant {plant!r}; known: {PLANTS}")
     x = np.asarray(x, dtype=float)
-    h = dt / substeps
-    # Servo angle and rate at every RK4 node: s = 0, h/2, h, 3h/2, ..., dt.
-    nodes = np.arange(2 * substeps + 1) * (0.5 * h)
-    th, dth = servo_response(x[..., 2], x[..., 3], u, nodes, p)
-    z, dz = x[..., 0], x[..., 1]
+    if x.shape == (4,) and np.ndim(u) == 0:
+        z, dz, th, dth = x.tolist()
+        return np.array(step_components(z, dz, th, dth, float(u), dt, p, plant, substeps))
+    out = step_components(
+        x[..., 0], x[..., 1], x[..., 2], x[..., 3], np.asarray(u, dtype=float), dt, p, plant, substeps
+    )
+    return np.stack(np.broadcast_arrays(*out), axis=-1)
+
+
+_NODE_CACHE: dict[tuple[float, int, float], tuple[list[float], list[float]]] = {}
+
+
+def _servo_nodes(dt: float, substeps: int, tau):
+    """RK4 node times ``s = 0, h/2, h, ..., dt`` and the servo's decay ``exp(-s / tau)`` there."""
+    if isinstance(tau, np.ndarray):  # per-env (randomised) time constants
+        nodes = np.arange(2 * substeps + 1) * (0.5 * (dt / substeps))
+        return nodes.tolist(), [np.exp(-s / tau) for s in nodes.tolist()]
+    key = (dt, substeps, tau)
+    hit = _NODE_CACHE.get(key)
+    if hit is None:
+        nodes = np.arange(2 * substeps + 1) * (0.5 * (dt / substeps))
+        hit = _NODE_CACHE[key] = (nodes.tolist(), np.exp(-nodes / tau).tolist())
+    return hit
+
+
+def step_components(z, dz, th, dth, u, dt: float, p: PlantParams, plant: str = "ideal", substeps: int = 2):
+    """:func:`step` on the state's components: floats (one env) or arrays of one shape (a batch).
+
+    Returns the tuple ``(z, dz, theta, dtheta)`` after ``dt``. This is the integrator itself;
+    :func:`step`, the simulated backend and the vector env all call it. ``p`` may carry arrays
+    for ``K`` and ``tau`` (per-env randomised plants).
+    """
+    ops = ops_for(z, dz, th, dth, u, p.K, p.tau)
     friction = plant == "friction"
+    h = dt / substeps
+    nodes, decay = _servo_nodes(dt, substeps, p.tau)
+    tau = p.tau
+    w = p.K * u  # steady-state servo rate, rad/s
+    d = dth - w
+    half_L = 0.5 * p.L
+    # The exact servo trajectory at every RK4 node, and eq. (1)'s G and C terms there.
+    G, C, N = [], [], []
+    fs = _FIVE_SEVENTHS * p.g * (p.r_g / p.L)
+    for s, e in zip(nodes, decay, strict=True):
+        th_j = th + w * s + d * tau * (1.0 - e)
+        dth_j = w + d * e
+        sn = ops.sin(th_j)
+        c2 = 1.0 - sn * sn
+        g_j, c_j = accel_terms(sn, c2, dth_j, p)
+        G.append(g_j)
+        C.append(c_j)
+        if friction:
+            N.append(fs * ops.sqrt(c2))  # |friction_scale(theta)|
     for i in range(substeps):
         j = 2 * i
         if friction:
             # The friction branch (stationary, rolling forward or back) is fixed over the substep.
-            direction = np.where(np.abs(dz) <= 1e-6, 0.0, np.sign(dz))
+            direction = friction_direction(dz, ops)
 
-            def acc(zz, vv, k):
-                return ball_acceleration_friction(zz, vv, th[..., k], dth[..., k], p, direction)  # noqa: B023
+            def acc(zz, k):
+                return friction_acceleration(G[k] - (half_L - zz) * C[k], N[k], direction, p, ops)  # noqa: B023
         else:
 
-            def acc(zz, vv, k):
-                return ball_acceleration(zz, th[..., k], dth[..., k], p)
+            def acc(zz, k):
+                return G[k] - (half_L - zz) * C[k]
 
-        k1z, k1v = dz, acc(z, dz, j)
-        k2z, k2v = dz + 0.5 * h * k1v, acc(z + 0.5 * h * k1z, dz + 0.5 * h * k1v, j + 1)
-        k3z, k3v = dz + 0.5 * h * k2v, acc(z + 0.5 * h * k2z, dz + 0.5 * h * k2v, j + 1)
-        k4z, k4v = dz + h * k3v, acc(z + h * k3z, dz + h * k3v, j + 2)
+        k1z, k1v = dz, acc(z, j)
+        k2z = dz + 0.5 * h * k1v
+        k2v = acc(z + 0.5 * h * k1z, j + 1)
+        k3z = dz + 0.5 * h * k2v
+        k3v = acc(z + 0.5 * h * k2z, j + 1)
+        k4z = dz + h * k3v
+        k4v = acc(z + h * k3z, j + 2)
         z = z + (h / 6.0) * (k1z + 2.0 * k2z + 2.0 * k3z + k4z)
         dz_new = dz + (h / 6.0) * (k1v + 2.0 * k2v + 2.0 * k3v + k4v)
         if friction:
             # A rolling ball whose velocity crossed zero has stopped; whether it starts again is
             # decided by static friction in the next substep.
-            dz_new = np.where((direction != 0) & (np.sign(dz_new) != direction), 0.0, dz_new)
+            dz_new = ops.where((direction != 0) & (ops.sign(dz_new) != direction), 0.0, dz_new)
         dz = dz_new
-    return np.stack(np.broadcast_arrays(z, dz, th[..., -1], dth[..., -1]), axis=-1)
+    return z, dz, th_j, dth_j

@@ -13,10 +13,76 @@ from numpy.typing import NDArray
 from ballbeam_env.backends.base import Backend
 from ballbeam_env.backends.sim import SimBackend
 from ballbeam_env.config import EnvConfig, check_x0
+from ballbeam_env.dynamics import ops_for
 from ballbeam_env.observer import EKF
-from ballbeam_env.references import Reference, make_reference
+from ballbeam_env.references import Reference, ReferenceGrid, grid_stride, make_reference
 
-__all__ = ["BallBeamEnv"]
+__all__ = ["BallBeamEnv", "StepScore", "reference_is_random"]
+
+
+def reference_is_random(spec: Any) -> bool:
+    """True if the reference ``spec`` is drawn from the env's ``np_random`` at each reset (the
+    ``"random"`` generator); every other reference is the same function in every episode."""
+    if isinstance(spec, str):
+        return spec == "random"
+    if isinstance(spec, dict) or hasattr(spec, "keys"):
+        return spec.get("kind") == "random"
+    return False
+
+
+class StepScore:
+    """The per-sample share of the course score, for one env (floats) or a batch (arrays).
+
+    The single env and the vector env both call :meth:`step`, so their rewards are the same
+    numbers. ``J_total``'s sums over the samples k = 0..N are accumulated as the episode runs.
+    """
+
+    def __init__(self, cfg: EnvConfig):
+        self.n_steps = cfg.n_steps
+        span = self.n_steps * cfg.dt
+        self.wt = cfg.weights.tracking * cfg.dt / span  # w dt / T per sample
+        self.we = cfg.weights.energy * cfg.dt / span
+        self.weights = cfg.weights
+        self.limits = cfg.limits
+        self.penalty = cfg.termination_penalty
+
+    def safe(self, z, th):
+        """The sample is inside |z| < z_unsafe and |theta| < theta_unsafe."""
+        w = self.weights
+        return (abs(z) < w.z_unsafe) & (abs(th) < w.theta_unsafe)
+
+    def step(self, k, t, z, th, z_ref, u, e0, tracking_sum, energy_sum, unsafe):
+        """Score sample ``k`` (time ``t``): ball ``z``, servo ``th``, reference ``z_ref`` and the
+        input ``u`` applied over the interval that ended there; ``e0`` is sample 0's squared
+        tracking error (charged at k = 1).
+
+        Returns ``(reward, safe, terminated, truncated, tracking_sum, energy_sum, unsafe)``.
+        """
+        ops = ops_for(z, k, u)
+        e = z - z_ref
+        e2 = e * e + ops.where(k == 1, e0, 0.0)
+        u2 = u * u + ops.where(k == self.n_steps, u * u, 0.0)  # the sample k = N holds the last input
+        cost = self.wt * e2 + self.we * u2
+        w = self.weights
+        safe = self.safe(z, th)
+        charge = ops.logical_not(safe) & (t > w.safety_after) & ops.logical_not(unsafe)
+        cost = cost + ops.where(charge, w.safety, 0.0)
+        lim = self.limits
+        terminated = ops.logical_not((abs(z) <= lim.z_stop) & (abs(th) <= lim.theta_stop))
+        truncated = ops.logical_not(terminated) & (k >= self.n_steps)
+        reward = -cost - ops.where(terminated, self.penalty, 0.0)
+        return reward, safe, terminated, truncated, tracking_sum + e2, energy_sum + u2, unsafe | charge
+
+    def episode_cost(self, tracking_sum: float, energy_sum: float, unsafe: bool, completed: bool) -> dict:
+        """``tracking``, ``energy``, ``safety`` and ``total`` (inf if not completed) of one env."""
+        tracking = self.wt * tracking_sum
+        energy = self.we * energy_sum
+        safety = self.weights.safety if unsafe else 0.0
+        total = tracking + energy + safety if completed else math.inf
+        return {"tracking": tracking, "energy": energy, "safety": safety, "total": total}
+
+    def stop_reason(self, z) -> str:
+        return "ball off the beam" if abs(z) > self.limits.z_stop else "servo past its range"
 
 
 class BallBeamEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
@@ -115,7 +181,13 @@ class BallBeamEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
 
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 50}
 
-    def __init__(self, render_mode: str | None = None, backend: Backend | None = None, **kwargs: Any):
+    def __init__(
+        self,
+        render_mode: str | None = None,
+        backend: Backend | None = None,
+        ekf_impl: str = "fast",
+        **kwargs: Any,
+    ):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode = {render_mode!r}; allowed: {self.metadata['render_modes']}")
         self.config = cfg = EnvConfig.from_kwargs(**kwargs)
@@ -123,19 +195,25 @@ class BallBeamEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
         self.obs_spec = cfg.observation
         self.dt = cfg.dt
         self.n_steps = cfg.n_steps
-        self.backend = backend if backend is not None else SimBackend(
-            cfg.plant_params, cfg.plant, cfg.dt, cfg.hardware, cfg.randomize, cfg.substeps
+        self.backend = (
+            backend
+            if backend is not None
+            else SimBackend(cfg.plant_params, cfg.plant, cfg.dt, cfg.hardware, cfg.randomize, cfg.substeps)
         )
-        self.ekf = EKF(cfg.plant_params, cfg.ekf, cfg.dt)
+        self.ekf = EKF(cfg.plant_params, cfg.ekf, cfg.dt, impl=ekf_impl)
         u_max = cfg.limits.u_max
         self.action_space = spaces.Box(-u_max, u_max, shape=(1,), dtype=np.float32)
         low, high = cfg.observation.bounds(u_max, cfg.duration)
         self.observation_space = spaces.Box(low, high, dtype=np.float64)
-        # Per-sample weights of the score: w dt / T.
-        span = self.n_steps * cfg.dt
-        self._wt = cfg.weights.tracking * cfg.dt / span
-        self._we = cfg.weights.energy * cfg.dt / span
+        self.score = StepScore(cfg)
         self._times = np.concatenate(([0.0], cfg.observation.preview_offsets))
+        # The reference on the sample grid, one evaluation per episode (None: preview points
+        # between samples, evaluated at their exact times every step).
+        spec = cfg.observation
+        n = spec.preview_points
+        stride = grid_stride(cfg.dt, spec.preview_horizon / n if n else 0.0, n)
+        self._grid = None if stride is None else ReferenceGrid(1, cfg.dt, stride, n, self.n_steps + 1)
+        self._random_ref = reference_is_random(cfg.reference)
         self._obs = np.zeros(cfg.observation.size)
         self._k = -1  # -1: reset() not called yet
         self._done = False
@@ -153,7 +231,10 @@ class BallBeamEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
         if options:
             raise ValueError(f"unknown reset option(s) {sorted(options)}; allowed: ['x0']")
         horizon = cfg.duration + cfg.observation.preview_horizon
-        self.reference = make_reference(cfg.reference, self.np_random, horizon, cfg.reference_params)
+        if self.reference is None or self._random_ref:
+            self.reference = make_reference(cfg.reference, self.np_random, horizon, cfg.reference_params)
+            if self._grid is not None:
+                self._grid.assign([0], [self.reference])
         y = np.asarray(self.backend.reset(np.asarray(x0, dtype=float), self.np_random), dtype=float)
         self._check_measurement(y)
         x_hat = self.ekf.reset(y)
@@ -175,52 +256,32 @@ class BallBeamEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
         if self._done:
             raise RuntimeError("the episode has ended; call reset() before step()")
         u = self._voltage(action)
-        cfg = self.config
         y = np.asarray(self.backend.apply(u), dtype=float)
         self._check_measurement(y)
-        self._k += 1
-        k = self._k
-        t = k * cfg.dt
+        self._k = k = self._k + 1
+        t = k * self.dt
         x_hat = self.ekf.step(u, y)
         self._u = u
         z_ref = self._fill_obs(x_hat, y, t)
         z, th = self._scored(y)
-        e2 = (z - z_ref) ** 2
-        u2 = u * u
-        if k == 1:
-            e2 += self._e0
-        if k == self.n_steps:
-            u2 += u * u  # the sample k = N holds the last input
-        self._tracking_sum += e2
-        self._energy_sum += u2
-        cost = self._wt * e2 + self._we * u2
-        w = cfg.weights
-        safe = abs(z) < w.z_unsafe and abs(th) < w.theta_unsafe
-        if not safe and t > w.safety_after and not self._unsafe:
-            self._unsafe = True
-            cost += w.safety
-        lim = cfg.limits
-        terminated = not (abs(z) <= lim.z_stop and abs(th) <= lim.theta_stop)
-        truncated = not terminated and k >= self.n_steps
-        reward = -cost
+        reward, safe, terminated, truncated, self._tracking_sum, self._energy_sum, self._unsafe = (
+            self.score.step(
+                k, t, z, th, z_ref, u, self._e0, self._tracking_sum, self._energy_sum, self._unsafe
+            )
+        )
         info = self._info(x_hat, y, z_ref, z, th, safe)
         if terminated:
-            reward -= cfg.termination_penalty
-            info["stop_reason"] = "ball off the beam" if abs(z) > lim.z_stop else "servo past its range"
+            info["stop_reason"] = self.score.stop_reason(z)
         if terminated or truncated:
             self._done = True
             info["episode_cost"] = self.episode_cost(completed=not terminated)
         if self.render_mode == "human":
             self.render()
-        return self._obs.copy(), float(reward), terminated, truncated, info
+        return self._obs.copy(), reward, terminated, truncated, info
 
     def episode_cost(self, completed: bool = True) -> dict[str, float]:
         """The score of the episode so far: tracking, energy, safety and total (inf if not completed)."""
-        tracking = self._wt * self._tracking_sum
-        energy = self._we * self._energy_sum
-        safety = self.config.weights.safety if self._unsafe else 0.0
-        total = tracking + energy + safety if completed else math.inf
-        return {"tracking": tracking, "energy": energy, "safety": safety, "total": total}
+        return self.score.episode_cost(self._tracking_sum, self._energy_sum, self._unsafe, completed)
 
     def render(self):
         if self.render_mode is None:
@@ -247,21 +308,30 @@ class BallBeamEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
 
     # ------------------------------------------------------------------ helpers
     def _voltage(self, action: Any) -> float:
+        if type(action) is np.ndarray and action.shape == (1,) and action.dtype.kind == "f":
+            u = float(action[0])  # the common case, without the conversions below
+        else:
+            u = self._parse_voltage(action)
+        if not math.isfinite(u):
+            raise ValueError(f"action must be a finite voltage, got {action!r}")
+        u_max = self.config.limits.u_max
+        return min(max(u, -u_max), u_max)
+
+    @staticmethod
+    def _parse_voltage(action: Any) -> float:
         try:
             a = np.asarray(action, dtype=float)
         except (TypeError, ValueError):
             raise ValueError(f"action must be a voltage of shape (1,), got {action!r}") from None
         if a.size != 1 or a.ndim > 1:
             raise ValueError(f"action must be a voltage of shape (1,), got shape {a.shape}: {action!r}")
-        u = float(a.reshape(()))
-        if not math.isfinite(u):
-            raise ValueError(f"action must be a finite voltage, got {action!r}")
-        u_max = self.config.limits.u_max
-        return min(max(u, -u_max), u_max)
+        return float(a.reshape(()))
 
     def _check_measurement(self, y: NDArray) -> None:
-        if y.shape != (2,) or not np.all(np.isfinite(y)):
-            raise RuntimeError(f"the backend returned an invalid measurement {y!r}; expected finite [z, theta]")
+        if y.shape != (2,) or not (math.isfinite(y[0]) and math.isfinite(y[1])):
+            raise RuntimeError(
+                f"the backend returned an invalid measurement {y!r}; expected finite [z, theta]"
+            )
 
     def _scored(self, y: NDArray) -> tuple[float, float]:
         """Ball position and servo angle the score uses: the true ones, or the measured on a rig."""
@@ -279,25 +349,29 @@ class BallBeamEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
             obs[0:2] = y
         else:
             obs[0:4] = self.backend.state
-        zr, dzr, ddzr = self.reference(t + self._times)
         s = spec.n_state
-        obs[s] = zr[0]
-        obs[s + 1] = dzr[0]
-        obs[s + 2] = ddzr[0]
-        obs[spec.preview] = zr[1:]
+        if self._grid is not None:
+            z_ref, obs[s + 1], obs[s + 2], obs[spec.preview] = self._grid.lookup_one(self._k)
+            obs[s] = z_ref
+        else:
+            zr, dzr, ddzr = self.reference(t + self._times)
+            z_ref = float(zr[0])
+            obs[s] = z_ref
+            obs[s + 1] = dzr[0]
+            obs[s + 2] = ddzr[0]
+            obs[spec.preview] = zr[1:]
         obs[spec.u_prev] = self._u
         obs[spec.time] = t
-        return float(zr[0])
+        return z_ref
 
     def _info(self, x_hat, y, z_ref, z, th, safe=None) -> dict[str, Any]:
-        w = self.config.weights
         info = {
-            "time": self._k * self.config.dt,
+            "time": self._k * self.dt,
             "reference": z_ref,
             "voltage": self._u if self._k > 0 else 0.0,
             "estimate": x_hat.copy(),
             "measurement": y.copy(),
-            "safe": bool(abs(z) < w.z_unsafe and abs(th) < w.theta_unsafe) if safe is None else safe,
+            "safe": bool(self.score.safe(z, th) if safe is None else safe),
         }
         if self.backend.provides_state:
             info["state"] = self.backend.state

@@ -36,6 +36,10 @@ __all__ = [
     "REFERENCE_NAMES",
     "Reference",
     "SegmentReference",
+    "ReferenceGrid",
+    "segment_values",
+    "evaluate_references",
+    "grid_stride",
     "CallableReference",
     "sine",
     "square",
@@ -84,20 +88,16 @@ class SegmentReference(Reference):
     def __call__(self, t: ArrayLike) -> RefTriple:
         t = np.asarray(t, dtype=float)
         i = np.clip(np.searchsorted(self.starts, t, side="right") - 1, 0, len(self.starts) - 1)
-        kind = self.kinds[i]
-        amp = self.amplitudes[i]
-        w = 2.0 * np.pi / self.periods[i]
-        phase = w * (t - self.phase_origins[i])
-        s = np.sin(phase)
-        is_sine = kind == KIND_SINE
-        z = np.where(is_sine, amp * s, np.where(kind == KIND_SQUARE, amp * np.sign(s), 0.0))
-        z = z + self.offsets[i]
-        dz = np.where(is_sine, amp * w * np.cos(phase), 0.0)
-        ddz = np.where(is_sine, -amp * w * w * s, 0.0)
-        if math.isfinite(self.end):
-            after = t >= self.end
-            z, dz, ddz = (np.where(after, 0.0, v) for v in (z, dz, ddz))
-        return z, dz, ddz
+        after = t >= self.end if math.isfinite(self.end) else None
+        return segment_values(
+            self.kinds[i],
+            self.amplitudes[i],
+            self.periods[i],
+            self.phase_origins[i],
+            self.offsets[i],
+            t,
+            after,
+        )
 
     @classmethod
     def from_segments(
@@ -147,6 +147,162 @@ class SegmentReference(Reference):
                 end = t
         a = np.asarray
         return cls(a(starts), a(kinds), a(amps), a(periods), a(origins), a(offsets), end)
+
+
+def segment_values(kind, amp, period, origin, offset, t, after=None) -> RefTriple:
+    """The value and two derivatives of the segments ``(kind, amp, period, origin, offset)`` at
+    times ``t`` (all arrays of one shape, elementwise); zero where ``after`` is True."""
+    w = 2.0 * np.pi / period
+    phase = w * (t - origin)
+    s = np.sin(phase)
+    is_sine = kind == KIND_SINE
+    z = np.where(is_sine, amp * s, np.where(kind == KIND_SQUARE, amp * np.sign(s), 0.0))
+    z = z + offset
+    dz = np.where(is_sine, amp * w * np.cos(phase), 0.0)
+    ddz = np.where(is_sine, -amp * w * w * s, 0.0)
+    if after is not None:
+        z, dz, ddz = (np.where(after, 0.0, v) for v in (z, dz, ddz))
+    return z, dz, ddz
+
+
+def evaluate_references(refs: Sequence[Reference], t: NDArray) -> RefTriple:
+    """Evaluate reference ``refs[r]`` at the times ``t[r]`` (shape ``(len(refs), m)``).
+
+    :class:`SegmentReference` tables are stacked into padded arrays and evaluated in one batch
+    (the same :func:`segment_values` as a single reference, so the numbers are identical); any
+    other reference is called row by row.
+    """
+    t = np.asarray(t, dtype=float)
+    out = tuple(np.empty(t.shape) for _ in range(3))
+    seg = [r for r, ref in enumerate(refs) if isinstance(ref, SegmentReference)]
+    if seg:
+        m = max(len(refs[r].starts) for r in seg)
+        n = len(seg)
+        kinds = np.zeros((n, m), dtype=refs[seg[0]].kinds.dtype)
+        amps, periods, origins, offsets = (np.zeros((n, m)) for _ in range(4))
+        periods[:] = 1.0
+        idx = np.empty((n, t.shape[1]), dtype=np.intp)
+        ends = np.empty((n, 1))
+        for a, r in enumerate(seg):
+            ref = refs[r]
+            k = len(ref.starts)
+            kinds[a, :k] = ref.kinds
+            amps[a, :k] = ref.amplitudes
+            periods[a, :k] = ref.periods
+            origins[a, :k] = ref.phase_origins
+            offsets[a, :k] = ref.offsets
+            idx[a] = np.clip(np.searchsorted(ref.starts, t[r], side="right") - 1, 0, k - 1)
+            ends[a, 0] = ref.end
+        tt = t[seg]
+        values = segment_values(
+            np.take_along_axis(kinds, idx, 1),
+            np.take_along_axis(amps, idx, 1),
+            np.take_along_axis(periods, idx, 1),
+            np.take_along_axis(origins, idx, 1),
+            np.take_along_axis(offsets, idx, 1),
+            tt,
+            tt >= ends if np.isfinite(ends).any() else None,
+        )
+        for o, v in zip(out, values, strict=True):
+            o[seg] = v
+    for r, ref in enumerate(refs):
+        if not isinstance(ref, SegmentReference):
+            for o, v in zip(out, ref(t[r]), strict=True):
+                o[r] = v
+    return out
+
+
+class ReferenceGrid:
+    """The references of ``n`` envs on the sample grid ``t_j = j dt``, computed ahead in windows.
+
+    The observation needs ``z_ref, dz_ref, ddz_ref`` at the current sample and ``z_ref`` at the
+    preview points, ``stride`` samples apart. Evaluating them at every step dominated the env's
+    cost; here each reference is evaluated once per sample, ``window`` samples at a time (plus the
+    preview span), and a step only reads the tables. The preview point ``i`` at step ``k`` is
+    ``z_ref((k + i stride) dt)``: exactly the reference that sample will be scored against.
+
+    Parameters
+    ----------
+    n : int
+        Number of rows (envs; 1 for a reference shared by all of them).
+    dt : float
+        Sample period, s.
+    stride : int
+        Samples between preview points.
+    points : int
+        Number of preview points.
+    window : int
+        Samples per evaluation window (the episode's ``n_steps + 1`` for one env: one evaluation
+        per episode).
+    """
+
+    def __init__(self, n: int, dt: float, stride: int, points: int, window: int):
+        self.n, self.dt, self.stride, self.points, self.window = n, dt, stride, points, window
+        self.span = stride * points
+        self.z = np.zeros((n, window + self.span))
+        self.dz = np.zeros((n, window))
+        self.ddz = np.zeros((n, window))
+        self.j0 = np.zeros(n, dtype=np.int64)
+        self.refs: list[Reference | None] = [None] * n
+        self._rows = np.arange(n)
+        # view[r, c] = z[r, c : c + span + 1 : stride]: the sample now and the preview points.
+        self._view = np.lib.stride_tricks.sliding_window_view(self.z, self.span + 1, axis=1)[:, :, ::stride]
+
+    def assign(self, rows: Sequence[int], refs: Sequence[Reference], start: int = 0) -> None:
+        """Give ``rows`` new references and evaluate their windows from sample ``start``."""
+        for r, ref in zip(rows, refs, strict=True):
+            self.refs[r] = ref
+        self._fill(np.asarray(rows, dtype=np.intp), np.full(len(rows), start, dtype=np.int64))
+
+    def _fill(self, rows: NDArray, j0: NDArray) -> None:
+        t = (j0[:, None] + np.arange(self.window + self.span)) * self.dt
+        z, dz, ddz = evaluate_references([self.refs[r] for r in rows], t)
+        self.z[rows] = z
+        self.dz[rows] = dz[:, : self.window]
+        self.ddz[rows] = ddz[:, : self.window]
+        self.j0[rows] = j0
+
+    def lookup(self, k: NDArray, rows: NDArray | None = None) -> tuple[NDArray, NDArray, NDArray, NDArray]:
+        """``(z_now, dz_now, ddz_now, preview)`` at samples ``k`` (one per row of ``rows``, default
+        all rows); ``preview`` has shape ``(len(k), points)``."""
+        rows = self._rows if rows is None else rows
+        c = k - self.j0[rows]
+        stale = c >= self.window
+        if stale.any():
+            # Only per-env rows move their window; a row shared by several envs must span the
+            # whole episode.
+            sr = rows[stale]
+            if len(np.unique(sr)) != len(sr):
+                raise RuntimeError("a shared reference row needs a window covering the episode")
+            self._fill(sr, k[stale])
+            c = k - self.j0[rows]
+        block = self._view[rows, c]
+        return block[:, 0], self.dz[rows, c], self.ddz[rows, c], block[:, 1:]
+
+    def lookup_one(self, k: int) -> tuple[float, float, float, NDArray]:
+        """:meth:`lookup` for row 0 at one sample ``k``, without fancy indexing (one env)."""
+        c = k - int(self.j0[0])
+        if c >= self.window:
+            self._fill(np.zeros(1, dtype=np.intp), np.array([k], dtype=np.int64))
+            c = 0
+        z = self.z[0]
+        return (
+            float(z[c]),
+            float(self.dz[0, c]),
+            float(self.ddz[0, c]),
+            z[c + self.stride : c + self.span + 1 : self.stride],
+        )
+
+
+def grid_stride(dt: float, spacing: float, points: int) -> int | None:
+    """Samples between preview points if the spacing is a whole number of ``dt`` (1 without
+    preview points), else None (the preview is then evaluated at its exact times every step)."""
+    if points == 0:
+        return 1
+    m = round(spacing / dt)
+    if m >= 1 and abs(m * dt - spacing) <= 1e-9 * spacing:
+        return int(m)
+    return None
 
 
 class CallableReference(Reference):
