@@ -148,6 +148,10 @@ def _zip_algo(path: Path) -> str | None:
     for algo in ALGOS:
         if f"stable_baselines3.{algo}." in module:
             return algo
+    # PPO's policy class lives in stable_baselines3.common; its hyperparameters tell it apart
+    if "stable_baselines3.common" in module:
+        if "clip_range" in data and "n_epochs" in data:
+            return "ppo"
     return None
 
 

@@ -86,7 +86,7 @@ class CourseEvalCallback(BaseCallback):
         return True
 
     def _on_training_end(self) -> None:
-        if self.num_timesteps > self.last_eval:
+        if self.num_timesteps > self.last_eval and params_finite(self.model):
             self.evaluate()
 
     def evaluate(self) -> dict[str, Any]:
@@ -188,6 +188,9 @@ class DivergenceGuard(BaseCallback):
 
     def _on_rollout_start(self) -> None:
         self._check(f"after the update at timestep {self.num_timesteps}")
+
+    def _on_training_end(self) -> None:
+        self._check(f"after the last update (timestep {self.num_timesteps})")
 
     def _on_step(self) -> bool:
         self._calls += 1

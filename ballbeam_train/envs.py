@@ -46,7 +46,12 @@ def agent_env_kwargs(env_kwargs: dict[str, Any]) -> dict[str, Any]:
     ``gym.make("BallBeam-v0", **agent.env_kwargs)`` is the course's 90 s run from
     ``[0, 0, -55 deg, 0]`` with the observation, plant and noise the agent was trained with.
     """
-    return {k: v for k, v in env_kwargs.items() if k not in TRAINING_ONLY_ENV_KEYS}
+    out = {k: v for k, v in env_kwargs.items() if k not in TRAINING_ONLY_ENV_KEYS}
+    obs = ballbeam_env.EnvConfig.from_kwargs(**env_kwargs).observation
+    # the observation layout, always spelled out
+    out.pop("observation", None)
+    out.update(observation=obs.kind, preview_horizon=obs.preview_horizon, preview_points=obs.preview_points)
+    return out
 
 
 def make_interface(cfg: TrainConfig) -> PolicyInterface:

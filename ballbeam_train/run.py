@@ -116,7 +116,8 @@ def resolve_config(opts: RunOptions) -> TrainConfig:
 
 
 def _identity(cfg: TrainConfig, seed: int) -> dict[str, Any]:
-    return {"algo": cfg.algo, "seed": seed, "config_digest": cfg.digest()}
+    """What makes two runs the same run (the budget may grow on --resume)."""
+    return {"algo": cfg.algo, "seed": seed, "config_digest": cfg.replace(n_timesteps=1).digest()}
 
 
 def _git_commit() -> str | None:
@@ -307,6 +308,7 @@ def train(opts: RunOptions) -> int:
             + yaml.safe_dump(cfg.to_yaml_dict(), sort_keys=False)
         )
     meta["status"] = "running"
+    meta["n_timesteps"] = cfg.n_timesteps
     _write_json(out / RUN_FILE, meta)
 
     venv = make_vec_env(cfg, opts.seed, opts.vec, residual)

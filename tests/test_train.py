@@ -1,0 +1,317 @@
+"""train.py and ballbeam_train: configs, tiny training runs, reload, resume and every bad input."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import yaml
+
+pytest.importorskip("stable_baselines3")
+pytest.importorskip("torch")
+
+import agents  # noqa: E402
+import ballbeam_env  # noqa: E402, F401
+import train  # noqa: E402
+from agents.learned import LearnedAgent, ModelFileError  # noqa: E402
+from ballbeam_env.params import ConfigError  # noqa: E402
+from ballbeam_train.config import load_config, parse_config  # noqa: E402
+from ballbeam_train.envs import TrainingWrapper, make_interface  # noqa: E402
+from ballbeam_train.evaluation import course_scores  # noqa: E402
+from ballbeam_train.features import LayoutError  # noqa: E402
+
+REPO = Path(__file__).resolve().parent.parent
+EVAL = {"freq": 10**9, "episodes": 1, "seed": 9000, "duration": 2.0}  # smoke tests: one short run
+
+
+def tiny(algo: str, **extra) -> dict:
+    body = {
+        "n_timesteps": 256,
+        "n_envs": 2,
+        "policy_kwargs": {"net_arch": [16] if algo == "ppo" else {"pi": [16], "qf": [16]}},
+        "env_kwargs": {"duration": 1.0, "termination_penalty": 1.0, "preview_points": 10},
+        "ballbeam": {"reward_scale": 100.0, "eval": dict(EVAL), "checkpoint_freq": 64},
+    }
+    if algo == "ppo":
+        body.update(n_steps=64, batch_size=64, n_epochs=1)
+    else:
+        body.update(learning_starts=32, batch_size=32, buffer_size=2000, train_freq=8, gradient_steps=1)
+    body.update(extra)
+    return {"BallBeam-v0": body}
+
+
+def write(tmp_path: Path, name: str, data) -> Path:
+    p = tmp_path / name
+    p.write_text(yaml.safe_dump(data) if not isinstance(data, str) else data)
+    return p
+
+
+def run(tmp_path, algo="ppo", out="run", *extra, cfg=None):
+    path = write(tmp_path, f"{algo}.yaml", cfg if cfg is not None else tiny(algo))
+    argv = [
+        "--algo",
+        algo,
+        "--config",
+        str(path),
+        "--out",
+        str(tmp_path / out),
+        "--vec",
+        "dummy",
+        "--no-progress",
+        *extra,
+    ]
+    return train.main(argv)
+
+
+# ---------------------------------------------------------------------------- configs
+def test_shipped_configs_validate():
+    for algo in ("ppo", "sac", "td3"):
+        cfg = load_config(REPO / "configs" / f"{algo}.yaml", algo)
+        assert cfg.algo == algo and cfg.n_timesteps > 0
+        assert cfg.ballbeam.eval.duration == 90.0  # the course's runs
+        again = parse_config(cfg.to_yaml_dict(), algo)  # the resolved form reads back the same
+        assert again.digest() == cfg.digest()
+
+
+@pytest.mark.parametrize(
+    "patch, match",
+    [
+        ({"n_stepz": 64}, r"unknown key\(s\) \['n_stepz'\]"),
+        ({"ballbeam": {"reward_scal": 1.0}}, r"unknown key\(s\) \['reward_scal'\] in ballbeam"),
+        ({"policy_kwargs": {"net_arch": [16], "activaton_fn": "tanh"}}, r"activaton_fn"),
+        ({"n_steps": "64"}, r"n_steps must be an integer"),
+        ({"gamma": 1.5}, r"gamma = 1.5 is out of range"),
+        ({"learning_rate": "lambda x: x"}, r"learning_rate.*lin_<number>"),
+        ({"policy_kwargs": "dict(net_arch=[64])"}, r"policy_kwargs must be a mapping"),
+        ({"policy_kwargs": {"activation_fn": "nn.ReLU"}}, r"activation_fn = 'nn.ReLU'; allowed names"),
+        ({"normalize": "{'norm_obs': True}"}, r"normalize must be a mapping"),
+        ({"env_kwargs": {"duration": 1.0, "observaton": "state"}}, r"env_kwargs: unknown BallBeam-v0 option"),
+        ({"ballbeam": {"start": {"course": 0.8, "tester": 0.5}}}, r"course \+ tester"),
+        ({"batch_size": 1000}, r"batch_size = 1000 exceeds"),
+    ],
+)
+def test_bad_configs_are_rejected(patch, match):
+    data = tiny("ppo")
+    data["BallBeam-v0"].update(patch)
+    with pytest.raises(ConfigError, match=match):
+        parse_config(data, "ppo")
+
+
+def test_config_file_errors(tmp_path):
+    with pytest.raises(ConfigError, match="malformed YAML"):
+        load_config(write(tmp_path, "bad.yaml", "BallBeam-v0: {n_steps: [1, 2\n"), "ppo")
+    with pytest.raises(ConfigError, match="top level"):
+        parse_config({"CartPole-v1": {}}, "ppo")
+    with pytest.raises(ConfigError, match="noise_type"):
+        parse_config({"BallBeam-v0": {"noise_type": "normal"}}, "ppo")
+    # schedules and YAML 1.1 scientific notation are numbers, not code
+    cfg = parse_config(yaml.safe_load("BallBeam-v0: {n_timesteps: 1e5, learning_rate: lin_3e-4}"), "ppo")
+    assert cfg.n_timesteps == 100_000 and cfg.hyperparams["learning_rate"] == "lin_0.0003"
+
+
+def test_bad_config_through_main(tmp_path, capsys):
+    data = tiny("ppo")
+    data["BallBeam-v0"]["clip_rnage"] = 0.1
+    assert run(tmp_path, "ppo", "r", cfg=data) == 2
+    assert "clip_rnage" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()  # nothing written for a rejected config
+
+
+# ---------------------------------------------------------------------------- the training env
+def test_training_wrapper_features_and_starts():
+    cfg = parse_config(tiny("ppo"), "ppo")
+    iface = make_interface(cfg)
+    env = TrainingWrapper(
+        gym.make("BallBeam-v0", duration=1.0, preview_points=10), iface, cfg.ballbeam.start, 100.0
+    )
+    x0s = []
+    for i in range(30):
+        obs, info = env.reset(seed=i)
+        assert obs.shape == (iface.size,) and np.all(np.isfinite(obs))
+        x0s.append(tuple(env.unwrapped.backend.state))
+    course = sum(abs(x[2] - math.radians(-55)) < 1e-9 and x[0] == 0 for x in x0s)
+    assert 0 < course < 30  # a mixture of the course's start and others
+    obs, r, *_ = env.step(np.array([1.0], np.float32))  # +1 is +10 V
+    assert env.unwrapped._u == pytest.approx(10.0)
+    obs, info = env.reset(seed=3)
+    again, _ = env.reset(seed=3)
+    np.testing.assert_array_equal(obs, again)  # seeded starts
+
+
+# ---------------------------------------------------------------------------- tiny runs
+def test_ppo_train_load_evaluate_resume(tmp_path):
+    assert run(tmp_path, "ppo", "ppo-0") == 0
+    out = tmp_path / "ppo-0"
+    meta = json.loads((out / "run.json").read_text())
+    assert meta["status"] == "finished" and meta["timesteps"] >= 256 and meta["seed"] == 0
+    for f in (
+        "config.yaml",
+        "model.zip",
+        "normalization.json",
+        "best/model.zip",
+        "evaluations.csv",
+        "checkpoint/model.zip",
+        "checkpoint/vecnormalize.pkl",
+    ):
+        assert (out / f).is_file(), f
+    assert "--out" in meta["command"] and meta["versions"]["stable_baselines3"]
+    assert list((out / "tb").rglob("events.out.tfevents.*"))
+
+    agent = agents.load(out)
+    assert isinstance(agent, LearnedAgent) and agent.algo == "ppo"
+    assert agent.env_kwargs["preview_points"] == 10 and "duration" not in agent.env_kwargs
+    env = gym.make("BallBeam-v0", **{**agent.env_kwargs, "reference": "sine", "duration": 1.0})
+    obs, _ = env.reset(seed=0)
+    act, state = agent.predict(obs, deterministic=True)
+    assert act.shape == (1,) and abs(act[0]) <= 10.0 and state is None
+    batch, _ = agent.predict(np.stack([obs, obs]), episode_start=np.array([True, True]))
+    assert batch.shape == (2, 1)
+    np.testing.assert_allclose(batch[0], act)
+    with pytest.raises(LayoutError, match="preview_points=10"):
+        agent.predict(np.zeros(49))  # the default layout (40 preview points) is not this policy's
+    res = course_scores(agent, agent.env_kwargs, [1], duration=1.0)
+    assert set(res[0]) >= {"tracking", "energy", "safety", "total"}
+
+    # resume: a complete run stays as it is; a larger budget continues from the checkpoint
+    assert run(tmp_path, "ppo", "ppo-0", "--resume") == 0
+    assert run(tmp_path, "ppo", "ppo-0", "--timesteps", "384") == 2  # exists: --resume or --force
+    assert run(tmp_path, "ppo", "ppo-0", "--resume", "--timesteps", "384") == 0
+    meta = json.loads((out / "run.json").read_text())
+    assert meta["timesteps"] >= 384 and meta["status"] == "finished" and len(meta["resumed"]) == 2
+
+
+def test_ppo_resume_after_interrupt(tmp_path, monkeypatch):
+    from ballbeam_train import callbacks
+
+    orig = callbacks.CheckpointCallback._on_step
+
+    def interrupt(self):
+        if self.num_timesteps >= 160:
+            raise KeyboardInterrupt
+        return orig(self)
+
+    monkeypatch.setattr(callbacks.CheckpointCallback, "_on_step", interrupt)
+    assert run(tmp_path, "ppo", "r") == 130
+    meta = json.loads((tmp_path / "r" / "run.json").read_text())
+    assert meta["status"] == "interrupted" and meta["checkpoint_timesteps"] >= 160
+    monkeypatch.setattr(callbacks.CheckpointCallback, "_on_step", orig)
+    assert run(tmp_path, "ppo", "r") == 2  # the run exists: --resume or --force needed
+    assert run(tmp_path, "ppo", "r", "--resume") == 0
+    meta = json.loads((tmp_path / "r" / "run.json").read_text())
+    assert meta["status"] == "finished" and meta["timesteps"] >= 256 and len(meta["resumed"]) == 1
+    assert agents.load(tmp_path / "r").algo == "ppo"
+
+
+def test_sac_train_load(tmp_path):
+    assert run(tmp_path, "sac", "sac-0") == 0
+    agent = agents.load(tmp_path / "sac-0")
+    assert agent.algo == "sac"
+    assert agents.load(f"sac:{tmp_path / 'sac-0'}").algo == "sac"
+    env = gym.make("BallBeam-v0", **{**agent.env_kwargs, "duration": 1.0})
+    obs, _ = env.reset(seed=0)
+    act, _ = agent.predict(obs)
+    assert act.shape == (1,) and np.isfinite(act).all()
+    assert run(tmp_path, "sac", "sac-0", "--resume", "--timesteps", "320") == 0  # replay buffer reloaded
+    assert json.loads((tmp_path / "sac-0" / "run.json").read_text())["timesteps"] >= 320
+    with pytest.raises(ModelFileError, match=r"holds a SAC model, not PPO"):
+        agents.load(f"ppo:{tmp_path / 'sac-0'}")
+    with pytest.raises(ModelFileError, match=r"holds a SAC model, not TD3"):
+        agents.load(tmp_path / "sac-0", algo="td3")
+
+
+def test_evaluate_py_runs_a_trained_agent(tmp_path):
+    evaluate = pytest.importorskip("evaluate")
+    assert run(tmp_path, "ppo", "ppo-0") == 0
+    out = tmp_path / "ppo-0"
+    rc = evaluate.main(
+        [
+            "--agents",
+            f"ppo:{out}",
+            "--scenarios",
+            "sine",
+            "--duration",
+            "1",
+            "--db",
+            str(tmp_path / "lb.sqlite"),
+            "--json",
+            str(tmp_path / "runs.json"),
+            "--no-plots",
+            "--jobs",
+            "1",
+            "--no-progress",
+            "--safety-filter",
+            "off",
+        ]
+    )
+    assert rc == 0
+    rows = json.loads((tmp_path / "runs.json").read_text())
+    assert rows and all(r["scenario"] == "sine" for r in rows)
+    assert all(math.isfinite(r["total"]) or r["total"] is None or r["total"] == math.inf for r in rows)
+
+
+# ---------------------------------------------------------------------------- bad input
+def test_out_holding_a_different_run_is_refused(tmp_path, capsys):
+    assert run(tmp_path, "ppo", "r") == 0
+    before = (tmp_path / "r" / "model.zip").read_bytes()
+    assert run(tmp_path, "ppo", "r", "--seed", "1") == 2
+    assert "holds a different run" in capsys.readouterr().err
+    assert (tmp_path / "r" / "model.zip").read_bytes() == before  # nothing lost
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "notes.txt").write_text("mine")
+    assert run(tmp_path, "ppo", "other") == 2
+    assert "holds no train.py run" in capsys.readouterr().err
+    assert run(tmp_path, "ppo", "r", "--seed", "1", "--force") == 0
+    assert json.loads((tmp_path / "r" / "run.json").read_text())["seed"] == 1
+    assert run(tmp_path, "ppo", "missing", "--resume") == 2
+
+
+def test_foreign_or_corrupt_model_files(tmp_path):
+    assert run(tmp_path, "ppo", "r") == 0
+    out = tmp_path / "r"
+    with pytest.raises(ModelFileError, match=r"holds a PPO model, not SAC"):
+        agents.load(out, algo="sac")
+    meta = json.loads((out / "run.json").read_text())
+    # a run record that claims another observation layout than the model was trained on
+    bad = {**meta, "interface": {**meta["interface"], "preview_points": 40}}
+    (out / "run.json").write_text(json.dumps(bad))
+    with pytest.raises(ModelFileError, match=r"takes \d+ inputs.*40 preview points"):
+        agents.load(out)
+    (out / "run.json").write_text(json.dumps({**meta, "algo": "sac"}))
+    with pytest.raises(ModelFileError, match=r"holds a PPO model but its run .* records SAC"):
+        agents.load(out)
+    (out / "run.json").write_text(json.dumps(meta))
+    (out / "best" / "model.zip").write_bytes(b"not a zip")
+    with pytest.raises(ModelFileError, match="not a stable-baselines3 model"):
+        agents.load(out)
+    with pytest.raises(ModelFileError, match="no such model"):
+        agents.load(tmp_path / "nothing")
+
+
+def test_nan_loss_stops_with_last_good_checkpoint(tmp_path, monkeypatch, capsys):
+    import torch
+    from stable_baselines3 import PPO
+
+    orig = PPO.train
+    calls = {"n": 0}
+
+    def poisoned(self):
+        orig(self)
+        calls["n"] += 1
+        if calls["n"] >= 2:
+            with torch.no_grad():
+                for p in self.policy.parameters():
+                    p.fill_(float("nan"))
+
+    monkeypatch.setattr(PPO, "train", poisoned)
+    assert run(tmp_path, "ppo", "r") == 3
+    assert "diverged" in capsys.readouterr().err
+    out = tmp_path / "r"
+    meta = json.loads((out / "run.json").read_text())
+    assert meta["status"] == "diverged" and meta["checkpoint_timesteps"] > 0
+    assert not (out / "model.zip").exists()  # no final model from a diverged run
+    ckpt = PPO.load(out / "checkpoint" / "model.zip", device="cpu")
+    assert all(torch.isfinite(p).all() for p in ckpt.policy.parameters())
