@@ -41,5 +41,6 @@ if "BallBeam-v0" not in registry:
     register(
         id="BallBeam-v0",
         entry_point="ballbeam_env.env:BallBeamEnv",
+        vector_entry_point="ballbeam_env.vector_env:BallBeamVectorEnv",
         max_episode_steps=9000,
     )

@@ -1,0 +1,463 @@
+"""``gym.make_vec("BallBeam-v0", num_envs=N)``: N ball-and-beam envs stepped as NumPy batch operations.
+
+The vector env runs the single env's functions on arrays of shape ``(N,)``: the same integrator
+(:func:`ballbeam_env.dynamics.step_components`), the same EKF equations
+(:func:`ballbeam_env.observer.ekf_predict_components` / ``ekf_update_components``), the same
+reference evaluation (:class:`ballbeam_env.references.ReferenceGrid`, with the envs' random
+segment tables stacked into padded arrays) and the same reward (:class:`ballbeam_env.env.StepScore`).
+Env ``i`` of ``reset(seed=s)`` is therefore the single env after ``reset(seed=s + i)``, to
+rounding (``tests/test_vector_env.py`` checks 1e-12; on x86-64 they agree bit for bit).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import types
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from gymnasium.utils import seeding
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+from numpy.typing import NDArray
+
+from ballbeam_env import dynamics
+from ballbeam_env.backends.sim import measure, randomized_params
+from ballbeam_env.config import EnvConfig, check_x0
+from ballbeam_env.env import StepScore, reference_is_random
+from ballbeam_env.observer import ekf_predict_components, ekf_update_components, measurement_variances
+from ballbeam_env.references import ReferenceGrid, evaluate_references, grid_stride, make_reference
+
+__all__ = ["BallBeamVectorEnv"]
+
+INFO_KEYS = ("time", "reference", "voltage", "estimate", "measurement", "state", "safe")
+
+_WINDOW = 1024  # samples per reference evaluation window of a random reference
+
+
+class BallBeamVectorEnv(VectorEnv):
+    """
+    ``num_envs`` independent copies of :class:`~ballbeam_env.env.BallBeamEnv`, stepped together.
+
+    Observations, actions, rewards, episode ends and info keys are the single env's, batched:
+    observation ``(N, obs_dim)`` float64, action ``(N, 1)`` volts (``(N,)`` is accepted too),
+    reward ``(N,)``. Every keyword of ``gym.make("BallBeam-v0", ...)`` is accepted (an
+    :class:`~ballbeam_env.config.EnvConfig` field) except ``backend``: a rig is one plant.
+
+    Like Gymnasium's ``CartPoleVectorEnv``, each env has its own step counter, is truncated at
+    ``max_episode_steps`` (9000 from the registration) or at the end of its horizon, and is
+    reset automatically:
+
+    - ``autoreset_mode=AutoresetMode.NEXT_STEP`` (Gymnasium's default): the step that ends an
+      episode returns its last observation; the next ``step`` resets that env, ignores its
+      action and returns the first observation with reward 0 and both flags False.
+    - ``AutoresetMode.SAME_STEP``: the ending step already returns the first observation of the
+      next episode; the last one is in ``info["final_obs"]`` and its info in
+      ``info["final_info"]`` (masks ``info["_final_obs"]``, ``info["_final_info"]``). The SB3
+      adapter (:mod:`ballbeam_env.sb3`) uses this mode.
+
+    Seeding: ``reset(seed=s)`` gives env ``i`` the generator of a single env reset with seed
+    ``s + i`` (a list seeds each env); the random references, plant randomisation and sensor
+    noise of env ``i`` are drawn from it, so the batch reproduces N single envs.
+
+    Info (dict of arrays, each key with its boolean mask ``"_" + key``, as Gymnasium's vector
+    envs): ``time``, ``reference``, ``voltage``, ``estimate`` ``(N, 4)``, ``measurement``
+    ``(N, 2)``, ``state`` ``(N, 4)``, ``safe``; at the end of an episode ``episode_cost`` (a dict
+    of arrays ``tracking``, ``energy``, ``safety``, ``total``) and, for a run that stopped early,
+    ``stop_reason``.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 50, "autoreset_mode": AutoresetMode.NEXT_STEP}
+
+    def __init__(
+        self,
+        num_envs: int = 1,
+        max_episode_steps: int | None = None,
+        render_mode: str | None = None,
+        autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
+        **kwargs: Any,
+    ):
+        if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
+            raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
+        if "backend" in kwargs:
+            raise ValueError("the vector env simulates its plants; a backend (a rig) needs BallBeamEnv")
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode = {render_mode!r}; allowed: {self.metadata['render_modes']}")
+        try:
+            autoreset_mode = AutoresetMode(autoreset_mode)
+        except ValueError:
+            raise ValueError(
+                f"autoreset_mode = {autoreset_mode!r}; allowed: 'NextStep', 'SameStep'"
+            ) from None
+        if autoreset_mode not in (AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP):
+            raise ValueError(f"autoreset_mode = {autoreset_mode!r}; allowed: NEXT_STEP or SAME_STEP")
+        self.config = cfg = EnvConfig.from_kwargs(**kwargs)
+        self.num_envs = n = int(num_envs)
+        self.render_mode = render_mode
+        self.autoreset_mode = autoreset_mode
+        self.metadata = {**self.metadata, "autoreset_mode": autoreset_mode}
+        self.obs_spec = spec = cfg.observation
+        self.dt = cfg.dt
+        self.n_steps = cfg.n_steps
+        if max_episode_steps is not None and (
+            isinstance(max_episode_steps, bool) or not isinstance(max_episode_steps, (int, np.integer))
+        ):
+            raise ValueError(f"max_episode_steps must be an integer or None, got {max_episode_steps!r}")
+        self.max_episode_steps = max_episode_steps
+        self.score = StepScore(cfg)
+
+        u_max = cfg.limits.u_max
+        self.single_action_space = spaces.Box(-u_max, u_max, shape=(1,), dtype=np.float32)
+        self.action_space = batch_space(self.single_action_space, n)
+        low, high = spec.bounds(u_max, cfg.duration)
+        self.single_observation_space = spaces.Box(low, high, dtype=np.float64)
+        self.observation_space = batch_space(self.single_observation_space, n)
+
+        # References: a random one per env in windows, any other shared by all for the episode.
+        points = spec.preview_points
+        self._stride = grid_stride(cfg.dt, spec.preview_horizon / points if points else 0.0, points)
+        self._random_ref = reference_is_random(cfg.reference)
+        self._horizon = cfg.duration + spec.preview_horizon
+        self._refs: list = [None] * n
+        self._grid: ReferenceGrid | None = None
+        self._grid_rows = np.arange(n) if self._random_ref else np.zeros(n, dtype=np.intp)
+        if self._stride is not None:
+            rows, window = (n, min(self.n_steps + 1, _WINDOW)) if self._random_ref else (1, self.n_steps + 1)
+            self._grid = ReferenceGrid(rows, cfg.dt, self._stride, points, window)
+        self._times = np.concatenate(([0.0], spec.preview_offsets))
+        if not self._random_ref:
+            ref = make_reference(cfg.reference, np.random.default_rng(0), self._horizon, cfg.reference_params)
+            self._refs = [ref] * n
+            if self._grid is not None:
+                self._grid.assign([0], [ref])
+
+        self._nominal = cfg.plant_params
+        self._plant: Any = cfg.plant_params
+        if cfg.randomize.active:  # per-env K, tau, mu_s, mu_r: arrays in a PlantParams-like record
+            fields = dataclasses.asdict(cfg.plant_params)
+            self._plant = types.SimpleNamespace(
+                **{**fields, **{f: np.full(n, fields[f]) for f in ("K", "tau", "mu_s", "mu_r")}}
+            )
+        hw = cfg.hardware
+        self._noisy = bool(hw.z_std or hw.z_std_servo_end or hw.theta_std)
+        self._delay = np.zeros((n, hw.input_delay_steps))
+        self._delay_head = 0
+        self._rngs: list[np.random.Generator] | None = None
+        self._rows = np.arange(n)
+        self._k: NDArray | None = None  # None: reset() not called yet
+        self._renderer = None
+
+    # ------------------------------------------------------------------ gymnasium API
+    def reset(self, *, seed: int | list[int | None] | None = None, options: dict[str, Any] | None = None):
+        """Reset all envs (or those of ``options["reset_mask"]``); ``options["x0"]`` sets the
+        initial state of every env reset."""
+        n = self.num_envs
+        options = dict(options or {})
+        mask = options.pop("reset_mask", None)
+        x0 = check_x0(options.pop("x0"), "options['x0']") if "x0" in options else self.config.x0
+        if options:
+            raise ValueError(f"unknown reset option(s) {sorted(options)}; allowed: ['x0', 'reset_mask']")
+        if seed is None or isinstance(seed, (int, np.integer)):
+            if seed is not None:
+                self._np_random, self._np_random_seed = seeding.np_random(int(seed))
+            seeds = [None if seed is None else int(seed) + i for i in range(n)]
+        else:
+            seeds = list(seed)
+            if len(seeds) != n:
+                raise ValueError(f"reset(seed=...) got {len(seeds)} seeds for {n} envs")
+        if mask is None:
+            rows = self._rows
+        else:
+            mask = np.asarray(mask)
+            if mask.shape != (n,) or mask.dtype != np.bool_:
+                raise ValueError(f"options['reset_mask'] must be a bool array of shape ({n},), got {mask!r}")
+            if self._k is None and not mask.all():
+                raise ValueError("the first reset must reset every env")
+            rows = np.flatnonzero(mask)
+        if self._rngs is None:
+            self._rngs = [seeding.np_random(s)[0] for s in seeds]
+            self._allocate()
+        else:
+            for i in rows:
+                if seeds[i] is not None:
+                    self._rngs[i] = seeding.np_random(seeds[i])[0]
+        self._reset_rows(rows, x0)
+        self._done[rows] = False
+        return self._observation(), self._info()
+
+    def step(self, actions: Any):
+        if self._k is None:
+            raise RuntimeError("call reset() before step()")
+        cfg = self.config
+        u = self._voltages(actions)
+        resetting = self._done.copy() if self.autoreset_mode == AutoresetMode.NEXT_STEP else None
+
+        # One control interval for every env: plant, measurement, EKF, reference, score.
+        u_applied = self._delayed(u)
+        self._x = dynamics.step_components(*self._x, u_applied, self.dt, self._plant, cfg.plant, cfg.substeps)
+        if self._noisy and resetting is not None and resetting.any():
+            # An env about to be reset draws no sensor noise in its discarded step.
+            live = np.flatnonzero(~resetting)
+            y = (self._x[0].copy(), self._x[2].copy())
+            y_live = self._measure(live)
+            y[0][live], y[1][live] = y_live
+            self._y = y
+        else:
+            self._y = self._measure(self._rows)
+        R_z, R_theta = measurement_variances(self._xh[0], cfg.ekf)
+        x_p, P_p = ekf_predict_components(self._xh, self._Ph, u, self.dt, self._nominal, cfg.ekf)
+        self._xh, self._Ph = ekf_update_components(x_p, P_p, self._y[0], self._y[1], R_z, R_theta)
+        self._k = k = self._k + 1
+        t = k * self.dt
+        self._u = u
+        # (An env that ended at the last step takes one more, discarded, step before its reset.)
+        self._ref = self._lookup(np.minimum(k, self.n_steps), self._rows)
+        z, th = self._x[0], self._x[2]
+        reward, self._safe, terminated, truncated_env, self._tsum, self._esum, self._unsafe = self.score.step(
+            k, t, z, th, self._ref[0], u, self._e0, self._tsum, self._esum, self._unsafe
+        )
+        truncated = truncated_env
+        if self.max_episode_steps is not None:
+            truncated = truncated | (~terminated & (k >= self.max_episode_steps))
+        if resetting is not None and resetting.any():
+            reward[resetting] = 0.0
+            terminated[resetting] = False
+            truncated[resetting] = False
+            truncated_env = truncated_env & ~resetting
+        done = terminated | truncated
+        obs = self._observation()
+        info = self._info()
+        if done.any():
+            self._add_episode_info(info, terminated | truncated_env, terminated)
+
+        if resetting is not None and resetting.any():
+            rows = np.flatnonzero(resetting)
+            self._reset_rows(rows, self.config.x0)
+            self._observation(rows, obs)
+            self._info(rows, info)
+        elif self.autoreset_mode == AutoresetMode.SAME_STEP and done.any():
+            rows = np.flatnonzero(done)
+            final_obs = np.empty(self.num_envs, dtype=object)
+            for i in rows:
+                final_obs[i] = obs[i].copy()
+            final_info = {
+                key: (value.copy() if isinstance(value, np.ndarray) else value) for key, value in info.items()
+            }
+            self._reset_rows(rows, self.config.x0)
+            self._observation(rows, obs)
+            self._info(rows, info)
+            for key in ("episode_cost", "stop_reason"):
+                info.pop(key, None)
+                info.pop("_" + key, None)
+            info["final_obs"], info["_final_obs"] = final_obs, done.copy()
+            info["final_info"], info["_final_info"] = final_info, done.copy()
+            done = np.zeros(self.num_envs, dtype=bool)
+        self._done = done
+        return obs, reward, terminated, truncated, info
+
+    def render(self) -> tuple[NDArray, ...] | None:
+        """One ``rgb_array`` frame per env."""
+        if self.render_mode is None:
+            return None
+        if self._k is None:
+            raise RuntimeError("call reset() before render()")
+        if self._renderer is None:
+            from ballbeam_env.render import Renderer
+
+            self._renderer = Renderer(self.config.plant_params, self.render_mode, self.metadata["render_fps"])
+        states = np.stack(self._x, axis=-1)
+        return tuple(
+            self._renderer.draw(states[i], float(self._ref[0][i]), float(self._u[i]))
+            for i in range(self.num_envs)
+        )
+
+    def close_extras(self, **kwargs: Any) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    def episode_cost(
+        self, rows: NDArray | None = None, completed: NDArray | bool = True
+    ) -> dict[str, NDArray]:
+        """The score so far of the envs ``rows`` (default all): arrays ``tracking``, ``energy``,
+        ``safety`` and ``total`` (inf where not ``completed``)."""
+        rows = self._rows if rows is None else rows
+        tracking = self.score.wt * self._tsum[rows]
+        energy = self.score.we * self._esum[rows]
+        safety = np.where(self._unsafe[rows], self.config.weights.safety, 0.0)
+        total = np.where(completed, tracking + energy + safety, math.inf)
+        return {"tracking": tracking, "energy": energy, "safety": safety, "total": total}
+
+    # ------------------------------------------------------------------ internals
+    def _allocate(self) -> None:
+        n = self.num_envs
+        zeros = np.zeros
+        self._x = tuple(zeros(n) for _ in range(4))
+        self._y = (zeros(n), zeros(n))
+        self._xh = tuple(zeros(n) for _ in range(4))
+        self._Ph = tuple(zeros(n) for _ in range(10))
+        self._k = zeros(n, dtype=np.int64)
+        self._u = zeros(n)
+        self._tsum, self._esum, self._e0 = zeros(n), zeros(n), zeros(n)
+        self._unsafe = zeros(n, dtype=bool)
+        self._safe = zeros(n, dtype=bool)
+        self._done = zeros(n, dtype=bool)
+        self._ref = (zeros(n), zeros(n), zeros(n), zeros((n, self.obs_spec.preview_points)))
+
+    def _reset_rows(self, rows: NDArray, x0: tuple[float, float, float, float]) -> None:
+        """Start new episodes in ``rows``, drawing from each env's generator in the single env's
+        order: the reference, the plant randomisation, then the first measurement's noise."""
+        cfg = self.config
+        rows = np.asarray(rows, dtype=np.intp)
+        if self._random_ref:
+            for i in rows:
+                self._refs[i] = make_reference(
+                    cfg.reference, self._rngs[i], self._horizon, cfg.reference_params
+                )
+            if self._grid is not None:
+                self._grid.assign(rows, [self._refs[i] for i in rows])
+        if cfg.randomize.active:
+            for i in rows:
+                p = randomized_params(self._nominal, cfg.randomize, self._rngs[i])
+                for f in ("K", "tau", "mu_s", "mu_r"):
+                    getattr(self._plant, f)[i] = getattr(p, f)
+        for comp, v in zip(self._x, x0, strict=True):
+            comp[rows] = v
+        self._delay[rows] = 0.0
+        y = self._measure(rows)
+        for comp, v in zip(self._y, y, strict=True):
+            comp[rows] = v
+        # The EKF starts at the first measurement with zero rates, P = P0 I.
+        self._xh[0][rows] = y[0]
+        self._xh[1][rows] = 0.0
+        self._xh[2][rows] = y[1]
+        self._xh[3][rows] = 0.0
+        for c, (i, j) in zip(
+            self._Ph,
+            ((0, 0), (0, 1), (0, 2), (0, 3), (1, 1), (1, 2), (1, 3), (2, 2), (2, 3), (3, 3)),
+            strict=True,
+        ):
+            c[rows] = cfg.ekf.P0 if i == j else 0.0
+        self._k[rows] = 0
+        self._u[rows] = 0.0
+        self._tsum[rows] = 0.0
+        self._esum[rows] = 0.0
+        self._unsafe[rows] = False
+        ref = self._lookup(self._k[rows], rows)
+        for comp, v in zip(self._ref, ref, strict=True):
+            comp[rows] = v
+        z, th = self._x[0][rows], self._x[2][rows]
+        e = z - ref[0]
+        self._e0[rows] = e * e
+        self._safe[rows] = self.score.safe(z, th)
+
+    def _lookup(self, k: NDArray, rows: NDArray) -> tuple[NDArray, NDArray, NDArray, NDArray]:
+        if self._grid is not None:
+            return self._grid.lookup(k, self._grid_rows[rows])
+        t = (k * self.dt)[:, None] + self._times
+        zr, dzr, ddzr = evaluate_references([self._refs[i] for i in rows], t)
+        return zr[:, 0], dzr[:, 0], ddzr[:, 0], zr[:, 1:]
+
+    def _measure(self, rows: NDArray) -> tuple[NDArray, NDArray]:
+        """The measurements ``(z, theta)`` of ``rows``, with each env's own noise draws."""
+        hw = self.config.hardware
+        z, th = self._x[0][rows], self._x[2][rows]
+        if not hw.active:
+            return z, th
+        if not self._noisy:  # encoder quantisation only: no draws
+            y = measure(np.stack((z, np.zeros_like(z), th, np.zeros_like(th)), axis=-1), hw, None)
+            return y[:, 0], y[:, 1]
+        y = np.array(
+            [measure(np.array([z[a], 0.0, th[a], 0.0]), hw, self._rngs[i]) for a, i in enumerate(rows)]
+        )
+        return y[:, 0], y[:, 1]
+
+    def _delayed(self, u: NDArray) -> NDArray:
+        """The voltage the plants receive: the one commanded ``input_delay_steps`` steps ago."""
+        d = self._delay.shape[1]
+        if d == 0:
+            return u
+        h = self._delay_head
+        applied = self._delay[:, h].copy()
+        self._delay[:, h] = u
+        self._delay_head = (h + 1) % d
+        return applied
+
+    def _voltages(self, actions: Any) -> NDArray:
+        n = self.num_envs
+        try:
+            a = np.asarray(actions, dtype=float)
+        except (TypeError, ValueError):
+            raise ValueError(f"actions must be voltages of shape ({n}, 1), got {actions!r}") from None
+        if a.shape not in ((n, 1), (n,)):
+            raise ValueError(f"actions must be voltages of shape ({n}, 1), got shape {a.shape}")
+        a = a.reshape(n)
+        bad = ~np.isfinite(a)
+        if bad.any():
+            raise ValueError(
+                f"actions must be finite voltages; env(s) {np.flatnonzero(bad).tolist()} got "
+                f"{a[bad].tolist()}"
+            )
+        u_max = self.config.limits.u_max
+        return np.minimum(np.maximum(a, -u_max), u_max)
+
+    def _observation(self, rows: NDArray | None = None, out: NDArray | None = None) -> NDArray:
+        """The observations from the current state (of ``rows`` into ``out``, or all, new)."""
+        spec = self.obs_spec
+        sel = slice(None) if rows is None else rows
+        if out is None:
+            out = np.empty((self.num_envs, spec.size))
+        if spec.kind == "estimate":
+            first = self._xh
+        elif spec.kind == "measurement":
+            first = self._y
+        else:
+            first = self._x
+        for j, comp in enumerate(first):
+            out[sel, j] = comp[sel]
+        s = spec.n_state
+        zr, dzr, ddzr, preview = self._ref
+        out[sel, s] = zr[sel]
+        out[sel, s + 1] = dzr[sel]
+        out[sel, s + 2] = ddzr[sel]
+        out[sel, spec.preview] = preview[sel]
+        out[sel, spec.u_prev] = self._u[sel]
+        out[sel, spec.time] = self._k[sel] * self.dt
+        return out
+
+    def _info(self, rows: NDArray | None = None, into: dict[str, Any] | None = None) -> dict[str, Any]:
+        """The per-step info (of ``rows`` written into ``into``, or all, new)."""
+        sel = slice(None) if rows is None else rows
+        values = {
+            "time": self._k[sel] * self.dt,
+            "reference": self._ref[0][sel],
+            "voltage": self._u[sel],
+            "estimate": np.stack([c[sel] for c in self._xh], axis=-1),
+            "measurement": np.stack([c[sel] for c in self._y], axis=-1),
+            "state": np.stack([c[sel] for c in self._x], axis=-1),
+            "safe": self._safe[sel],
+        }
+        if into is None:
+            info: dict[str, Any] = {}
+            for key, v in values.items():
+                info[key] = v if key in ("time", "estimate", "measurement", "state") else v.copy()
+                info["_" + key] = np.ones(self.num_envs, dtype=bool)
+            return info
+        for key, v in values.items():
+            into[key][sel] = v
+        return into
+
+    def _add_episode_info(self, info: dict[str, Any], ended: NDArray, terminated: NDArray) -> None:
+        """``episode_cost`` where an episode reached its end, ``stop_reason`` where it stopped early."""
+        if ended.any():
+            cost = self.episode_cost(completed=~terminated)
+            info["episode_cost"] = {key: np.where(ended, v, 0.0) for key, v in cost.items()}
+            info["_episode_cost"] = ended.copy()
+        if terminated.any():
+            reason = np.full(self.num_envs, None, dtype=object)
+            for i in np.flatnonzero(terminated):
+                reason[i] = self.score.stop_reason(self._x[0][i])
+            info["stop_reason"] = reason
+            info["_stop_reason"] = terminated.copy()
