@@ -1,0 +1,13 @@
+description: >-
+  Hardware-like tester sweep: its first 20 s from x0 = [-0.19, 0, 0, 0], with friction
+  (mu_s = 0.15, mu_r = 0.1), 1-5 mm ball-sensor noise, the 4096-count encoder and one step of
+  input delay.
+tags: [hardware]
+order: 30
+seeds: [0, 1, 2]
+reference: tester
+x0: [-0.19, 0.0, 0.0, 0.0]
+duration: 20
+plant: friction
+plant_params: {mu_s: 0.15, mu_r: 0.10}
+hardware: {z_std: 0.001, z_std_servo_end: 0.004, encoder_counts: 4096, input_delay_steps: 1}
