@@ -1,0 +1,253 @@
+"""Leaderboard tables from stored runs: per agent and scenario, mean and spread over seeds.
+
+Aggregation, from the rows of :class:`~ballbeam_eval.store.Store`:
+
+1. A *group* is one agent configuration (name and config hash, safety filter on or off, backend)
+   on one scenario configuration (name, settings hash, horizon). Within a group the latest run of
+   each seed counts (re-running a seed replaces it).
+2. Over its seeds a group has the mean and standard deviation (population, ``ddof=0``) of each
+   score, its best and worst total, and how many runs failed. One failed seed makes the mean
+   total infinite: a controller that loses the ball once is not a 90 s controller.
+3. The table keeps, per row label and scenario column, the group with the lowest mean total
+   (the best configuration of the agent seen on that scenario).
+
+A row label is the agent's name, with `` [no filter]`` when it ran without the safety filter and
+`` @rig`` for the backend; a column is the scenario, with ``[N s]`` when it ran with a horizon
+other than its own.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+
+__all__ = ["Entry", "aggregate", "format_table", "FORMATS"]
+
+FORMATS = ("md", "csv", "json")
+
+
+@dataclass
+class Entry:
+    """One cell of the leaderboard: an agent configuration on a scenario, over its seeds."""
+
+    agent: str
+    label: str
+    agent_hash: str
+    scenario: str
+    column: str
+    scenario_hash: str
+    backend: str
+    safety_filter: bool
+    duration: float
+    seeds: list[int]
+    n: int
+    failed: int
+    errors: int
+    total_mean: float
+    total_std: float
+    total_best: float
+    total_worst: float
+    tracking_mean: float
+    energy_mean: float
+    safety_mean: float
+    run_ids: list[int]
+    last: str
+    order: int = 100  # the scenario's position in its group (columns are sorted by it)
+
+
+def _label(row: Mapping[str, Any]) -> str:
+    label = row["agent"]
+    if not row["safety_filter"]:
+        label += " [no filter]"
+    if row["backend"] != "sim":
+        label += f" @{row['backend']}"
+    return label
+
+
+def _column(row: Mapping[str, Any]) -> str:
+    own = (row.get("scenario_config") or {}).get("env", {}).get("duration")
+    if own is None or abs(float(own) - float(row["duration"])) > 1e-9:
+        return f"{row['scenario']} [{float(row['duration']):g} s]"
+    return row["scenario"]
+
+
+def _mean(values: Sequence[float]) -> float:
+    arr = np.asarray(values, dtype=float)
+    if np.any(np.isnan(arr)):
+        return math.nan
+    return float(np.mean(arr))
+
+
+def aggregate(rows: Iterable[Mapping[str, Any]]) -> list[Entry]:
+    """Leaderboard entries (see the module docstring), in the order agents and scenarios first appear."""
+    groups: dict[tuple, dict[int, Mapping[str, Any]]] = {}
+    for row in rows:  # oldest first: later runs of a seed replace earlier ones
+        key = (
+            row["agent"],
+            row["agent_hash"],
+            bool(row["safety_filter"]),
+            row["backend"],
+            row["scenario"],
+            row["scenario_hash"],
+            float(row["duration"]),
+        )
+        groups.setdefault(key, {})[int(row["seed"])] = row
+    best: dict[tuple[str, str], Entry] = {}
+    for seeds in groups.values():
+        runs = [seeds[s] for s in sorted(seeds)]
+        first = runs[0]
+        totals = [float(r["total"]) if r["total"] is not None else math.inf for r in runs]
+        finite = [t for t in totals if math.isfinite(t)]
+        failed = sum(r["status"] != "completed" for r in runs)
+        errors = sum(r["status"] == "error" for r in runs)
+        if failed:
+            mean, std = math.inf, math.nan
+        else:
+            mean, std = float(np.mean(totals)), float(np.std(totals))
+        e = Entry(
+            agent=first["agent"],
+            label=_label(first),
+            agent_hash=first["agent_hash"],
+            scenario=first["scenario"],
+            column=_column(first),
+            scenario_hash=first["scenario_hash"],
+            backend=first["backend"],
+            safety_filter=bool(first["safety_filter"]),
+            duration=float(first["duration"]),
+            seeds=sorted(seeds),
+            n=len(runs),
+            failed=failed,
+            errors=errors,
+            total_mean=mean,
+            total_std=std,
+            total_best=min(finite) if finite else math.inf,
+            total_worst=math.inf if failed else max(totals),
+            tracking_mean=_mean([r["tracking"] for r in runs if r["status"] == "completed"] or [math.nan]),
+            energy_mean=_mean([r["energy"] for r in runs if r["status"] == "completed"] or [math.nan]),
+            safety_mean=_mean([r["safety"] for r in runs if r["status"] == "completed"] or [math.nan]),
+            run_ids=[int(r["id"]) for r in runs if r.get("id") is not None],
+            last=max(str(r["created"]) for r in runs),
+            order=int((first.get("scenario_config") or {}).get("order", 100)),
+        )
+        cell = (e.label, e.column)
+        if cell not in best or (e.total_mean, -e.n) < (best[cell].total_mean, -best[cell].n):
+            best[cell] = e
+    return list(best.values())
+
+
+def _fmt(x: float, digits: int = 3) -> str:
+    if x is None or (isinstance(x, float) and math.isnan(x)):
+        return "-"
+    if math.isinf(x):
+        return "inf"
+    return f"{x:.{digits}g}" if abs(x) >= 1000 else f"{x:.{digits}f}"
+
+
+def cell_text(e: Entry) -> str:
+    """A table cell: ``0.250``, ``2.310 ± 0.402``, ``failed``, ``inf (1/3 failed)``, ``error``."""
+    if e.errors == e.n:
+        return "error"
+    if e.failed == e.n:
+        return "failed"
+    if e.failed:
+        return f"inf ({e.failed}/{e.n} failed)"
+    if e.n > 1:
+        return f"{_fmt(e.total_mean)} ± {_fmt(e.total_std)}"
+    return _fmt(e.total_mean)
+
+
+def _order(entries: Sequence[Entry]) -> tuple[list[str], list[str]]:
+    col_key: dict[str, tuple] = {}
+    for e in entries:
+        col_key.setdefault(e.column, (e.order, e.scenario, e.duration, e.column))
+    columns = sorted(col_key, key=col_key.__getitem__)
+    by_label: dict[str, list[Entry]] = {}
+    for e in entries:
+        by_label.setdefault(e.label, []).append(e)
+
+    def key(label: str) -> tuple:
+        es = by_label[label]
+        failed = sum(1 for e in es if not math.isfinite(e.total_mean))
+        return (failed, sum(e.total_mean for e in es if math.isfinite(e.total_mean)), label)
+
+    return sorted(by_label, key=key), columns
+
+
+def pivot_markdown(entries: Sequence[Entry]) -> str:
+    """Rows = agents (fewest failed scenarios, then lowest sum of totals), columns = scenarios."""
+    if not entries:
+        return "(no runs)\n"
+    labels, columns = _order(entries)
+    cells = {(e.label, e.column): e for e in entries}
+    header = "| agent | " + " | ".join(columns) + " |"
+    sep = "|---|" + "---:|" * len(columns)
+    lines = [header, sep]
+    for label in labels:
+        row = [cell_text(cells[(label, c)]) if (label, c) in cells else "" for c in columns]
+        lines.append(f"| {label} | " + " | ".join(row) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def details_markdown(entries: Sequence[Entry]) -> str:
+    """One line per agent and scenario with the score's parts."""
+    labels, columns = _order(entries)
+    rank = {lab: i for i, lab in enumerate(labels)}
+    col = {c: i for i, c in enumerate(columns)}
+    lines = [
+        "| agent | scenario | seeds | tracking | energy | safety | total (mean) | total (std) | "
+        "best | worst | failed | agent hash |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|",
+    ]
+    for e in sorted(entries, key=lambda e: (rank[e.label], col[e.column])):
+        lines.append(
+            f"| {e.label} | {e.column} | {e.n} | {_fmt(e.tracking_mean)} | {_fmt(e.energy_mean)} | "
+            f"{_fmt(e.safety_mean)} | {_fmt(e.total_mean)} | {_fmt(e.total_std) if e.n > 1 else '-'} | "
+            f"{_fmt(e.total_best)} | {_fmt(e.total_worst)} | {e.failed} | {e.agent_hash} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def _plain(e: Entry) -> dict[str, Any]:
+    d = asdict(e)
+    for k, v in d.items():
+        if isinstance(v, float) and not math.isfinite(v):
+            d[k] = None
+    return d
+
+
+def format_table(entries: Sequence[Entry], fmt: str = "md", details: bool = True) -> str:
+    """The leaderboard as Markdown (totals per agent and scenario, then the details), CSV or JSON.
+
+    In CSV, non-finite numbers are written ``inf`` / ``nan``; in JSON, as null (the ``failed``
+    count tells why).
+    """
+    if fmt == "md":
+        out = pivot_markdown(entries)
+        if details and entries:
+            out += "\n" + details_markdown(entries)
+        return out
+    labels, columns = _order(entries)
+    rank = {lab: i for i, lab in enumerate(labels)}
+    col = {c: i for i, c in enumerate(columns)}
+    ordered = sorted(entries, key=lambda e: (rank[e.label], col[e.column]))
+    if fmt == "json":
+        return json.dumps([_plain(e) for e in ordered], indent=2) + "\n"
+    if fmt == "csv":
+        buf = io.StringIO()
+        fields = list(Entry.__dataclass_fields__)
+        w = csv.DictWriter(buf, fieldnames=fields, lineterminator="\n")
+        w.writeheader()
+        for e in ordered:
+            d = asdict(e)
+            d["seeds"] = " ".join(map(str, d["seeds"]))
+            d["run_ids"] = " ".join(map(str, d["run_ids"]))
+            w.writerow(d)
+        return buf.getvalue()
+    raise ValueError(f"format = {fmt!r}; allowed: {list(FORMATS)}")
