@@ -1,0 +1,429 @@
+"""The evaluation job: agents x scenarios x seeds, stored, tabulated and plotted.
+
+``evaluate.py`` parses its arguments into :class:`EvalOptions` and calls :func:`evaluate`
+(or :func:`show_leaderboard`, :func:`replot`); everything else lives here and in the modules it
+calls.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+import uuid
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TextIO
+
+from ballbeam_env.params import ConfigError
+from ballbeam_eval import leaderboard as lb
+from ballbeam_eval.agent_specs import parse_agents
+from ballbeam_eval.runner import RunResult, RunTask, Workers, result_view, run_episode
+from ballbeam_eval.scenarios import Scenario, resolve_scenarios
+from ballbeam_eval.store import Store, StoreError, json_record
+
+__all__ = [
+    "EvalOptions",
+    "EvalSummary",
+    "evaluate",
+    "show_leaderboard",
+    "replot",
+    "UserError",
+    "code_version",
+]
+
+DEFAULT_DB = Path("results") / "leaderboard.sqlite"
+
+
+class UserError(Exception):
+    """A mistake in the command line or in a file: printed without a traceback, exit code 2."""
+
+
+@dataclass
+class EvalOptions:
+    """What ``python evaluate.py [options]`` asks for."""
+
+    agents: list[str] | None = None  # None: every preset
+    scenarios: list[str] | None = None  # None: the "course" group
+    seeds: tuple[int, ...] | None = None  # None: each scenario's own
+    backend: str = "sim"
+    rig: str | None = None
+    safety: bool = True
+    duration: float | None = None
+    db: Path = DEFAULT_DB
+    json_path: Path | None = None
+    plots: Path | None = None  # figures folder (comparisons of agents); None: no figures
+    run_plots: bool = False  # also one figure per run (in ``plots``)
+    animate: bool = False  # also one GIF per run (in ``plots``)
+    jobs: int = 1
+    progress: bool = True
+
+
+@dataclass
+class EvalSummary:
+    """The outcome of :func:`evaluate`."""
+
+    evaluation: str
+    rows: list[dict[str, Any]] = field(default_factory=list)
+    errors: int = 0
+    failed: int = 0
+    planned: int = 0
+    interrupted: bool = False
+    stopped: str | None = None  # why the evaluation stopped before its last run
+    wall_time: float = 0.0
+    table: str = ""
+    plots: list[str] = field(default_factory=list)
+
+    @property
+    def exit_code(self) -> int:
+        if self.interrupted:
+            return 130
+        return 1 if self.errors or self.stopped else 0
+
+
+def code_version() -> tuple[str, str | None, bool | None]:
+    """(package version, git commit or None, working tree dirty or None)."""
+    try:
+        from importlib.metadata import version
+
+        pkg = version("ballbeam-env")
+    except Exception:  # noqa: BLE001 - not installed: fall back to the module's version
+        import ballbeam_env
+
+        pkg = ballbeam_env.__version__
+    root = Path(__file__).resolve().parent.parent
+    try:
+        commit = (
+            subprocess.run(
+                ["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=10, check=True
+            ).stdout.strip()
+            or None
+        )
+        dirty = bool(
+            subprocess.run(
+                ["git", "status", "--porcelain", "--untracked-files=no"],
+                cwd=root,
+                capture_output=True,
+                text=True,
+                timeout=10,
+                check=True,
+            ).stdout.strip()
+        )
+    except (OSError, subprocess.SubprocessError):
+        commit, dirty = None, None
+    return pkg, commit, dirty
+
+
+def _check_backend(opts: EvalOptions) -> dict[str, Any]:
+    from ballbeam_env.backends import BACKENDS
+
+    if opts.backend not in BACKENDS:
+        raise UserError(f"unknown backend {opts.backend!r}; available: {list(BACKENDS)}")
+    if opts.rig is not None and opts.backend != "rig":
+        raise UserError("--rig is for --backend rig")
+    return {"rig": opts.rig} if opts.rig is not None else {}
+
+
+def _check_durations(scenarios: Sequence[Scenario], duration: float | None) -> None:
+    from ballbeam_env.config import EnvConfig
+
+    for s in scenarios:
+        try:
+            EnvConfig.from_kwargs(**s.env_kwargs(duration))
+        except ConfigError as exc:
+            raise UserError(f"--duration {duration:g} for scenario {s.name!r}: {exc}") from None
+
+
+def _record(
+    result: RunResult, evaluation: str, version: tuple[str, str | None, bool | None]
+) -> dict[str, Any]:
+    t = result.task
+    pkg, commit, dirty = version
+    extra = dict(result.extra)
+    if dirty is not None:
+        extra["git_dirty"] = dirty
+    return {
+        "uid": uuid.uuid4().hex,
+        "evaluation": evaluation,
+        "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "agent": t.agent.name,
+        "agent_kind": t.agent.kind,
+        "agent_config": dict(t.agent.config),
+        "agent_hash": t.agent.config_hash,
+        "scenario": t.scenario.name,
+        "scenario_config": t.scenario.to_dict(),
+        "scenario_hash": t.scenario.config_hash,
+        "seed": t.seed,
+        "backend": t.backend,
+        "backend_options": dict(t.backend_options),
+        "safety_filter": int(t.safety),
+        "status": result.status,
+        "stop_reason": result.stop_reason,
+        "tracking": result.tracking,
+        "energy": result.energy,
+        "safety": result.safety,
+        "total": result.total,
+        "duration": result.duration,
+        "sim_time": result.sim_time,
+        "steps": result.steps,
+        "wall_time": result.wall_time,
+        "package_version": pkg,
+        "git_commit": commit,
+        "extra": extra,
+    }
+
+
+def _write_json(path: Path, rows: Sequence[Mapping[str, Any]]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps([json_record(r) for r in rows], indent=2, allow_nan=False) + "\n")
+    os.replace(tmp, path)
+
+
+def _comparison_groups(runs: Sequence[Mapping[str, Any]], out_dir: Path) -> list[tuple[list, Path]]:
+    """One comparison figure per scenario, seed, backend and horizon with at least two agents."""
+    from ballbeam_eval.plots import _safe
+
+    groups: dict[tuple, list[Mapping[str, Any]]] = {}
+    for r in runs:
+        if r.get("trajectory") and len(r["trajectory"].get("t", ())) > 1:
+            groups.setdefault((r["scenario"], r["seed"], r["backend"], r["duration"]), []).append(r)
+    out = []
+    for (scenario, seed, backend, _), group in groups.items():
+        if len({(r["agent"], r["safety_filter"]) for r in group}) < 2:
+            continue
+        name = f"compare__{_safe(scenario)}__s{seed}" + ("" if backend == "sim" else f"__{_safe(backend)}")
+        out.append((group, out_dir / f"{name}.png"))
+    return out
+
+
+def _comparison_task(job: tuple[list, Path]) -> str:
+    from ballbeam_eval import plots
+
+    return str(plots.plot_comparison(*job))
+
+
+def evaluate(opts: EvalOptions, out: TextIO | None = None) -> EvalSummary:
+    """Run the evaluation ``opts`` asks for, storing each run as it finishes.
+
+    Ctrl-C (``KeyboardInterrupt``) ends the evaluation with ``summary.interrupted`` set and
+    every finished run stored; it is not raised.
+
+    Raises
+    ------
+    UserError
+        For bad options, unknown agents or scenarios, bad files, an unusable database.
+    """
+    out = out if out is not None else sys.stdout
+    start = time.perf_counter()
+    try:
+        agents = parse_agents(opts.agents)
+        scenarios = resolve_scenarios(opts.scenarios)
+    except ConfigError as exc:
+        raise UserError(str(exc)) from None
+    backend_options = _check_backend(opts)
+    _check_durations(scenarios, opts.duration)
+    jobs = max(1, int(opts.jobs))
+    if opts.backend != "sim" and jobs > 1:
+        print(f"note: --backend {opts.backend} runs one run at a time (--jobs {jobs} ignored)", file=out)
+        jobs = 1
+    try:
+        store = Store(opts.db)
+    except StoreError as exc:
+        raise UserError(str(exc)) from None
+    version = code_version()
+    evaluation = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ-") + uuid.uuid4().hex[:6]
+    run_plot_dir = str(opts.plots) if opts.plots is not None and (opts.run_plots or opts.animate) else None
+    tasks: list[RunTask] = []
+    for a in agents:
+        for s in scenarios:
+            for seed in opts.seeds or s.seeds:
+                tasks.append(
+                    RunTask(
+                        index=len(tasks),
+                        agent=a,
+                        scenario=s,
+                        seed=seed,
+                        backend=opts.backend,
+                        backend_options=backend_options,
+                        safety=opts.safety,
+                        duration=opts.duration,
+                        plot_dir=run_plot_dir,
+                        animate=opts.animate,
+                    )
+                )
+    summary = EvalSummary(evaluation=evaluation, planned=len(tasks))
+    views: dict[int, dict[str, Any]] = {}
+    index_of: dict[int, int] = {}  # row id -> task index
+    from tqdm.auto import tqdm
+
+    bar = tqdm(
+        total=len(tasks),
+        desc="evaluate",
+        unit="run",
+        disable=not opts.progress,
+        file=sys.stderr,
+        dynamic_ncols=True,
+    )
+    try:
+        with Workers(jobs) as workers:
+            try:
+                for result in workers.imap_unordered(run_episode, tasks):
+                    t = result.task
+                    try:
+                        row_id = store.add_run(_record(result, evaluation, version), result.trajectory)
+                    except StoreError as exc:
+                        raise UserError(str(exc)) from None
+                    index_of[row_id] = t.index
+                    summary.errors += result.status == "error"
+                    summary.failed += result.status == "failed"
+                    summary.plots.extend(result.plots)
+                    views[t.index] = result_view(result)
+                    score = f"{result.total:.3f}" if math.isfinite(result.total) else result.status
+                    bar.set_postfix_str(f"{t.agent.name} {t.scenario.name} s{t.seed}: {score}", refresh=False)
+                    bar.update(1)
+                    if result.status == "error":
+                        bar.write(
+                            f"error: {t.agent.name} on {t.scenario.name} (seed {t.seed}): "
+                            f"{result.stop_reason}",
+                            file=sys.stderr,
+                        )
+                    if result.fatal:
+                        summary.stopped = f"the {t.backend} backend cannot go on: {result.stop_reason}"
+                        break
+                bar.close()
+                if opts.plots is not None and views:
+                    ordered = [views[i] for i in sorted(views)]
+                    jobs_ = _comparison_groups(ordered, Path(opts.plots))
+                    summary.plots.extend(workers.imap_unordered(_comparison_task, jobs_))
+            except KeyboardInterrupt:
+                summary.interrupted = True
+    finally:
+        bar.close()
+        rows = store.runs(ids=list(index_of)) if index_of else []
+        summary.rows = sorted(rows, key=lambda r: index_of[r["id"]])
+        store.close()
+        if opts.json_path is not None:
+            _write_json(Path(opts.json_path), summary.rows)
+    summary.wall_time = time.perf_counter() - start
+    if summary.interrupted:
+        print(
+            f"interrupted: {len(index_of)} of {len(tasks)} runs finished and are stored in {opts.db}",
+            file=out,
+        )
+        return summary
+    summary.table = lb.pivot_markdown(lb.aggregate(summary.rows))
+    print(summary.table, file=out, end="")
+    _write_store_table(Path(opts.db))
+    n_plots = len(summary.plots)
+    print(
+        f"\n{len(index_of)} runs ({summary.failed} stopped early, {summary.errors} errors) in "
+        f"{summary.wall_time:.1f} s with {jobs} job{'s' if jobs > 1 else ''}; stored in {opts.db}"
+        + (f"; {n_plots} figures in {opts.plots}" if n_plots else ""),
+        file=out,
+    )
+    if summary.stopped:
+        print(f"stopped early: {summary.stopped}", file=out)
+    return summary
+
+
+def _write_store_table(db: Path) -> Path:
+    """Rewrite ``<db>.md`` (``results/leaderboard.md``) from every run in the store."""
+    with Store(db, create=False) as store:
+        entries = lb.aggregate(store.runs())
+    path = db.with_suffix(".md")
+    text = (
+        "# BallBeam-v0 leaderboard\n\nProduced by `python evaluate.py leaderboard` from "
+        f"`{db.name}`: the total score J_total (lower is better), mean ± std over seeds.\n\n"
+        + lb.format_table(entries, "md")
+    )
+    path.write_text(text)
+    return path
+
+
+def _select(
+    rows: list[dict[str, Any]],
+    agents: Sequence[str] | None,
+    scenarios: Sequence[str] | None,
+    backend: str | None,
+) -> list[dict[str, Any]]:
+    if agents:
+        rows = [r for r in rows if r["agent"] in agents]
+    if scenarios:
+        rows = [r for r in rows if r["scenario"] in scenarios]
+    if backend:
+        rows = [r for r in rows if r["backend"] == backend]
+    return rows
+
+
+def show_leaderboard(
+    db: Path,
+    fmt: str = "md",
+    agents: Sequence[str] | None = None,
+    scenarios: Sequence[str] | None = None,
+    backend: str | None = None,
+    out: TextIO | None = None,
+) -> Path:
+    """Print the store's leaderboard in ``fmt`` and write ``<db>.md``; return that path."""
+    out = out if out is not None else sys.stdout
+    if fmt not in lb.FORMATS:
+        raise UserError(f"--format {fmt!r}; allowed: {list(lb.FORMATS)}")
+    try:
+        with Store(db, create=False) as store:
+            rows = _select(store.runs(), agents, scenarios, backend)
+        path = _write_store_table(db)
+    except StoreError as exc:
+        raise UserError(str(exc)) from None
+    print(lb.format_table(lb.aggregate(rows), fmt), file=out, end="")
+    return path
+
+
+def replot(
+    db: Path,
+    out_dir: Path,
+    agents: Sequence[str] | None = None,
+    scenarios: Sequence[str] | None = None,
+    seeds: Sequence[int] | None = None,
+    backend: str | None = None,
+    animate: bool = False,
+    out: TextIO | None = None,
+) -> list[str]:
+    """Plot stored runs again from their trajectories (the latest run of each agent, scenario, seed)."""
+    out = out if out is not None else sys.stdout
+    from ballbeam_eval import plots
+
+    try:
+        with Store(db, create=False) as store:
+            rows = _select(store.runs(), agents, scenarios, backend)
+            if seeds:
+                rows = [r for r in rows if r["seed"] in seeds]
+            latest: dict[tuple, dict[str, Any]] = {}
+            for r in rows:
+                latest[
+                    (r["agent"], r["safety_filter"], r["backend"], r["scenario"], r["seed"], r["duration"])
+                ] = r
+            runs = []
+            for r in latest.values():
+                r = dict(r)
+                r["trajectory"] = store.trajectory(r)
+                if r["trajectory"]:
+                    runs.append(r)
+    except StoreError as exc:
+        raise UserError(str(exc)) from None
+    if not runs:
+        raise UserError(f"no stored run with a trajectory matches in {db}")
+    written = []
+    for r in runs:
+        written.append(str(plots.plot_run(r, out_dir)))
+        if animate:
+            env = dict(r["scenario_config"].get("env", {}))
+            env["duration"] = r["duration"]
+            written.append(str(plots.animate_run(r, out_dir, env)))
+    written.extend(_comparison_task(job) for job in _comparison_groups(runs, out_dir))
+    print(f"{len(written)} figures written to {out_dir}", file=out)
+    return written

@@ -1,0 +1,232 @@
+"""Figures of evaluation runs (matplotlib, Agg) and GIFs of the beam.
+
+- :func:`plot_run`: one run, like the report's Figures 2 and 3: ball position with its reference
+  (and the EKF estimate), servo angle, absolute tracking error and control voltage, with the
+  unsafe bounds.
+- :func:`plot_comparison`: several agents on one scenario and seed.
+- :func:`animate_run`: a GIF drawn by the env's ``rgb_array`` renderer from a stored trajectory.
+
+A *run* here is a mapping with ``agent``, ``scenario``, ``seed``, ``backend``, ``status``,
+``stop_reason``, ``tracking``, ``energy``, ``safety``, ``total`` and ``trajectory`` (the arrays of
+:data:`ballbeam_eval.runner.TRAJECTORY_KEYS`), as the store gives it back.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["plot_run", "plot_comparison", "animate_run", "run_stem"]
+
+Z_UNSAFE_CM = 19.0
+THETA_UNSAFE_DEG = 60.0
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _safe(text: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", text).strip("_") or "run"
+
+
+def run_stem(run: Mapping[str, Any]) -> str:
+    """A file name for a run: ``AGENT__SCENARIO__sSEED`` (plus the backend and filter when not default)."""
+    stem = f"{_safe(str(run['agent']))}__{_safe(str(run['scenario']))}__s{run['seed']}"
+    if run.get("backend", "sim") != "sim":
+        stem += f"__{_safe(str(run['backend']))}"
+    if not run.get("safety_filter", True):
+        stem += "__nofilter"
+    return stem
+
+
+def _score_text(run: Mapping[str, Any]) -> str:
+    def f(x: Any) -> str:
+        return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.3f}"
+
+    if run.get("status") == "completed":
+        return (
+            f"total {f(run['total'])} = tracking {f(run['tracking'])} + energy {f(run['energy'])}"
+            f" + safety {f(run['safety'])}"
+        )
+    traj = run.get("trajectory") or {}
+    t_end = float(traj["t"][-1]) if "t" in traj and len(traj["t"]) else 0.0
+    return f"{run.get('status', 'failed')} at t = {t_end:.2f} s: {run.get('stop_reason') or 'stopped early'}"
+
+
+def _scored_z(traj: Mapping[str, np.ndarray]) -> np.ndarray:
+    """The ball position the score uses: the true one in simulation, the measured one on a rig."""
+    return traj["state"][:, 0] if "state" in traj else traj["measurement"][:, 0]
+
+
+def _scored_theta(traj: Mapping[str, np.ndarray]) -> np.ndarray:
+    return traj["state"][:, 2] if "state" in traj else traj["measurement"][:, 1]
+
+
+def _bounds(ax, value: float, label: str | None = None) -> None:
+    ax.axhline(value, color="0.45", lw=0.8, ls=":", label=label)
+    ax.axhline(-value, color="0.45", lw=0.8, ls=":")
+
+
+def plot_run(run: Mapping[str, Any], out_dir: str | Path, fmt: str = "png") -> Path:
+    """Write the four-panel figure of one run; return its path."""
+    plt = _plt()
+    traj = run["trajectory"]
+    t = traj["t"]
+    has_state = "state" in traj
+    z = _scored_z(traj) * 100
+    theta = np.degrees(_scored_theta(traj))
+    zr = traj["z_ref"] * 100
+    est = traj["estimate"]
+    fig, axes = plt.subplots(
+        4, 1, figsize=(10, 9.5), sharex=True, gridspec_kw={"height_ratios": [1.5, 1.1, 1.0, 1.1]}
+    )
+    ax = axes[0]
+    ax.plot(t, zr, color="k", ls="--", lw=1.2, label="reference $z_{ref}$")
+    ax.plot(t, z, color="C0", lw=1.4, label="ball position $z$" + ("" if has_state else " (measured)"))
+    ax.plot(t, est[:, 0] * 100, color="C1", lw=0.9, alpha=0.8, label=r"EKF estimate $\hat z$")
+    _bounds(ax, Z_UNSAFE_CM, "unsafe beyond ±19 cm")
+    ax.set_ylabel("ball position (cm)")
+    ax.legend(loc="upper right", fontsize=8, ncol=2)
+    ax = axes[1]
+    ax.plot(
+        t, theta, color="C2", lw=1.2, label=r"servo angle $\theta$" + ("" if has_state else " (measured)")
+    )
+    ax.plot(t, np.degrees(est[:, 2]), color="C1", lw=0.9, alpha=0.8, label=r"EKF estimate $\hat\theta$")
+    _bounds(ax, THETA_UNSAFE_DEG, "unsafe beyond ±60°")
+    ax.set_ylabel("servo angle (deg)")
+    ax.legend(loc="upper right", fontsize=8, ncol=3)
+    ax = axes[2]
+    ax.plot(t, np.abs(z - zr), color="C3", lw=1.0, label=r"$|z - z_{ref}|$")
+    ax.set_ylabel("abs. tracking error (cm)")
+    ax.set_ylim(bottom=0)
+    ax.legend(loc="upper right", fontsize=8)
+    ax = axes[3]
+    ax.step(t, traj["u"], where="post", color="C4", lw=1.0, label="voltage $u$ (applied)")
+    ax.set_ylabel("control voltage (V)")
+    ax.set_xlabel("time (s)")
+    ax.legend(loc="upper right", fontsize=8)
+    for ax in axes:
+        ax.grid(True, alpha=0.3)
+    ax.set_xlim(t[0], max(t[-1], float(run.get("duration") or t[-1])))
+    filt = "" if run.get("safety_filter", True) else ", no safety filter"
+    fig.suptitle(
+        f"{run['agent']} on {run['scenario']} (seed {run['seed']}, {run.get('backend', 'sim')}{filt})\n"
+        f"{_score_text(run)}",
+        fontsize=11,
+    )
+    # A fixed layout: tight_layout would draw the figure once more just to measure it.
+    fig.subplots_adjust(left=0.08, right=0.985, top=0.92, bottom=0.06, hspace=0.12)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / f"{run_stem(run)}.{fmt}"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_comparison(
+    runs: Sequence[Mapping[str, Any]], out_path: str | Path, title: str | None = None
+) -> Path:
+    """Several agents on the same scenario and seed: position with reference, error, voltage."""
+    plt = _plt()
+    runs = [r for r in runs if r.get("trajectory") and len(r["trajectory"].get("t", ())) > 1]
+    if not runs:
+        raise ValueError("no run with a trajectory to compare")
+    fig, axes = plt.subplots(3, 1, figsize=(11, 8.5), sharex=True, gridspec_kw={"height_ratios": [1.6, 1, 1]})
+    longest = max(runs, key=lambda r: len(r["trajectory"]["t"]))
+    tr = longest["trajectory"]
+    axes[0].plot(tr["t"], tr["z_ref"] * 100, color="k", ls="--", lw=1.3, label="reference", zorder=5)
+    for i, run in enumerate(runs):
+        traj = run["trajectory"]
+        t = traj["t"]
+        z = _scored_z(traj) * 100
+        color = f"C{i % 10}"
+        if run.get("status") == "completed":
+            score = f"total {run['total']:.3f}"
+        else:
+            score = f"{run.get('status', 'failed')} at {t[-1]:.1f} s"
+        label = f"{run['agent']}{'' if run.get('safety_filter', True) else ' [no filter]'} ({score})"
+        axes[0].plot(t, z, color=color, lw=1.1, label=label)
+        axes[1].plot(t, np.abs(z - traj["z_ref"] * 100), color=color, lw=0.9)
+        axes[2].step(t, traj["u"], where="post", color=color, lw=0.8)
+        if run.get("status") != "completed":
+            for ax in axes:
+                ax.axvline(t[-1], color=color, ls=":", lw=1.0)
+    _bounds(axes[0], Z_UNSAFE_CM, "unsafe beyond ±19 cm")
+    axes[0].set_ylabel("ball position (cm)")
+    axes[0].legend(loc="upper right", fontsize=8, ncol=2)
+    axes[1].set_ylabel("abs. tracking error (cm)")
+    axes[1].set_ylim(bottom=0)
+    axes[2].set_ylabel("control voltage (V)")
+    axes[2].set_xlabel("time (s)")
+    for ax in axes:
+        ax.grid(True, alpha=0.3)
+    axes[2].set_xlim(tr["t"][0], max(float(longest.get("duration") or 0.0), tr["t"][-1]))
+    first = runs[0]
+    fig.suptitle(
+        title
+        or f"{first['scenario']} (seed {first['seed']}, {first.get('backend', 'sim')}): {len(runs)} agents",
+        fontsize=11,
+    )
+    fig.subplots_adjust(left=0.075, right=0.985, top=0.94, bottom=0.07, hspace=0.1)
+    out = Path(out_path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
+def animate_run(
+    run: Mapping[str, Any],
+    out_dir: str | Path,
+    env_kwargs: Mapping[str, Any] | None = None,
+    fps: int = 10,
+    scale: float = 0.5,
+) -> Path:
+    """A GIF of the run, real time at ``fps`` frames per second, drawn by the env's renderer.
+
+    The ball and servo are drawn at their true state in simulation, at the EKF estimate on a rig.
+    """
+    from PIL import Image
+
+    from ballbeam_env.config import EnvConfig
+    from ballbeam_env.render import Renderer
+
+    cfg = EnvConfig.from_kwargs(**dict(env_kwargs or {}))
+    traj = run["trajectory"]
+    t = traj["t"]
+    states = traj["state"] if "state" in traj else traj["estimate"]
+    dt = float(t[1] - t[0]) if len(t) > 1 else cfg.dt
+    stride = max(1, int(round(1.0 / (fps * dt))))
+    renderer = Renderer(cfg.plant_params, "rgb_array", fps)
+    frames = []
+    try:
+        for k in range(0, len(t), stride):
+            rgb = renderer.draw(states[k], float(traj["z_ref"][k]), float(traj["u"][k]))
+            img = Image.fromarray(np.asarray(rgb, dtype=np.uint8))
+            if scale != 1.0:
+                img = img.resize(
+                    (max(1, int(img.width * scale)), max(1, int(img.height * scale))),
+                    Image.Resampling.BILINEAR,
+                )
+            frames.append(img.convert("P", palette=Image.Palette.ADAPTIVE, colors=64))
+    finally:
+        renderer.close()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / f"{run_stem(run)}.gif"
+    frames[0].save(
+        path, save_all=True, append_images=frames[1:], duration=int(round(1000 / fps)), loop=0, optimize=False
+    )
+    return path
