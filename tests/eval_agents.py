@@ -1,0 +1,83 @@
+"""Small agents for the evaluate.py tests, loaded through ``--agents path/to/eval_agents.py:NAME``.
+
+They follow the agent protocol (``predict(obs, state, episode_start, deterministic)``, ``reset``)
+and read only the observation and the :class:`agents.AgentContext`, like a user's own agent.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.linalg import solve_continuous_are
+
+
+class LQR:
+    """LQR on the model linearised at the origin, tracking z_ref with the EKF estimate."""
+
+    def __init__(self, ctx, q=(400.0, 10.0, 1.0, 0.01), r=1.0):
+        p = ctx.plant
+        a = np.zeros((4, 4))
+        a[0, 1] = 1.0
+        a[1, 2] = p.gain
+        a[2, 3] = 1.0
+        a[3, 3] = -1.0 / p.tau
+        b = np.array([[0.0], [0.0], [0.0], [p.K / p.tau]])
+        s = solve_continuous_are(a, b, np.diag(q), np.array([[r]]))
+        self.k = (b.T @ s / r).reshape(4)
+        self.spec = ctx.obs
+        self.u_max = ctx.u_max
+        self.steps = 0
+
+    def reset(self):
+        self.steps = 0
+
+    def predict(self, observation, state=None, episode_start=None, deterministic=True):
+        obs = np.asarray(observation, dtype=float)
+        x = obs[self.spec.state].copy()
+        x[0] -= obs[self.spec.ref][0]
+        self.steps += 1
+        u = float(np.clip(-self.k @ x, -self.u_max, self.u_max))
+        return np.array([u], dtype=np.float32), state
+
+
+class Push(LQR):
+    """Pushes the ball off the beam: every run stops early."""
+
+    def predict(self, observation, state=None, episode_start=None, deterministic=True):
+        return np.array([3.0], dtype=np.float32), state
+
+
+class Crash(LQR):
+    """Raises after a few steps, like a buggy agent."""
+
+    def predict(self, observation, state=None, episode_start=None, deterministic=True):
+        self.steps += 1
+        if self.steps > 5:
+            raise RuntimeError("this agent is broken")
+        return np.zeros(1, dtype=np.float32), state
+
+
+class Interrupt(LQR):
+    """Stands in for Ctrl-C: raises KeyboardInterrupt on its first step."""
+
+    def predict(self, observation, state=None, episode_start=None, deterministic=True):
+        raise KeyboardInterrupt
+
+
+def lqr(ctx):
+    return LQR(ctx)
+
+
+def push(ctx):
+    return Push(ctx)
+
+
+def crash(ctx):
+    return Crash(ctx)
+
+
+def interrupt(ctx):
+    return Interrupt(ctx)
+
+
+def not_an_agent(ctx):
+    return object()

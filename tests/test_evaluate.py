@@ -1,0 +1,605 @@
+"""evaluate.py end to end: main() on tiny scenarios in a temporary folder."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import evaluate
+from ballbeam_env.scoring import episode_cost
+from ballbeam_eval import store as store_mod
+from ballbeam_eval.store import Store
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
+AGENTS = HERE / "eval_agents.py"
+LQR, PUSH, CRASH, INTERRUPT = (f"{AGENTS}:{n}" for n in ("lqr", "push", "crash", "interrupt"))
+
+
+def run(capsys, *args: str) -> tuple[int, str, str]:
+    code = evaluate.main([*map(str, args)])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def rows(db: Path) -> list[dict]:
+    with Store(db, create=False) as s:
+        return s.runs()
+
+
+def base(tmp_path: Path, *extra: str) -> list[str]:
+    return ["--db", tmp_path / "lb.sqlite", "--no-progress", "--safety-filter", "off", *extra]
+
+
+# ---------------------------------------------------------------------------- runs and store
+def test_runs_land_in_db_json_matches_and_plots_are_written(tmp_path, capsys):
+    db = tmp_path / "lb.sqlite"
+    code, out, err = run(
+        capsys,
+        *base(tmp_path),
+        "--agents",
+        LQR,
+        PUSH,
+        "--scenarios",
+        "sine",
+        "eval_random",
+        "--seeds",
+        "3",
+        "--duration",
+        "2",
+        "--json",
+        tmp_path / "runs.json",
+        "--plots",
+        tmp_path / "plots",
+        "--jobs",
+        "1",
+    )
+    assert code == 0, err
+    stored = rows(db)
+    assert len(stored) == 2 * 2
+    assert {(r["agent"], r["scenario"], r["seed"]) for r in stored} == {
+        (a, s, 3) for a in (LQR, PUSH) for s in ("sine", "eval_random")
+    }
+    # The JSON is the database's rows, field for field (inf written as null).
+    records = json.loads((tmp_path / "runs.json").read_text())
+    by_id = {r["id"]: r for r in stored}
+    assert len(records) == len(stored)
+    for rec in records:
+        row = by_id[rec["id"]]
+        assert set(rec) == set(row)
+        for key, value in row.items():
+            if isinstance(value, float) and not math.isfinite(value):
+                assert rec[key] is None, key
+            else:
+                assert rec[key] == value, key
+    for r in stored:
+        assert r["package_version"] and r["agent_hash"] and r["scenario_hash"] and r["evaluation"]
+        assert r["backend"] == "sim" and r["safety_filter"] == 0 and r["duration"] == 2.0
+        if r["agent"] == LQR:
+            assert r["status"] == "completed" and r["steps"] == 200 and math.isfinite(r["total"])
+        else:  # the pushing agent loses the ball: stored as failed with an infinite total
+            assert r["status"] == "failed" and r["total"] == math.inf and r["stop_reason"]
+    # Trajectories beside the database reproduce the stored score.
+    with Store(db, create=False) as s:
+        for r in stored:
+            traj = s.trajectory(r)
+            n = r["steps"] + 1
+            assert (
+                traj["t"].shape == (n,) and traj["state"].shape == (n, 4) and traj["estimate"].shape == (n, 4)
+            )
+            if r["status"] == "completed":
+                cost = episode_cost(
+                    traj["t"], traj["state"][:, 0], traj["z_ref"], traj["state"][:, 2], traj["u"]
+                )
+                for key in ("tracking", "energy", "safety", "total"):
+                    assert cost[key] == pytest.approx(r[key], rel=1e-9, abs=1e-12), key
+    assert (tmp_path / "lb_runs").is_dir()
+    # The table, the leaderboard file and the figures.
+    assert "| agent |" in out and "failed" in out and "sine [2 s]" in out
+    assert (tmp_path / "lb.md").read_text().startswith("# BallBeam-v0 leaderboard")
+    pngs = sorted(p.name for p in (tmp_path / "plots").glob("*.png"))
+    assert len([p for p in pngs if not p.startswith("compare__")]) == 4
+    assert {"compare__sine__s3.png", "compare__eval_random__s3.png"} <= set(pngs)
+    assert all((tmp_path / "plots" / p).stat().st_size > 10_000 for p in pngs)
+
+
+def test_jobs_2_gives_the_same_numbers_as_jobs_1(tmp_path, capsys):
+    common = [
+        "--agents",
+        LQR,
+        PUSH,
+        "--scenarios",
+        "square",
+        "eval_random",
+        "--seeds",
+        "0,1",
+        "--duration",
+        "1",
+        "--no-plots",
+        "--no-progress",
+        "--safety-filter",
+        "off",
+    ]
+    out = {}
+    for jobs in (1, 2):
+        db = tmp_path / f"j{jobs}.sqlite"
+        code, _, err = run(capsys, *common, "--db", db, "--jobs", jobs, "--json", tmp_path / f"j{jobs}.json")
+        assert code == 0, err
+        out[jobs] = {(r["agent"], r["scenario"], r["seed"]): r for r in rows(db)}
+    assert out[1].keys() == out[2].keys() and len(out[1]) == 8
+    for key, r1 in out[1].items():
+        r2 = out[2][key]
+        for field in ("status", "tracking", "energy", "safety", "total", "steps", "stop_reason"):
+            assert r1[field] == r2[field], (key, field)
+    # The JSON lists the runs in the same order either way.
+    j1, j2 = (json.loads((tmp_path / f"j{j}.json").read_text()) for j in (1, 2))
+    assert [(r["agent"], r["scenario"], r["seed"]) for r in j1] == [
+        (r["agent"], r["scenario"], r["seed"]) for r in j2
+    ]
+
+
+def test_presets_run_behind_the_safety_filter(tmp_path, capsys):
+    code, out, err = run(
+        capsys,
+        "--db",
+        tmp_path / "lb.sqlite",
+        "--no-progress",
+        "--agents",
+        "lqr",
+        "--scenarios",
+        "safety",
+        "--duration",
+        "2",
+        "--no-plots",
+        "--jobs",
+        "1",
+    )
+    assert code == 0, err
+    (r,) = rows(tmp_path / "lb.sqlite")
+    assert r["agent"] == "lqr" and r["agent_kind"] == "preset" and r["safety_filter"] == 1
+    assert r["agent_config"]["preset"]["agent"] == "lqr"
+    assert "safety_filter_stats" in r["extra"] and r["status"] == "completed"
+
+
+def test_agent_exception_is_recorded_and_the_evaluation_goes_on(tmp_path, capsys):
+    code, out, err = run(
+        capsys,
+        *base(tmp_path),
+        "--agents",
+        CRASH,
+        LQR,
+        "--scenarios",
+        "sine",
+        "--duration",
+        "1",
+        "--no-plots",
+        "--jobs",
+        "1",
+    )
+    assert code == 1
+    assert "this agent is broken" in err and "Traceback" not in err
+    by_agent = {r["agent"]: r for r in rows(tmp_path / "lb.sqlite")}
+    assert by_agent[CRASH]["status"] == "error" and by_agent[CRASH]["total"] == math.inf
+    assert "RuntimeError: this agent is broken" in by_agent[CRASH]["stop_reason"]
+    assert by_agent[LQR]["status"] == "completed"
+    assert "error" in out
+
+
+def test_ctrl_c_keeps_finished_runs_and_exits_130(tmp_path, capsys):
+    code, out, err = run(
+        capsys,
+        *base(tmp_path),
+        "--agents",
+        LQR,
+        INTERRUPT,
+        "--scenarios",
+        "sine",
+        "square",
+        "--duration",
+        "1",
+        "--no-plots",
+        "--jobs",
+        "1",
+        "--json",
+        tmp_path / "runs.json",
+    )
+    assert code == 130
+    stored = rows(tmp_path / "lb.sqlite")
+    assert [(r["agent"], r["scenario"]) for r in stored] == [(LQR, "sine"), (LQR, "square")]
+    assert all(r["status"] == "completed" for r in stored)
+    assert "interrupted: 2 of 4 runs" in out
+    assert len(json.loads((tmp_path / "runs.json").read_text())) == 2
+
+
+def test_sigint_to_a_parallel_evaluation(tmp_path):
+    """A real Ctrl-C to the process group: the pool stops, finished runs stay, exit code 130."""
+    db = tmp_path / "lb.sqlite"
+    cmd = [
+        sys.executable,
+        str(ROOT / "evaluate.py"),
+        "--db",
+        str(db),
+        "--no-progress",
+        "--safety-filter",
+        "off",
+        "--agents",
+        LQR,
+        "--scenarios",
+        "sine",
+        "--seeds",
+        "0-39",
+        "--duration",
+        "5",
+        "--no-plots",
+        "--jobs",
+        "2",
+    ]
+    proc = subprocess.Popen(
+        cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True
+    )
+    try:
+        deadline = time.time() + 60
+        n = 0
+        while time.time() < deadline and n < 2:
+            time.sleep(0.2)
+            if db.exists():
+                try:
+                    with sqlite3.connect(db, timeout=1) as conn:
+                        n = conn.execute("SELECT count(*) FROM runs").fetchone()[0]
+                except sqlite3.Error:
+                    n = 0
+        assert n >= 2, "no run finished in time"
+        os.killpg(proc.pid, signal.SIGINT)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err
+    stored = rows(db)
+    assert 2 <= len(stored) < 40
+    assert all(r["status"] == "completed" and r["steps"] == 500 for r in stored)
+    assert "interrupted" in out
+
+
+def test_animate_writes_a_gif(tmp_path, capsys):
+    from PIL import Image
+
+    code, _, err = run(
+        capsys,
+        *base(tmp_path),
+        "--agents",
+        LQR,
+        "--scenarios",
+        "tester",
+        "--duration",
+        "1",
+        "--plots",
+        tmp_path / "plots",
+        "--animate",
+        "--jobs",
+        "1",
+    )
+    assert code == 0, err
+    (gif,) = (tmp_path / "plots").glob("*.gif")
+    with Image.open(gif) as img:
+        assert img.n_frames == 11  # 1 s at 10 frames per second, both ends included
+        assert img.size == (300, 200)
+
+
+# ---------------------------------------------------------------------------- leaderboard command
+def test_leaderboard_command_formats(tmp_path, capsys):
+    db = tmp_path / "lb.sqlite"
+    code, _, err = run(
+        capsys,
+        *base(tmp_path),
+        "--agents",
+        LQR,
+        PUSH,
+        "--scenarios",
+        "sine",
+        "eval_random",
+        "--seeds",
+        "0,1",
+        "--duration",
+        "1",
+        "--no-plots",
+        "--jobs",
+        "1",
+    )
+    assert code == 0, err
+    (tmp_path / "lb.md").unlink()
+    code, out, err = run(capsys, "leaderboard", "--db", db)
+    assert code == 0, err
+    assert (tmp_path / "lb.md").exists()
+    header = out.splitlines()[0]
+    assert header == "| agent | sine [1 s] | eval_random [1 s] |"
+    lqr_line = next(line for line in out.splitlines() if line.startswith(f"| {LQR} [no filter] |"))
+    assert "±" in lqr_line  # two seeds: mean ± std
+    code, out, err = run(capsys, "leaderboard", "--db", db, "--format", "json")
+    entries = json.loads(out)
+    assert {(e["agent"], e["scenario"]) for e in entries} == {
+        (a, s) for a in (LQR, PUSH) for s in ("sine", "eval_random")
+    }
+    stored = rows(db)
+    for e in entries:
+        totals = [r["total"] for r in stored if r["agent"] == e["agent"] and r["scenario"] == e["scenario"]]
+        assert e["n"] == 2
+        if e["agent"] == PUSH:
+            assert e["failed"] == 2 and e["total_mean"] is None
+        else:
+            assert e["total_mean"] == pytest.approx(np.mean(totals))
+            assert e["total_std"] == pytest.approx(np.std(totals))
+    code, out, err = run(capsys, "leaderboard", "--db", db, "--format", "csv")
+    lines = out.strip().splitlines()
+    assert lines[0].startswith("agent,label,agent_hash,scenario") and len(lines) == 5
+
+
+def test_rerunning_a_seed_replaces_it_on_the_leaderboard(tmp_path, capsys):
+    db = tmp_path / "lb.sqlite"
+    for _ in range(2):
+        code, _, err = run(
+            capsys,
+            *base(tmp_path),
+            "--agents",
+            LQR,
+            "--scenarios",
+            "sine",
+            "--duration",
+            "1",
+            "--no-plots",
+            "--jobs",
+            "1",
+        )
+        assert code == 0, err
+    assert len(rows(db)) == 2
+    code, out, _ = run(capsys, "leaderboard", "--db", db, "--format", "json")
+    (entry,) = json.loads(out)
+    assert entry["n"] == 1 and len(entry["run_ids"]) == 1
+
+
+def test_plot_command_replots_stored_runs(tmp_path, capsys):
+    db = tmp_path / "lb.sqlite"
+    code, _, err = run(
+        capsys,
+        *base(tmp_path),
+        "--agents",
+        LQR,
+        PUSH,
+        "--scenarios",
+        "sine",
+        "--duration",
+        "1",
+        "--no-plots",
+        "--jobs",
+        "1",
+    )
+    assert code == 0, err
+    code, out, err = run(capsys, "plot", "--db", db, "--out", tmp_path / "again")
+    assert code == 0, err
+    names = sorted(p.name for p in (tmp_path / "again").glob("*.png"))
+    assert len(names) == 3 and "compare__sine__s0.png" in names
+
+
+def test_learned_agent_brings_its_observation_layout(tmp_path, capsys, monkeypatch):
+    """``ppo:PATH`` goes through agents.load; the env takes the agent's layout, the scenario's rest."""
+    import agents
+
+    model = tmp_path / "run"
+    model.mkdir()
+    (model / "model.zip").write_bytes(b"weights")
+    seen = {}
+
+    class Fake:
+        env_kwargs = {
+            "observation": "state",
+            "preview_points": 5,
+            "preview_horizon": 0.5,
+            "plant": "friction",
+            "duration": 10.0,
+        }
+
+        def predict(self, obs, state=None, episode_start=None, deterministic=True):
+            seen["size"] = np.asarray(obs).shape
+            return np.zeros(1, dtype=np.float32), state
+
+    def fake_load(path, algo=None, safety=False, device="cpu"):
+        seen["load"] = (str(path), algo)
+        return Fake()
+
+    monkeypatch.setattr(agents, "load", fake_load)
+    code, _, err = run(
+        capsys,
+        *base(tmp_path),
+        "--agents",
+        f"ppo:{model}",
+        "--scenarios",
+        "sine",
+        "--duration",
+        "1",
+        "--no-plots",
+        "--jobs",
+        "1",
+    )
+    assert code == 0, err
+    assert seen["load"] == (str(model), "ppo")
+    assert seen["size"] == (4 + 5 + 5,)  # the state layout with 5 preview points
+    (r,) = rows(tmp_path / "lb.sqlite")
+    assert r["agent"] == f"ppo:{model}" and r["agent_kind"] == "ppo" and len(r["agent_hash"]) == 12
+    assert r["duration"] == 1.0 and r["agent_config"]["sha256"]
+    assert r["scenario_config"]["env"]["plant"] == "ideal"  # the scenario's plant, not the training one
+
+
+# ---------------------------------------------------------------------------- bad input
+def bad(capsys, tmp_path, *args) -> str:
+    code, out, err = run(capsys, "--db", tmp_path / "lb.sqlite", "--no-progress", "--no-plots", *args)
+    assert code == 2, (out, err)
+    assert "Traceback" not in err
+    return err
+
+
+def test_unknown_agent_lists_the_known_ones(tmp_path, capsys):
+    err = bad(capsys, tmp_path, "--agents", "nope")
+    assert "unknown agent 'nope'" in err and "pid_lqr" in err and "ppo:PATH" in err
+    assert not (tmp_path / "lb.sqlite").exists()
+
+
+def test_unknown_scenario_lists_the_known_ones(tmp_path, capsys):
+    err = bad(capsys, tmp_path, "--agents", LQR, "--scenarios", "nope")
+    assert "unknown scenario 'nope'" in err and "eval_random" in err and "course" in err
+
+
+@pytest.mark.parametrize(
+    "spec, message",
+    [
+        ("ppo:{tmp}/missing", "no such model file"),
+        ("sac:{tmp}/corrupt.zip", "cannot load sac:"),
+        ("no_such_module_xyz:make", "cannot import module 'no_such_module_xyz'"),
+        ("{agents}:no_such_factory", "has no attribute 'no_such_factory'"),
+    ],
+)
+def test_bad_agent_files(tmp_path, capsys, spec, message):
+    (tmp_path / "corrupt.zip").write_bytes(b"not a zip file at all")
+    err = bad(capsys, tmp_path, "--agents", spec.format(tmp=tmp_path, agents=AGENTS))
+    assert message in err
+
+
+def test_a_factory_that_returns_no_agent(tmp_path, capsys):
+    code, _, err = run(
+        capsys,
+        *base(tmp_path),
+        "--agents",
+        f"{AGENTS}:not_an_agent",
+        "--scenarios",
+        "sine",
+        "--duration",
+        "1",
+        "--no-plots",
+        "--jobs",
+        "1",
+    )
+    assert code == 1 and "has no predict" in err
+
+
+@pytest.mark.parametrize(
+    "text, expected",
+    [
+        ("reference: sine\nx0: [0, 0, 0, 0\nduration: 5\n", ["bad.yaml:3", "malformed YAML"]),
+        ("reference: sine\nduration: 5\ncolour: red\n", ["bad.yaml:3", "unknown key 'colour'"]),
+        (
+            "reference: sine\nhardware:\n  z_std: 0.001\n  z_std_servo_end: -1\n",
+            ["bad.yaml:4", "key 'hardware.z_std_servo_end'", "allowed [0.0, 1.0]"],
+        ),
+        (
+            "reference:\n  segments:\n    - {kind: sine, amplitude: 0.1}\n    - {kind: sine, amplitude: 0.9}\n",
+            ["bad.yaml:4", "key 'reference.segments[1]", "amplitude"],
+        ),
+        ("reference: sine\nduration: 1.005\n", ["bad.yaml:2", "key 'duration'", "whole number of dt"]),
+        ("reference: sine\nx0: [0, 0, -55 degrees, 0]\n", ["bad.yaml:2", "x0[2]"]),
+        ("reference: sine\nseeds: [1, -2]\n", ["bad.yaml:2", "key 'seeds'"]),
+        ("duration: 5\n", ["bad.yaml:1", "'reference' is required"]),
+    ],
+)
+def test_malformed_scenario_yaml_names_file_line_and_key(tmp_path, capsys, text, expected):
+    path = tmp_path / "bad.yaml"
+    path.write_text(text)
+    err = bad(capsys, tmp_path, "--agents", LQR, "--scenarios", path)
+    for part in expected:
+        assert part in err
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--backend", "moon"], "unknown backend 'moon'; available: ['sim', 'rig']"),
+        (["--rig", "emulator"], "--rig is for --backend rig"),
+        (["--duration", "0.015"], "whole number of dt"),
+        (["--duration", "-1"], "positive number of seconds"),
+        (["--seeds", "x"], "seeds"),
+        (["--jobs", "0"], "positive integer"),
+    ],
+)
+def test_bad_options(tmp_path, capsys, args, message):
+    err = bad(capsys, tmp_path, "--agents", LQR, "--scenarios", "sine", *args)
+    assert message in err
+
+
+def test_locked_database(tmp_path, capsys, monkeypatch):
+    db = tmp_path / "lb.sqlite"
+    Store(db).close()
+    monkeypatch.setattr(store_mod, "LOCK_TIMEOUT", 0.1)
+    holder = sqlite3.connect(db, isolation_level=None)
+    holder.execute("BEGIN EXCLUSIVE")
+    try:
+        err = bad(capsys, tmp_path, "--agents", LQR, "--scenarios", "sine", "--duration", "1")
+    finally:
+        holder.execute("ROLLBACK")
+        holder.close()
+    assert "is locked by another process" in err and "--db" in err
+
+
+def test_database_from_a_newer_schema_or_not_a_leaderboard(tmp_path, capsys):
+    db = tmp_path / "lb.sqlite"
+    Store(db).close()
+    with sqlite3.connect(db) as conn:
+        conn.execute("PRAGMA user_version = 99")
+    err = bad(capsys, tmp_path, "--agents", LQR, "--scenarios", "sine")
+    assert "schema version 99" in err and "Upgrade ballbeam-env" in err
+    db.unlink()
+    with sqlite3.connect(db) as conn:
+        conn.execute("CREATE TABLE notes (x TEXT)")
+    assert "not a BallBeam leaderboard" in bad(capsys, tmp_path, "--agents", LQR, "--scenarios", "sine")
+    db.write_bytes(b"garbage " * 100)
+    assert "not an SQLite database" in bad(capsys, tmp_path, "--agents", LQR, "--scenarios", "sine")
+    code, _, err = run(capsys, "leaderboard", "--db", tmp_path / "missing.sqlite")
+    assert code == 2 and "no leaderboard database" in err
+
+
+def test_database_from_an_older_schema_is_migrated(tmp_path, capsys, monkeypatch):
+    db = tmp_path / "lb.sqlite"
+    code, _, err = run(
+        capsys,
+        *base(tmp_path),
+        "--agents",
+        LQR,
+        "--scenarios",
+        "sine",
+        "--duration",
+        "1",
+        "--no-plots",
+        "--jobs",
+        "1",
+    )
+    assert code == 0, err
+    monkeypatch.setattr(store_mod, "SCHEMA_VERSION", 2)
+    monkeypatch.setattr(store_mod, "MIGRATIONS", {1: ("ALTER TABLE runs ADD COLUMN note TEXT",)})
+    code, _, err = run(
+        capsys,
+        *base(tmp_path),
+        "--agents",
+        LQR,
+        "--scenarios",
+        "square",
+        "--duration",
+        "1",
+        "--no-plots",
+        "--jobs",
+        "1",
+    )
+    assert code == 0, err
+    assert (tmp_path / "lb.sqlite.bak-v1").exists()
+    with Store(db, create=False) as s:
+        assert s.version == 2
+        got = s.runs()
+    assert [r["scenario"] for r in got] == ["sine", "square"] and got[0]["note"] is None
