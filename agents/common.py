@@ -1,0 +1,126 @@
+"""Small pieces the classical agents share: config checks, the linear model, reference
+derivatives and the report's voltage ramp (eq. 19).
+
+Nothing here knows the physics: the linear model comes from :func:`ballbeam_env.dynamics.linearize`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import control
+import numpy as np
+import scipy.linalg
+from numpy.typing import NDArray
+
+from ballbeam_env import dynamics
+from ballbeam_env.params import ConfigError, PlantParams
+
+__all__ = [
+    "check_number",
+    "check_vector",
+    "discrete_model",
+    "dlqr",
+    "ReferenceDerivatives",
+    "VoltageRamp",
+]
+
+
+def check_number(
+    owner: str, name: str, value: Any, lo: float, hi: float, *, lo_open: bool = False, hi_open: bool = False
+) -> float:
+    """Return ``value`` as a float, or raise :class:`ConfigError` naming ``owner.name`` and the range."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ConfigError(f"{owner}.{name} must be a number, got {type(value).__name__} {value!r}")
+    v = float(value)
+    if math.isnan(v):
+        raise ConfigError(f"{owner}.{name} must be a number, got NaN")
+    bad_lo = v <= lo if lo_open else v < lo
+    bad_hi = v >= hi if hi_open else v > hi
+    if bad_lo or bad_hi:
+        lb, rb = "(" if lo_open else "[", ")" if hi_open else "]"
+        raise ConfigError(f"{owner}.{name} = {value!r} is out of range; allowed {lb}{lo}, {hi}{rb}")
+    return v
+
+
+def check_vector(
+    owner: str, name: str, value: Any, n: int, lo: float, hi: float, **kw: bool
+) -> tuple[float, ...]:
+    """A tuple of ``n`` numbers each in the range (see :func:`check_number`)."""
+    if isinstance(value, (str, bytes)) or not isinstance(value, Sequence):
+        raise ConfigError(f"{owner}.{name} must be a list of {n} numbers, got {value!r}")
+    if len(value) != n:
+        raise ConfigError(f"{owner}.{name} must have {n} entries, got {len(value)}")
+    return tuple(check_number(owner, f"{name}[{i}]", v, lo, hi, **kw) for i, v in enumerate(value))
+
+
+def discrete_model(
+    p: PlantParams, dt: float, x0: Sequence[float] = (0.0, 0.0, 0.0, 0.0)
+) -> tuple[NDArray, NDArray]:
+    """Zero-order-hold discretisation ``(Ad, Bd)`` of the linearisation of eq. (1) at ``x0``."""
+    A, B = dynamics.linearize(p, x0)
+    n = A.shape[0]
+    M = np.zeros((n + 1, n + 1))
+    M[:n, :n] = A * dt
+    M[:n, n:] = B * dt
+    E = scipy.linalg.expm(M)
+    return E[:n, :n], E[:n, n:]
+
+
+def dlqr(A: NDArray, B: NDArray, Q: NDArray, R: NDArray) -> tuple[NDArray, NDArray]:
+    """Discrete LQR gain ``K`` (``u = -K x``) and Riccati solution ``P`` by ``control.dlqr``."""
+    K, P, _ = control.dlqr(np.atleast_2d(A), np.atleast_2d(B), np.atleast_2d(Q), np.atleast_2d(R))
+    return np.asarray(K, dtype=float), np.asarray(P, dtype=float)
+
+
+class ReferenceDerivatives:
+    """Third and fourth derivatives of z_ref by backward differences of the observed ``ddz_ref``.
+
+    The observation carries ``z_ref``, ``dz_ref`` and ``ddz_ref``; feedforward through the servo needs
+    two more. Differences of ``ddz_ref`` are exact up to one step of lag for the smooth (sine) parts.
+    A jump of ``ddz_ref`` (a new segment, a square edge) would give a spike; the course takes the
+    derivatives as zero at such points, and so does this class: a difference above ``jerk_max``
+    (m/s^3) is treated as a discontinuity, and the estimates restart from zero.
+    """
+
+    def __init__(self, dt: float, jerk_max: float = 2.0):
+        self.dt = dt
+        self.jerk_max = jerk_max
+        self.reset()
+
+    def reset(self) -> None:
+        self._dd: float | None = None
+        self._ddd: float | None = None
+
+    def update(self, ddz_ref: float) -> tuple[float, float]:
+        """Feed this step's ``ddz_ref``; return ``(dddz_ref, ddddz_ref)``."""
+        ddd = dddd = 0.0
+        if self._dd is not None:
+            d = (ddz_ref - self._dd) / self.dt
+            if abs(d) <= self.jerk_max:
+                ddd = d
+                if self._ddd is not None:
+                    dddd = (ddd - self._ddd) / self.dt
+                self._ddd = ddd
+            else:
+                self._ddd = None
+        self._dd = ddz_ref
+        return ddd, dddd
+
+
+class VoltageRamp:
+    """The report's saturation ramp, eq. (19): ``|u| <= min(initial + rate t, maximum)``.
+
+    ``maximum = None`` turns it off (only the env's own saturation then applies).
+    """
+
+    def __init__(self, initial: float, rate: float, maximum: float | None):
+        self.initial, self.rate, self.maximum = initial, rate, maximum
+
+    def __call__(self, u: float, t: float) -> float:
+        if self.maximum is None:
+            return u
+        lim = min(self.initial + self.rate * t, self.maximum)
+        return min(max(u, -lim), lim)
