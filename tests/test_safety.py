@@ -1,0 +1,218 @@
+"""The CBF safety filter: the 0.19 m safety test, recovery from outside, minimal intervention,
+wrapping foreign policies, bad input."""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import agents
+import ballbeam_env  # noqa: F401
+from agents.base import AgentContext
+from agents.feedback_linearization import output_derivatives
+from agents.rollout import run_episode
+from agents.safety import SafetyConfig, SafetyFilter, centripetal_bound, position_cascade, worse_chain
+from ballbeam_env import ObservationSpec, dynamics
+from ballbeam_env.params import ConfigError
+
+CTX = AgentContext()
+SPEC = CTX.obs
+FILTERED = [n for n in agents.available() if n != "zero"]
+
+
+class ConstantPolicy:
+    """A foreign policy with only SB3's predict: always the same voltage, batch-aware."""
+
+    def __init__(self, u: float):
+        self.u = u
+
+    def predict(self, observation, state=None, episode_start=None, deterministic=True):
+        obs = np.asarray(observation)
+        shape = (1,) if obs.ndim == 1 else (obs.shape[0], 1)
+        return np.full(shape, self.u, dtype=np.float32), state
+
+
+def obs_at(x, z_ref=0.0):
+    obs = np.zeros(SPEC.size)
+    obs[0:4] = x
+    obs[SPEC.ref.start] = z_ref
+    obs[SPEC.preview] = z_ref
+    return obs
+
+
+def max_z_after(ep, t0=1.0):
+    return float(np.abs(ep.z[ep.t > t0]).max())
+
+
+# ---------------------------------------------------------------------------- the safety test
+@pytest.mark.parametrize("name", FILTERED + ["zero"])
+def test_safety_test_every_filtered_agent_stays_below_0_19(name):
+    env = gym.make("BallBeam-v0", reference="constant", level=0.19)
+    ep = run_episode(agents.make(name, safety={}), env)
+    assert not ep.terminated
+    assert max_z_after(ep) < 0.19
+    assert ep.cost["safety"] == 0.0
+    assert np.degrees(np.abs(ep.theta[ep.t > 1.0]).max()) < 60.0
+
+
+def test_without_the_filter_pid_lqr_passes_0_19():
+    """The safety test can fail: the nominal PID-LQR drives the ball to the unsafe reference."""
+    env = gym.make("BallBeam-v0", reference="constant", level=0.19, duration=20.0)
+    ep = run_episode(agents.make("pid_lqr", safety=False), env)
+    assert max_z_after(ep) >= 0.19
+
+
+def test_filter_alone_brings_a_ball_started_outside_back():
+    # The zero policy behind the filter, started beyond the wall at -0.19 m: the filter acts as
+    # the controller and returns the ball inside |z| < 0.19 within a second.
+    env = gym.make("BallBeam-v0", reference="constant", level=0.0, x0=[-0.195, 0.0, 0.0, 0.0], duration=20.0)
+    f = agents.make("zero", safety={})
+    ep = run_episode(f, env)
+    assert not ep.terminated
+    assert max_z_after(ep) < 0.19
+    assert float(np.abs(ep.z[ep.t > 10.0]).max()) <= 0.181
+
+
+# ---------------------------------------------------------------------------- minimal intervention
+def test_safe_nominal_input_passes_unchanged():
+    f = SafetyFilter(ConstantPolicy(0.0), CTX)
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        x = rng.uniform([-0.05, -0.05, -0.2, -1.0], [0.05, 0.05, 0.2, 1.0])
+        for u in (-3.0, -0.7, 0.0, 1.3, 3.0):
+            f.agent.u = u
+            a, _ = f.predict(obs_at(x))
+            assert float(a[0]) == np.float32(u)
+    assert f.stats["interventions"] == 0
+
+
+def test_unsafe_nominal_is_corrected_to_the_constraint():
+    f = SafetyFilter(ConstantPolicy(10.0), CTX)
+    # Ball at 0.15 m moving out at 0.1 m/s, beam tilted further out: more tilt is refused.
+    x = np.array([0.15, 0.1, 0.1, 0.0])
+    a, _ = f.predict(obs_at(x))
+    u = float(a[0])
+    assert u < 10.0
+    *_, rows = position_cascade(x, CTX.plant, f.config)
+    assert np.all(rows[:, 0] * u + rows[:, 1] >= -1e-3)  # the action is float32
+    assert f.stats["interventions"] == 1
+
+
+def test_lqr_score_unchanged_by_the_filter_on_sine_and_square():
+    for ref in ("sine", "square"):
+        env = gym.make("BallBeam-v0", reference=ref)
+        bare = run_episode(agents.make("lqr", safety=False), env).cost["total"]
+        f = agents.make("lqr")
+        filt = run_episode(f, env).cost["total"]
+        assert f.stats["interventions"] == 0
+        assert filt == bare
+
+
+def test_cascade_is_positive_at_the_course_start():
+    x0 = np.array([0.0, 0.0, math.radians(-55.0), 0.0])
+    h, p1, p2, p3, _ = position_cascade(x0, CTX.plant, SafetyConfig())
+    assert np.all(h > 0) and np.all(p1 > 0) and np.all(p2 > 0) and np.all(p3 > 0)
+
+
+def test_neglected_centripetal_term_is_within_its_bound():
+    cfg = SafetyConfig()
+    D = centripetal_bound(CTX.plant, cfg)
+    rng = np.random.default_rng(2)
+    x = rng.uniform(
+        [-cfg.z_max, -1, -cfg.theta_max, -cfg.rate_max],
+        [cfg.z_max, 1, cfg.theta_max, cfg.rate_max],
+        size=(1000, 4),
+    )
+    d = CTX.plant.gain * np.sin(x[:, 2]) - dynamics.ball_acceleration(x[:, 0], x[:, 2], x[:, 3], CTX.plant)
+    assert np.all(d >= 0.0) and np.all(d <= D + 1e-15)
+
+
+def test_filter_chain_is_the_worse_approximation():
+    rng = np.random.default_rng(4)
+    for x in rng.uniform([-0.2, -0.3, -1.0, -10.0], [0.2, 0.3, 1.0, 10.0], size=(20, 4)):
+        ref = output_derivatives(x, CTX.plant, better=False)[2:]
+        np.testing.assert_allclose(worse_chain(x[2], x[3], CTX.plant), [float(v) for v in ref], rtol=1e-12)
+
+
+# ---------------------------------------------------------------------------- foreign policies
+def test_wraps_a_policy_with_only_predict_and_batches():
+    f = SafetyFilter(ConstantPolicy(10.0), CTX)
+    obs = np.stack([obs_at([0.0, 0.0, 0.0, 0.0]), obs_at([0.17, 0.1, 0.2, 0.0])])
+    a, _ = f.predict(obs)
+    assert a.shape == (2, 1)
+    assert a[0, 0] == np.float32(10.0) or a[0, 0] < 10.0  # rate bound may trim from rest
+    assert a[1, 0] < 0.0  # near the wall and moving out: tilt back
+
+
+def test_wraps_a_stable_baselines3_model():
+    sb3 = pytest.importorskip("stable_baselines3")
+    env = gym.make("BallBeam-v0", reference="constant", level=0.19, duration=6.0)
+    model = sb3.PPO("MlpPolicy", env, n_steps=64, batch_size=32, seed=0, device="cpu")
+    ep = run_episode(SafetyFilter(model, CTX), env, seed=0)
+    assert not ep.terminated and max_z_after(ep) < 0.19
+
+
+# ---------------------------------------------------------------------------- bad input
+def test_unknown_option_is_named():
+    with pytest.raises(ConfigError) as exc:
+        SafetyFilter(ConstantPolicy(0.0), CTX, zmax=0.1)
+    assert "zmax" in str(exc.value) and "z_max" in str(exc.value)
+
+
+@pytest.mark.parametrize(
+    "opt, value, words",
+    [
+        ("z_max", 0.3, ["safety.z_max", "(0.0, 0.25]"]),
+        ("rates", [1, 2, 3], ["safety.rates", "4 entries"]),
+        ("rates", [1, 2, 3, -4], ["safety.rates[3]"]),
+        ("theta_max", 2.0, ["safety.theta_max"]),
+    ],
+)
+def test_out_of_range_option_names_field_and_range(opt, value, words):
+    with pytest.raises(ConfigError) as exc:
+        agents.make("lqr", safety={opt: value})
+    for w in words:
+        assert w in str(exc.value)
+
+
+def test_wrong_observation_shape():
+    f = SafetyFilter(ConstantPolicy(0.0), CTX)
+    with pytest.raises(ValueError, match="shape"):
+        f.predict(np.zeros(SPEC.size + 1))
+
+
+def test_measurement_observation_is_refused():
+    ctx = AgentContext(obs=ObservationSpec("measurement"))
+    with pytest.raises(ConfigError, match="estimate"):
+        SafetyFilter(ConstantPolicy(0.0), ctx)
+
+
+def test_non_finite_estimate_filters_against_the_prediction():
+    f = SafetyFilter(ConstantPolicy(10.0), CTX)
+    x = np.array([0.17, 0.1, 0.2, 0.0])
+    f.predict(obs_at(x))
+    bad = obs_at([np.nan, 0.1, 0.2, 0.0])
+    with warnings.catch_warnings(record=True) as rec:
+        warnings.simplefilter("always")
+        a, _ = f.predict(bad)
+    assert np.isfinite(a).all()
+    assert any("non-finite state estimate" in str(w.message) for w in rec)
+    assert float(a[0]) < 0.0  # still braking against the wall, from the model's prediction
+
+
+def test_non_finite_nominal_is_replaced_and_filtered():
+    f = SafetyFilter(ConstantPolicy(np.nan), CTX)
+    with warnings.catch_warnings(record=True) as rec:
+        warnings.simplefilter("always")
+        a, _ = f.predict(obs_at([0.0, 0.0, 0.0, 0.0]))
+    assert float(a[0]) == 0.0
+    assert any("not finite" in str(w.message) for w in rec)
+
+
+def test_not_a_policy():
+    with pytest.raises(TypeError, match="predict"):
+        SafetyFilter(object(), CTX)
