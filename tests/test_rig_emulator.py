@@ -1,8 +1,8 @@
 """The rig path end to end: RigBackend + SerialDriver + the emulator in a subprocess, in real time.
 
-These tests run on the wall clock. The host loop asks for SCHED_FIFO priority (the set-up
-docs/rig_setup.md recommends for a rig) when the system allows it; the emulator, which stands in
-for the rig's microcontroller, asks for it by itself. They fail if real time is really broken.
+These tests run on the wall clock with the default rig settings: the host loop asks for SCHED_FIFO
+priority when the system allows it (and says so when it does not), and so does the emulator, which
+stands in for the rig's microcontroller. They fail if real time is really broken.
 """
 
 import csv
@@ -25,17 +25,6 @@ from ballbeam_env.config import EnvConfig
 from ballbeam_env.params import HardwareParams, PlantParams
 
 
-def _fifo_allowed() -> bool:
-    try:
-        old = (os.sched_getscheduler(0), os.sched_getparam(0))
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
-        os.sched_setscheduler(0, *old)
-        return True
-    except (AttributeError, OSError):
-        return False
-
-
-RT_PRIORITY = 50 if _fifo_allowed() else 0
 SCENARIO = dict(reference="sine", amplitude=0.075, period=8.0, plant="friction", limits={"u_max": 5.0})
 
 
@@ -50,7 +39,6 @@ def rig_env(tmp_path):
             kw["x0"] = x0
         cfg = EnvConfig.from_kwargs(**kw)
         options.setdefault("log_dir", str(tmp_path / "logs"))
-        options.setdefault("realtime_priority", RT_PRIORITY)
         backend = make_backend("rig", cfg, rig="emulator", **options)
         env = BallBeamEnv(backend=backend, **kw)
         made.append((env, backend))

@@ -126,7 +126,7 @@ class RigConfig:
     ball_wait: float = 60.0  # "move" reset: wait up to this long for the ball at z0 (0: do not wait), s
     ball_tolerance: float = 0.01  # the ball is at the start position within this, m
     ball_settle: float = 0.5  # ... for this long, s
-    realtime_priority: int = 0  # SCHED_FIFO priority for the loop (Linux; 0: leave the scheduler alone)
+    realtime_priority: int = 50  # SCHED_FIFO priority of the loop's thread while open (Linux; 0: do not ask)
     handle_signals: bool = True  # SIGINT/SIGTERM write 0 V and stop the run (main thread only)
     freeze_gc: bool = True  # gc.freeze() at reset so collections stay short during a run
 
@@ -701,7 +701,8 @@ class RigBackend(Backend):
             self.priority_note = f"SCHED_FIFO priority {prio}"
         except (AttributeError, OSError) as exc:
             self.priority_note = f"SCHED_FIFO priority {prio} refused ({exc}); default scheduler"
-            print(f"rig: {self.priority_note}", file=sys.stderr)
+            print(f"rig: {self.priority_note}: expect deadline misses on a busy computer "
+                  "(docs/rig_setup.md, 'Real time')", file=sys.stderr)
 
     def _restore_priority(self) -> None:
         old, self._old_sched = self._old_sched, None
@@ -715,7 +716,7 @@ class RigBackend(Backend):
     def _open_log(self, x0: NDArray) -> None:
         cfg = self.config
         stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%S")
-        path = Path(cfg.log_dir) / f"rig_{stamp}_{os.getpid()}_{self._runs:03d}.csv"
+        path = Path(cfg.log_dir).resolve() / f"rig_{stamp}_{os.getpid()}_{self._runs:03d}.csv"
         header = {
             "backend": "rig",
             "started_utc": datetime.now(timezone.utc).isoformat(timespec="milliseconds"),
