@@ -24,7 +24,6 @@ from ballbeam_env.backends.rig import RigStopped, read_log
 from ballbeam_env.config import EnvConfig
 from ballbeam_env.params import HardwareParams, PlantParams
 
-
 SCENARIO = dict(reference="sine", amplitude=0.075, period=8.0, plant="friction", limits={"u_max": 5.0})
 
 
