@@ -17,7 +17,7 @@ import pytest
 
 import agents
 from ballbeam_env import BallBeamEnv, dynamics
-from ballbeam_env.backends import make_backend
+from ballbeam_env.backends import make_backend, parse_rig_spec
 from ballbeam_env.backends import protocol as proto
 from ballbeam_env.backends.emulator import EmulatedRig, Fault
 from ballbeam_env.backends.rig import RigStopped, read_log
@@ -32,13 +32,13 @@ def rig_env(tmp_path):
     """``make(duration, **backend_options) -> (env, backend)``; everything is closed and killed after."""
     made = []
 
-    def make(duration=5.0, x0=None, **options):
+    def make(duration=5.0, x0=None, spec="emulator", **options):
         kw = dict(SCENARIO, duration=duration)
         if x0 is not None:
             kw["x0"] = x0
         cfg = EnvConfig.from_kwargs(**kw)
         options.setdefault("log_dir", str(tmp_path / "logs"))
-        backend = make_backend("rig", cfg, rig="emulator", **options)
+        backend = make_backend("rig", cfg, rig=spec, **options)
         env = BallBeamEnv(backend=backend, **kw)
         made.append((env, backend))
         return env, backend
@@ -185,11 +185,24 @@ def test_faults_stop_the_run_safely(rig_env, tmp_path, fault, match, reason):
     assert any(f"stop reason={reason}" in c for c in comments)
 
 
-def test_move_reset_on_the_emulator(rig_env):
-    env, backend = rig_env(duration=1.0, reset_mode="move", ball_wait=0.0, z_max=0.25)
+def test_move_reset_on_the_emulator_with_options_in_the_spec(rig_env):
+    env, backend = rig_env(duration=1.0, spec="emulator,reset_mode=move,ball_wait=0,z_max=0.25,u_max=4,"
+                                               "emulator.latency=0.01")
+    assert backend.u_max == 4 and backend.config.reset_mode == "move"
     obs, info = env.reset(seed=0)
     assert abs(info["measurement"][1] - math.radians(-55.0)) <= math.radians(1.5)
     env.step([0.0])
+
+
+def test_rig_spec_options():
+    assert parse_rig_spec("quanser:q2_usb:0, u_max=1.5 ,quanser.ball_offset=-0.004,handle_signals=false") == (
+        "quanser:q2_usb:0", {"u_max": 1.5, "quanser": {"ball_offset": -0.004}, "handle_signals": False})
+    with pytest.raises(ValueError, match="must be key=value"):
+        parse_rig_spec("emulator,u_max")
+    with pytest.raises(ValueError, match="only emulator. and quanser."):
+        parse_rig_spec("emulator,rig.u_max=1")
+    with pytest.raises(ValueError, match="given both"):
+        make_backend("rig", EnvConfig(limits={"u_max": 5}), rig="emulator,u_max=1", u_max=2)
 
 
 def test_factory_rejects_bad_specs():

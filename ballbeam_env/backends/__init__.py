@@ -12,7 +12,7 @@ from typing import Any
 from ballbeam_env.backends.base import Backend, BackendError
 from ballbeam_env.backends.sim import SimBackend
 
-__all__ = ["Backend", "BackendError", "SimBackend", "BACKENDS", "RIG_SPECS", "make_backend"]
+__all__ = ["Backend", "BackendError", "SimBackend", "BACKENDS", "RIG_SPECS", "make_backend", "parse_rig_spec"]
 
 BACKENDS = ("sim", "rig")
 RIG_SPECS = ("emulator", "serial:PORT", "quanser:CARD")
@@ -42,6 +42,12 @@ def make_backend(name: str = "sim", config=None, **options: Any):
     Every other keyword is a :class:`~ballbeam_env.backends.rig.RigConfig` field (``u_max``,
     ``log_dir``, ``z_max``, ``reset_mode``, ...); ``u_max`` defaults to the smaller of 5 V and
     the config's ``limits.u_max``.
+
+    The same options can ride on the spec, comma-separated ``key=value`` pairs (values read as
+    YAML scalars, ``emulator.`` / ``quanser.`` prefixes for the driver's), so that
+    ``evaluate.py --rig`` reaches all of them::
+
+        make_backend("rig", cfg, rig="quanser:q2_usb,u_max=1.5,ball_wait=30,quanser.ball_offset=0.004")
     """
     if name == "sim":
         if options:
@@ -60,6 +66,16 @@ def _make_rig(config, options: dict[str, Any]):
     spec = options.pop("rig", None)
     if not isinstance(spec, str) or not spec:
         raise ValueError(f"the rig backend needs rig=SPEC, one of {list(RIG_SPECS)}; got {spec!r}")
+    spec, spec_options = parse_rig_spec(spec)
+    for key, value in spec_options.items():
+        if isinstance(value, dict):
+            if options.get(key) is not None and not isinstance(options[key], dict):
+                raise ValueError(f"rig option {key!r} given twice")
+            options[key] = {**value, **dict(options.get(key) or {})}
+        elif key in options:
+            raise ValueError(f"rig option {key!r} given both in the spec and as a keyword")
+        else:
+            options[key] = value
     emulator_opts = options.pop("emulator", None)
     quanser_opts = options.pop("quanser", None)
     baudrate = options.pop("baudrate", 115200)
@@ -103,6 +119,37 @@ def _make_rig(config, options: dict[str, Any]):
         qcfg = QuanserConfig.from_options(quanser_opts)
         return RigBackend(QuanserDriver(board, ident or "0", qcfg, L=cfg.plant_params.L), cfg.dt, rig_cfg)
     raise ValueError(f"unknown rig {spec!r}; known: {list(RIG_SPECS)}")
+
+
+def parse_rig_spec(spec: str) -> tuple[str, dict[str, Any]]:
+    """Split ``"KIND[:ARG][,key=value,...]"`` into the rig and its options.
+
+    >>> parse_rig_spec("emulator,u_max=3,emulator.latency=0.01")
+    ('emulator', {'u_max': 3, 'emulator': {'latency': 0.01}})
+    """
+    import yaml
+
+    rig, *pairs = [p.strip() for p in spec.split(",")]
+    options: dict[str, Any] = {}
+    for pair in pairs:
+        key, sep, text = pair.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise ValueError(f"rig option {pair!r} in {spec!r} must be key=value")
+        try:
+            value = yaml.safe_load(text) if text.strip() else ""
+        except yaml.YAMLError:
+            value = text
+        if isinstance(value, (dict, list)):
+            raise ValueError(f"rig option {key}={text!r} must be a single value")
+        group, dot, sub = key.partition(".")
+        if dot:
+            if group not in ("emulator", "quanser"):
+                raise ValueError(f"rig option {key!r}: only emulator. and quanser. options are nested")
+            options.setdefault(group, {})[sub] = value
+        else:
+            options[key] = value
+    return rig, options
 
 
 _EMULATOR_KEYS = ("latency", "seed", "plant", "faults", "record", "z_std", "z_std_servo_end", "encoder_counts",
