@@ -315,3 +315,32 @@ def test_nan_loss_stops_with_last_good_checkpoint(tmp_path, monkeypatch, capsys)
     assert not (out / "model.zip").exists()  # no final model from a diverged run
     ckpt = PPO.load(out / "checkpoint" / "model.zip", device="cpu")
     assert all(torch.isfinite(p).all() for p in ckpt.policy.parameters())
+
+
+def test_native_vector_env_training(tmp_path):
+    pytest.importorskip("ballbeam_env.sb3")
+    from ballbeam_train.native import StartStateVectorEnv
+
+    cfg = tiny("ppo")
+    cfg["BallBeam-v0"]["n_envs"] = 4
+    cfg["BallBeam-v0"]["n_steps"] = 32
+    path = write(tmp_path, "ppo.yaml", cfg)
+    argv = [
+        "--algo",
+        "ppo",
+        "--config",
+        str(path),
+        "--out",
+        str(tmp_path / "n"),
+        "--vec",
+        "native",
+        "--no-progress",
+    ]
+    assert train.main(argv) == 0
+    agent = agents.load(tmp_path / "n")
+    assert agent.algo == "ppo" and agent.interface.size == make_interface(parse_config(cfg, "ppo")).size
+    # the start-state distribution reaches the native env's resets
+    venv = StartStateVectorEnv(num_envs=64, start=parse_config(cfg, "ppo").ballbeam.start, duration=1.0)
+    _, info = venv.reset(seed=0)
+    theta = np.asarray(info["state"])[:, 2]
+    assert 0 < np.sum(np.isclose(theta, math.radians(-55))) < 64

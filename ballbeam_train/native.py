@@ -1,0 +1,130 @@
+"""Training on the native vector env (``--vec native``): the same training envs, stepped as one batch.
+
+:class:`StartStateVectorEnv` is :class:`~ballbeam_env.vector_env.BallBeamVectorEnv` with the
+training start-state distribution at every (auto)reset; :class:`PolicyVecWrapper` is the batch
+form of :class:`~ballbeam_train.envs.TrainingWrapper` (features, action scaling, reward scale,
+residual agent), on top of the SB3 adapter :class:`~ballbeam_env.sb3.BallBeamSB3VecEnv`.
+
+One difference from the subprocess envs: for a residual policy, the classical agent's voltage in
+the features of a terminal observation (used only to bootstrap the value of a truncated episode)
+is the one of the step before.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from gymnasium.vector import AutoresetMode
+from numpy.typing import NDArray
+from stable_baselines3.common.vec_env import VecEnvWrapper, VecMonitor
+
+import ballbeam_env
+from ballbeam_env.vector_env import BallBeamVectorEnv
+from ballbeam_train.config import StartStates, TrainConfig
+from ballbeam_train.envs import TESTER_X0, make_base_agent, make_interface
+from ballbeam_train.features import PolicyInterface
+
+__all__ = ["StartStateVectorEnv", "PolicyVecWrapper", "make_native_vec_env"]
+
+
+class StartStateVectorEnv(BallBeamVectorEnv):
+    """The native vector env drawing each new episode's initial state from ``start``."""
+
+    def __init__(self, *args: Any, start: StartStates | None = None, **kwargs: Any):
+        super().__init__(*args, **kwargs)
+        self.start = start
+        self._start_rng = np.random.default_rng()
+
+    def reset(self, *, seed: int | list[int | None] | None = None, options: dict[str, Any] | None = None):
+        if seed is not None:
+            first = seed[0] if isinstance(seed, (list, tuple)) else seed
+            self._start_rng = np.random.default_rng(None if first is None else [int(first), 0x5EED])
+        return super().reset(seed=seed, options=options)
+
+    def _reset_rows(self, rows: NDArray, x0: tuple[float, float, float, float]) -> None:
+        s = self.start
+        rows = np.asarray(rows, dtype=np.intp)
+        if s is None or rows.size == 0:
+            return super()._reset_rows(rows, x0)
+        rng = self._start_rng
+        m = rows.size
+        p = rng.random(m)
+        hi = np.array([s.z, s.dz, s.theta, s.dtheta])
+        draws = rng.uniform(-hi, hi, size=(m, 4))
+        draws[p < s.course] = ballbeam_env.DEFAULT_X0
+        draws[(p >= s.course) & (p < s.course + s.tester)] = TESTER_X0
+        return super()._reset_rows(rows, tuple(draws[:, j].copy() for j in range(4)))
+
+
+class PolicyVecWrapper(VecEnvWrapper):
+    """Features, action scaling, reward scale and the residual agent, for a whole batch."""
+
+    def __init__(self, venv, iface: PolicyInterface, reward_scale: float = 1.0, base_agent: Any = None):
+        obs_space = spaces.Box(-np.inf, np.inf, shape=(iface.size,), dtype=np.float32)
+        act_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
+        super().__init__(venv, observation_space=obs_space, action_space=act_space)
+        if iface.residual and base_agent is None:
+            raise ValueError("a residual interface needs a base agent")
+        self.iface = iface
+        self.reward_scale = float(reward_scale)
+        self.base_agent = base_agent
+        self._u_agent: NDArray | None = None
+        self._nonfinite = np.zeros(self.num_envs, bool)
+
+    def _agent(self, obs: NDArray, starts: NDArray) -> NDArray | None:
+        if self.base_agent is None:
+            return None
+        act, _ = self.base_agent.predict(obs, episode_start=starts, deterministic=True)
+        return np.asarray(act, dtype=np.float64).reshape(self.num_envs)
+
+    def reset(self):
+        obs = self.venv.reset()
+        if self.base_agent is not None:
+            self.base_agent.reset()
+        self._u_agent = self._agent(obs, np.ones(self.num_envs, bool))
+        return self.iface.features(obs, self._u_agent)
+
+    def step_async(self, actions: NDArray) -> None:
+        a = np.asarray(actions, dtype=np.float64).reshape(self.num_envs, 1)
+        self._nonfinite = ~np.all(np.isfinite(a), axis=1)
+        a = np.where(np.isfinite(a), a, 0.0)
+        u = self.iface.volts(a, self._u_agent)
+        self.venv.step_async(u.reshape(self.num_envs, 1).astype(np.float32))
+
+    def step_wait(self):
+        obs, rewards, dones, infos = self.venv.step_wait()
+        prev = self._u_agent
+        for i in np.flatnonzero(dones):
+            term = infos[i].get("terminal_observation")
+            if term is not None:
+                u_i = None if prev is None else prev[i : i + 1]
+                infos[i]["terminal_observation"] = self.iface.features(np.asarray(term)[None, :], u_i)[0]
+        for i in np.flatnonzero(self._nonfinite):
+            infos[i]["nonfinite_action"] = True
+        self._u_agent = self._agent(obs, np.asarray(dones, bool))
+        feats = self.iface.features(obs, self._u_agent)
+        return feats, np.asarray(rewards, dtype=np.float32) * self.reward_scale, dones, infos
+
+
+def make_native_vec_env(cfg: TrainConfig, residual: str | None = None):
+    """``cfg.n_envs`` training envs on the native vector env, as an SB3 VecEnv (VecMonitor-wrapped)."""
+    from ballbeam_env.sb3 import BallBeamSB3VecEnv
+
+    iface = make_interface(cfg)
+    kwargs = dict(cfg.env_kwargs)
+    env_cfg = ballbeam_env.EnvConfig.from_kwargs(**kwargs)
+    venv = StartStateVectorEnv(
+        num_envs=cfg.n_envs,
+        max_episode_steps=env_cfg.n_steps,
+        autoreset_mode=AutoresetMode.SAME_STEP,
+        start=cfg.ballbeam.start,
+        **kwargs,
+    )
+    name = (
+        residual if residual is not None else (cfg.ballbeam.residual.agent if cfg.ballbeam.residual else None)
+    )
+    base = make_base_agent(name, env_cfg) if name else None
+    wrapped = PolicyVecWrapper(BallBeamSB3VecEnv(venv), iface, cfg.ballbeam.reward_scale, base)
+    return VecMonitor(wrapped)
