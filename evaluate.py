@@ -142,16 +142,20 @@ def _plot_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", nargs="+", metavar="SEEDS")
     p.add_argument("--backend")
     p.add_argument("--animate", action="store_true")
+    p.add_argument("--window", nargs=2, type=float, metavar=("T0", "T1"), help="only this time span, s")
+    p.add_argument("--compare-only", action="store_true", help="only the comparison figures")
     return p
 
 
 def _list() -> None:
     import agents
+    from agents.base import load_preset
     from ballbeam_eval.scenarios import resolve_scenarios
 
     print("agents (presets in configs/agents/):")
     for name in agents.available():
-        print(f"  {name}")
+        desc = " ".join(str(load_preset(name).get("description", "")).split())
+        print(f"  {name:<20} {desc[:88] + '...' if len(desc) > 90 else desc}")
     print("  ppo:PATH, sac:PATH    a trained model (train.py --out PATH)")
     print("  module:callable       your factory: callable(AgentContext) -> object with predict")
     print("scenarios (configs/scenarios/):")
@@ -194,6 +198,8 @@ def main(argv: list[str] | None = None) -> int:
                 _seeds(a.seeds),
                 a.backend,
                 a.animate,
+                tuple(a.window) if a.window else None,
+                a.compare_only,
             )
             return 0
         if command == "list":

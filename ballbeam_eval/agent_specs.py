@@ -68,13 +68,28 @@ class AgentSpec:
 
 
 # ---------------------------------------------------------------------------- parsing
+def _model_files(path: Path) -> list[Path]:
+    """The files that make a trained agent: the model zip ``agents.load`` picks (a run folder's
+    ``best/`` model if there is one, else its ``model.zip``), the files beside it (normalisation
+    statistics) and the run's record (``run.json``). Logs and checkpoints are left out."""
+    if path.is_file():
+        folder = path.parent
+        run = folder if (folder / "run.json").is_file() else folder.parent
+        files = [path] + [p for p in folder.glob("*.json")]
+    else:
+        run = path
+        folder = path / "best" if (path / "best" / "model.zip").is_file() else path
+        files = [p for p in folder.iterdir() if p.is_file() and p.suffix in (".zip", ".json", ".pkl")]
+    files.append(run / "run.json")
+    return sorted({p for p in files if p.is_file()})
+
+
 def _file_digest(path: Path) -> str:
-    """sha256 of a file, or of every file under a folder (names and contents, sorted)."""
+    """sha256 over the names and contents of a trained agent's files (:func:`_model_files`)."""
     h = hashlib.sha256()
-    files = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file())
-    for p in files:
-        if path.is_dir():
-            h.update(str(p.relative_to(path)).encode())
+    root = path if path.is_dir() else path.parent
+    for p in _model_files(path):
+        h.update(str(p.relative_to(root) if p.is_relative_to(root) else p.name).encode())
         with open(p, "rb") as fh:
             for chunk in iter(lambda: fh.read(1 << 20), b""):
                 h.update(chunk)
@@ -177,7 +192,7 @@ def parse_agent(spec: str, known: list[str] | None = None) -> AgentSpec:
             src = None
         config: dict[str, Any] = {"kind": "callable", "target": spec}
         if src and Path(src).is_file():
-            config["source_sha256"] = _file_digest(Path(src))
+            config["source_sha256"] = hashlib.sha256(Path(src).read_bytes()).hexdigest()
         return AgentSpec(name=spec, kind="callable", target=spec, config=config)
     if spec in known:
         from agents.base import load_preset

@@ -391,12 +391,20 @@ def replot(
     seeds: Sequence[int] | None = None,
     backend: str | None = None,
     animate: bool = False,
+    window: tuple[float, float] | None = None,
+    compare_only: bool = False,
     out: TextIO | None = None,
 ) -> list[str]:
-    """Plot stored runs again from their trajectories (the latest run of each agent, scenario, seed)."""
-    out = out if out is not None else sys.stdout
+    """Plot stored runs again from their trajectories (the latest run of each agent, scenario, seed).
+
+    Writes each run's figure (unless ``compare_only``), its GIF if ``animate``, and a comparison
+    per scenario and seed where several agents ran; ``window = (t0, t1)`` zooms in.
+    """
     from ballbeam_eval import plots
 
+    out = out if out is not None else sys.stdout
+    if window is not None and not window[1] > window[0]:
+        raise UserError(f"--window {window[0]:g} {window[1]:g}: the end must come after the start")
     try:
         with Store(db, create=False) as store:
             rows = _select(store.runs(), agents, scenarios, backend)
@@ -417,13 +425,17 @@ def replot(
         raise UserError(str(exc)) from None
     if not runs:
         raise UserError(f"no stored run with a trajectory matches in {db}")
+    if agents:  # in the order asked
+        runs.sort(key=lambda r: list(agents).index(r["agent"]))
     written = []
     for r in runs:
-        written.append(str(plots.plot_run(r, out_dir)))
+        if not compare_only:
+            written.append(str(plots.plot_run(r, out_dir, window=window)))
         if animate:
             env = dict(r["scenario_config"].get("env", {}))
             env["duration"] = r["duration"]
             written.append(str(plots.animate_run(r, out_dir, env)))
-    written.extend(_comparison_task(job) for job in _comparison_groups(runs, out_dir))
+    for group, path in _comparison_groups(runs, out_dir):
+        written.append(str(plots.plot_comparison(group, path, window=window)))
     print(f"{len(written)} figures written to {out_dir}", file=out)
     return written

@@ -166,7 +166,7 @@ def cell_text(e: Entry) -> str:
 def _order(entries: Sequence[Entry]) -> tuple[list[str], list[str]]:
     col_key: dict[str, tuple] = {}
     for e in entries:
-        col_key.setdefault(e.column, (e.order, e.scenario, e.duration, e.column))
+        col_key.setdefault(e.column, (e.order, e.scenario, e.column != e.scenario, e.duration, e.column))
     columns = sorted(col_key, key=col_key.__getitem__)
     by_label: dict[str, list[Entry]] = {}
     for e in entries:

@@ -78,8 +78,10 @@ def _bounds(ax, value: float, label: str | None = None) -> None:
     ax.axhline(-value, color="0.45", lw=0.8, ls=":")
 
 
-def plot_run(run: Mapping[str, Any], out_dir: str | Path, fmt: str = "png") -> Path:
-    """Write the four-panel figure of one run; return its path."""
+def plot_run(
+    run: Mapping[str, Any], out_dir: str | Path, fmt: str = "png", window: tuple[float, float] | None = None
+) -> Path:
+    """Write the four-panel figure of one run (``window = (t0, t1)``: only that span, s); return its path."""
     plt = _plt()
     traj = run["trajectory"]
     t = traj["t"]
@@ -94,7 +96,7 @@ def plot_run(run: Mapping[str, Any], out_dir: str | Path, fmt: str = "png") -> P
     ax = axes[0]
     ax.plot(t, zr, color="k", ls="--", lw=1.2, label="reference $z_{ref}$")
     ax.plot(t, z, color="C0", lw=1.4, label="ball position $z$" + ("" if has_state else " (measured)"))
-    ax.plot(t, est[:, 0] * 100, color="C1", lw=0.9, alpha=0.8, label=r"EKF estimate $\hat z$")
+    ax.plot(t, est[:, 0] * 100, color="C1", lw=1.0, ls="--", zorder=3, label=r"EKF estimate $\hat z$")
     _bounds(ax, Z_UNSAFE_CM, "unsafe beyond ±19 cm")
     ax.set_ylabel("ball position (cm)")
     ax.legend(loc="upper right", fontsize=8, ncol=2)
@@ -102,7 +104,9 @@ def plot_run(run: Mapping[str, Any], out_dir: str | Path, fmt: str = "png") -> P
     ax.plot(
         t, theta, color="C2", lw=1.2, label=r"servo angle $\theta$" + ("" if has_state else " (measured)")
     )
-    ax.plot(t, np.degrees(est[:, 2]), color="C1", lw=0.9, alpha=0.8, label=r"EKF estimate $\hat\theta$")
+    ax.plot(
+        t, np.degrees(est[:, 2]), color="C1", lw=1.0, ls="--", zorder=3, label=r"EKF estimate $\hat\theta$"
+    )
     _bounds(ax, THETA_UNSAFE_DEG, "unsafe beyond ±60°")
     ax.set_ylabel("servo angle (deg)")
     ax.legend(loc="upper right", fontsize=8, ncol=3)
@@ -118,7 +122,7 @@ def plot_run(run: Mapping[str, Any], out_dir: str | Path, fmt: str = "png") -> P
     ax.legend(loc="upper right", fontsize=8)
     for ax in axes:
         ax.grid(True, alpha=0.3)
-    ax.set_xlim(t[0], max(t[-1], float(run.get("duration") or t[-1])))
+    ax.set_xlim(*_window(run, window))
     filt = "" if run.get("safety_filter", True) else ", no safety filter"
     fig.suptitle(
         f"{run['agent']} on {run['scenario']} (seed {run['seed']}, {run.get('backend', 'sim')}{filt})\n"
@@ -135,51 +139,83 @@ def plot_run(run: Mapping[str, Any], out_dir: str | Path, fmt: str = "png") -> P
     return path
 
 
+def _window(run: Mapping[str, Any], window: tuple[float, float] | None) -> tuple[float, float]:
+    t = run["trajectory"]["t"]
+    if window is None:
+        return float(t[0]), max(float(run.get("duration") or 0.0), float(t[-1]))
+    return float(window[0]), float(window[1])
+
+
 def plot_comparison(
-    runs: Sequence[Mapping[str, Any]], out_path: str | Path, title: str | None = None
+    runs: Sequence[Mapping[str, Any]],
+    out_path: str | Path,
+    title: str | None = None,
+    window: tuple[float, float] | None = None,
 ) -> Path:
-    """Several agents on the same scenario and seed: position with reference, error, voltage."""
+    """Several agents on the same scenario and seed: position with reference, error, voltage.
+
+    The legend lists the agents best first. Runs that stopped early are drawn up to their end
+    (a dotted line marks it); the error and voltage axes are scaled to the completed runs.
+    ``window = (t0, t1)`` shows only that time span, s.
+    """
     plt = _plt()
     runs = [r for r in runs if r.get("trajectory") and len(r["trajectory"].get("t", ())) > 1]
     if not runs:
         raise ValueError("no run with a trajectory to compare")
-    fig, axes = plt.subplots(3, 1, figsize=(11, 8.5), sharex=True, gridspec_kw={"height_ratios": [1.6, 1, 1]})
+    runs = sorted(runs, key=lambda r: (r.get("status") != "completed", r.get("total", math.inf)))
+    fig, axes = plt.subplots(3, 1, figsize=(13, 8.5), sharex=True, gridspec_kw={"height_ratios": [1.6, 1, 1]})
     longest = max(runs, key=lambda r: len(r["trajectory"]["t"]))
     tr = longest["trajectory"]
-    axes[0].plot(tr["t"], tr["z_ref"] * 100, color="k", ls="--", lw=1.3, label="reference", zorder=5)
+    t0, t1 = _window(longest, window)
+    axes[0].plot(tr["t"], tr["z_ref"] * 100, color="k", ls="--", lw=1.4, label="reference", zorder=5)
+    err_max, u_max = 0.0, 0.0
     for i, run in enumerate(runs):
         traj = run["trajectory"]
         t = traj["t"]
         z = _scored_z(traj) * 100
+        err = np.abs(z - traj["z_ref"] * 100)
         color = f"C{i % 10}"
-        if run.get("status") == "completed":
-            score = f"total {run['total']:.3f}"
-        else:
-            score = f"{run.get('status', 'failed')} at {t[-1]:.1f} s"
-        label = f"{run['agent']}{'' if run.get('safety_filter', True) else ' [no filter]'} ({score})"
+        done = run.get("status") == "completed"
+        score = f"{run['total']:.3f}" if done else f"{run.get('status', 'failed')} at {t[-1]:.1f} s"
+        label = f"{run['agent']}{'' if run.get('safety_filter', True) else ' [no filter]'}: {score}"
         axes[0].plot(t, z, color=color, lw=1.1, label=label)
-        axes[1].plot(t, np.abs(z - traj["z_ref"] * 100), color=color, lw=0.9)
+        axes[1].plot(t, err, color=color, lw=0.9)
         axes[2].step(t, traj["u"], where="post", color=color, lw=0.8)
-        if run.get("status") != "completed":
+        inside = (t >= t0) & (t <= t1)
+        if done and inside.any():
+            err_max = max(err_max, float(np.max(err[inside])))
+            u_max = max(u_max, float(np.max(np.abs(traj["u"][inside]))))
+        if not done:
             for ax in axes:
                 ax.axvline(t[-1], color=color, ls=":", lw=1.0)
     _bounds(axes[0], Z_UNSAFE_CM, "unsafe beyond ±19 cm")
+    axes[0].set_ylim(-26, 26)
     axes[0].set_ylabel("ball position (cm)")
-    axes[0].legend(loc="upper right", fontsize=8, ncol=2)
+    axes[0].legend(
+        loc="upper left",
+        bbox_to_anchor=(1.01, 1.0),
+        fontsize=8.5,
+        title="agent: total",
+        title_fontsize=9,
+        frameon=False,
+    )
     axes[1].set_ylabel("abs. tracking error (cm)")
-    axes[1].set_ylim(bottom=0)
+    axes[1].set_ylim(0, 1.08 * err_max if err_max > 0 else None)
     axes[2].set_ylabel("control voltage (V)")
+    if u_max > 0:
+        axes[2].set_ylim(-1.1 * u_max, 1.1 * u_max)
     axes[2].set_xlabel("time (s)")
     for ax in axes:
         ax.grid(True, alpha=0.3)
-    axes[2].set_xlim(tr["t"][0], max(float(longest.get("duration") or 0.0), tr["t"][-1]))
+    axes[2].set_xlim(t0, t1)
     first = runs[0]
     fig.suptitle(
         title
-        or f"{first['scenario']} (seed {first['seed']}, {first.get('backend', 'sim')}): {len(runs)} agents",
+        or f"{first['scenario']} (seed {first['seed']}, {first.get('backend', 'sim')}): {len(runs)} agents"
+        + ("" if window is None else f", {t0:g}-{t1:g} s"),
         fontsize=11,
     )
-    fig.subplots_adjust(left=0.075, right=0.985, top=0.94, bottom=0.07, hspace=0.1)
+    fig.subplots_adjust(left=0.065, right=0.8, top=0.94, bottom=0.07, hspace=0.1)
     out = Path(out_path)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110)

@@ -1,0 +1,112 @@
+"""Scenario files and leaderboard aggregation (ballbeam_eval.scenarios, ballbeam_eval.leaderboard)."""
+
+from __future__ import annotations
+
+import math
+
+import gymnasium as gym
+import pytest
+
+import ballbeam_env  # noqa: F401
+from ballbeam_eval.leaderboard import aggregate, cell_text, format_table, pivot_markdown
+from ballbeam_eval.scenarios import (
+    ScenarioError,
+    available_scenarios,
+    parse_scenario,
+    parse_seeds,
+    resolve_scenarios,
+)
+
+COURSE = ["sine", "square", "tester", "eval_random", "safety"]
+
+
+def test_shipped_scenarios_and_groups():
+    assert set(available_scenarios()) == set(COURSE) | {f"{n}_hw" for n in COURSE}
+    assert [s.name for s in resolve_scenarios(None)] == COURSE
+    assert [s.name for s in resolve_scenarios(["hardware"])] == [f"{n}_hw" for n in COURSE]
+    by_name = {s.name: s for s in resolve_scenarios(["all"])}
+    assert len(by_name) == 10
+    assert by_name["tester"].env["x0"] == [-0.19, 0.0, 0.0, 0.0]
+    assert by_name["sine"].env["x0"][2] == pytest.approx(math.radians(-55))
+    assert len(by_name["eval_random"].seeds) >= 3 and min(by_name["eval_random"].seeds) >= 1000
+    assert by_name["safety"].env["reference"] == {"kind": "constant", "level": 0.19}
+    for name in COURSE:
+        course, hw = by_name[name], by_name[f"{name}_hw"]
+        assert (
+            course.duration == 90
+            and course.env.get("plant", "ideal") == "ideal"
+            and "hardware" not in course.env
+        )
+        assert hw.duration == 20 and hw.env["plant"] == "friction"
+        assert hw.env["hardware"]["z_std"] > 0 and hw.env["hardware"]["encoder_counts"] == 4096
+        assert hw.env["reference"] == course.env["reference"] and hw.env["x0"] == course.env["x0"]
+        env = gym.make("BallBeam-v0", **hw.env_kwargs(duration=1.0))
+        cfg = env.unwrapped.config
+        assert cfg.plant == "friction" and cfg.hardware.active and cfg.n_steps == 100
+        env.close()
+
+
+def test_scenario_keys_duplicates_and_paths(tmp_path):
+    s = parse_scenario(
+        "reference: {kind: sine, amplitude: 0.1}\nx0: [0, 0, 10 deg, 0]\nseeds: '0-2'\n", "mine"
+    )
+    assert s.seeds == (0, 1, 2) and s.env["x0"][2] == pytest.approx(math.radians(10)) and s.duration == 90
+    assert (
+        s.config_hash
+        == parse_scenario("reference: {kind: sine, amplitude: 0.1}\nx0: [0, 0, 10 deg, 0]\n", "x").config_hash
+    )
+    path = tmp_path / "mine.yaml"
+    path.write_text("reference: tester\nduration: 9\n")
+    got = resolve_scenarios([str(path), "sine", "sine"])
+    assert [g.name for g in got] == ["mine", "sine"] and got[0].duration == 9
+    with pytest.raises(ScenarioError, match="does not exist"):
+        resolve_scenarios([str(tmp_path / "nope.yaml")])
+    with pytest.raises(ScenarioError, match="bad.yaml:1: a scenario must be a mapping"):
+        parse_scenario("- 1\n- 2\n", "bad", "bad.yaml")
+
+
+def test_parse_seeds():
+    assert parse_seeds("0,2,5-7") == (0, 2, 5, 6, 7)
+    assert parse_seeds([3, 3, 1]) == (3, 1)
+    assert parse_seeds(4) == (4,)
+    for bad in ("", "a", "5-2", [-1], [True], []):
+        with pytest.raises(ValueError):
+            parse_seeds(bad)
+
+
+def row(i, agent, scenario, seed, total, status="completed", hash_="a1", duration=90.0, created="2026-01-01"):
+    return {
+        "id": i, "agent": agent, "agent_hash": hash_, "safety_filter": 1, "backend": "sim", "scenario": scenario,
+        "scenario_hash": "s1", "scenario_config": {"order": {"sine": 10, "eval_random": 40}[scenario],
+                                                   "env": {"duration": 90.0}},
+        "duration": duration, "seed": seed, "status": status, "total": total,
+        "tracking": total if math.isfinite(total) else 1.0, "energy": 0.0, "safety": 0.0, "created": created,
+    }  # fmt: skip
+
+
+def test_aggregation_mean_spread_failures_and_best_config():
+    rows = [
+        row(1, "a", "eval_random", 0, 1.0),
+        row(2, "a", "eval_random", 1, 3.0),
+        row(3, "a", "eval_random", 1, 2.0),  # re-run of seed 1 replaces the first
+        row(4, "a", "sine", 0, 0.5),
+        row(5, "a", "sine", 0, 0.4, hash_="a2"),  # another config of "a": the best one is shown
+        row(6, "b", "sine", 0, math.inf, status="failed"),
+        row(7, "b", "eval_random", 0, 2.0),
+        row(8, "b", "eval_random", 1, math.inf, status="failed"),
+        row(9, "a", "sine", 0, 9.0, duration=2.0),  # a shorter horizon is its own column
+    ]
+    entries = {(e.label, e.column): e for e in aggregate(rows)}
+    e = entries[("a", "eval_random")]
+    assert (e.n, e.total_mean, e.total_std, e.run_ids) == (2, 1.5, 0.5, [1, 3])
+    assert cell_text(e) == "1.500 ± 0.500"
+    assert entries[("a", "sine")].total_mean == 0.4 and entries[("a", "sine")].agent_hash == "a2"
+    assert cell_text(entries[("b", "sine")]) == "failed"
+    assert cell_text(entries[("b", "eval_random")]) == "inf (1/2 failed)"
+    assert entries[("a", "sine [2 s]")].total_mean == 9.0
+    table = pivot_markdown(list(entries.values()))
+    lines = table.splitlines()
+    assert lines[0] == "| agent | sine | sine [2 s] | eval_random |"
+    assert lines[2].startswith("| a |") and lines[3].startswith("| b |")  # fewer failures first
+    assert "inf" in format_table(list(entries.values()), "csv")
+    assert '"total_mean": null' in format_table(list(entries.values()), "json")
