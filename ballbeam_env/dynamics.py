@@ -93,8 +93,9 @@ class _ArrayOps:
 def ops_for(*values) -> type:
     """The elementwise namespace for ``values``: :class:`_ArrayOps` if any is an ndarray,
     else the (much faster for one env) scalar one. Both give the same numbers."""
+    nd = np.ndarray
     for v in values:
-        if isinstance(v, np.ndarray):
+        if isinstance(v, nd):
             return _ArrayOps
     return _ScalarOps
 
@@ -323,52 +324,73 @@ def step_components(z, dz, th, dth, u, dt: float, p: PlantParams, plant: str = "
     :func:`step`, the simulated backend and the vector env all call it. ``p`` may carry arrays
     for ``K`` and ``tau`` (per-env randomised plants).
     """
-    ops = ops_for(z, dz, th, dth, u, p.K, p.tau)
+    ops = ops_for(z, dz, th, dth, u, p.tau)
     friction = plant == "friction"
     h = dt / substeps
+    hh = 0.5 * h
+    h6 = h / 6.0
     nodes, decay = _servo_nodes(dt, substeps, p.tau)
-    tau = p.tau
     w = p.K * u  # steady-state servo rate, rad/s
     d = dth - w
+    dtau = d * p.tau
     half_L = 0.5 * p.L
-    # The exact servo trajectory at every RK4 node, and eq. (1)'s G and C terms there.
-    G, C, N = [], [], []
-    fs = _FIVE_SEVENTHS * p.g * (p.r_g / p.L)
-    for s, e in zip(nodes, decay, strict=True):
-        th_j = th + w * s + d * tau * (1.0 - e)
-        dth_j = w + d * e
-        sn = ops.sin(th_j)
+    # The exact servo trajectory at every RK4 node, and eq. (1)'s G and C terms there: node by
+    # node for one env, as one (nodes, batch) array for a batch (the same elementwise formulas).
+    if ops is _ArrayOps:
+        s_col = np.asarray(nodes)[:, None]
+        e_col = np.asarray(decay)[:, None] if np.ndim(decay[0]) == 0 else np.stack(decay)
+        th_n, dth_n = _servo_at(th, w, d, dtau, s_col, e_col)
+        sn = np.sin(th_n)
         c2 = 1.0 - sn * sn
-        g_j, c_j = accel_terms(sn, c2, dth_j, p)
-        G.append(g_j)
-        C.append(c_j)
-        if friction:
-            N.append(fs * ops.sqrt(c2))  # |friction_scale(theta)|
+        G, C = accel_terms(sn, c2, dth_n, p)
+        th_end, dth_end = th_n[-1], dth_n[-1]
+    else:
+        G, C, c2 = [], [], []
+        for s, e in zip(nodes, decay, strict=True):
+            th_end, dth_end = _servo_at(th, w, d, dtau, s, e)
+            sn = math.sin(th_end)
+            c2_j = 1.0 - sn * sn
+            g_j, c_j = accel_terms(sn, c2_j, dth_end, p)
+            G.append(g_j)
+            C.append(c_j)
+            c2.append(c2_j)
+    if friction:
+        fs = _FIVE_SEVENTHS * p.g * (p.r_g / p.L)
+        Nf = [fs * ops.sqrt(c) for c in c2]  # |friction_scale(theta)| at the nodes
     for i in range(substeps):
         j = 2 * i
+        G0, C0, G1, C1, G2, C2 = G[j], C[j], G[j + 1], C[j + 1], G[j + 2], C[j + 2]
         if friction:
             # The friction branch (stationary, rolling forward or back) is fixed over the substep.
             direction = friction_direction(dz, ops)
-
-            def acc(zz, k):
-                return friction_acceleration(G[k] - (half_L - zz) * C[k], N[k], direction, p, ops)  # noqa: B023
-        else:
-
-            def acc(zz, k):
-                return G[k] - (half_L - zz) * C[k]
-
-        k1z, k1v = dz, acc(z, j)
-        k2z = dz + 0.5 * h * k1v
-        k2v = acc(z + 0.5 * h * k1z, j + 1)
-        k3z = dz + 0.5 * h * k2v
-        k3v = acc(z + 0.5 * h * k2z, j + 1)
+            N0, N1, N2 = Nf[j], Nf[j + 1], Nf[j + 2]
+        # RK4 stages; eq. (1) at the stage's ball position: ddz = G - (L/2 - z) C.
+        k1v = G0 - (half_L - z) * C0
+        if friction:
+            k1v = friction_acceleration(k1v, N0, direction, p, ops)
+        k2z = dz + hh * k1v
+        k2v = G1 - (half_L - (z + hh * dz)) * C1
+        if friction:
+            k2v = friction_acceleration(k2v, N1, direction, p, ops)
+        k3z = dz + hh * k2v
+        k3v = G1 - (half_L - (z + hh * k2z)) * C1
+        if friction:
+            k3v = friction_acceleration(k3v, N1, direction, p, ops)
         k4z = dz + h * k3v
-        k4v = acc(z + h * k3z, j + 2)
-        z = z + (h / 6.0) * (k1z + 2.0 * k2z + 2.0 * k3z + k4z)
-        dz_new = dz + (h / 6.0) * (k1v + 2.0 * k2v + 2.0 * k3v + k4v)
+        k4v = G2 - (half_L - (z + h * k3z)) * C2
+        if friction:
+            k4v = friction_acceleration(k4v, N2, direction, p, ops)
+        z = z + h6 * (dz + 2.0 * k2z + 2.0 * k3z + k4z)
+        dz_new = dz + h6 * (k1v + 2.0 * k2v + 2.0 * k3v + k4v)
         if friction:
             # A rolling ball whose velocity crossed zero has stopped; whether it starts again is
             # decided by static friction in the next substep.
             dz_new = ops.where((direction != 0) & (ops.sign(dz_new) != direction), 0.0, dz_new)
         dz = dz_new
-    return z, dz, th_j, dth_j
+    return z, dz, th_end, dth_end
+
+
+def _servo_at(th, w, d, dtau, s, e):
+    """The exact servo angle and rate a time ``s`` into the interval (``e = exp(-s / tau)``,
+    ``w = K u``, ``d = dtheta0 - w``, ``dtau = d tau``); elementwise, as :func:`servo_response`."""
+    return th + w * s + dtau * (1.0 - e), w + d * e

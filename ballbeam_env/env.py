@@ -58,19 +58,21 @@ class StepScore:
 
         Returns ``(reward, safe, terminated, truncated, tracking_sum, energy_sum, unsafe)``.
         """
-        ops = ops_for(z, k, u)
+        not_ = ops_for(z, k, u).logical_not
+        # (A bool times a float is the float or 0.0, for Python floats and arrays alike.)
         e = z - z_ref
-        e2 = e * e + ops.where(k == 1, e0, 0.0)
-        u2 = u * u + ops.where(k == self.n_steps, u * u, 0.0)  # the sample k = N holds the last input
+        e2 = e * e + e0 * (k == 1)
+        u2 = u * u
+        u2 = u2 + u2 * (k == self.n_steps)  # the sample k = N holds the last input
         cost = self.wt * e2 + self.we * u2
         w = self.weights
         safe = self.safe(z, th)
-        charge = ops.logical_not(safe) & (t > w.safety_after) & ops.logical_not(unsafe)
-        cost = cost + ops.where(charge, w.safety, 0.0)
+        charge = not_(safe) & (t > w.safety_after) & not_(unsafe)
+        cost = cost + w.safety * charge
         lim = self.limits
-        terminated = ops.logical_not((abs(z) <= lim.z_stop) & (abs(th) <= lim.theta_stop))
-        truncated = ops.logical_not(terminated) & (k >= self.n_steps)
-        reward = -cost - ops.where(terminated, self.penalty, 0.0)
+        terminated = not_((abs(z) <= lim.z_stop) & (abs(th) <= lim.theta_stop))
+        truncated = not_(terminated) & (k >= self.n_steps)
+        reward = -cost - self.penalty * terminated
         return reward, safe, terminated, truncated, tracking_sum + e2, energy_sum + u2, unsafe | charge
 
     def episode_cost(self, tracking_sum: float, energy_sum: float, unsafe: bool, completed: bool) -> dict:
@@ -212,8 +214,11 @@ class BallBeamEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
         spec = cfg.observation
         n = spec.preview_points
         stride = grid_stride(cfg.dt, spec.preview_horizon / n if n else 0.0, n)
-        self._grid = None if stride is None else ReferenceGrid(1, cfg.dt, stride, n, self.n_steps + 1)
         self._random_ref = reference_is_random(cfg.reference)
+        # A fixed reference is evaluated once for the whole episode and kept; a random one is
+        # drawn at every reset and evaluated in windows (many episodes end early).
+        window = min(self.n_steps + 1, 1024) if self._random_ref else self.n_steps + 1
+        self._grid = None if stride is None else ReferenceGrid(1, cfg.dt, stride, n, window)
         self._obs = np.zeros(cfg.observation.size)
         self._k = -1  # -1: reset() not called yet
         self._done = False
@@ -234,7 +239,7 @@ class BallBeamEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
         if self.reference is None or self._random_ref:
             self.reference = make_reference(cfg.reference, self.np_random, horizon, cfg.reference_params)
             if self._grid is not None:
-                self._grid.assign([0], [self.reference])
+                self._grid.assign([0], [self.reference], first=128 if self._random_ref else None)
         y = np.asarray(self.backend.reset(np.asarray(x0, dtype=float), self.np_random), dtype=float)
         self._check_measurement(y)
         x_hat = self.ekf.reset(y)

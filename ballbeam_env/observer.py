@@ -129,32 +129,74 @@ def ekf_predict_components(x, P, u, dt: float, plant: PlantParams, tuning: EKFPa
 def ekf_update_components(x_p, P_p, y_z, y_theta, R_z, R_theta, R_zt=None):
     """Measurement update of eq. (11), Joseph form, on components (see
     :func:`ekf_predict_components`); ``H`` selects z and theta, ``R = [[R_z, R_zt], [R_zt, R_theta]]``
-    (diagonal when ``R_zt`` is None)."""
-    Pf = _full(P_p)
-    P0, P2 = Pf[0], Pf[2]
-    S00 = P0[0] + R_z
-    S01 = P0[2] if R_zt is None else P0[2] + R_zt
-    S11 = P2[2] + R_theta
+    (diagonal when ``R_zt`` is None). Written out entry by entry: for one filter on floats this
+    is several times faster than 4x4 matrix products, and for a batch it is one NumPy operation
+    per entry."""
+    P00, P01, P02, P03, P11, P12, P13, P22, P23, P33 = P_p
+    S00 = P00 + R_z
+    S01 = P02 if R_zt is None else P02 + R_zt
+    S11 = P22 + R_theta
     det = S00 * S11 - S01 * S01
     i00 = S11 / det
     i01 = -S01 / det
     i11 = S00 / det
-    # K = P H^T S^-1: column 0 (gain on the z innovation) and column 1 (on theta's).
-    K0 = [Pi[0] * i00 + Pi[2] * i01 for Pi in Pf]
-    K1 = [Pi[0] * i01 + Pi[2] * i11 for Pi in Pf]
+    # K = P H^T S^-1; the rows of P H^T are (P_i0, P_i2). Column 0 weighs the z innovation.
+    K00 = P00 * i00 + P02 * i01
+    K01 = P00 * i01 + P02 * i11
+    K10 = P01 * i00 + P12 * i01
+    K11 = P01 * i01 + P12 * i11
+    K20 = P02 * i00 + P22 * i01
+    K21 = P02 * i01 + P22 * i11
+    K30 = P03 * i00 + P23 * i01
+    K31 = P03 * i01 + P23 * i11
     r0 = y_z - x_p[0]
     r1 = y_theta - x_p[2]
-    x = tuple(x_p[i] + (K0[i] * r0 + K1[i] * r1) for i in range(4))
-    # Joseph form: P = (I - K H) P_p (I - K H)^T + K R K^T, with N = (I - K H) P_p.
-    N = [[Pf[i][j] - K0[i] * P0[j] - K1[i] * P2[j] for j in range(4)] for i in range(4)]
-    out = []
-    for i, k in P_UPPER:
-        Ni = N[i]
-        v = Ni[k] - K0[k] * Ni[0] - K1[k] * Ni[2] + R_z * K0[i] * K0[k] + R_theta * K1[i] * K1[k]
-        if R_zt is not None:
-            v = v + R_zt * (K0[i] * K1[k] + K1[i] * K0[k])
-        out.append(v)
-    return x, tuple(out)
+    x = (
+        x_p[0] + (K00 * r0 + K01 * r1),
+        x_p[1] + (K10 * r0 + K11 * r1),
+        x_p[2] + (K20 * r0 + K21 * r1),
+        x_p[3] + (K30 * r0 + K31 * r1),
+    )
+    # N = (I - K H) P_p, the entries needed: N_ij = P_ij - K_i0 P_0j - K_i1 P_2j.
+    N00 = P00 - K00 * P00 - K01 * P02
+    N01 = P01 - K00 * P01 - K01 * P12
+    N02 = P02 - K00 * P02 - K01 * P22
+    N03 = P03 - K00 * P03 - K01 * P23
+    N10 = P01 - K10 * P00 - K11 * P02
+    N11 = P11 - K10 * P01 - K11 * P12
+    N12 = P12 - K10 * P02 - K11 * P22
+    N13 = P13 - K10 * P03 - K11 * P23
+    N20 = P02 - K20 * P00 - K21 * P02
+    N22 = P22 - K20 * P02 - K21 * P22
+    N23 = P23 - K20 * P03 - K21 * P23
+    N30 = P03 - K30 * P00 - K31 * P02
+    N32 = P23 - K30 * P02 - K31 * P22
+    N33 = P33 - K30 * P03 - K31 * P23
+    # Joseph form P = N (I - K H)^T + K R K^T, i.e. P_ik = N_ik - K_k0 a_i - K_k1 b_i with
+    # (a_i, b_i) = (N_i0, N_i2) - (K R)_i.
+    if R_zt is None:
+        a0, b0 = N00 - R_z * K00, N02 - R_theta * K01
+        a1, b1 = N10 - R_z * K10, N12 - R_theta * K11
+        a2, b2 = N20 - R_z * K20, N22 - R_theta * K21
+        a3, b3 = N30 - R_z * K30, N32 - R_theta * K31
+    else:
+        a0, b0 = N00 - (R_z * K00 + R_zt * K01), N02 - (R_zt * K00 + R_theta * K01)
+        a1, b1 = N10 - (R_z * K10 + R_zt * K11), N12 - (R_zt * K10 + R_theta * K11)
+        a2, b2 = N20 - (R_z * K20 + R_zt * K21), N22 - (R_zt * K20 + R_theta * K21)
+        a3, b3 = N30 - (R_z * K30 + R_zt * K31), N32 - (R_zt * K30 + R_theta * K31)
+    P = (
+        N00 - K00 * a0 - K01 * b0,
+        N01 - K10 * a0 - K11 * b0,
+        N02 - K20 * a0 - K21 * b0,
+        N03 - K30 * a0 - K31 * b0,
+        N11 - K10 * a1 - K11 * b1,
+        N12 - K20 * a1 - K21 * b1,
+        N13 - K30 * a1 - K31 * b1,
+        N22 - K20 * a2 - K21 * b2,
+        N23 - K30 * a2 - K31 * b2,
+        N33 - K30 * a3 - K31 * b3,
+    )
+    return x, P
 
 
 def _full(P):
@@ -293,8 +335,8 @@ class EKF:
             kf.predict(u=float(u_prev))
             kf.update(np.asarray(y, dtype=float)[:, None], _hjac, _hx, R=R)
             return self.x
-        y_z, y_theta = (float(v) for v in y)
-        R_z, R_theta = measurement_variances(self._xc[0], self.tuning)
-        x_p, P_p = ekf_predict_components(self._xc, self._Pc, float(u_prev), self.dt, self.plant, self.tuning)
-        self._xc, self._Pc = ekf_update_components(x_p, P_p, y_z, y_theta, R_z, R_theta)
+        tuning = self.tuning
+        R_z, R_theta = measurement_variances(self._xc[0], tuning)
+        x_p, P_p = ekf_predict_components(self._xc, self._Pc, float(u_prev), self.dt, self.plant, tuning)
+        self._xc, self._Pc = ekf_update_components(x_p, P_p, float(y[0]), float(y[1]), R_z, R_theta)
         return np.array(self._xc)

@@ -25,6 +25,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -89,14 +90,27 @@ class SegmentReference(Reference):
         t = np.asarray(t, dtype=float)
         i = np.clip(np.searchsorted(self.starts, t, side="right") - 1, 0, len(self.starts) - 1)
         after = t >= self.end if math.isfinite(self.end) else None
-        return segment_values(
-            self.kinds[i],
-            self.amplitudes[i],
-            self.periods[i],
-            self.phase_origins[i],
-            self.offsets[i],
-            t,
-            after,
+        return segment_values(self.coefficients[:, i], t, after)
+
+    @cached_property
+    def coefficients(self) -> NDArray:
+        """Per-segment coefficients of :func:`segment_values`, shape (7, m): angular frequency
+        ``w``, the sine and square amplitudes, ``amp w`` and ``-amp w^2`` (0 where they do not
+        apply), the phase origin and the offset."""
+        amp = self.amplitudes
+        w = 2.0 * np.pi / self.periods
+        sine = self.kinds == KIND_SINE
+        square = self.kinds == KIND_SQUARE
+        return np.stack(
+            [
+                w,
+                np.where(sine, amp, 0.0),
+                np.where(square, amp, 0.0),
+                np.where(sine, amp * w, 0.0),
+                np.where(sine, -amp * w * w, 0.0),
+                np.asarray(self.phase_origins, dtype=float),
+                np.asarray(self.offsets, dtype=float),
+            ]
         )
 
     @classmethod
@@ -149,17 +163,20 @@ class SegmentReference(Reference):
         return cls(a(starts), a(kinds), a(amps), a(periods), a(origins), a(offsets), end)
 
 
-def segment_values(kind, amp, period, origin, offset, t, after=None) -> RefTriple:
-    """The value and two derivatives of the segments ``(kind, amp, period, origin, offset)`` at
-    times ``t`` (all arrays of one shape, elementwise); zero where ``after`` is True."""
-    w = 2.0 * np.pi / period
+def segment_values(coefficients: NDArray, t: NDArray, after: NDArray | None = None) -> RefTriple:
+    """The value and two derivatives at times ``t`` of the segments whose
+    :attr:`SegmentReference.coefficients` are ``coefficients`` (shape ``(7,) + t.shape``, one
+    column per time); zero where ``after`` is True::
+
+        z = A_sine sin(w (t - t0)) + A_square sign(sin(w (t - t0))) + offset
+        dz = A_sine w cos(w (t - t0)),   ddz = -A_sine w^2 sin(w (t - t0))
+    """
+    w, a_sine, a_square, aw, aww, origin, offset = coefficients
     phase = w * (t - origin)
     s = np.sin(phase)
-    is_sine = kind == KIND_SINE
-    z = np.where(is_sine, amp * s, np.where(kind == KIND_SQUARE, amp * np.sign(s), 0.0))
-    z = z + offset
-    dz = np.where(is_sine, amp * w * np.cos(phase), 0.0)
-    ddz = np.where(is_sine, -amp * w * w * s, 0.0)
+    z = a_sine * s + a_square * np.sign(s) + offset
+    dz = aw * np.cos(phase)
+    ddz = aww * s
     if after is not None:
         z, dz, ddz = (np.where(after, 0.0, v) for v in (z, dz, ddz))
     return z, dz, ddz
@@ -168,48 +185,96 @@ def segment_values(kind, amp, period, origin, offset, t, after=None) -> RefTripl
 def evaluate_references(refs: Sequence[Reference], t: NDArray) -> RefTriple:
     """Evaluate reference ``refs[r]`` at the times ``t[r]`` (shape ``(len(refs), m)``).
 
-    :class:`SegmentReference` tables are stacked into padded arrays and evaluated in one batch
-    (the same :func:`segment_values` as a single reference, so the numbers are identical); any
-    other reference is called row by row.
+    The segment tables of the :class:`SegmentReference` rows are concatenated and evaluated in
+    one batch (the same :func:`segment_values` as a single reference, so the numbers are
+    identical); any other reference is called row by row.
     """
     t = np.asarray(t, dtype=float)
     out = tuple(np.empty(t.shape) for _ in range(3))
     seg = [r for r, ref in enumerate(refs) if isinstance(ref, SegmentReference)]
     if seg:
-        m = max(len(refs[r].starts) for r in seg)
-        n = len(seg)
-        kinds = np.zeros((n, m), dtype=refs[seg[0]].kinds.dtype)
-        amps, periods, origins, offsets = (np.zeros((n, m)) for _ in range(4))
-        periods[:] = 1.0
-        idx = np.empty((n, t.shape[1]), dtype=np.intp)
-        ends = np.empty((n, 1))
+        tt = t[seg] if len(seg) < len(refs) else t
+        idx = np.empty(tt.shape, dtype=np.intp)
+        base = 0
+        ends = np.empty((len(seg), 1))
         for a, r in enumerate(seg):
             ref = refs[r]
-            k = len(ref.starts)
-            kinds[a, :k] = ref.kinds
-            amps[a, :k] = ref.amplitudes
-            periods[a, :k] = ref.periods
-            origins[a, :k] = ref.phase_origins
-            offsets[a, :k] = ref.offsets
-            idx[a] = np.clip(np.searchsorted(ref.starts, t[r], side="right") - 1, 0, k - 1)
+            # Index of the segment active at each time (the first one before it starts).
+            i = np.searchsorted(ref.starts, tt[a], side="right")
+            i -= 1
+            np.maximum(i, 0, out=i)
+            i += base
+            idx[a] = i
+            base += len(ref.starts)
             ends[a, 0] = ref.end
-        tt = t[seg]
-        values = segment_values(
-            np.take_along_axis(kinds, idx, 1),
-            np.take_along_axis(amps, idx, 1),
-            np.take_along_axis(periods, idx, 1),
-            np.take_along_axis(origins, idx, 1),
-            np.take_along_axis(offsets, idx, 1),
-            tt,
-            tt >= ends if np.isfinite(ends).any() else None,
-        )
+        coefs = np.concatenate([refs[r].coefficients for r in seg], axis=1)
+        after = None
+        if np.isfinite(ends).any() and tt.max() >= ends.min():
+            after = tt >= ends
+        values = segment_values(np.take(coefs, idx, axis=1), tt, after)
         for o, v in zip(out, values, strict=True):
-            o[seg] = v
+            if len(seg) < len(refs):
+                o[seg] = v
+            else:
+                o[...] = v
     for r, ref in enumerate(refs):
         if not isinstance(ref, SegmentReference):
             for o, v in zip(out, ref(t[r]), strict=True):
                 o[r] = v
     return out
+
+
+_FILL_CHUNK = 64  # rows per evaluation chunk of ReferenceGrid
+_BIG = np.int64(2**62)
+
+
+def _grid_segments(ref: SegmentReference, dt: float) -> tuple[NDArray, NDArray]:
+    """Where each segment of ``ref`` starts on the sample grid ``t_j = j dt`` and its
+    coefficients, with a zero segment appended for the time after ``ref.end``.
+
+    Segment ``i`` is active at sample ``j`` if ``b[i] <= j < b[i + 1]``, where ``b[i]`` is the first
+    sample with ``j dt >= starts[i]``: exactly the test of :meth:`SegmentReference.__call__`.
+    Cached on the reference per ``dt``.
+    """
+    cache = ref.__dict__.setdefault("_grid_cache", {})
+    hit = cache.get(dt)
+    if hit is not None:
+        return hit
+    starts = np.append(ref.starts, ref.end)
+    b = np.ceil(starts / dt)
+    b = np.where(np.isfinite(b), b, 2.0**62)
+    b = np.minimum(b, 2.0**62).astype(np.int64)
+    finite = b < _BIG
+    # ceil(start / dt) may be one sample off after rounding; settle it with the exact test.
+    b = np.where(finite & ((b - 1) * dt >= starts), b - 1, b)
+    b = np.where(finite & (b * dt < starts), b + 1, b)
+    b[0] = -_BIG  # before the first start, the first segment applies
+    coefs = np.concatenate([ref.coefficients, np.zeros((7, 1))], axis=1)
+    cache[dt] = hit = (b, coefs)
+    return hit
+
+
+def _segment_grid(refs: Sequence[SegmentReference], j0: NDArray, width: int, n_deriv: int, dt: float):
+    """``z`` at samples ``j0[r] .. j0[r] + width - 1`` of each reference, and ``dz``, ``ddz`` at
+    the first ``n_deriv`` of them: :func:`segment_values` with each segment's coefficients
+    repeated over the samples where it is active (no per-sample search)."""
+    bounds, coefs = zip(*(_grid_segments(ref, dt) for ref in refs), strict=True)
+    sizes = [len(b) for b in bounds]
+    b = np.concatenate(bounds)
+    lo = np.repeat(j0, sizes)
+    hi = lo + width
+    b_next = np.concatenate([np.append(x[1:], _BIG) for x in bounds])
+    counts = np.clip(b_next, lo, hi) - np.clip(b, lo, hi)
+    c = np.repeat(np.concatenate(coefs, axis=1), counts, axis=1).reshape(7, len(refs), width)
+    t = (j0[:, None] + np.arange(width)) * dt
+    w, a_sine, a_square, aw, aww, origin, offset = c
+    phase = w * (t - origin)
+    s = np.sin(phase)
+    z = a_sine * s + a_square * np.sign(s) + offset
+    d = slice(0, n_deriv)
+    dz = aw[:, d] * np.cos(phase[:, d])
+    ddz = aww[:, d] * s[:, d]
+    return z, dz, ddz
 
 
 class ReferenceGrid:
@@ -243,31 +308,49 @@ class ReferenceGrid:
         self.dz = np.zeros((n, window))
         self.ddz = np.zeros((n, window))
         self.j0 = np.zeros(n, dtype=np.int64)
+        self.limit = np.zeros(n, dtype=np.int64)  # samples of the current window evaluated
         self.refs: list[Reference | None] = [None] * n
         self._rows = np.arange(n)
         # view[r, c] = z[r, c : c + span + 1 : stride]: the sample now and the preview points.
         self._view = np.lib.stride_tricks.sliding_window_view(self.z, self.span + 1, axis=1)[:, :, ::stride]
 
-    def assign(self, rows: Sequence[int], refs: Sequence[Reference], start: int = 0) -> None:
-        """Give ``rows`` new references and evaluate their windows from sample ``start``."""
+    def assign(
+        self, rows: Sequence[int], refs: Sequence[Reference], start: int = 0, first: int | None = None
+    ) -> None:
+        """Give ``rows`` new references and evaluate their windows from sample ``start``; only
+        ``first`` samples of the first window (all by default) are evaluated, so that an episode
+        that ends early has not paid for a long window."""
         for r, ref in zip(rows, refs, strict=True):
             self.refs[r] = ref
-        self._fill(np.asarray(rows, dtype=np.intp), np.full(len(rows), start, dtype=np.int64))
+        self._fill(np.asarray(rows, dtype=np.intp), np.full(len(rows), start, dtype=np.int64), first)
 
-    def _fill(self, rows: NDArray, j0: NDArray) -> None:
-        t = (j0[:, None] + np.arange(self.window + self.span)) * self.dt
-        z, dz, ddz = evaluate_references([self.refs[r] for r in rows], t)
-        self.z[rows] = z
-        self.dz[rows] = dz[:, : self.window]
-        self.ddz[rows] = ddz[:, : self.window]
+    def _fill(self, rows: NDArray, j0: NDArray, first: int | None = None) -> None:
+        refs = [self.refs[r] for r in rows]
+        n = self.window if first is None else min(first, self.window)
+        width = n + self.span
+        if all(isinstance(ref, SegmentReference) for ref in refs):
+            # In chunks of rows, so that the temporaries stay in the cache.
+            for a in range(0, len(rows), _FILL_CHUNK):
+                b = a + _FILL_CHUNK
+                z, dz, ddz = _segment_grid(refs[a:b], j0[a:b], width, n, self.dt)
+                self.z[rows[a:b], :width] = z
+                self.dz[rows[a:b], :n] = dz
+                self.ddz[rows[a:b], :n] = ddz
+        else:
+            t = (j0[:, None] + np.arange(width)) * self.dt
+            z, dz, ddz = evaluate_references(refs, t)
+            self.z[rows, :width] = z
+            self.dz[rows, :n] = dz[:, :n]
+            self.ddz[rows, :n] = ddz[:, :n]
         self.j0[rows] = j0
+        self.limit[rows] = n
 
     def lookup(self, k: NDArray, rows: NDArray | None = None) -> tuple[NDArray, NDArray, NDArray, NDArray]:
         """``(z_now, dz_now, ddz_now, preview)`` at samples ``k`` (one per row of ``rows``, default
         all rows); ``preview`` has shape ``(len(k), points)``."""
         rows = self._rows if rows is None else rows
         c = k - self.j0[rows]
-        stale = c >= self.window
+        stale = c >= self.limit[rows]
         if stale.any():
             # Only per-env rows move their window; a row shared by several envs must span the
             # whole episode.
@@ -282,7 +365,7 @@ class ReferenceGrid:
     def lookup_one(self, k: int) -> tuple[float, float, float, NDArray]:
         """:meth:`lookup` for row 0 at one sample ``k``, without fancy indexing (one env)."""
         c = k - int(self.j0[0])
-        if c >= self.window:
+        if c >= self.limit[0]:
             self._fill(np.zeros(1, dtype=np.intp), np.array([k], dtype=np.int64))
             c = 0
         z = self.z[0]
@@ -400,17 +483,22 @@ def random_segments(
     square_amplitude_max = _num(square_amplitude_max, "reference.square_amplitude_max", 0.0, Z_LIMIT)
     period_min = _num(period_min, "reference.period_min", 1e-2, 1e6)
     period_max = _num(period_max, "reference.period_max", period_min, 1e6)
-    segs: list[dict[str, Any]] = []
+    # The arrays from_segments would build from these segments, without re-validating values
+    # that are in range by construction (a reset of the vector env draws thousands of these).
+    starts, kinds, amps, periods = [], [], [], []
     t = 0.0
     while t < duration:
         is_sine = rng.random() < 0.5
         amp = rng.uniform(0.0, sine_amplitude_max if is_sine else square_amplitude_max)
         period = rng.uniform(period_min, period_max)
-        segs.append(
-            {"kind": "sine" if is_sine else "square", "amplitude": amp, "period": period, "duration": period}
-        )
+        starts.append(t)
+        kinds.append(KIND_SINE if is_sine else KIND_SQUARE)
+        amps.append(amp)
+        periods.append(period)
         t += period
-    return SegmentReference.from_segments(segs, "random")
+    a = np.asarray
+    # Local phase: each segment's time origin is its start.
+    return SegmentReference(a(starts), a(kinds), a(amps), a(periods), a(starts), np.zeros(len(starts)), t)
 
 
 _PARAMS = {

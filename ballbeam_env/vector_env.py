@@ -35,6 +35,7 @@ __all__ = ["BallBeamVectorEnv"]
 INFO_KEYS = ("time", "reference", "voltage", "estimate", "measurement", "state", "safe")
 
 _WINDOW = 1024  # samples per reference evaluation window of a random reference
+_FIRST_WINDOW = 128  # samples of the first window after a reset (many episodes end early)
 
 
 class BallBeamVectorEnv(VectorEnv):
@@ -317,7 +318,7 @@ class BallBeamVectorEnv(VectorEnv):
                     cfg.reference, self._rngs[i], self._horizon, cfg.reference_params
                 )
             if self._grid is not None:
-                self._grid.assign(rows, [self._refs[i] for i in rows])
+                self._grid.assign(rows, [self._refs[i] for i in rows], first=_FIRST_WINDOW)
         if cfg.randomize.active:
             for i in rows:
                 p = randomized_params(self._nominal, cfg.randomize, self._rngs[i])

@@ -86,20 +86,20 @@ class SimBackend(Backend):
         self.hardware = hardware
         self.randomize = randomize
         self.substeps = substeps
-        self._x = np.zeros(4)
+        self._x: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)  # the state, as floats
         self._rng: np.random.Generator | None = None
         self._delay: deque[float] = deque()
 
     @property
     def state(self) -> NDArray:
-        return self._x.copy()
+        return np.array(self._x)
 
     def reset(self, x0: NDArray, rng: np.random.Generator) -> NDArray:
         self._rng = rng
         self.params = (
             randomized_params(self.nominal, self.randomize, rng) if self.randomize.active else self.nominal
         )
-        self._x = np.array(x0, dtype=float)
+        self._x = tuple(np.asarray(x0, dtype=float).reshape(4).tolist())
         self._delay = deque([0.0] * self.hardware.input_delay_steps)
         return self._measure()
 
@@ -107,10 +107,13 @@ class SimBackend(Backend):
         if self._delay:
             self._delay.append(u)
             u = self._delay.popleft()
-        self._x = dynamics.step(self._x, u, self.dt, self.params, self.plant, self.substeps)
+        self._x = dynamics.step_components(
+            *self._x, float(u), self.dt, self.params, self.plant, self.substeps
+        )
         return self._measure()
 
     def _measure(self) -> NDArray:
+        x = self._x
         if not self.hardware.active:
-            return self._x[[0, 2]].copy()
-        return measure(self._x, self.hardware, self._rng)
+            return np.array((x[0], x[2]))
+        return measure(np.array(x), self.hardware, self._rng)
