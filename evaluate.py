@@ -20,6 +20,14 @@ from pathlib import Path
 COMMANDS = ("run", "leaderboard", "plot", "list")
 
 
+def _cores() -> int:
+    """The cores this process may use (its CPU affinity where the OS tells it)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
 def _names(values: list[str] | None) -> list[str] | None:
     """``--agents a,b c`` -> ``["a", "b", "c"]``."""
     if not values:
@@ -109,7 +117,7 @@ def _run_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--jobs",
         type=_positive_int,
-        default=os.cpu_count() or 1,
+        default=_cores(),
         metavar="N",
         help="parallel runs (default: the number of cores); results equal --jobs 1",
     )

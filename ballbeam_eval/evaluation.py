@@ -321,10 +321,11 @@ def evaluate(opts: EvalOptions, out: TextIO | None = None) -> EvalSummary:
     print(summary.table, file=out, end="")
     _write_store_table(Path(opts.db))
     n_plots = len(summary.plots)
+    cpu = sum(float(r["extra"].get("cpu_time", 0.0)) for r in summary.rows)
     print(
         f"\n{len(index_of)} runs ({summary.failed} stopped early, {summary.errors} errors) in "
-        f"{summary.wall_time:.1f} s with {jobs} job{'s' if jobs > 1 else ''}; stored in {opts.db}"
-        + (f"; {n_plots} figures in {opts.plots}" if n_plots else ""),
+        f"{summary.wall_time:.1f} s with {jobs} job{'s' if jobs > 1 else ''} (the runs took {cpu:.1f} CPU s); "
+        f"stored in {opts.db}" + (f"; {n_plots} figures in {opts.plots}" if n_plots else ""),
         file=out,
     )
     if summary.stopped:

@@ -92,6 +92,7 @@ def run_episode(task: RunTask) -> RunResult:
     from ballbeam_env.backends import BackendError
 
     start = time.perf_counter()
+    cpu_start = time.process_time()
     scenario_kwargs = task.scenario.env_kwargs(task.duration)
     horizon = float(scenario_kwargs.get("duration", 90.0))
     rec: dict[str, list] = {k: [] for k in ("t", "z_ref", "u", "estimate", "measurement", "state", "safe")}
@@ -176,6 +177,7 @@ def run_episode(task: RunTask) -> RunResult:
             except Exception:  # noqa: BLE001
                 pass
         cost = {**partial, "total": math.inf}
+    extra["cpu_time"] = time.process_time() - cpu_start  # this process's CPU seconds for the run
     traj = _trajectory(rec, backend_series)
     dt = float(env.unwrapped.config.dt) if env is not None else 0.01
     result = RunResult(

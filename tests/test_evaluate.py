@@ -603,3 +603,22 @@ def test_database_from_an_older_schema_is_migrated(tmp_path, capsys, monkeypatch
         assert s.version == 2
         got = s.runs()
     assert [r["scenario"] for r in got] == ["sine", "square"] and got[0]["note"] is None
+
+
+@pytest.mark.slow
+def test_rig_emulator_backend(tmp_path, capsys):
+    """The same agent and scenario file on the rig emulator, in real time (needs a quiet machine)."""
+    code, out, err = run(
+        capsys,
+        *base(tmp_path),
+        "--backend", "rig", "--rig", "emulator", "--agents", LQR, "--scenarios", "sine_hw",
+        "--seeds", "0", "--duration", "2", "--no-plots", "--jobs", "2",
+    )  # fmt: skip
+    assert code == 0, err
+    (r,) = rows(tmp_path / "lb.sqlite")
+    assert r["backend"] == "rig" and r["backend_options"] == {"rig": "emulator"}
+    assert r["status"] == "completed" and r["steps"] == 200 and r["extra"]["u_max"] == 5.0
+    with Store(tmp_path / "lb.sqlite", create=False) as s:
+        traj = s.trajectory(r)
+    assert "state" not in traj and traj["measurement"].shape == (201, 2)
+    assert "note: --backend rig runs one run at a time" in out
