@@ -1,17 +1,24 @@
 """LQ preview tracking: the optimal linear tracker given the reference the env shows ahead.
 
-For the zero-order-hold model ``x+ = A x + B u`` linearised at the origin and the stage cost of the
+For the zero-order-hold model linearised at the origin, ``x+ = A x + B u + E r`` (``E = 0``
+unless the state carries the integral of the position error, below), and the stage cost of the
 course score, ``q (z_k - r_k)^2 + rho u_k^2``, the value function is ``x' P x - 2 s_k' x + const``
-with ``P`` the DARE solution and ``s_k = A_cl' s_{k+1} + C' q r_k`` (``A_cl = A - B K``). The
-optimal input is therefore::
+with ``P`` the DARE solution and ``s_k = A_cl' (s_{k+1} - P E r_k) + C' q r_k``
+(``A_cl = A - B K``). The optimal input is therefore::
 
-    u_k = -K x_k + g' s_{k+1},      g = B / (rho + B' P B)
-    s_{k+1} = sum_{j<N} (A_cl')^j C' q r_{k+1+j}  +  (A_cl')^N s_inf(r_{k+N})
+    u_k = -K x_k + g' (s_{k+1} - P E r_k),      g = B / (rho + B' P B)
+    s_{k+1} = sum_{j<N} (A_cl')^j m r_{k+1+j}  +  (A_cl')^N (I - A_cl')^-1 m r_{k+N},
+    m = C' q - A_cl' P E
 
 where the preview covers ``N`` steps and, beyond it, the reference is taken as constant at its last
-previewed value (``s_inf(r) = (I - A_cl')^-1 C' q r``). The reference at each step comes from the
-observation's preview points by linear interpolation; the whole feedforward is one precomputed
-weight vector applied to ``[z_ref(t), preview...]``, so a step costs two dot products.
+previewed value. The reference at each step comes from the observation's preview points by linear
+interpolation; the whole feedforward is one precomputed weight vector applied to
+``[z_ref(t), preview...]``, so a step costs two dot products.
+
+With ``integral > 0`` the state is augmented by ``xi_{k+1} = xi_k + dt (z_k - r_k)`` weighted by
+``integral * xi^2``: integral action against the offsets that friction and model errors leave
+(the rig, the ``friction`` plant), at a small price on the ideal plant. ``xi`` is clipped to
+``+-integral_limit`` (anti-windup).
 """
 
 from __future__ import annotations
@@ -22,48 +29,84 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agents.base import ClassicalAgent, register_agent
-from agents.common import check_number
+from agents.common import check_number, discrete_model, dlqr
 from agents.lqr import score_lqr
 from ballbeam_env.params import ConfigError
 
-__all__ = ["PreviewLQRAgent", "PreviewLQRConfig", "preview_gains"]
+__all__ = ["PreviewLQRAgent", "PreviewLQRConfig", "integral_model", "preview_gains"]
 
 
 def preview_gains(
-    Ad: NDArray, Bd: NDArray, K: NDArray, P: NDArray, q: float, rho: float, n_steps: int
-) -> tuple[NDArray, float]:
-    """Feedforward weights ``f`` (shape ``(n_steps,)``, on ``r_{k+1} .. r_{k+N}``) and the tail
-    weight on ``r_{k+N}`` of the LQ preview tracker (module docstring)."""
-    B = Bd.reshape(4)
+    Ad: NDArray,
+    Bd: NDArray,
+    K: NDArray,
+    P: NDArray,
+    q: float,
+    rho: float,
+    n_steps: int,
+    E: NDArray | None = None,
+) -> tuple[NDArray, float, float]:
+    """Feedforward weights of the LQ preview tracker (module docstring).
+
+    Returns ``f`` (shape ``(n_steps,)``, on ``r_{k+1} .. r_{k+N}``), the tail weight on
+    ``r_{k+N}`` and the weight on ``r_k`` (nonzero only when ``E`` is given). The tracked output is
+    the first state, ``C = e_1``.
+    """
+    n = Ad.shape[0]
+    B = Bd.reshape(n)
     g = B / (rho + B @ P @ B)
-    Acl_T = (Ad - np.outer(B, K)).T
-    Cq = np.array([q, 0.0, 0.0, 0.0])
+    Acl_T = (Ad - np.outer(B, K.reshape(n))).T
+    m = np.zeros(n)
+    m[0] = q
+    now = 0.0
+    if E is not None:
+        PE = P @ np.asarray(E, dtype=float).reshape(n)
+        m = m - Acl_T @ PE
+        now = -float(g @ PE)
     f = np.empty(n_steps)
-    v = Cq.copy()  # (A_cl')^j C' q
+    v = m.copy()  # (A_cl')^j m
     for j in range(n_steps):
         f[j] = g @ v
         v = Acl_T @ v
-    s_inf = np.linalg.solve(np.eye(4) - Acl_T, Cq)
+    s_inf = np.linalg.solve(np.eye(n) - Acl_T, m)
     tail = float(g @ np.linalg.matrix_power(Acl_T, n_steps) @ s_inf)
-    return f, tail
+    return f, tail, now
+
+
+def integral_model(Ad: NDArray, Bd: NDArray, dt: float) -> tuple[NDArray, NDArray, NDArray]:
+    """The model augmented by ``xi+ = xi + dt (z - r)``: ``(A, B, E)`` of size 5."""
+    A = np.zeros((5, 5))
+    A[:4, :4] = Ad
+    A[4, 0] = dt
+    A[4, 4] = 1.0
+    B = np.zeros((5, 1))
+    B[:4] = Bd.reshape(4, 1)
+    E = np.zeros(5)
+    E[4] = -dt
+    return A, B, E
 
 
 @dataclass(frozen=True)
 class PreviewLQRConfig:
     """LQ preview tracker; ``None`` weights take the score's (1800 and 5), ``None`` horizon the
-    observation's whole preview."""
+    observation's whole preview; ``integral > 0`` adds integral action (module docstring)."""
 
     q_tracking: float | None = None  # weight on (z - z_ref)^2, 1/m^2
     r_energy: float | None = None  # weight on u^2, 1/V^2
     horizon: float | None = None  # preview used, s (at most the observation's preview_horizon)
+    integral: float = 0.0  # weight on the squared integral of the position error, 1/(m s)^2
+    integral_limit: float = 0.05  # anti-windup clip of that integral, m s
 
     def __post_init__(self) -> None:
+        o = "preview_lqr"
         if self.q_tracking is not None:
-            check_number("preview_lqr", "q_tracking", self.q_tracking, 0.0, 1e9, lo_open=True)
+            check_number(o, "q_tracking", self.q_tracking, 0.0, 1e9, lo_open=True)
         if self.r_energy is not None:
-            check_number("preview_lqr", "r_energy", self.r_energy, 0.0, 1e9, lo_open=True)
+            check_number(o, "r_energy", self.r_energy, 0.0, 1e9, lo_open=True)
         if self.horizon is not None:
-            check_number("preview_lqr", "horizon", self.horizon, 0.0, 100.0)
+            check_number(o, "horizon", self.horizon, 0.0, 100.0)
+        check_number(o, "integral", self.integral, 0.0, 1e9)
+        check_number(o, "integral_limit", self.integral_limit, 0.0, 10.0, lo_open=True)
 
 
 @register_agent("preview_lqr")
@@ -83,9 +126,16 @@ class PreviewLQRAgent(ClassicalAgent):
                 f"preview_lqr.horizon = {horizon} s is out of range; allowed [0, {spec.preview_horizon}] "
                 "(the observation's preview_horizon)"
             )
-        self.K, P, Ad, Bd = score_lqr(ctx.plant, ctx.dt, q, rho)
         n = int(round(horizon / ctx.dt)) if spec.preview_points else 0
-        f, tail = preview_gains(Ad, Bd, self.K, P, q, rho, n)
+        if c.integral > 0.0:
+            A, B, E = integral_model(*discrete_model(ctx.plant, ctx.dt), ctx.dt)
+            Q = np.diag([q, 0.0, 0.0, 0.0, c.integral])
+            K, P = dlqr(A, B, Q, np.array([[rho]]))
+            self.K = K.reshape(5)
+            f, tail, now = preview_gains(A, B, self.K, P, q, rho, n, E)
+        else:
+            self.K, P, Ad, Bd = score_lqr(ctx.plant, ctx.dt, q, rho)
+            f, tail, now = preview_gains(Ad, Bd, self.K, P, q, rho, n)
         # Reference at steps 1..n by linear interpolation of [z_ref(t), preview points]: r = W p.
         knots = np.concatenate(([0.0], spec.preview_offsets))
         W = np.zeros((n, knots.size))
@@ -101,9 +151,20 @@ class PreviewLQRAgent(ClassicalAgent):
             w = w + tail * W[-1]
         else:
             w[0] += tail
+        w[0] += now
         self.ff_weights = w  # on [z_ref(t), z_ref(t + h/n_p), ..., z_ref(t + h)]
         s = spec.ref.start
         self._idx = np.concatenate(([s], np.arange(spec.preview.start, spec.preview.stop)))
+        self._x = np.zeros(self.K.size)
+
+    def reset_state(self) -> None:
+        self._xi = 0.0
 
     def act(self, obs: NDArray) -> float:
-        return float(self.ff_weights @ obs[self._idx] - self.K @ obs[0:4])
+        x = self._x
+        x[0:4] = obs[0:4]
+        if x.size == 5:
+            x[4] = self._xi
+            lim = self.config.integral_limit
+            self._xi = min(max(self._xi + self.context.dt * (obs[0] - obs[self._idx[0]]), -lim), lim)
+        return float(self.ff_weights @ obs[self._idx] - self.K @ x)

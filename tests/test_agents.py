@@ -16,7 +16,7 @@ from agents.common import ReferenceDerivatives, discrete_model, dlqr
 from agents.feedback_linearization import gains_from_poles, output_derivatives
 from agents.lqr import score_lqr
 from agents.pid_lqr import servo_lqr_gain
-from agents.preview import PreviewLQRAgent, preview_gains
+from agents.preview import PreviewLQRAgent, integral_model, preview_gains
 from agents.rollout import run_episode
 from ballbeam_env import dynamics
 from ballbeam_env.params import ConfigError, PlantParams
@@ -83,38 +83,67 @@ def test_servo_and_score_lqr_solve_their_dare():
     assert np.all(np.abs(np.linalg.eigvals(A - B @ K[None])) < 1.0)
 
 
-def test_preview_gains_equal_the_batch_least_squares_optimum():
+@pytest.mark.parametrize("integral", [0.0, 1e4])
+def test_preview_gains_equal_the_batch_least_squares_optimum(integral):
     """u_0 of the preview tracker equals the optimum of the stacked finite problem with the exact
-    tail value x'Px - 2 s_inf' x (the reference held after the preview)."""
+    tail value x'Px - 2 s_inf' x (the reference held after the preview); with ``integral`` the
+    state carries xi+ = xi + dt (z - r), so the reference also drives the model."""
     q, rho, N = 1800.0, 5.0, 60
-    K, Pm, A, B = score_lqr(P, DT, q, rho)
-    f, tail = preview_gains(A, B, K, Pm, q, rho, N)
+    if integral:
+        A, B, E = integral_model(*discrete_model(P, DT), DT)
+        Q = np.diag([q, 0.0, 0.0, 0.0, integral])
+        K, Pm = dlqr(A, B, Q, np.array([[rho]]))
+        K = K.reshape(5)
+    else:
+        K, Pm, A, B = score_lqr(P, DT, q, rho)
+        E = np.zeros(4)
+        Q = np.diag([q, 0.0, 0.0, 0.0])
+    n = A.shape[0]
+    f, tail, now = preview_gains(A, B, K, Pm, q, rho, N, E if integral else None)
     rng = np.random.default_rng(3)
-    x0 = rng.normal(size=4) * [0.05, 0.05, 0.1, 0.5]
+    x0 = rng.normal(size=n) * ([0.05, 0.05, 0.1, 0.5] + [0.01] * (n - 4))
     r = 0.1 * np.sin(np.arange(N + 1) * 0.07) + 0.02 * rng.normal(size=N + 1)  # r_0 .. r_N
-    # Stack x_i = A^i x0 + sum_j A^(i-1-j) B u_j, i = 0..N.
-    Bv = B.reshape(4)
+    # Stack x_i = A^i x0 + sum_{j<i} A^(i-1-j) (B u_j + E r_j), i = 0..N.
+    Bv = B.reshape(n)
     Phi = np.stack([np.linalg.matrix_power(A, i) for i in range(N + 1)])
-    Gam = np.zeros((N + 1, 4, N))
+    Gam = np.zeros((N + 1, n, N))
+    off = np.zeros((N + 1, n))
     for i in range(1, N + 1):
+        off[i] = A @ off[i - 1] + E * r[i - 1]
         for j in range(i):
             Gam[i, :, j] = Phi[i - 1 - j] @ Bv
     Acl_T = (A - np.outer(Bv, K)).T
-    Cq = np.array([q, 0.0, 0.0, 0.0])
-    s_inf = np.linalg.solve(np.eye(4) - Acl_T, Cq) * r[N]
-    # Cost: sum_{i<N} q (z_i - r_i)^2 + rho u_i^2 + x_N' P x_N - 2 s_inf' x_N  (quadratic in U).
+    m = np.zeros(n)
+    m[0] = q
+    m = m - Acl_T @ Pm @ E
+    s_N = np.linalg.solve(np.eye(n) - Acl_T, m) * r[N]
+    c = np.zeros(n)
+    c[0] = q
+    # Cost: sum_{i<N} x_i'Q x_i - 2 q r_i z_i + rho u_i^2 + x_N' P x_N - 2 s_N' x_N (quadratic in U).
     H = rho * np.eye(N)
     g = np.zeros(N)
     for i in range(N):
-        cz = Gam[i, 0]
-        H += q * np.outer(cz, cz)
-        g += q * cz * (Phi[i, 0] @ x0 - r[i])
-    GN = Gam[N]
-    H += GN.T @ Pm @ GN
-    g += GN.T @ (Pm @ (Phi[N] @ x0)) - GN.T @ s_inf
+        base = Phi[i] @ x0 + off[i]
+        H += Gam[i].T @ Q @ Gam[i]
+        g += Gam[i].T @ (Q @ base) - Gam[i].T @ c * r[i]
+    base = Phi[N] @ x0 + off[N]
+    H += Gam[N].T @ Pm @ Gam[N]
+    g += Gam[N].T @ (Pm @ base) - Gam[N].T @ s_N
     U = np.linalg.solve(H, -g)
-    u0 = -K @ x0 + f @ r[1:] + tail * r[N]
+    u0 = -K @ x0 + now * r[0] + f @ r[1:] + tail * r[N]
     assert u0 == pytest.approx(U[0], rel=1e-6, abs=1e-9)
+    assert (now != 0.0) == bool(integral)
+
+
+def test_integral_action_removes_the_friction_offset():
+    # Friction plant, constant reference: static friction parks the ball short of it; only the
+    # integrating tracker pushes on to the reference.
+    env = gym.make("BallBeam-v0", reference="constant", level=0.05, plant="friction", duration=30.0)
+    errs = {}
+    for name in ("preview_lqr", "preview_lqr_hw"):
+        ep = run_episode(agents.make(name), env)
+        errs[name] = float(np.abs(ep.z[ep.t > 20.0] - 0.05).mean())
+    assert errs["preview_lqr_hw"] < 0.5 * errs["preview_lqr"]
 
 
 def test_preview_tracker_has_no_offset_on_a_constant_reference():
