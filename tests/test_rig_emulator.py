@@ -275,3 +275,26 @@ def test_fault_specs():
     for bad in ("malformed", "melt@3", "range@0", "stall@x"):
         with pytest.raises(ValueError, match="KIND@N"):
             Fault.parse(bad)
+
+
+def test_emulated_watchdog_judges_only_the_silence_it_saw():
+    rig = _rig(latency=0.0)
+    rig.handle(proto.encode("X", 1, 0, 0, 0, 0), 0.0)
+    rig.handle(proto.encode("V", 2, 3000), 0.0)
+    # The emulator process itself was descheduled: it last saw the line silent at 0.05 s and reads
+    # the next request at 0.25 s. The host is not to blame.
+    reply = rig.handle(proto.encode("R", 3), 0.25, silent_until=0.05)
+    m = proto.parse_measurement(*proto.decode(reply), reply)
+    assert m.voltage == 3.0 and not m.status & proto.STATUS_WATCHDOG
+
+
+def test_timing_check_cli(tmp_path, capsys):
+    import json
+
+    from ballbeam_env.backends import timing
+
+    assert timing.main(["--rig", "emulator", "--seconds", "0.5", "--log-dir", str(tmp_path), "--json"]) == 0
+    stats = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert stats["ticks"] == 50 and 0.45 <= stats["wall"] <= 0.6
+    _, rows, _ = read_log(stats["log"])
+    assert len(rows) == 51 and all(r["u_sent"] == 0.0 for r in rows)

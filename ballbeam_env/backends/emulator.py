@@ -19,6 +19,7 @@ answering), ``exit`` (the process ends), ``noack`` (ignores voltage frames from 
 from __future__ import annotations
 
 import argparse
+import gc
 import ipaddress
 import math
 import os
@@ -122,9 +123,14 @@ class EmulatedRig:
         self.exit_requested = False
 
     # ------------------------------------------------------------------ frames
-    def handle(self, line: bytes, now: float) -> bytes | None:
-        """Process one frame from the host; the reply frame, if any."""
-        self.advance(now)
+    def handle(self, line: bytes, now: float, silent_until: float | None = None) -> bytes | None:
+        """Process one frame from the host, read at ``now``; the reply frame, if any.
+
+        ``silent_until`` is the latest time the line was seen silent (the frame arrived after it);
+        the watchdog judges the host's silence up to then only, so that an emulator process that
+        was itself descheduled does not blame the host. Default: ``now``.
+        """
+        self.advance(now, now if silent_until is None else max(silent_until, self.last_frame))
         try:
             kind, fields = proto.decode(line)
         except proto.ProtocolError:
@@ -194,12 +200,16 @@ class EmulatedRig:
         return proto.measurement_frame(seq, z, th, self.u, self.vseq, status)
 
     # ------------------------------------------------------------------ plant
-    def advance(self, now: float) -> None:
-        """Integrate the plant up to ``now``, switching the voltage at the pending times."""
+    def advance(self, now: float, silent_until: float | None = None) -> None:
+        """Integrate the plant up to ``now``, switching the voltage at the pending times and
+        tripping the watchdog if the host was silent for ``watchdog`` s by ``silent_until``."""
+        heard = now if silent_until is None else silent_until
         for _ in range(100_000):  # bounded: one pass per voltage event
             if self.t >= now:
                 return
-            t_wd = math.inf if self.wd_tripped else self.last_frame + self.watchdog
+            t_wd = self.last_frame + self.watchdog
+            if self.wd_tripped or t_wd > heard:
+                t_wd = math.inf
             t_next = min(self.pending[0][0] if self.pending else math.inf, t_wd, now)
             self._integrate(t_next)
             if t_next == t_wd and t_wd <= now:
@@ -240,16 +250,17 @@ def _serve(rig: EmulatedRig, conn: socket.socket, record: IO[str] | None, idle_t
     conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
     conn.setblocking(False)
     buf = bytearray()
-    start = last = time.perf_counter()
+    start = last = silent = time.perf_counter()
     while True:  # bounded by max_time and idle_timeout
         now = time.perf_counter()
         if now - start > max_time:
             return "max time"
         if now - last > idle_timeout:
             return "idle"
-        ready, _, _ = select.select([conn], [], [], 0.05)
+        ready, _, _ = select.select([conn], [], [], 0.005)
         if not ready:
-            rig.advance(time.perf_counter())
+            silent = time.perf_counter()  # nothing had arrived by then
+            rig.advance(silent)
             continue
         try:
             data = conn.recv(4096)
@@ -269,7 +280,7 @@ def _serve(rig: EmulatedRig, conn: socket.socket, record: IO[str] | None, idle_t
                 break
             line = bytes(buf[: nl + 1])
             del buf[: nl + 1]
-            reply = rig.handle(line, now)
+            reply = rig.handle(line, now, silent)
             if record is not None:
                 _record(record, now, line)
             if rig.exit_requested:
@@ -349,6 +360,8 @@ def main(argv: list[str] | None = None) -> int:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.realtime_priority))
         except (AttributeError, OSError) as exc:
             print(f"emulator: SCHED_FIFO refused ({exc})", file=sys.stderr)
+    gc.collect()
+    gc.freeze()  # the imports' objects stay out of later collections: short pauses while serving
     srv = socket.create_server((host, args.port))
     srv.settimeout(args.accept_timeout)
     print(f"{READY_PREFIX}{host}:{srv.getsockname()[1]}", flush=True)

@@ -69,8 +69,9 @@ class SerialDriver(RigDriver):
         import serial  # pyserial
 
         try:
-            self._port = serial.serial_for_url(self.url, baudrate=self.baudrate, timeout=_POLL,
-                                               write_timeout=max(self.timeout, 0.05))
+            # No write timeout: pyserial reports one whenever the writer was descheduled for longer,
+            # even after a complete write; a rig that stops reading is caught by the read timeout.
+            self._port = serial.serial_for_url(self.url, baudrate=self.baudrate, timeout=_POLL)
         except (serial.SerialException, OSError, ValueError) as exc:
             raise LinkLost(f"cannot open the rig's port {self.url!r}: {exc}") from exc
         sock = getattr(self._port, "_socket", None)
@@ -153,9 +154,12 @@ class SerialDriver(RigDriver):
         import serial
 
         try:
-            self._port.write(frame)
-        except serial.SerialTimeoutException as exc:
-            raise RigTimeout(f"writing to the rig timed out: {exc}") from exc
+            if self._sock is not None:
+                self._sock.sendall(frame)
+            else:
+                self._port.write(frame)
+        except (BlockingIOError, serial.SerialTimeoutException) as exc:
+            raise RigTimeout(f"the rig does not take frames any more (its input is full): {exc}") from exc
         except (serial.SerialException, OSError) as exc:
             raise LinkLost(f"writing to the rig failed: {exc}") from exc
         self.frames_sent += 1
@@ -201,16 +205,20 @@ class SerialDriver(RigDriver):
                 junk = bytes(buf[:40])
                 buf.clear()
                 raise FrameError(f"no end of frame within {proto.MAX_FRAME} bytes: {junk!r}...")
-            if time.perf_counter() > deadline:
+            # Past the deadline, still take what has arrived: a host that was descheduled for a while
+            # must not call a rig that answered in time silent.
+            expired = time.perf_counter() > deadline
+            chunk = self._read_some(port, serial, 0.0 if expired else _POLL)
+            if expired and not chunk:
                 raise RigTimeout(f"no answer to the {what} request within {self.timeout * 1e3:.0f} ms")
-            buf += self._read_some(port, serial)
+            buf += chunk
 
-    def _read_some(self, port: Any, serial: Any) -> bytes:
-        """Whatever bytes arrive within _POLL seconds (possibly none)."""
+    def _read_some(self, port: Any, serial: Any, wait: float) -> bytes:
+        """Whatever bytes arrive within ``wait`` seconds (at most _POLL; possibly none)."""
         sock = self._sock
         try:
             if sock is not None:  # socket:// URLs: one select and one recv per chunk, not per byte
-                ready, _, _ = select.select([sock], [], [], _POLL)
+                ready, _, _ = select.select([sock], [], [], wait)
                 if not ready:
                     return b""
                 data = sock.recv(4096)
@@ -218,7 +226,9 @@ class SerialDriver(RigDriver):
                     raise LinkLost("the rig closed the connection")
                 return data
             n = port.in_waiting
-            return port.read(n if n > 1 else 1)
+            if n > 0:
+                return port.read(n)
+            return port.read(1) if wait > 0 else b""
         except BlockingIOError:
             return b""
         except (serial.SerialException, OSError) as exc:
