@@ -74,6 +74,7 @@ class EvalSummary:
     failed: int = 0
     planned: int = 0
     interrupted: bool = False
+    kept_partial: bool = False  # the run Ctrl-C stopped is stored with status "interrupted"
     stopped: str | None = None  # why the evaluation stopped before its last run
     wall_time: float = 0.0
     table: str = ""
@@ -301,8 +302,16 @@ def evaluate(opts: EvalOptions, out: TextIO | None = None) -> EvalSummary:
                     ordered = [views[i] for i in sorted(views)]
                     jobs_ = _comparison_groups(ordered, Path(opts.plots))
                     summary.plots.extend(workers.imap_unordered(_comparison_task, jobs_))
-            except KeyboardInterrupt:
+            except KeyboardInterrupt as exc:
                 summary.interrupted = True
+                partial = getattr(exc, "result", None)  # the run in progress (in this process)
+                if partial is not None and partial.steps:
+                    try:
+                        row_id = store.add_run(_record(partial, evaluation, version), partial.trajectory)
+                        index_of[row_id] = partial.task.index
+                        summary.kept_partial = True
+                    except (StoreError, KeyboardInterrupt):
+                        pass
     finally:
         bar.close()
         rows = store.runs(ids=list(index_of)) if index_of else []
@@ -312,8 +321,14 @@ def evaluate(opts: EvalOptions, out: TextIO | None = None) -> EvalSummary:
             _write_json(Path(opts.json_path), summary.rows)
     summary.wall_time = time.perf_counter() - start
     if summary.interrupted:
+        finished = len(index_of) - summary.kept_partial
         print(
-            f"interrupted: {len(index_of)} of {len(tasks)} runs finished and are stored in {opts.db}",
+            f"interrupted: {finished} of {len(tasks)} runs finished and are stored in {opts.db}"
+            + (
+                "; the run in progress is stored as 'interrupted' (not on the leaderboard)"
+                if summary.kept_partial
+                else ""
+            ),
             file=out,
         )
         return summary

@@ -2,7 +2,7 @@
 
 Aggregation, from the rows of :class:`~ballbeam_eval.store.Store`:
 
-1. A *group* is one agent configuration (name and config hash, safety filter on or off, backend)
+1. Runs stopped by Ctrl-C (status ``interrupted``) are left out. A *group* is one agent configuration (name and config hash, safety filter on or off, backend)
    on one scenario configuration (name, settings hash, horizon). Within a group the latest run of
    each seed counts (re-running a seed replaces it).
 2. Over its seeds a group has the mean and standard deviation (population, ``ddof=0``) of each
@@ -89,6 +89,8 @@ def aggregate(rows: Iterable[Mapping[str, Any]]) -> list[Entry]:
     """Leaderboard entries (see the module docstring), in the order agents and scenarios first appear."""
     groups: dict[tuple, dict[int, Mapping[str, Any]]] = {}
     for row in rows:  # oldest first: later runs of a seed replace earlier ones
+        if row["status"] == "interrupted":  # stopped by the user: says nothing about the agent
+            continue
         key = (
             row["agent"],
             row["agent_hash"],

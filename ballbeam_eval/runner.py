@@ -21,7 +21,7 @@ import numpy as np
 from ballbeam_eval.agent_specs import LEARNED, AgentError, AgentSpec, build_agent, env_kwargs_for
 from ballbeam_eval.scenarios import Scenario
 
-__all__ = ["RunTask", "RunResult", "Workers", "run_episode", "run_tasks", "TRAJECTORY_KEYS"]
+__all__ = ["RunTask", "RunResult", "RunInterrupted", "Workers", "run_episode", "run_tasks", "TRAJECTORY_KEYS"]
 
 TRAJECTORY_KEYS = {
     "t": "sample times t_k = k dt, s, shape (n + 1,)",
@@ -86,9 +86,17 @@ def _make_env(kwargs: dict[str, Any], backend_name: str, options: Mapping[str, A
     return env
 
 
+class RunInterrupted(KeyboardInterrupt):
+    """Ctrl-C during a run; ``result`` holds the run up to there (status ``"interrupted"``)."""
+
+    def __init__(self, result: RunResult):
+        super().__init__()
+        self.result = result
+
+
 def run_episode(task: RunTask) -> RunResult:
     """Run one episode and record it. Agent and backend failures are recorded, not raised
-    (status ``"error"``); ``KeyboardInterrupt`` propagates."""
+    (status ``"error"``); Ctrl-C raises :class:`RunInterrupted` with the run so far."""
     from ballbeam_env.backends import BackendError
 
     start = time.perf_counter()
@@ -101,6 +109,7 @@ def run_episode(task: RunTask) -> RunResult:
     env = None
     status, reason, cost = "error", None, None
     fatal = False
+    interrupted = False
     steps = 0
 
     def record(info: dict[str, Any]) -> None:
@@ -154,7 +163,8 @@ def run_episode(task: RunTask) -> RunResult:
             if key not in _INFO_KEYS and isinstance(value, (int, float, str)):
                 extra[key] = value
     except KeyboardInterrupt:
-        raise
+        interrupted = True
+        status, reason = "interrupted", f"interrupted (Ctrl-C) after {steps} steps"
     except BackendError as exc:
         reason, fatal = f"backend error: {exc}", True
     except AgentError as exc:
@@ -196,6 +206,8 @@ def run_episode(task: RunTask) -> RunResult:
         extra=extra,
         fatal=fatal,
     )
+    if interrupted:
+        raise RunInterrupted(result)
     if task.plot_dir and steps:
         from ballbeam_eval import plots
 

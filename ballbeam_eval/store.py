@@ -51,7 +51,7 @@ COLUMNS: tuple[tuple[str, str, str], ...] = (
     ("backend", "TEXT NOT NULL", "sim or rig"),
     ("backend_options", "TEXT NOT NULL", "JSON: e.g. the rig spec"),
     ("safety_filter", "INTEGER NOT NULL", "1 if the agent ran behind the CBF safety filter"),
-    ("status", "TEXT NOT NULL", "completed, failed (stopped early) or error"),
+    ("status", "TEXT NOT NULL", "completed, failed (stopped early), error or interrupted (Ctrl-C)"),
     ("stop_reason", "TEXT", "why a run stopped early or failed"),
     ("tracking", "REAL", "1800 J_tracking"),
     ("energy", "REAL", "5 J_energy"),
@@ -287,11 +287,16 @@ class Store:
         self.close()
 
 
+def _finite_or_none(value: Any) -> Any:
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, Mapping):
+        return {k: _finite_or_none(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite_or_none(v) for v in value]
+    return value
+
+
 def json_record(row: Mapping[str, Any]) -> dict[str, Any]:
-    """A row for JSON output: the database's field names, non-finite scores as null."""
-    out = {}
-    for k, v in row.items():
-        if isinstance(v, float) and not math.isfinite(v):
-            v = None
-        out[k] = v
-    return out
+    """A row for JSON output: the database's field names, non-finite numbers (at any depth) as null."""
+    return {k: _finite_or_none(v) for k, v in row.items()}

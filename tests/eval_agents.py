@@ -57,10 +57,12 @@ class Crash(LQR):
 
 
 class Interrupt(LQR):
-    """Stands in for Ctrl-C: raises KeyboardInterrupt on its first step."""
+    """Stands in for Ctrl-C: raises KeyboardInterrupt at its 50th step."""
 
     def predict(self, observation, state=None, episode_start=None, deterministic=True):
-        raise KeyboardInterrupt
+        if self.steps >= 49:  # LQR.predict counts the steps
+            raise KeyboardInterrupt
+        return super().predict(observation, state, episode_start, deterministic)
 
 
 def lqr(ctx):

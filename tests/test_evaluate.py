@@ -215,10 +215,18 @@ def test_ctrl_c_keeps_finished_runs_and_exits_130(tmp_path, capsys):
     )
     assert code == 130
     stored = rows(tmp_path / "lb.sqlite")
-    assert [(r["agent"], r["scenario"]) for r in stored] == [(LQR, "sine"), (LQR, "square")]
-    assert all(r["status"] == "completed" for r in stored)
-    assert "interrupted: 2 of 4 runs" in out
-    assert len(json.loads((tmp_path / "runs.json").read_text())) == 2
+    assert [(r["agent"], r["scenario"], r["status"]) for r in stored] == [
+        (LQR, "sine", "completed"),
+        (LQR, "square", "completed"),
+        (INTERRUPT, "sine", "interrupted"),  # the run in progress, up to Ctrl-C
+    ]
+    assert stored[2]["steps"] == 49 and stored[2]["total"] == math.inf
+    with Store(tmp_path / "lb.sqlite", create=False) as s:
+        assert s.trajectory(stored[2])["t"].shape == (50,)
+    assert "interrupted: 2 of 4 runs" in out and "stored as 'interrupted'" in out
+    assert len(json.loads((tmp_path / "runs.json").read_text())) == 3
+    code, out, _ = run(capsys, "leaderboard", "--db", tmp_path / "lb.sqlite")
+    assert code == 0 and INTERRUPT not in out  # an interrupted run is not a result
 
 
 def test_sigint_to_a_parallel_evaluation(tmp_path):
