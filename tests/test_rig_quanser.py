@@ -24,6 +24,7 @@ class FakeHIL:
         self.counts = 0
         self.analog_out = None
         self.fail_read = False
+        self.expired = False
 
     def open(self, board, ident):
         self.calls.append(("open", board, ident))
@@ -55,6 +56,7 @@ class FakeHIL:
 
     def watchdog_reload(self):
         self.calls.append(("watchdog_reload",))
+        return not self.expired
 
     def watchdog_stop(self):
         self.calls.append(("watchdog_stop",))
@@ -125,6 +127,14 @@ def test_card_errors_are_driver_errors():
     drv.open()
     hil.fail_read = True
     with pytest.raises(LinkLost, match="card unplugged"):
+        drv.read()
+
+
+def test_an_expired_card_watchdog_stops_the_run():
+    drv, hil = _driver()
+    drv.open()
+    hil.expired = True
+    with pytest.raises(DriverError, match="watchdog had expired"):
         drv.read()
 
 

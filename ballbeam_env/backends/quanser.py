@@ -157,9 +157,11 @@ class QuanserDriver(RigDriver):
     def read(self) -> tuple[float, float]:
         card = self._require()
         try:
-            if self.config.watchdog > 0:
-                card.watchdog_reload()
+            if self.config.watchdog > 0 and card.watchdog_reload() in (False, 0):
+                raise DriverError("the Quanser card's watchdog had expired: its output is held at 0 V")
             card.read(self._ai, 1, self._enc, 1, None, 0, None, 0, self._ai_buf, self._enc_buf, None, None)
+        except DriverError:
+            raise
         except Exception as exc:  # noqa: BLE001
             raise LinkLost(f"reading the Quanser card failed: {_message(exc)}") from exc
         z = self.ball_gain * float(self._ai_buf[0]) + self.config.ball_offset

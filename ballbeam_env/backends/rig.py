@@ -604,6 +604,7 @@ class RigBackend(Backend):
                              "0 V written", "exception")
         self._safe_stop(err.reason, str(err))
         self._stopped = err
+        self._restore_signals()  # no run to protect until the next reset
         return err
 
     def _safe_stop(self, reason: str, message: str) -> None:
@@ -680,6 +681,8 @@ class RigBackend(Backend):
         self._signal = name
         if not self._io_busy:  # outside driver I/O: safe to write 0 V right away
             self._zero()
+        print(f"rig: {name} received: 0 V written; the run stops at its next step "
+              "(send it again to force the exit)", file=sys.stderr)
         # The run stops at the next check in apply(); outside apply() (agent code), the next
         # apply() raises. Nothing is raised here, so a handler cannot break a frame in half.
 
