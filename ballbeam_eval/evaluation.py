@@ -162,7 +162,7 @@ def _record(
         "seed": t.seed,
         "backend": t.backend,
         "backend_options": dict(t.backend_options),
-        "safety_filter": int(t.safety),
+        "safety_filter": int(result.safety_filter),
         "status": result.status,
         "stop_reason": result.stop_reason,
         "tracking": result.tracking,

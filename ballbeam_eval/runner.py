@@ -69,6 +69,7 @@ class RunResult:
     extra: dict[str, Any] = field(default_factory=dict)
     plots: list[str] = field(default_factory=list)
     fatal: bool = False  # the backend cannot go on (a rig stopped answering): stop the evaluation
+    safety_filter: bool = True  # the agent ran behind the CBF safety filter (a preset may refuse it)
 
 
 def _make_env(kwargs: dict[str, Any], backend_name: str, options: Mapping[str, Any]):
@@ -110,6 +111,7 @@ def run_episode(task: RunTask) -> RunResult:
     status, reason, cost = "error", None, None
     fatal = False
     interrupted = False
+    filtered = task.safety  # until the agent is built: what was asked
     steps = 0
 
     def record(info: dict[str, Any]) -> None:
@@ -135,6 +137,7 @@ def run_episode(task: RunTask) -> RunResult:
             extra["u_max"] = kwargs["limits"]["u_max"]
         env = _make_env(kwargs, task.backend, task.backend_options)
         agent = build_agent(task.agent, env.unwrapped.config, task.safety, loaded)
+        filtered = _is_filtered(agent)
         obs, info = env.reset(seed=task.seed)
         if hasattr(agent, "reset"):
             agent.reset()
@@ -205,6 +208,7 @@ def run_episode(task: RunTask) -> RunResult:
         trajectory=traj,
         extra=extra,
         fatal=fatal,
+        safety_filter=filtered,
     )
     if interrupted:
         raise RunInterrupted(result)
@@ -218,6 +222,14 @@ def run_episode(task: RunTask) -> RunResult:
         except Exception as exc:  # noqa: BLE001 - a failed figure must not lose the run
             result.extra["plot_error"] = f"{type(exc).__name__}: {exc}"
     return result
+
+
+def _is_filtered(agent: Any) -> bool:
+    try:
+        from agents.safety import SafetyFilter
+    except ImportError:
+        return False
+    return isinstance(agent, SafetyFilter)
 
 
 def _rig_limits(kwargs: dict[str, Any], options: Mapping[str, Any]) -> dict[str, Any]:
@@ -277,7 +289,7 @@ def result_view(result: RunResult) -> dict[str, Any]:
         "scenario": t.scenario.name,
         "seed": t.seed,
         "backend": t.backend,
-        "safety_filter": t.safety,
+        "safety_filter": result.safety_filter,
         "status": result.status,
         "stop_reason": result.stop_reason,
         "tracking": result.tracking,

@@ -156,6 +156,7 @@ def test_presets_run_behind_the_safety_filter(tmp_path, capsys):
         "--no-progress",
         "--agents",
         "lqr",
+        "zero",
         "--scenarios",
         "safety",
         "--duration",
@@ -165,10 +166,12 @@ def test_presets_run_behind_the_safety_filter(tmp_path, capsys):
         "1",
     )
     assert code == 0, err
-    (r,) = rows(tmp_path / "lb.sqlite")
+    r, z = rows(tmp_path / "lb.sqlite")
     assert r["agent"] == "lqr" and r["agent_kind"] == "preset" and r["safety_filter"] == 1
     assert r["agent_config"]["preset"]["agent"] == "lqr"
     assert "safety_filter_stats" in r["extra"] and r["status"] == "completed"
+    # The zero preset declines the filter (safety: false): stored as unfiltered, whatever was asked.
+    assert z["agent"] == "zero" and z["safety_filter"] == 0 and "zero [no filter]" in out
 
 
 def test_agent_exception_is_recorded_and_the_evaluation_goes_on(tmp_path, capsys):
