@@ -228,13 +228,14 @@ def animate_run(
     out_dir: str | Path,
     env_kwargs: Mapping[str, Any] | None = None,
     fps: int = 10,
-    scale: float = 0.5,
+    scale: float = 0.75,
 ) -> Path:
     """A GIF of the run, real time at ``fps`` frames per second, drawn by the env's renderer.
 
-    The ball and servo are drawn at their true state in simulation, at the EKF estimate on a rig.
+    The ball and servo are drawn at their true state in simulation, at the EKF estimate on a rig;
+    the agent, scenario and time are written in the top left corner.
     """
-    from PIL import Image
+    from PIL import Image, ImageDraw
 
     from ballbeam_env.config import EnvConfig
     from ballbeam_env.render import Renderer
@@ -256,6 +257,11 @@ def animate_run(
                     (max(1, int(img.width * scale)), max(1, int(img.height * scale))),
                     Image.Resampling.BILINEAR,
                 )
+            ImageDraw.Draw(img).text(
+                (6, 4),
+                f"{run['agent']} on {run['scenario']} (seed {run['seed']})   t = {t[k]:5.1f} s",
+                fill=(0, 0, 0),
+            )
             frames.append(img.convert("P", palette=Image.Palette.ADAPTIVE, colors=64))
     finally:
         renderer.close()

@@ -306,7 +306,7 @@ def test_animate_writes_a_gif(tmp_path, capsys):
     (gif,) = (tmp_path / "plots").glob("*.gif")
     with Image.open(gif) as img:
         assert img.n_frames == 11  # 1 s at 10 frames per second, both ends included
-        assert img.size == (300, 200)
+        assert img.size == (450, 300)
 
 
 # ---------------------------------------------------------------------------- leaderboard command
