@@ -339,7 +339,8 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--accept-timeout", type=float, default=60.0, help="exit if nobody connects within, s")
     ap.add_argument("--idle-timeout", type=float, default=30.0, help="drop a silent connection after, s")
     ap.add_argument("--max-time", type=float, default=4 * 3600.0, help="longest connection, s")
-    ap.add_argument("--realtime-priority", type=int, default=0, help="SCHED_FIFO priority (0: none)")
+    ap.add_argument("--realtime-priority", type=int, default=40,
+                    help="SCHED_FIFO priority, as the rig's microcontroller answers in bounded time (0: none)")
     return ap
 
 
@@ -359,7 +360,7 @@ def main(argv: list[str] | None = None) -> int:
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.realtime_priority))
         except (AttributeError, OSError) as exc:
-            print(f"emulator: SCHED_FIFO refused ({exc})", file=sys.stderr)
+            print(f"emulator: SCHED_FIFO refused ({exc}); on a busy computer it may answer late", file=sys.stderr)
     gc.collect()
     gc.freeze()  # the imports' objects stay out of later collections: short pauses while serving
     srv = socket.create_server((host, args.port))
