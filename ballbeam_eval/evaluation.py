@@ -237,6 +237,13 @@ def evaluate(opts: EvalOptions, out: TextIO | None = None) -> EvalSummary:
         store = Store(opts.db)
     except StoreError as exc:
         raise UserError(str(exc)) from None
+    for folder, what in ((opts.plots, "--plots"), (opts.json_path and Path(opts.json_path).parent, "--json")):
+        if folder is not None:
+            try:
+                Path(folder).mkdir(parents=True, exist_ok=True)
+            except OSError as exc:
+                store.close()
+                raise UserError(f"{what}: cannot create {folder}: {exc.strerror or exc}") from None
     version = code_version()
     evaluation = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ-") + uuid.uuid4().hex[:6]
     run_plot_dir = str(opts.plots) if opts.plots is not None and (opts.run_plots or opts.animate) else None

@@ -71,11 +71,12 @@ def _label(row: Mapping[str, Any]) -> str:
     return label
 
 
-def _column(row: Mapping[str, Any]) -> str:
+def _column(row: Mapping[str, Any], with_hash: bool = False) -> str:
+    name = f"{row['scenario']} #{row['scenario_hash'][:6]}" if with_hash else row["scenario"]
     own = (row.get("scenario_config") or {}).get("env", {}).get("duration")
     if own is None or abs(float(own) - float(row["duration"])) > 1e-9:
-        return f"{row['scenario']} [{float(row['duration']):g} s]"
-    return row["scenario"]
+        return f"{name} [{float(row['duration']):g} s]"
+    return name
 
 
 def _mean(values: Sequence[float]) -> float:
@@ -101,8 +102,13 @@ def aggregate(rows: Iterable[Mapping[str, Any]]) -> list[Entry]:
             float(row["duration"]),
         )
         groups.setdefault(key, {})[int(row["seed"])] = row
+    # A scenario name with several settings (an edited file, a file of the same name elsewhere)
+    # gets one column per setting, named by its hash: runs of different scenarios never mix.
+    variants: dict[tuple[str, float], set[str]] = {}
+    for key in groups:
+        variants.setdefault((key[4], key[6]), set()).add(key[5])
     best: dict[tuple[str, str], Entry] = {}
-    for seeds in groups.values():
+    for key, seeds in groups.items():
         runs = [seeds[s] for s in sorted(seeds)]
         first = runs[0]
         totals = [float(r["total"]) if r["total"] is not None else math.inf for r in runs]
@@ -118,7 +124,7 @@ def aggregate(rows: Iterable[Mapping[str, Any]]) -> list[Entry]:
             label=_label(first),
             agent_hash=first["agent_hash"],
             scenario=first["scenario"],
-            column=_column(first),
+            column=_column(first, len(variants[(key[4], key[6])]) > 1),
             scenario_hash=first["scenario_hash"],
             backend=first["backend"],
             safety_filter=bool(first["safety_filter"]),

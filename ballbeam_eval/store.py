@@ -113,7 +113,10 @@ class Store:
                 f"no leaderboard database at {self.path}; run `python evaluate.py` first or pass --db PATH"
             )
         else:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
+            try:
+                self.path.parent.mkdir(parents=True, exist_ok=True)
+            except OSError as exc:
+                raise StoreError(f"cannot create the folder of {self.path}: {exc.strerror or exc}") from None
         try:
             self.conn = sqlite3.connect(self.path, timeout=LOCK_TIMEOUT, isolation_level=None)
         except sqlite3.Error as exc:

@@ -110,3 +110,9 @@ def test_aggregation_mean_spread_failures_and_best_config():
     assert lines[2].startswith("| a |") and lines[3].startswith("| b |")  # fewer failures first
     assert "inf" in format_table(list(entries.values()), "csv")
     assert '"total_mean": null' in format_table(list(entries.values()), "json")
+
+
+def test_a_changed_scenario_gets_its_own_column():
+    rows = [row(1, "a", "sine", 0, 0.5), {**row(2, "a", "sine", 0, 0.1), "scenario_hash": "s2"}]
+    columns = sorted(e.column for e in aggregate(rows))
+    assert columns == ["sine #s1", "sine #s2"]

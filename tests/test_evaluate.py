@@ -633,3 +633,14 @@ def test_rig_emulator_backend(tmp_path, capsys):
         traj = s.trajectory(r)
     assert "state" not in traj and traj["measurement"].shape == (201, 2)
     assert "note: --backend rig runs one run at a time" in out
+
+
+def test_unwritable_paths(tmp_path, capsys):
+    (tmp_path / "file").write_text("")
+    for args, message in (
+        (["--db", tmp_path / "file" / "lb.sqlite"], "cannot create the folder of"),
+        (["--json", tmp_path / "file" / "runs.json"], "--json: cannot create"),
+        (["--plots", tmp_path / "file" / "plots"], "--plots: cannot create"),
+    ):
+        code, _, err = run(capsys, "--no-progress", "--db", tmp_path / "lb.sqlite", "--agents", LQR, *args)
+        assert code == 2 and message in err and "Traceback" not in err
