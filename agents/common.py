@@ -24,6 +24,8 @@ __all__ = [
     "discrete_model",
     "dlqr",
     "ReferenceDerivatives",
+    "servo_angle_interval",
+    "servo_angle_rows",
     "VoltageRamp",
 ]
 
@@ -73,6 +75,35 @@ def dlqr(A: NDArray, B: NDArray, Q: NDArray, R: NDArray) -> tuple[NDArray, NDArr
     """Discrete LQR gain ``K`` (``u = -K x``) and Riccati solution ``P`` by ``control.dlqr``."""
     K, P, _ = control.dlqr(np.atleast_2d(A), np.atleast_2d(B), np.atleast_2d(Q), np.atleast_2d(R))
     return np.asarray(K, dtype=float), np.asarray(P, dtype=float)
+
+
+def servo_angle_rows(
+    theta: float, dtheta: float, p, theta_max: float, rates: tuple[float, float]
+) -> list[tuple[float, float]]:
+    """The exact angle barrier of relative degree 2 for ``|theta| <= theta_max``: per side
+    ``s = +1, -1`` the row ``(A_u, B)`` of ``A_u u + B >= 0``, from
+    ``h'' + (m1 + m2) h' + m1 m2 h >= 0`` with ``h = theta_max - s theta`` and
+    ``theta'' = (K u - dtheta) / tau``."""
+    m1, m2 = rates
+    k_tau = p.K / p.tau
+    return [
+        (-s * k_tau, s * dtheta / p.tau - (m1 + m2) * s * dtheta + m1 * m2 * (theta_max - s * theta))
+        for s in (1.0, -1.0)
+    ]
+
+
+def servo_angle_interval(
+    theta: float, dtheta: float, p, theta_max: float, rates: tuple[float, float] = (20.0, 20.0)
+) -> tuple[float, float]:
+    """The voltages ``[lo, hi]`` that keep ``|theta| <= theta_max`` by :func:`servo_angle_rows`
+    (for agents that must not drive the servo past its range even without the filter)."""
+    lo, hi = -math.inf, math.inf
+    for a_u, b in servo_angle_rows(theta, dtheta, p, theta_max, rates):
+        if a_u > 0.0:
+            lo = max(lo, -b / a_u)
+        elif a_u < 0.0:
+            hi = min(hi, -b / a_u)
+    return lo, hi
 
 
 class ReferenceDerivatives:

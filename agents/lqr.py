@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
 from agents.base import ClassicalAgent, register_agent
-from agents.common import ReferenceDerivatives, check_number, discrete_model, dlqr
+from agents.common import ReferenceDerivatives, check_number, discrete_model, dlqr, servo_angle_interval
 from ballbeam_env.params import ConfigError
 
 __all__ = ["LQRAgent", "LQRConfig", "score_lqr"]
@@ -35,6 +36,7 @@ class LQRConfig:
     r_energy: float | None = None  # weight on u^2, 1/V^2
     feedforward: bool = True  # track [r, r', r''/a, r'''/a] with the servo feedforward voltage
     jerk_max: float = 2.0  # larger differences of ddz_ref are discontinuities, m/s^3
+    theta_limit: float = math.radians(56.0)  # never drive the servo past +-this, rad
 
     def __post_init__(self) -> None:
         if self.q_tracking is not None:
@@ -44,6 +46,7 @@ class LQRConfig:
         if not isinstance(self.feedforward, bool):
             raise ConfigError(f"lqr.feedforward must be true or false, got {self.feedforward!r}")
         check_number("lqr", "jerk_max", self.jerk_max, 0.0, 1e6, lo_open=True)
+        check_number("lqr", "theta_limit", self.theta_limit, 0.0, math.pi / 2, lo_open=True, hi_open=True)
 
 
 @register_agent("lqr")
@@ -82,4 +85,6 @@ class LQRAgent(ClassicalAgent):
             xr[2] = ddr / self._a
             xr[3] = dddr / self._a
             u_ff = (dddr + p.tau * ddddr) / (self._a * p.K)
-        return u_ff - float(self.K @ (obs[0:4] - xr))
+        u = u_ff - float(self.K @ (obs[0:4] - xr))
+        lo, hi = servo_angle_interval(obs[2], obs[3], p, self.config.theta_limit)
+        return min(max(u, lo), hi)

@@ -23,13 +23,14 @@ With ``integral > 0`` the state is augmented by ``xi_{k+1} = xi_k + dt (z_k - r_
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
 from agents.base import ClassicalAgent, register_agent
-from agents.common import check_number, discrete_model, dlqr
+from agents.common import check_number, discrete_model, dlqr, servo_angle_interval
 from agents.lqr import score_lqr
 from ballbeam_env.params import ConfigError
 
@@ -96,6 +97,7 @@ class PreviewLQRConfig:
     horizon: float | None = None  # preview used, s (at most the observation's preview_horizon)
     integral: float = 0.0  # weight on the squared integral of the position error, 1/(m s)^2
     integral_limit: float = 0.05  # anti-windup clip of that integral, m s
+    theta_limit: float = math.radians(56.0)  # never drive the servo past +-this, rad
 
     def __post_init__(self) -> None:
         o = "preview_lqr"
@@ -107,6 +109,7 @@ class PreviewLQRConfig:
             check_number(o, "horizon", self.horizon, 0.0, 100.0)
         check_number(o, "integral", self.integral, 0.0, 1e9)
         check_number(o, "integral_limit", self.integral_limit, 0.0, 10.0, lo_open=True)
+        check_number(o, "theta_limit", self.theta_limit, 0.0, math.pi / 2, lo_open=True, hi_open=True)
 
 
 @register_agent("preview_lqr")
@@ -167,4 +170,6 @@ class PreviewLQRAgent(ClassicalAgent):
             x[4] = self._xi
             lim = self.config.integral_limit
             self._xi = min(max(self._xi + self.context.dt * (obs[0] - obs[self._idx[0]]), -lim), lim)
-        return float(self.ff_weights @ obs[self._idx] - self.K @ x)
+        u = float(self.ff_weights @ obs[self._idx] - self.K @ x)
+        lo, hi = servo_angle_interval(obs[2], obs[3], self.context.plant, self.config.theta_limit)
+        return min(max(u, lo), hi)

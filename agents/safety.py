@@ -67,11 +67,17 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agents.base import Agent, AgentContext
-from agents.common import check_number, check_vector
+from agents.common import check_number, check_vector, servo_angle_rows
 from ballbeam_env import dynamics
 from ballbeam_env.params import ConfigError
 
-__all__ = ["SafetyConfig", "SafetyFilter", "position_cascade", "centripetal_bound", "worse_chain"]
+__all__ = [
+    "SafetyConfig",
+    "SafetyFilter",
+    "centripetal_bound",
+    "position_cascade",
+    "worse_chain",
+]
 
 
 @dataclass(frozen=True)
@@ -246,14 +252,9 @@ class SafetyFilter(Agent):
         groups: list[list[tuple[float, float]]] = [[(r[4], r[5]) for r in _position_rows(x, p, cfg, self._D)]]
         w, th = float(x[3]), float(x[2])
         k_tau = p.K / p.tau
-        m1, m2 = cfg.theta_rates
-        rate, angle = [], []
-        for s in (1.0, -1.0):
-            # Servo rate |dtheta| <= W: d/dt (W - s w) + k (W - s w) >= 0, w' = (K u - w) / tau.
-            rate.append((-s * k_tau, s * w / p.tau + cfg.rate_gain * (cfg.rate_max - s * w)))
-            # Servo angle: h'' + (m1 + m2) h' + m1 m2 h >= 0, h = theta_max - s theta.
-            angle.append((-s * k_tau, s * w / p.tau - (m1 + m2) * s * w + m1 * m2 * (cfg.theta_max - s * th)))
-        groups += [rate, angle]
+        # Servo rate |dtheta| <= W: d/dt (W - s w) + k (W - s w) >= 0, w' = (K u - w) / tau.
+        rate = [(-s * k_tau, s * w / p.tau + cfg.rate_gain * (cfg.rate_max - s * w)) for s in (1.0, -1.0)]
+        groups += [rate, servo_angle_rows(th, w, p, cfg.theta_max, cfg.theta_rates)]
         lo, hi = -u_max, u_max
         feasible = True
         for group in groups:
