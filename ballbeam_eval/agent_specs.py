@@ -19,6 +19,7 @@ import importlib
 import importlib.util
 import inspect
 import json
+import os
 import sys
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -143,6 +144,8 @@ def _import_callable(target: str) -> Any:
                 sys.modules[name] = mod
                 spec.loader.exec_module(mod)  # type: ignore[union-attr]
         else:
+            if os.getcwd() not in sys.path and "" not in sys.path:
+                sys.path.append(os.getcwd())  # a module in the current folder, as `python -m` would find it
             mod = importlib.import_module(module)
     except AgentError:
         raise

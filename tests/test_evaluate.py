@@ -644,3 +644,14 @@ def test_unwritable_paths(tmp_path, capsys):
     ):
         code, _, err = run(capsys, "--no-progress", "--db", tmp_path / "lb.sqlite", "--agents", LQR, *args)
         assert code == 2 and message in err and "Traceback" not in err
+
+
+def test_module_callable_from_the_current_folder(tmp_path, capsys, monkeypatch):
+    (tmp_path / "my_controller.py").write_text((AGENTS).read_text())
+    monkeypatch.chdir(tmp_path)
+    code, out, err = run(capsys, *base(tmp_path), "--agents", "my_controller:lqr", "--scenarios", "sine",
+                         "--duration", "1", "--no-plots", "--jobs", "1")  # fmt: skip
+    assert code == 0, err
+    (r,) = rows(tmp_path / "lb.sqlite")
+    assert r["agent"] == "my_controller:lqr" and r["agent_kind"] == "callable" and r["status"] == "completed"
+    assert len(r["agent_config"]["source_sha256"]) == 64
