@@ -3,7 +3,7 @@ description: >-
   friction (mu_s = 0.15, mu_r = 0.1), 1-5 mm ball-sensor noise, the 4096-count encoder and one
   step of input delay.
 tags: [hardware]
-order: 40
+order: 140
 seeds: [1000, 1001, 1002]
 reference: random
 x0: [0.0, 0.0, -55 deg, 0.0]

@@ -3,7 +3,7 @@ description: >-
   1-5 mm ball-sensor noise (largest away from this end), the 4096-count encoder and one step of
   input delay.
 tags: [hardware]
-order: 50
+order: 150
 seeds: [0, 1, 2]
 reference: {kind: constant, level: 0.19}
 x0: [0.0, 0.0, -55 deg, 0.0]

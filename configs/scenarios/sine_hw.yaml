@@ -3,7 +3,7 @@ description: >-
   1 mm ball-sensor noise rising by 4 mm at the servo end, the 4096-count encoder and one step of
   input delay.
 tags: [hardware]
-order: 10
+order: 110
 seeds: [0, 1, 2]
 reference: {kind: sine, amplitude: 0.075, period: 8.0}
 x0: [0.0, 0.0, -55 deg, 0.0]

@@ -2,7 +2,7 @@ description: >-
   Hardware-like square wave: 20 s as on the rig, with friction (mu_s = 0.15, mu_r = 0.1),
   1-5 mm ball-sensor noise, the 4096-count encoder and one step of input delay.
 tags: [hardware]
-order: 20
+order: 120
 seeds: [0, 1, 2]
 reference: {kind: square, amplitude: 0.05, period: 8.0}
 x0: [0.0, 0.0, -55 deg, 0.0]

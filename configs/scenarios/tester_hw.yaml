@@ -3,7 +3,7 @@ description: >-
   (mu_s = 0.15, mu_r = 0.1), 1-5 mm ball-sensor noise, the 4096-count encoder and one step of
   input delay.
 tags: [hardware]
-order: 30
+order: 130
 seeds: [0, 1, 2]
 reference: tester
 x0: [-0.19, 0.0, 0.0, 0.0]
