@@ -188,17 +188,29 @@ def _order(entries: Sequence[Entry]) -> tuple[list[str], list[str]]:
     return sorted(by_label, key=key), columns
 
 
-def pivot_markdown(entries: Sequence[Entry]) -> str:
-    """Rows = agents (fewest failed scenarios, then lowest sum of totals), columns = scenarios."""
+def pivot_markdown(entries: Sequence[Entry], bold_best: bool = True) -> str:
+    """Rows = agents (fewest failed scenarios, then lowest sum of totals), columns = scenarios;
+    the best mean of each column in bold (with two or more agents)."""
     if not entries:
         return "(no runs)\n"
     labels, columns = _order(entries)
     cells = {(e.label, e.column): e for e in entries}
+    best: dict[str, float] = {}
+    for c in columns:
+        means = [e.total_mean for e in entries if e.column == c and math.isfinite(e.total_mean)]
+        if bold_best and len(labels) > 1 and means:
+            best[c] = min(means)
     header = "| agent | " + " | ".join(columns) + " |"
     sep = "|---|" + "---:|" * len(columns)
     lines = [header, sep]
     for label in labels:
-        row = [cell_text(cells[(label, c)]) if (label, c) in cells else "" for c in columns]
+        row = []
+        for c in columns:
+            e = cells.get((label, c))
+            text = cell_text(e) if e is not None else ""
+            if e is not None and c in best and e.total_mean == best[c]:
+                text = f"**{text}**"
+            row.append(text)
         lines.append(f"| {label} | " + " | ".join(row) + " |")
     return "\n".join(lines) + "\n"
 
