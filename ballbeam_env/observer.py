@@ -321,8 +321,8 @@ class EKF:
             self._kf.P = P
         else:
             self._xc = tuple(x.tolist())
-            Pl = P.tolist()
-            self._Pc = tuple(Pl[i][j] for i, j in P_UPPER)
+            p0 = float(self.tuning.P0)
+            self._Pc = (p0, 0.0, 0.0, 0.0, p0, 0.0, 0.0, p0, 0.0, p0)  # P0 I
         return self.x
 
     def step(self, u_prev: float, y: ArrayLike) -> NDArray:

@@ -97,21 +97,7 @@ class SegmentReference(Reference):
         """Per-segment coefficients of :func:`segment_values`, shape (7, m): angular frequency
         ``w``, the sine and square amplitudes, ``amp w`` and ``-amp w^2`` (0 where they do not
         apply), the phase origin and the offset."""
-        amp = self.amplitudes
-        w = 2.0 * np.pi / self.periods
-        sine = self.kinds == KIND_SINE
-        square = self.kinds == KIND_SQUARE
-        return np.stack(
-            [
-                w,
-                np.where(sine, amp, 0.0),
-                np.where(square, amp, 0.0),
-                np.where(sine, amp * w, 0.0),
-                np.where(sine, -amp * w * w, 0.0),
-                np.asarray(self.phase_origins, dtype=float),
-                np.asarray(self.offsets, dtype=float),
-            ]
-        )
+        return _coefficients(self.kinds, self.amplitudes, self.periods, self.phase_origins, self.offsets)
 
     @classmethod
     def from_segments(
@@ -228,44 +214,71 @@ _FILL_CHUNK = 64  # rows per evaluation chunk of ReferenceGrid
 _BIG = np.int64(2**62)
 
 
-def _grid_segments(ref: SegmentReference, dt: float) -> tuple[NDArray, NDArray]:
-    """Where each segment of ``ref`` starts on the sample grid ``t_j = j dt`` and its
+def _coefficients(kinds, amps, periods, origins, offsets) -> NDArray:
+    """:attr:`SegmentReference.coefficients` of segments given by their arrays (any number)."""
+    w = 2.0 * np.pi / periods
+    sine = kinds == KIND_SINE
+    return np.stack(
+        [
+            w,
+            np.where(sine, amps, 0.0),
+            np.where(kinds == KIND_SQUARE, amps, 0.0),
+            np.where(sine, amps * w, 0.0),
+            np.where(sine, -amps * w * w, 0.0),
+            np.asarray(origins, dtype=float),
+            np.asarray(offsets, dtype=float),
+        ]
+    )
+
+
+def _grid_tables(refs: Sequence[SegmentReference], dt: float) -> list[tuple[NDArray, NDArray]]:
+    """For each reference, where its segments start on the sample grid ``t_j = j dt`` and their
     coefficients, with a zero segment appended for the time after ``ref.end``.
 
     Segment ``i`` is active at sample ``j`` if ``b[i] <= j < b[i + 1]``, where ``b[i]`` is the first
-    sample with ``j dt >= starts[i]``: exactly the test of :meth:`SegmentReference.__call__`.
-    Cached on the reference per ``dt``.
+    sample with ``j dt >= starts[i]``: exactly the test of :meth:`SegmentReference.__call__`. All
+    references are handled in one batch (a vector env resets many at once).
     """
-    cache = ref.__dict__.setdefault("_grid_cache", {})
-    hit = cache.get(dt)
-    if hit is not None:
-        return hit
-    starts = np.append(ref.starts, ref.end)
+    sizes = np.array([len(ref.starts) + 1 for ref in refs])
+    cat = np.concatenate
+    starts = cat([np.append(ref.starts, ref.end) for ref in refs])
+    zero = [np.zeros(1)]
+    kinds = cat([x for ref in refs for x in (ref.kinds, np.full(1, KIND_CONSTANT))])
+    amps = cat([x for ref in refs for x in (ref.amplitudes, zero[0])])
+    periods = cat([x for ref in refs for x in (ref.periods, np.ones(1))])
+    origins = cat([x for ref in refs for x in (ref.phase_origins, zero[0])])
+    offsets = cat([x for ref in refs for x in (ref.offsets, zero[0])])
+    coefs = _coefficients(kinds, amps, periods, origins, offsets)
     b = np.ceil(starts / dt)
-    b = np.where(np.isfinite(b), b, 2.0**62)
-    b = np.minimum(b, 2.0**62).astype(np.int64)
-    finite = b < _BIG
+    finite = np.isfinite(b) & (b < 2.0**62)
+    b = np.where(finite, b, 2.0**62).astype(np.int64)
     # ceil(start / dt) may be one sample off after rounding; settle it with the exact test.
     b = np.where(finite & ((b - 1) * dt >= starts), b - 1, b)
     b = np.where(finite & (b * dt < starts), b + 1, b)
-    b[0] = -_BIG  # before the first start, the first segment applies
-    coefs = np.concatenate([ref.coefficients, np.zeros((7, 1))], axis=1)
-    cache[dt] = hit = (b, coefs)
-    return hit
+    ends = np.cumsum(sizes).tolist()
+    out = []
+    lo = 0
+    for hi in ends:
+        b[lo] = -_BIG  # before the first start, the first segment applies
+        out.append((b[lo:hi], coefs[:, lo:hi]))
+        lo = hi
+    return out
 
 
-def _segment_grid(refs: Sequence[SegmentReference], j0: NDArray, width: int, n_deriv: int, dt: float):
+def _segment_grid(
+    tables: Sequence[tuple[NDArray, NDArray]], j0: NDArray, width: int, n_deriv: int, dt: float
+):
     """``z`` at samples ``j0[r] .. j0[r] + width - 1`` of each reference, and ``dz``, ``ddz`` at
     the first ``n_deriv`` of them: :func:`segment_values` with each segment's coefficients
     repeated over the samples where it is active (no per-sample search)."""
-    bounds, coefs = zip(*(_grid_segments(ref, dt) for ref in refs), strict=True)
+    bounds, coefs = zip(*tables, strict=True)
     sizes = [len(b) for b in bounds]
     b = np.concatenate(bounds)
     lo = np.repeat(j0, sizes)
     hi = lo + width
     b_next = np.concatenate([np.append(x[1:], _BIG) for x in bounds])
     counts = np.clip(b_next, lo, hi) - np.clip(b, lo, hi)
-    c = np.repeat(np.concatenate(coefs, axis=1), counts, axis=1).reshape(7, len(refs), width)
+    c = np.repeat(np.concatenate(coefs, axis=1), counts, axis=1).reshape(7, len(tables), width)
     t = (j0[:, None] + np.arange(width)) * dt
     w, a_sine, a_square, aw, aww, origin, offset = c
     phase = w * (t - origin)
@@ -304,15 +317,20 @@ class ReferenceGrid:
     def __init__(self, n: int, dt: float, stride: int, points: int, window: int):
         self.n, self.dt, self.stride, self.points, self.window = n, dt, stride, points, window
         self.span = stride * points
-        self.z = np.zeros((n, window + self.span))
+        # z_ref in "phase planes": sample j of the window is zp[r, j % stride, j // stride], so
+        # that the sample now and the preview points, stride samples apart, are contiguous.
+        self._planes = -(-(window + self.span) // stride) + 1
+        self.zp = np.zeros((n, stride, self._planes))
         self.dz = np.zeros((n, window))
         self.ddz = np.zeros((n, window))
         self.j0 = np.zeros(n, dtype=np.int64)
         self.limit = np.zeros(n, dtype=np.int64)  # samples of the current window evaluated
         self.refs: list[Reference | None] = [None] * n
+        self._tables: list[tuple[NDArray, NDArray] | None] = [None] * n  # per SegmentReference row
         self._rows = np.arange(n)
         # view[r, c] = z[r, c : c + span + 1 : stride]: the sample now and the preview points.
-        self._view = np.lib.stride_tricks.sliding_window_view(self.z, self.span + 1, axis=1)[:, :, ::stride]
+        # view[r, j % stride, j // stride] = z_ref at samples j, j + stride, ..., j + span.
+        self._view = np.lib.stride_tricks.sliding_window_view(self.zp, points + 1, axis=2)
 
     def assign(
         self, rows: Sequence[int], refs: Sequence[Reference], start: int = 0, first: int | None = None
@@ -320,30 +338,42 @@ class ReferenceGrid:
         """Give ``rows`` new references and evaluate their windows from sample ``start``; only
         ``first`` samples of the first window (all by default) are evaluated, so that an episode
         that ends early has not paid for a long window."""
+        seg = [(r, ref) for r, ref in zip(rows, refs, strict=True) if isinstance(ref, SegmentReference)]
+        tables = _grid_tables([ref for _, ref in seg], self.dt) if seg else []
         for r, ref in zip(rows, refs, strict=True):
             self.refs[r] = ref
+            self._tables[r] = None
+        for (r, _), table in zip(seg, tables, strict=True):
+            self._tables[r] = table
         self._fill(np.asarray(rows, dtype=np.intp), np.full(len(rows), start, dtype=np.int64), first)
 
     def _fill(self, rows: NDArray, j0: NDArray, first: int | None = None) -> None:
         refs = [self.refs[r] for r in rows]
         n = self.window if first is None else min(first, self.window)
         width = n + self.span
-        if all(isinstance(ref, SegmentReference) for ref in refs):
+        tables = [self._tables[r] for r in rows]
+        if all(table is not None for table in tables):
             # In chunks of rows, so that the temporaries stay in the cache.
             for a in range(0, len(rows), _FILL_CHUNK):
                 b = a + _FILL_CHUNK
-                z, dz, ddz = _segment_grid(refs[a:b], j0[a:b], width, n, self.dt)
-                self.z[rows[a:b], :width] = z
+                z, dz, ddz = _segment_grid(tables[a:b], j0[a:b], width, n, self.dt)
+                self._store_z(rows[a:b], z)
                 self.dz[rows[a:b], :n] = dz
                 self.ddz[rows[a:b], :n] = ddz
         else:
             t = (j0[:, None] + np.arange(width)) * self.dt
             z, dz, ddz = evaluate_references(refs, t)
-            self.z[rows, :width] = z
+            self._store_z(rows, z)
             self.dz[rows, :n] = dz[:, :n]
             self.ddz[rows, :n] = ddz[:, :n]
         self.j0[rows] = j0
         self.limit[rows] = n
+
+    def _store_z(self, rows: NDArray, z: NDArray) -> None:
+        st, m = self.stride, self._planes
+        padded = np.zeros((len(rows), st * m))
+        padded[:, : z.shape[1]] = z
+        self.zp[rows] = padded.reshape(len(rows), m, st).transpose(0, 2, 1)
 
     def lookup(self, k: NDArray, rows: NDArray | None = None) -> tuple[NDArray, NDArray, NDArray, NDArray]:
         """``(z_now, dz_now, ddz_now, preview)`` at samples ``k`` (one per row of ``rows``, default
@@ -359,7 +389,12 @@ class ReferenceGrid:
                 raise RuntimeError("a shared reference row needs a window covering the episode")
             self._fill(sr, k[stale])
             c = k - self.j0[rows]
-        block = self._view[rows, c]
+        c0 = c[0]
+        if len(rows) == self.n and (c == c0).all() and (rows == self._rows).all():
+            # Envs in step with each other (all started together): slices, no gather.
+            block = self._view[:, c0 % self.stride, c0 // self.stride].copy()
+            return block[:, 0], self.dz[:, c0].copy(), self.ddz[:, c0].copy(), block[:, 1:]
+        block = self._view[rows, c % self.stride, c // self.stride]
         return block[:, 0], self.dz[rows, c], self.ddz[rows, c], block[:, 1:]
 
     def lookup_one(self, k: int) -> tuple[float, float, float, NDArray]:
@@ -368,12 +403,13 @@ class ReferenceGrid:
         if c >= self.limit[0]:
             self._fill(np.zeros(1, dtype=np.intp), np.array([k], dtype=np.int64))
             c = 0
-        z = self.z[0]
+        plane = self.zp[0, c % self.stride]
+        m = c // self.stride
         return (
-            float(z[c]),
+            float(plane[m]),
             float(self.dz[0, c]),
             float(self.ddz[0, c]),
-            z[c + self.stride : c + self.span + 1 : self.stride],
+            plane[m + 1 : m + 1 + self.points],
         )
 
 
@@ -483,22 +519,37 @@ def random_segments(
     square_amplitude_max = _num(square_amplitude_max, "reference.square_amplitude_max", 0.0, Z_LIMIT)
     period_min = _num(period_min, "reference.period_min", 1e-2, 1e6)
     period_max = _num(period_max, "reference.period_max", period_min, 1e6)
-    # The arrays from_segments would build from these segments, without re-validating values
-    # that are in range by construction (a reset of the vector env draws thousands of these).
-    starts, kinds, amps, periods = [], [], [], []
-    t = 0.0
-    while t < duration:
-        is_sine = rng.random() < 0.5
-        amp = rng.uniform(0.0, sine_amplitude_max if is_sine else square_amplitude_max)
-        period = rng.uniform(period_min, period_max)
-        starts.append(t)
-        kinds.append(KIND_SINE if is_sine else KIND_SQUARE)
-        amps.append(amp)
-        periods.append(period)
-        t += period
-    a = np.asarray
+    # The draws are, per segment: U[0, 1) for the kind, then the amplitude and the period, each
+    # ``low + (high - low) U[0, 1)`` (what Generator.uniform computes). They are taken as one
+    # block from a copy of the generator's state; the generator then advances by exactly the
+    # draws used, so the stream is that of the segment-by-segment loop and the arrays are
+    # those from_segments would build (a reset of the vector env draws thousands of these).
+    if not duration > 0.0:
+        raise ConfigError("random.segments must be a non-empty list of segments")
+    bitgen = rng.bit_generator
+    saved = bitgen.state
+    n = 3 * (int(duration / period_min) + 2)
+    while True:
+        u = rng.random(n).reshape(-1, 3)
+        periods = period_min + (period_max - period_min) * u[:, 2]
+        ends = np.cumsum(periods)  # sequential sums, as t += period
+        covered = np.flatnonzero(ends >= duration)
+        if covered.size:
+            break
+        bitgen.state = saved
+        n *= 2
+    m = int(covered[0]) + 1
+    bitgen.state = saved
+    rng.random(3 * m)  # consume exactly the draws used
+    is_sine = u[:m, 0] < 0.5
+    amax = np.where(is_sine, sine_amplitude_max, square_amplitude_max)
+    amps = 0.0 + (amax - 0.0) * u[:m, 1]
+    starts = np.concatenate(([0.0], ends[: m - 1]))
+    kinds = np.where(is_sine, KIND_SINE, KIND_SQUARE)
     # Local phase: each segment's time origin is its start.
-    return SegmentReference(a(starts), a(kinds), a(amps), a(periods), a(starts), np.zeros(len(starts)), t)
+    return SegmentReference(
+        starts, kinds, amps, periods[:m].copy(), starts.copy(), np.zeros(m), float(ends[m - 1])
+    )
 
 
 _PARAMS = {
