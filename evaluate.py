@@ -122,6 +122,11 @@ def _run_parser() -> argparse.ArgumentParser:
         help="parallel runs (default: the number of cores); results equal --jobs 1",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--no-trajectories",
+        action="store_true",
+        help="do not save the runs' trajectories beside the database (about 0.6 MB per 90 s run)",
+    )
     return p
 
 
@@ -230,6 +235,7 @@ def main(argv: list[str] | None = None) -> int:
             animate=a.animate,
             jobs=a.jobs,
             progress=not a.no_progress,
+            trajectories=not a.no_trajectories,
         )
         if a.animate and a.no_plots:
             raise UserError("--animate writes into the plots folder; drop --no-plots")

@@ -62,6 +62,7 @@ class EvalOptions:
     animate: bool = False  # also one GIF per run (in ``plots``)
     jobs: int = 1
     progress: bool = True
+    trajectories: bool = True  # save each run's trajectory beside the database
 
 
 @dataclass
@@ -284,7 +285,10 @@ def evaluate(opts: EvalOptions, out: TextIO | None = None) -> EvalSummary:
                 for result in workers.imap_unordered(run_episode, tasks):
                     t = result.task
                     try:
-                        row_id = store.add_run(_record(result, evaluation, version), result.trajectory)
+                        row_id = store.add_run(
+                            _record(result, evaluation, version),
+                            result.trajectory if opts.trajectories else None,
+                        )
                     except StoreError as exc:
                         raise UserError(str(exc)) from None
                     index_of[row_id] = t.index
@@ -314,7 +318,10 @@ def evaluate(opts: EvalOptions, out: TextIO | None = None) -> EvalSummary:
                 partial = getattr(exc, "result", None)  # the run in progress (in this process)
                 if partial is not None and partial.steps:
                     try:
-                        row_id = store.add_run(_record(partial, evaluation, version), partial.trajectory)
+                        row_id = store.add_run(
+                            _record(partial, evaluation, version),
+                            partial.trajectory if opts.trajectories else None,
+                        )
                         index_of[row_id] = partial.task.index
                         summary.kept_partial = True
                     except (StoreError, KeyboardInterrupt):

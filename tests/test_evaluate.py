@@ -655,3 +655,13 @@ def test_module_callable_from_the_current_folder(tmp_path, capsys, monkeypatch):
     (r,) = rows(tmp_path / "lb.sqlite")
     assert r["agent"] == "my_controller:lqr" and r["agent_kind"] == "callable" and r["status"] == "completed"
     assert len(r["agent_config"]["source_sha256"]) == 64
+
+
+def test_no_trajectories(tmp_path, capsys):
+    code, _, err = run(capsys, *base(tmp_path), "--agents", LQR, "--scenarios", "sine", "--duration", "1",
+                       "--no-plots", "--jobs", "1", "--no-trajectories")  # fmt: skip
+    assert code == 0, err
+    (r,) = rows(tmp_path / "lb.sqlite")
+    assert r["trajectory"] is None and not (tmp_path / "lb_runs").exists()
+    code, _, err = run(capsys, "plot", "--db", tmp_path / "lb.sqlite")
+    assert code == 2 and "no stored run with a trajectory" in err
