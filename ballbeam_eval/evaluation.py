@@ -23,7 +23,7 @@ from typing import Any, TextIO
 from ballbeam_env.params import ConfigError
 from ballbeam_eval import leaderboard as lb
 from ballbeam_eval.agent_specs import parse_agents
-from ballbeam_eval.runner import RunResult, RunTask, Workers, result_view, run_episode
+from ballbeam_eval.runner import RunResult, RunTask, WorkerDied, Workers, result_view, run_episode
 from ballbeam_eval.scenarios import Scenario, resolve_scenarios
 from ballbeam_eval.store import Store, StoreError, json_record
 
@@ -295,7 +295,8 @@ def evaluate(opts: EvalOptions, out: TextIO | None = None) -> EvalSummary:
                     summary.errors += result.status == "error"
                     summary.failed += result.status == "failed"
                     summary.plots.extend(result.plots)
-                    views[t.index] = result_view(result)
+                    if opts.plots is not None:  # keep the trajectories only for the comparison figures
+                        views[t.index] = result_view(result)
                     score = f"{result.total:.3f}" if math.isfinite(result.total) else result.status
                     bar.set_postfix_str(f"{t.agent.name} {t.scenario.name} s{t.seed}: {score}", refresh=False)
                     bar.update(1)
@@ -313,6 +314,8 @@ def evaluate(opts: EvalOptions, out: TextIO | None = None) -> EvalSummary:
                     ordered = [views[i] for i in sorted(views)]
                     jobs_ = _comparison_groups(ordered, Path(opts.plots))
                     summary.plots.extend(workers.imap_unordered(_comparison_task, jobs_))
+            except WorkerDied as exc:
+                summary.stopped = str(exc)
             except KeyboardInterrupt as exc:
                 summary.interrupted = True
                 partial = getattr(exc, "result", None)  # the run in progress (in this process)
@@ -328,7 +331,7 @@ def evaluate(opts: EvalOptions, out: TextIO | None = None) -> EvalSummary:
                         pass
     finally:
         bar.close()
-        rows = store.runs(ids=list(index_of)) if index_of else []
+        rows = [r for r in store.runs(evaluation=evaluation) if r["id"] in index_of] if index_of else []
         summary.rows = sorted(rows, key=lambda r: index_of[r["id"]])
         store.close()
         if opts.json_path is not None:

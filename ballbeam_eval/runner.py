@@ -13,6 +13,8 @@ import signal
 import time
 import traceback
 from collections.abc import Callable, Iterator, Mapping, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -21,7 +23,16 @@ import numpy as np
 from ballbeam_eval.agent_specs import LEARNED, AgentError, AgentSpec, build_agent, env_kwargs_for
 from ballbeam_eval.scenarios import Scenario
 
-__all__ = ["RunTask", "RunResult", "RunInterrupted", "Workers", "run_episode", "run_tasks", "TRAJECTORY_KEYS"]
+__all__ = [
+    "WorkerDied",
+    "RunTask",
+    "RunResult",
+    "RunInterrupted",
+    "Workers",
+    "run_episode",
+    "run_tasks",
+    "TRAJECTORY_KEYS",
+]
 
 TRAJECTORY_KEYS = {
     "t": "sample times t_k = k dt, s, shape (n + 1,)",
@@ -332,16 +343,22 @@ def _pool_context():
     return mp.get_context("forkserver" if "forkserver" in methods else "spawn")
 
 
+class WorkerDied(RuntimeError):
+    """A worker process ended without a result (killed, out of memory, a crash in native code)."""
+
+
 class Workers:
     """Runs functions over items, in this process (``jobs == 1``) or in a pool of processes.
 
-    Use as a context manager; leaving it terminates the workers, also on an exception
-    (``KeyboardInterrupt`` included). Functions and items must be picklable.
+    Use as a context manager; leaving it stops the workers, also on an exception
+    (``KeyboardInterrupt`` included). Functions and items must be picklable. A worker that dies
+    raises :class:`WorkerDied` from :meth:`imap_unordered` (a plain ``multiprocessing.Pool`` would
+    wait for its result forever).
     """
 
     def __init__(self, jobs: int = 1):
         self.jobs = max(1, int(jobs))
-        self._pool = None
+        self._executor: ProcessPoolExecutor | None = None
 
     def __enter__(self) -> Workers:
         return self
@@ -352,16 +369,36 @@ class Workers:
             for item in items:
                 yield fn(item)
             return
-        if self._pool is None:
-            self._pool = _pool_context().Pool(processes=self.jobs, initializer=_worker_init)
-        yield from self._pool.imap_unordered(fn, items, chunksize=1)
+        if self._executor is None:
+            self._executor = ProcessPoolExecutor(
+                max_workers=self.jobs, mp_context=_pool_context(), initializer=_worker_init
+            )
+        futures = [self._executor.submit(fn, item) for item in items]
+        try:
+            for future in as_completed(futures):
+                yield future.result()
+        except BrokenProcessPool:
+            raise WorkerDied(
+                "a worker process died without finishing its run (killed, out of memory, or a crash in "
+                "native code)"
+            ) from None
+        finally:
+            for future in futures:
+                future.cancel()
 
     def __exit__(self, exc_type: Any, *exc: Any) -> None:
-        if self._pool is not None:
-            # Every result wanted has been consumed (or the caller gave up): stop the workers.
-            self._pool.terminate()
-            self._pool.join()
-            self._pool = None
+        ex, self._executor = self._executor, None
+        if ex is None:
+            return
+        # Every result wanted has been consumed, or the caller gave up: stop the workers now,
+        # runs in progress included (they ignore SIGINT; the parent decides).
+        procs = list((getattr(ex, "_processes", None) or {}).values())
+        ex.shutdown(wait=False, cancel_futures=True)
+        for p in procs:
+            if p.is_alive():
+                p.terminate()
+        for p in procs:
+            p.join(timeout=5)
 
 
 def run_tasks(tasks: Sequence[RunTask], jobs: int = 1) -> Iterator[RunResult]:

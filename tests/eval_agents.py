@@ -6,6 +6,8 @@ and read only the observation and the :class:`agents.AgentContext`, like a user'
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 from scipy.linalg import solve_continuous_are
 
@@ -65,6 +67,15 @@ class Interrupt(LQR):
         return super().predict(observation, state, episode_start, deterministic)
 
 
+class Die(LQR):
+    """Kills its own process on its 10th step, like a crash in native code."""
+
+    def predict(self, observation, state=None, episode_start=None, deterministic=True):
+        if self.steps >= 10:
+            os._exit(3)
+        return super().predict(observation, state, episode_start, deterministic)
+
+
 def lqr(ctx):
     return LQR(ctx)
 
@@ -83,3 +94,7 @@ def interrupt(ctx):
 
 def not_an_agent(ctx):
     return object()
+
+
+def die(ctx):
+    return Die(ctx)

@@ -665,3 +665,11 @@ def test_no_trajectories(tmp_path, capsys):
     assert r["trajectory"] is None and not (tmp_path / "lb_runs").exists()
     code, _, err = run(capsys, "plot", "--db", tmp_path / "lb.sqlite")
     assert code == 2 and "no stored run with a trajectory" in err
+
+
+def test_a_worker_that_dies_stops_the_evaluation_cleanly(tmp_path, capsys):
+    code, out, err = run(capsys, *base(tmp_path), "--agents", f"{AGENTS}:die", LQR, "--scenarios", "sine",
+                         "--duration", "1", "--no-plots", "--jobs", "2")  # fmt: skip
+    assert code == 1
+    assert "a worker process died" in out and "Traceback" not in err
+    assert all(r["agent"] == LQR for r in rows(tmp_path / "lb.sqlite"))
