@@ -128,6 +128,12 @@ def _check_backend(opts: EvalOptions) -> dict[str, Any]:
         raise UserError(f"unknown backend {opts.backend!r}; available: {list(BACKENDS)}")
     if opts.rig is not None and opts.backend != "rig":
         raise UserError("--rig is for --backend rig")
+    if opts.backend == "rig":
+        from ballbeam_env.backends import RIG_SPECS
+
+        kinds = [s.split(":")[0] for s in RIG_SPECS]
+        if opts.rig is None or opts.rig.split(":")[0] not in kinds:
+            raise UserError(f"--backend rig needs --rig SPEC, one of {list(RIG_SPECS)}; got {opts.rig!r}")
     return {"rig": opts.rig} if opts.rig is not None else {}
 
 

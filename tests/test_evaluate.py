@@ -535,6 +535,8 @@ def test_malformed_scenario_yaml_names_file_line_and_key(tmp_path, capsys, text,
     [
         (["--backend", "moon"], "unknown backend 'moon'; available: ['sim', 'rig']"),
         (["--rig", "emulator"], "--rig is for --backend rig"),
+        (["--backend", "rig"], "--backend rig needs --rig SPEC, one of ['emulator', 'serial:PORT'"),
+        (["--backend", "rig", "--rig", "usb:0"], "got 'usb:0'"),
         (["--duration", "0.015"], "whole number of dt"),
         (["--duration", "-1"], "positive number of seconds"),
         (["--seeds", "x"], "seeds"),
