@@ -8,8 +8,9 @@ Aggregation, from the rows of :class:`~ballbeam_eval.store.Store`:
 2. Over its seeds a group has the mean and standard deviation (population, ``ddof=0``) of each
    score, its best and worst total, and how many runs failed. One failed seed makes the mean
    total infinite: a controller that loses the ball once is not a 90 s controller.
-3. The table keeps, per row label and scenario column, the group with the lowest mean total
-   (the best configuration of the agent seen on that scenario).
+3. The table keeps, per row label and scenario column, the group run on the most seeds and,
+   among those, the one with the lowest mean total (the best configuration of the agent seen on
+   that scenario; a lucky subset of seeds does not beat a full set).
 
 A row label is the agent's name, with `` [no filter]`` when it ran without the safety filter and
 `` @rig`` for the backend; a column is the scenario, with ``[N s]`` when it ran with a horizon
@@ -145,7 +146,7 @@ def aggregate(rows: Iterable[Mapping[str, Any]]) -> list[Entry]:
             order=int((first.get("scenario_config") or {}).get("order", 100)),
         )
         cell = (e.label, e.column)
-        if cell not in best or (e.total_mean, -e.n) < (best[cell].total_mean, -best[cell].n):
+        if cell not in best or (-e.n, e.total_mean) < (-best[cell].n, best[cell].total_mean):
             best[cell] = e
     return list(best.values())
 

@@ -95,6 +95,7 @@ def test_aggregation_mean_spread_failures_and_best_config():
         row(7, "b", "eval_random", 0, 2.0),
         row(8, "b", "eval_random", 1, math.inf, status="failed"),
         row(9, "a", "sine", 0, 9.0, duration=2.0),  # a shorter horizon is its own column
+        row(10, "a", "eval_random", 0, 0.1, hash_="a3"),  # one lucky seed of another config
     ]
     entries = {(e.label, e.column): e for e in aggregate(rows)}
     e = entries[("a", "eval_random")]
