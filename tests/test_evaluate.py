@@ -675,3 +675,16 @@ def test_a_worker_that_dies_stops_the_evaluation_cleanly(tmp_path, capsys):
     assert code == 1
     assert "a worker process died" in out and "Traceback" not in err
     assert all(r["agent"] == LQR for r in rows(tmp_path / "lb.sqlite"))
+
+
+def test_list_and_leaderboard_filters(tmp_path, capsys):
+    code, out, _ = run(capsys, "list")
+    assert code == 0 and "pid_lqr" in out and "eval_random_hw" in out and "module:callable" in out
+    db = tmp_path / "lb.sqlite"
+    code, _, err = run(capsys, *base(tmp_path), "--agents", LQR, PUSH, "--scenarios", "sine", "square",
+                       "--duration", "1", "--no-plots", "--jobs", "1")  # fmt: skip
+    assert code == 0, err
+    code, out, _ = run(
+        capsys, "leaderboard", "--db", db, "--agents", LQR, "--scenarios", "square", "--format", "json"
+    )
+    assert [(e["agent"], e["scenario"]) for e in json.loads(out)] == [(LQR, "square")]
