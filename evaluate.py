@@ -139,6 +139,7 @@ def _leaderboard_parser() -> argparse.ArgumentParser:
     p.add_argument("--agents", nargs="+", metavar="AGENT", help="only these agents")
     p.add_argument("--scenarios", nargs="+", metavar="SCENARIO", help="only these scenarios")
     p.add_argument("--backend", help="only runs on this backend")
+    p.add_argument("--plot", type=Path, metavar="PNG", help="also draw the table as a figure")
     return p
 
 
@@ -198,7 +199,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if command == "leaderboard":
             a = _leaderboard_parser().parse_args(argv)
-            show_leaderboard(a.db or DEFAULT_DB, a.format, _names(a.agents), _names(a.scenarios), a.backend)
+            show_leaderboard(
+                a.db or DEFAULT_DB, a.format, _names(a.agents), _names(a.scenarios), a.backend, plot=a.plot
+            )
             return 0
         if command == "plot":
             a = _plot_parser().parse_args(argv)

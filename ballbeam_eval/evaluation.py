@@ -355,8 +355,13 @@ def evaluate(opts: EvalOptions, out: TextIO | None = None) -> EvalSummary:
             file=out,
         )
         return summary
-    summary.table = lb.pivot_markdown(lb.aggregate(summary.rows))
+    entries = lb.aggregate(summary.rows)
+    summary.table = lb.pivot_markdown(entries)
     print(summary.table, file=out, end="")
+    if opts.plots is not None and entries:
+        from ballbeam_eval.plots import plot_leaderboard
+
+        summary.plots.append(str(plot_leaderboard(entries, Path(opts.plots) / "leaderboard.png")))
     _write_store_table(Path(opts.db))
     n_plots = len(summary.plots)
     cpu = sum(float(r["extra"].get("cpu_time", 0.0)) for r in summary.rows)
@@ -407,8 +412,10 @@ def show_leaderboard(
     scenarios: Sequence[str] | None = None,
     backend: str | None = None,
     out: TextIO | None = None,
+    plot: Path | None = None,
 ) -> Path:
-    """Print the store's leaderboard in ``fmt`` and write ``<db>.md``; return that path."""
+    """Print the store's leaderboard in ``fmt`` and write ``<db>.md`` (and the figure ``plot``);
+    return the Markdown file's path."""
     out = out if out is not None else sys.stdout
     if fmt not in lb.FORMATS:
         raise UserError(f"--format {fmt!r}; allowed: {list(lb.FORMATS)}")
@@ -418,7 +425,17 @@ def show_leaderboard(
         path = _write_store_table(db)
     except StoreError as exc:
         raise UserError(str(exc)) from None
-    print(lb.format_table(lb.aggregate(rows), fmt), file=out, end="")
+    entries = lb.aggregate(rows)
+    print(lb.format_table(entries, fmt), file=out, end="")
+    if plot is not None:
+        if not entries:
+            raise UserError("no runs to plot")
+        from ballbeam_eval.plots import plot_leaderboard
+
+        try:
+            plot_leaderboard(entries, plot)
+        except OSError as exc:
+            raise UserError(f"--plot {plot}: {exc.strerror or exc}") from None
     return path
 
 

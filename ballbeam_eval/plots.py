@@ -272,3 +272,62 @@ def animate_run(
         path, save_all=True, append_images=frames[1:], duration=int(round(1000 / fps)), loop=0, optimize=False
     )
     return path
+
+
+def plot_leaderboard(entries: Sequence[Any], out_path: str | Path, title: str | None = None) -> Path:
+    """The leaderboard as a picture: one panel per scenario, one row per agent with its mean
+    total over seeds (dot, log scale, lower is better) and the range from its best to its worst
+    seed; failed runs are written in red. ``entries`` are :class:`ballbeam_eval.leaderboard.Entry`."""
+    from ballbeam_eval.leaderboard import _order
+
+    plt = _plt()
+    from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
+
+    if not entries:
+        raise ValueError("no leaderboard entries to plot")
+    labels, columns = _order(entries)
+    cells = {(e.label, e.column): e for e in entries}
+    ncol = len(columns)
+    fig, axes = plt.subplots(
+        1, ncol, figsize=(2.7 * ncol + 1.8, 0.36 * len(labels) + 1.5), sharey=True, squeeze=False
+    )
+    for ax, column in zip(axes[0], columns, strict=True):
+        col = [cells[(lab, column)] for lab in labels if (lab, column) in cells]
+        vals = [v for e in col for v in (e.total_best, e.total_worst) if math.isfinite(v) and v > 0]
+        lo, hi = (min(vals) / 1.6, max(vals) * 4.0) if vals else (0.1, 10.0)
+        for i, label in enumerate(labels):
+            e = cells.get((label, column))
+            if e is None:
+                continue
+            color = f"C{i % 10}"
+            if math.isfinite(e.total_mean):
+                if e.n > 1:
+                    ax.plot([e.total_best, e.total_worst], [i, i], color=color, lw=2.0, alpha=0.5)
+                ax.plot(e.total_mean, i, "o", color=color, ms=6)
+                ax.text(
+                    max(e.total_worst, e.total_mean) * 1.12, i, f"{e.total_mean:.3g}", va="center", fontsize=8
+                )
+            else:
+                text = "failed" if e.failed == e.n else f"{e.failed}/{e.n} failed"
+                ax.text(lo * 1.1, i, text, va="center", ha="left", fontsize=8, color="C3")
+        ax.set_xscale("log")
+        ax.set_xlim(lo, hi)
+        ax.xaxis.set_major_locator(LogLocator(base=10, subs=(1.0, 2.0, 5.0)))
+        ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+        ax.xaxis.set_minor_formatter(NullFormatter())
+        ax.set_title(column, fontsize=10)
+        ax.set_xlabel("J_total (log scale)")
+        ax.grid(True, axis="x", which="both", alpha=0.25)
+        ax.grid(True, axis="y", alpha=0.15)
+    axes[0][0].set_yticks(np.arange(len(labels)), labels)
+    axes[0][0].set_ylim(len(labels) - 0.5, -0.5)
+    fig.suptitle(
+        title or "Leaderboard: mean J_total over seeds (lower is better; bars: best to worst seed)",
+        fontsize=11,
+    )
+    fig.tight_layout()
+    out = Path(out_path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out

@@ -108,8 +108,8 @@ def test_runs_land_in_db_json_matches_and_plots_are_written(tmp_path, capsys):
     assert "| agent |" in out and "failed" in out and "sine [2 s]" in out
     assert (tmp_path / "lb.md").read_text().startswith("# BallBeam-v0 leaderboard")
     pngs = sorted(p.name for p in (tmp_path / "plots").glob("*.png"))
-    assert len([p for p in pngs if not p.startswith("compare__")]) == 4
-    assert {"compare__sine__s3.png", "compare__eval_random__s3.png"} <= set(pngs)
+    assert len([p for p in pngs if not p.startswith(("compare__", "leaderboard"))]) == 4
+    assert {"compare__sine__s3.png", "compare__eval_random__s3.png", "leaderboard.png"} <= set(pngs)
     assert all((tmp_path / "plots" / p).stat().st_size > 10_000 for p in pngs)
 
 
@@ -352,6 +352,8 @@ def test_leaderboard_command_formats(tmp_path, capsys):
         else:
             assert e["total_mean"] == pytest.approx(np.mean(totals))
             assert e["total_std"] == pytest.approx(np.std(totals))
+    code, _, err = run(capsys, "leaderboard", "--db", db, "--plot", tmp_path / "lb.png")
+    assert code == 0 and (tmp_path / "lb.png").stat().st_size > 10_000, err
     code, out, err = run(capsys, "leaderboard", "--db", db, "--format", "csv")
     lines = out.strip().splitlines()
     assert lines[0].startswith("agent,label,agent_hash,scenario") and len(lines) == 5
