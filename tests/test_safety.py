@@ -59,6 +59,15 @@ def test_safety_test_every_filtered_agent_stays_below_0_19(name):
     assert np.degrees(np.abs(ep.theta[ep.t > 1.0]).max()) < 60.0
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("name", FILTERED)
+def test_no_safety_violation_on_random_references(name):
+    for seed in range(10):
+        env = gym.make("BallBeam-v0", reference="random")
+        ep = run_episode(agents.make(name), env, seed=seed)
+        assert not ep.terminated and ep.cost["safety"] == 0.0, f"{name}, seed {seed}"
+
+
 def test_without_the_filter_pid_lqr_passes_0_19():
     """The safety test can fail: the nominal PID-LQR drives the ball to the unsafe reference."""
     env = gym.make("BallBeam-v0", reference="constant", level=0.19, duration=20.0)
