@@ -335,12 +335,31 @@ def _one_torch_thread() -> None:
             pass
 
 
+# Imported once by the fork server (a missing one is skipped); torch is left out on purpose.
+_PRELOAD = [
+    "__main__",
+    "gymnasium",
+    "ballbeam_env",
+    "agents",
+    "agents.classical",
+    "agents.safety",
+    "ballbeam_eval.runner",
+    "ballbeam_eval.plots",
+    "matplotlib.pyplot",
+]
+
+
 def _pool_context():
     import multiprocessing as mp
 
     methods = mp.get_all_start_methods()
-    # forkserver: workers start from a clean process (no torch threads or open files inherited).
-    return mp.get_context("forkserver" if "forkserver" in methods else "spawn")
+    if "forkserver" not in methods:
+        return mp.get_context("spawn")
+    # forkserver: workers start from a clean process (no torch threads or open files inherited),
+    # forked from a server that has imported the env, the agents and matplotlib once (not torch).
+    ctx = mp.get_context("forkserver")
+    ctx.set_forkserver_preload(_PRELOAD)
+    return ctx
 
 
 class WorkerDied(RuntimeError):
