@@ -317,22 +317,19 @@ def _worker_init() -> None:
     # The parent handles Ctrl-C: it keeps finished runs and stops the workers.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     os.environ.setdefault("OMP_NUM_THREADS", "1")  # one thread per worker for torch policies
-    global _IN_WORKER
-    _IN_WORKER = True
-
-
-_IN_WORKER = False
 
 
 def _one_torch_thread() -> None:
-    """In a worker process, run torch on one thread (the workers already use every core)."""
-    if _IN_WORKER:
-        try:
-            import torch
+    """Run torch policies on one thread, in workers and in this process alike: the workers
+    already use every core, and a different thread count may sum a layer in another order,
+    which would make ``--jobs 1`` and ``--jobs N`` differ in the last bits and then more."""
+    try:
+        import torch
 
+        if torch.get_num_threads() != 1:
             torch.set_num_threads(1)
-        except Exception:  # noqa: BLE001 - torch is optional
-            pass
+    except Exception:  # noqa: BLE001 - torch is optional
+        pass
 
 
 # Imported once by the fork server (a missing one is skipped); torch is left out on purpose.
