@@ -48,6 +48,8 @@ __all__ = [
     "tester",
     "random_segments",
     "make_reference",
+    "make_references",
+    "random_segments_batch",
     "validate_reference_spec",
 ]
 
@@ -239,16 +241,21 @@ def _grid_tables(refs: Sequence[SegmentReference], dt: float) -> list[tuple[NDAr
     sample with ``j dt >= starts[i]``: exactly the test of :meth:`SegmentReference.__call__`. All
     references are handled in one batch (a vector env resets many at once).
     """
-    sizes = np.array([len(ref.starts) + 1 for ref in refs])
-    cat = np.concatenate
-    starts = cat([np.append(ref.starts, ref.end) for ref in refs])
-    zero = [np.zeros(1)]
-    kinds = cat([x for ref in refs for x in (ref.kinds, np.full(1, KIND_CONSTANT))])
-    amps = cat([x for ref in refs for x in (ref.amplitudes, zero[0])])
-    periods = cat([x for ref in refs for x in (ref.periods, np.ones(1))])
-    origins = cat([x for ref in refs for x in (ref.phase_origins, zero[0])])
-    offsets = cat([x for ref in refs for x in (ref.offsets, zero[0])])
-    coefs = _coefficients(kinds, amps, periods, origins, offsets)
+    lengths = [len(ref.starts) for ref in refs]
+    at = np.cumsum(lengths)  # where each reference's extra segment goes
+
+    def column(name: str, extra: Any) -> NDArray:
+        return np.insert(np.concatenate([getattr(ref, name) for ref in refs]), at, extra)
+
+    starts = column("starts", [ref.end for ref in refs])
+    coefs = _coefficients(
+        column("kinds", KIND_CONSTANT),
+        column("amplitudes", 0.0),
+        column("periods", 1.0),
+        column("phase_origins", 0.0),
+        column("offsets", 0.0),
+    )
+    sizes = np.asarray(lengths) + 1
     b = np.ceil(starts / dt)
     finite = np.isfinite(b) & (b < 2.0**62)
     b = np.where(finite, b, 2.0**62).astype(np.int64)
@@ -276,7 +283,9 @@ def _segment_grid(
     b = np.concatenate(bounds)
     lo = np.repeat(j0, sizes)
     hi = lo + width
-    b_next = np.concatenate([np.append(x[1:], _BIG) for x in bounds])
+    b_next = np.empty_like(b)
+    b_next[:-1] = b[1:]
+    b_next[np.cumsum(sizes) - 1] = _BIG  # after a reference's last segment
     counts = np.clip(b_next, lo, hi) - np.clip(b, lo, hi)
     c = np.repeat(np.concatenate(coefs, axis=1), counts, axis=1).reshape(7, len(tables), width)
     t = (j0[:, None] + np.arange(width)) * dt
@@ -377,7 +386,8 @@ class ReferenceGrid:
 
     def lookup(self, k: NDArray, rows: NDArray | None = None) -> tuple[NDArray, NDArray, NDArray, NDArray]:
         """``(z_now, dz_now, ddz_now, preview)`` at samples ``k`` (one per row of ``rows``, default
-        all rows); ``preview`` has shape ``(len(k), points)``."""
+        all rows); ``preview`` has shape ``(len(k), points)``. The arrays may be views of the
+        tables, valid until the next lookup or assign."""
         rows = self._rows if rows is None else rows
         c = k - self.j0[rows]
         stale = c >= self.limit[rows]
@@ -387,13 +397,19 @@ class ReferenceGrid:
             sr = rows[stale]
             if len(np.unique(sr)) != len(sr):
                 raise RuntimeError("a shared reference row needs a window covering the episode")
-            self._fill(sr, k[stale])
+            # Each new window is twice the last (up to ``window``): short episodes stay cheap.
+            ks = k[stale]
+            nxt = np.minimum(2 * self.limit[sr], self.window)
+            for n in np.unique(nxt).tolist():
+                pick = nxt == n
+                self._fill(sr[pick], ks[pick], int(n))
             c = k - self.j0[rows]
         c0 = c[0]
         if len(rows) == self.n and (c == c0).all() and (rows == self._rows).all():
-            # Envs in step with each other (all started together): slices, no gather.
-            block = self._view[:, c0 % self.stride, c0 // self.stride].copy()
-            return block[:, 0], self.dz[:, c0].copy(), self.ddz[:, c0].copy(), block[:, 1:]
+            # Envs in step with each other (all started together): views, no gather. They are
+            # valid until the next lookup or assign; copy them to keep them longer.
+            block = self._view[:, c0 % self.stride, c0 // self.stride]
+            return block[:, 0], self.dz[:, c0], self.ddz[:, c0], block[:, 1:]
         block = self._view[rows, c % self.stride, c // self.stride]
         return block[:, 0], self.dz[rows, c], self.ddz[rows, c], block[:, 1:]
 
@@ -401,7 +417,8 @@ class ReferenceGrid:
         """:meth:`lookup` for row 0 at one sample ``k``, without fancy indexing (one env)."""
         c = k - int(self.j0[0])
         if c >= self.limit[0]:
-            self._fill(np.zeros(1, dtype=np.intp), np.array([k], dtype=np.int64))
+            n = min(2 * int(self.limit[0]), self.window)
+            self._fill(np.zeros(1, dtype=np.intp), np.array([k], dtype=np.int64), n)
             c = 0
         plane = self.zp[0, c % self.stride]
         m = c // self.stride
@@ -515,41 +532,90 @@ def random_segments(
     amplitude U[0, square_amplitude_max]; its period is U[period_min, period_max]; time restarts
     at 0 in each segment. Draws come from ``rng`` only.
     """
+    return random_segments_batch(
+        [rng], duration, sine_amplitude_max, square_amplitude_max, period_min, period_max
+    )[0]
+
+
+def random_segments_batch(
+    rngs: Sequence[np.random.Generator],
+    duration: float = 90.0,
+    sine_amplitude_max: float = 0.15,
+    square_amplitude_max: float = 0.10,
+    period_min: float = 6.0,
+    period_max: float = 10.0,
+) -> list[SegmentReference]:
+    """:func:`random_segments` for several generators at once (a vector env's resets): reference
+    ``i`` is drawn from ``rngs[i]`` exactly as ``random_segments(rngs[i], ...)`` would draw it."""
     sine_amplitude_max = _num(sine_amplitude_max, "reference.sine_amplitude_max", 0.0, Z_LIMIT)
     square_amplitude_max = _num(square_amplitude_max, "reference.square_amplitude_max", 0.0, Z_LIMIT)
     period_min = _num(period_min, "reference.period_min", 1e-2, 1e6)
     period_max = _num(period_max, "reference.period_max", period_min, 1e6)
-    # The draws are, per segment: U[0, 1) for the kind, then the amplitude and the period, each
-    # ``low + (high - low) U[0, 1)`` (what Generator.uniform computes). They are taken as one
-    # block from a copy of the generator's state; the generator then advances by exactly the
-    # draws used, so the stream is that of the segment-by-segment loop and the arrays are
-    # those from_segments would build (a reset of the vector env draws thousands of these).
     if not duration > 0.0:
         raise ConfigError("random.segments must be a non-empty list of segments")
-    bitgen = rng.bit_generator
-    saved = bitgen.state
+    # The draws are, per segment: U[0, 1) for the kind, then the amplitude and the period, each
+    # ``low + (high - low) U[0, 1)`` (what Generator.uniform computes). They are taken as one
+    # block from a copy of each generator's state; the generator then advances by exactly the
+    # draws used, so the stream is that of the segment-by-segment loop and the arrays are those
+    # from_segments would build from its segments.
+    saved = [rng.bit_generator.state for rng in rngs]
     n = 3 * (int(duration / period_min) + 2)
     while True:
-        u = rng.random(n).reshape(-1, 3)
-        periods = period_min + (period_max - period_min) * u[:, 2]
-        ends = np.cumsum(periods)  # sequential sums, as t += period
-        covered = np.flatnonzero(ends >= duration)
-        if covered.size:
+        u = np.stack([rng.random(n) for rng in rngs]).reshape(len(rngs), -1, 3)
+        periods = period_min + (period_max - period_min) * u[:, :, 2]
+        ends = np.cumsum(periods, axis=1)  # sequential sums, as t += period
+        covered = ends >= duration
+        if covered[:, -1].all():
             break
-        bitgen.state = saved
+        for rng, state in zip(rngs, saved, strict=True):
+            rng.bit_generator.state = state
         n *= 2
-    m = int(covered[0]) + 1
-    bitgen.state = saved
-    rng.random(3 * m)  # consume exactly the draws used
-    is_sine = u[:m, 0] < 0.5
-    amax = np.where(is_sine, sine_amplitude_max, square_amplitude_max)
-    amps = 0.0 + (amax - 0.0) * u[:m, 1]
-    starts = np.concatenate(([0.0], ends[: m - 1]))
+    counts = (np.argmax(covered, axis=1) + 1).tolist()
+    is_sine = u[:, :, 0] < 0.5
+    amps = 0.0 + (np.where(is_sine, sine_amplitude_max, square_amplitude_max) - 0.0) * u[:, :, 1]
     kinds = np.where(is_sine, KIND_SINE, KIND_SQUARE)
-    # Local phase: each segment's time origin is its start.
-    return SegmentReference(
-        starts, kinds, amps, periods[:m].copy(), starts.copy(), np.zeros(m), float(ends[m - 1])
-    )
+    starts = np.concatenate((np.zeros((len(rngs), 1)), ends[:, :-1]), axis=1)
+    out = []
+    for r, (rng, state, m) in enumerate(zip(rngs, saved, counts, strict=True)):
+        rng.bit_generator.state = state
+        rng.random(3 * m)  # consume exactly the draws used
+        st = starts[r, :m].copy()
+        # Local phase: each segment's time origin is its start.
+        out.append(
+            SegmentReference(
+                st,
+                kinds[r, :m].copy(),
+                amps[r, :m].copy(),
+                periods[r, :m].copy(),
+                st.copy(),
+                np.zeros(m),
+                float(ends[r, m - 1]),
+            )
+        )
+    return out
+
+
+def make_references(
+    spec: Any, rngs: Sequence[np.random.Generator], duration: float, params: Mapping[str, Any] | None = None
+) -> list[Reference]:
+    """:func:`make_reference` for several generators (a vector env's resets): the same references,
+    a ``"random"`` one drawn for all of them in one batch."""
+    name, named = spec, dict(params or {})
+    if isinstance(spec, Mapping) and "segments" not in spec and spec.get("kind") == "random":
+        named = {**{k: v for k, v in spec.items() if k != "kind"}, **named}
+        name = "random"
+    if isinstance(name, str) and name == "random":
+        _check_named_params(name, named)
+        return list(random_segments_batch(rngs, duration, **named))
+    return [make_reference(spec, rng, duration, params) for rng in rngs]
+
+
+def _check_named_params(spec: str, params: Mapping[str, Any]) -> None:
+    unknown = sorted(set(params) - _PARAMS[spec])
+    if unknown:
+        raise ConfigError(
+            f"unknown parameter(s) {unknown} for reference {spec!r}; allowed: {sorted(_PARAMS[spec])}"
+        )
 
 
 _PARAMS = {
@@ -610,11 +676,7 @@ def make_reference(
                 f"unknown reference {spec!r}; known: {list(REFERENCE_NAMES)}, "
                 "a mapping with 'segments', or a callable t -> (z, dz, ddz)"
             )
-        unknown = sorted(set(params) - _PARAMS[spec])
-        if unknown:
-            raise ConfigError(
-                f"unknown parameter(s) {unknown} for reference {spec!r}; allowed: {sorted(_PARAMS[spec])}"
-            )
+        _check_named_params(spec, params)
         if spec == "sine":
             return sine(**params)
         if spec == "square":

@@ -28,7 +28,13 @@ from ballbeam_env.backends.sim import measure, randomized_params
 from ballbeam_env.config import EnvConfig, check_x0
 from ballbeam_env.env import StepScore, reference_is_random
 from ballbeam_env.observer import ekf_predict_components, ekf_update_components, measurement_variances
-from ballbeam_env.references import ReferenceGrid, evaluate_references, grid_stride, make_reference
+from ballbeam_env.references import (
+    ReferenceGrid,
+    evaluate_references,
+    grid_stride,
+    make_reference,
+    make_references,
+)
 
 __all__ = ["BallBeamVectorEnv"]
 
@@ -313,10 +319,11 @@ class BallBeamVectorEnv(VectorEnv):
         cfg = self.config
         rows = np.asarray(rows, dtype=np.intp)
         if self._random_ref:
-            for i in rows:
-                self._refs[i] = make_reference(
-                    cfg.reference, self._rngs[i], self._horizon, cfg.reference_params
-                )
+            refs = make_references(
+                cfg.reference, [self._rngs[i] for i in rows], self._horizon, cfg.reference_params
+            )
+            for i, ref in zip(rows, refs, strict=True):
+                self._refs[i] = ref
             if self._grid is not None:
                 self._grid.assign(rows, [self._refs[i] for i in rows], first=_FIRST_WINDOW)
         if cfg.randomize.active:
@@ -347,6 +354,7 @@ class BallBeamVectorEnv(VectorEnv):
         self._esum[rows] = 0.0
         self._unsafe[rows] = False
         ref = self._lookup(self._k[rows], rows)
+        self._ref = tuple(np.array(comp) for comp in self._ref)  # (they may be views of the tables)
         for comp, v in zip(self._ref, ref, strict=True):
             comp[rows] = v
         z, th = self._x[0][rows], self._x[2][rows]

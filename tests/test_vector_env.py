@@ -262,3 +262,55 @@ def test_sb3_adapter_trains_and_reports_terminal_observations():
     model.learn(64)
     action, _ = model.predict(obs, deterministic=True)
     assert action.shape == (2, 1)
+
+
+def test_random_reference_draws_are_the_segment_by_segment_loop():
+    """random_segments takes its draws as one block: the same numbers, and the generator ends
+    where the course's loop (kind, amplitude, period per segment) leaves it."""
+    from ballbeam_env.references import KIND_SINE, KIND_SQUARE, random_segments
+
+    for seed in range(20):
+        for duration in (92.0, 5.0, 0.3):
+            rng, loop = np.random.default_rng(seed), np.random.default_rng(seed)
+            ref = random_segments(rng, duration)
+            starts, kinds, amps, periods, t = [], [], [], [], 0.0
+            while t < duration:
+                is_sine = loop.random() < 0.5
+                amps.append(loop.uniform(0.0, 0.15 if is_sine else 0.10))
+                periods.append(loop.uniform(6.0, 10.0))
+                kinds.append(KIND_SINE if is_sine else KIND_SQUARE)
+                starts.append(t)
+                t += periods[-1]
+            np.testing.assert_array_equal(ref.starts, starts)
+            np.testing.assert_array_equal(ref.phase_origins, starts)
+            np.testing.assert_array_equal(ref.kinds, kinds)
+            np.testing.assert_array_equal(ref.amplitudes, amps)
+            np.testing.assert_array_equal(ref.periods, periods)
+            assert ref.end == t
+            assert rng.random() == loop.random()  # the stream goes on identically
+    # Drawn for several generators at once (the vector env's resets): the same references.
+    from ballbeam_env.references import random_segments_batch
+
+    batch = random_segments_batch([np.random.default_rng(s) for s in range(8)], 92.0)
+    for s, ref in enumerate(batch):
+        one = random_segments(np.random.default_rng(s), 92.0)
+        for f in ("starts", "kinds", "amplitudes", "periods", "phase_origins", "offsets"):
+            np.testing.assert_array_equal(getattr(ref, f), getattr(one, f))
+        assert ref.end == one.end
+
+
+def test_preview_is_the_reference_of_the_future_samples():
+    """Preview point i at step k is z_ref at sample k + i (h / n) / dt: the value that sample's
+    observation shows as z_ref now (and the score uses), to the bit."""
+    env = gym.make("BallBeam-v0", reference="square", period=2.0, x0=[0.0, 0.0, 0.0, 0.0])
+    spec = env.unwrapped.obs_spec
+    stride = 5  # 2 s / 40 points = 0.05 s = 5 samples
+    obs, _ = env.reset(seed=0)
+    history = [obs]
+    for _ in range(600):
+        obs, *_ = env.step(np.zeros(1, np.float32))
+        history.append(obs)
+    history = np.array(history)
+    now = history[:, spec.ref.start]
+    for k in range(0, 400, 7):
+        np.testing.assert_array_equal(history[k, spec.preview], now[k + stride : k + 201 : stride])
