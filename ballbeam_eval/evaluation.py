@@ -129,11 +129,18 @@ def _check_backend(opts: EvalOptions) -> dict[str, Any]:
     if opts.rig is not None and opts.backend != "rig":
         raise UserError("--rig is for --backend rig")
     if opts.backend == "rig":
-        from ballbeam_env.backends import RIG_SPECS
+        from ballbeam_env.backends import RIG_SPECS, parse_rig_spec
 
         kinds = [s.split(":")[0] for s in RIG_SPECS]
-        if opts.rig is None or opts.rig.split(":")[0] not in kinds:
-            raise UserError(f"--backend rig needs --rig SPEC, one of {list(RIG_SPECS)}; got {opts.rig!r}")
+        try:
+            rig = parse_rig_spec(opts.rig)[0] if opts.rig is not None else None
+        except ValueError as exc:
+            raise UserError(f"--rig {opts.rig!r}: {exc}") from None
+        if rig is None or rig.split(":")[0] not in kinds:
+            raise UserError(
+                f"--backend rig needs --rig SPEC, one of {list(RIG_SPECS)} (options may follow: "
+                f"emulator,u_max=3); got {opts.rig!r}"
+            )
     return {"rig": opts.rig} if opts.rig is not None else {}
 
 

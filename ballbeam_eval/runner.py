@@ -246,11 +246,13 @@ def _is_filtered(agent: Any) -> bool:
 def _rig_limits(kwargs: dict[str, Any], options: Mapping[str, Any]) -> dict[str, Any]:
     """On a rig, the env's voltage limit is the rig's (lower) one, so that the agent's context and
     the score agree with what the rig applies."""
+    from ballbeam_env.backends import parse_rig_spec
     from ballbeam_env.backends.rig import RigConfig
     from ballbeam_env.params import LimitParams
 
     limits = dict(kwargs.get("limits") or {})
-    rig_max = float(options.get("u_max", RigConfig.u_max))
+    spec_options = parse_rig_spec(options["rig"])[1] if isinstance(options.get("rig"), str) else {}
+    rig_max = float(options.get("u_max", spec_options.get("u_max", RigConfig.u_max)))
     limits["u_max"] = min(float(limits.get("u_max", LimitParams.u_max)), rig_max)
     return {**kwargs, "limits": limits}
 

@@ -539,6 +539,7 @@ def test_malformed_scenario_yaml_names_file_line_and_key(tmp_path, capsys, text,
         (["--rig", "emulator"], "--rig is for --backend rig"),
         (["--backend", "rig"], "--backend rig needs --rig SPEC, one of ['emulator', 'serial:PORT'"),
         (["--backend", "rig", "--rig", "usb:0"], "got 'usb:0'"),
+        (["--backend", "rig", "--rig", "emulator,latency"], "must be key=value"),
         (["--duration", "0.015"], "whole number of dt"),
         (["--duration", "-1"], "positive number of seconds"),
         (["--seeds", "x"], "seeds"),
@@ -626,13 +627,13 @@ def test_rig_emulator_backend(tmp_path, capsys):
     code, out, err = run(
         capsys,
         *base(tmp_path),
-        "--backend", "rig", "--rig", "emulator", "--agents", LQR, "--scenarios", "sine_hw",
+        "--backend", "rig", "--rig", "emulator,u_max=4", "--agents", LQR, "--scenarios", "sine_hw",
         "--seeds", "0", "--duration", "2", "--no-plots", "--jobs", "2",
     )  # fmt: skip
     assert code == 0, err
     (r,) = rows(tmp_path / "lb.sqlite")
-    assert r["backend"] == "rig" and r["backend_options"] == {"rig": "emulator"}
-    assert r["status"] == "completed" and r["steps"] == 200 and r["extra"]["u_max"] == 5.0
+    assert r["backend"] == "rig" and r["backend_options"] == {"rig": "emulator,u_max=4"}
+    assert r["status"] == "completed" and r["steps"] == 200 and r["extra"]["u_max"] == 4.0
     with Store(tmp_path / "lb.sqlite", create=False) as s:
         traj = s.trajectory(r)
     assert "state" not in traj and traj["measurement"].shape == (201, 2)
