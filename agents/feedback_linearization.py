@@ -26,7 +26,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from agents.base import ClassicalAgent, register_agent
-from agents.common import ReferenceDerivatives, VoltageRamp, check_number, check_vector
+from agents.common import ReferenceDerivatives, VoltageRamp, check_number, check_vector, servo_angle_interval
 from ballbeam_env.params import ConfigError, PlantParams
 
 __all__ = ["FLAgent", "FLConfig", "output_derivatives", "gains_from_poles"]
@@ -99,7 +99,7 @@ class FLConfig:
     mu_s: float | None = None  # static friction coefficient (None: the plant's)
     mu_r: float | None = None  # rolling friction coefficient (None: the plant's)
     v_rest: float = 1e-3  # |dz| below this counts as at rest (friction variant), m/s
-    theta_limit: float = math.radians(56.0)  # angle beyond which no further tilt is commanded, rad
+    theta_limit: float = math.radians(56.0)  # never drive the servo past +-this, rad
     jerk_max: float = 2.0  # larger differences of ddz_ref are discontinuities, m/s^3
     v_sat_initial: float = 0.5  # eq. (19) ramp start, V
     v_sat_rate: float = 2.5  # eq. (19) ramp slope, V/s
@@ -173,8 +173,6 @@ class FLAgent(ClassicalAgent):
         if abs(lg) < 1e-6:
             return 0.0
         u = (v - float(lf4)) / lg
-        th = x[2]
-        # Do not push the servo further past its range (the linearisation degrades near 90 deg).
-        if (th > c.theta_limit and u > 0.0) or (th < -c.theta_limit and u < 0.0):
-            u = 0.0
-        return self._ramp(u, obs[self.obs_spec.time])
+        # Keep the servo inside +-theta_limit (the linearisation degrades towards 90 deg).
+        lo, hi = servo_angle_interval(x[2], x[3], p, c.theta_limit)
+        return self._ramp(min(max(u, lo), hi), obs[self.obs_spec.time])

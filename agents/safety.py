@@ -307,7 +307,7 @@ class SafetyFilter(Agent):
             u_nom = 0.0
         u_nom = min(max(u_nom, -self.context.u_max), self.context.u_max)
         u, feasible = self.safe_input(x, u_nom)
-        if u != u_nom:
+        if abs(u - u_nom) > 1e-6:  # (not float32 rounding at a bound the agent already met)
             st["interventions"] += 1
             st["max_correction"] = max(st["max_correction"], abs(u - u_nom))
         if not feasible:
