@@ -28,8 +28,10 @@ exponential-CBF cascade (Nguyen and Sreenath 2016; Xiao and Belta 2019) with rat
     psi_2 = -s zeta3 + (l1 + l2) h' + l1 l2 h - [s=-1] D
     psi_3 = -s zeta4 - (l1 + l2) s zeta3 + l1 l2 h' - [s=-1] (l1 + l2) D + l3 psi_2
 
-and enforces ``d psi_3/dt + l4 psi_3 >= 0``, affine in ``u`` with the coefficient ``-s lg``, which
-never vanishes. The neglected term ``d`` enters every level with the sign ``+s``: it is
+and enforces ``d psi_3/dt + l4 psi_3 >= 0`` with ``d`` at its worst (0 for ``s = +1``, ``D`` for
+``s = -1``), affine in ``u`` with the coefficient ``-s lg``, which never vanishes. Defaults:
+``l = (3, 3, 10, 40)`` 1/s (slow outer rates bound the approach to the wall; fast inner ones leave
+the servo free away from it), ``W = 10`` rad/s, angle rates ``(20, 20)`` 1/s. The neglected term ``d`` enters every level with the sign ``+s``: it is
 ``>= 0``, so it can only help against the upper wall (``s = +1``); against the lower wall it is
 bounded by ``D = (5/7)(L/2 + z_max)(r_g/L)^2 W^2``, because a second barrier keeps the servo
 rate ``|dtheta| <= W`` (exact, relative degree 1). A third keeps ``|theta| <= theta_max``
@@ -44,8 +46,8 @@ with a zero-order hold; z_max = 0.18 m leaves 1 cm of the score's 0.19 m for sam
 estimation), (iv) the filtered voltage meets every constraint within ``|u| <= u_max`` at all
 times, and (v) ``psi_1, psi_2, psi_3 >= 0``, ``|dtheta| <= W`` and the angle cascade are
 non-negative at the start, then ``|z| <= z_max``, ``|dtheta| <= W`` and ``|theta| <= theta_max``
-for all time (forward invariance of the cascaded safe set). Started outside it, each violated
-``psi`` grows back exponentially (rate ``l4``, then ``l3``, ...) while the constraints are feasible,
+for all time (forward invariance of the cascaded safe set). Started outside it, the negative part
+of each ``psi`` decays exponentially (rate ``l4``, then ``l3``, ...) while the constraints are feasible,
 so the state returns to the safe set instead of the filter failing. When the constraints cannot
 all be met within ``|u| <= u_max`` the filter keeps them in the priority order position walls,
 servo rate, servo angle, and records an infeasible step in :attr:`SafetyFilter.stats`.
