@@ -153,7 +153,8 @@ def test_wraps_a_policy_with_only_predict_and_batches():
     obs = np.stack([obs_at([0.0, 0.0, 0.0, 0.0]), obs_at([0.17, 0.1, 0.2, 0.0])])
     a, _ = f.predict(obs)
     assert a.shape == (2, 1)
-    assert a[0, 0] == np.float32(10.0) or a[0, 0] < 10.0  # rate bound may trim from rest
+    # At rest the servo-rate barrier alone binds: K u / tau <= k W, u <= 40 * 10 * 0.025 / 1.5 V.
+    assert float(a[0, 0]) == pytest.approx(40.0 * 10.0 * CTX.plant.tau / CTX.plant.K, rel=1e-6)
     assert a[1, 0] < 0.0  # near the wall and moving out: tilt back
 
 
