@@ -153,8 +153,12 @@ def test_wraps_a_policy_with_only_predict_and_batches():
     obs = np.stack([obs_at([0.0, 0.0, 0.0, 0.0]), obs_at([0.17, 0.1, 0.2, 0.0])])
     a, _ = f.predict(obs)
     assert a.shape == (2, 1)
-    # At rest the servo-rate barrier alone binds: K u / tau <= k W, u <= 40 * 10 * 0.025 / 1.5 V.
-    assert float(a[0, 0]) == pytest.approx(40.0 * 10.0 * CTX.plant.tau / CTX.plant.K, rel=1e-6)
+    # At rest at the centre two bounds act on 10 V: the servo rate (K u / tau <= k W, 6.67 V) and,
+    # tighter, the angle cascade (K u / tau <= m1 m2 theta_max, 6.52 V).
+    cfg = SafetyConfig()
+    rate = cfg.rate_gain * cfg.rate_max * CTX.plant.tau / CTX.plant.K
+    angle = cfg.theta_rates[0] * cfg.theta_rates[1] * cfg.theta_max * CTX.plant.tau / CTX.plant.K
+    assert float(a[0, 0]) == pytest.approx(min(rate, angle), rel=1e-6)
     assert a[1, 0] < 0.0  # near the wall and moving out: tilt back
 
 
