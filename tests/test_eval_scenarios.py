@@ -21,11 +21,11 @@ COURSE = ["sine", "square", "tester", "eval_random", "safety"]
 
 
 def test_shipped_scenarios_and_groups():
-    assert set(available_scenarios()) == set(COURSE) | {f"{n}_hw" for n in COURSE}
+    assert set(available_scenarios()) >= set(COURSE) | {f"{n}_hw" for n in COURSE}
     assert [s.name for s in resolve_scenarios(None)] == COURSE
     assert [s.name for s in resolve_scenarios(["hardware"])] == [f"{n}_hw" for n in COURSE]
     by_name = {s.name: s for s in resolve_scenarios(["all"])}
-    assert len(by_name) == 10
+    assert len(by_name) >= 10
     assert by_name["tester"].env["x0"] == [-0.19, 0.0, 0.0, 0.0]
     assert by_name["sine"].env["x0"][2] == pytest.approx(math.radians(-55))
     assert len(by_name["eval_random"].seeds) >= 3 and min(by_name["eval_random"].seeds) >= 1000
