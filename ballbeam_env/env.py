@@ -174,7 +174,9 @@ class BallBeamEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
     ``plant_params``, ``ekf``, ``weights``, ``limits``, ``hardware`` (sensor noise, encoder,
     input delay), ``randomize`` (per-episode K, tau, friction), ``observation``,
     ``preview_horizon``, ``preview_points``, ``termination_penalty``, ``substeps``; and
-    ``backend`` (a :class:`~ballbeam_env.backends.Backend`, the simulator by default).
+    ``backend`` (a :class:`~ballbeam_env.backends.Backend`, the simulator by default) and
+    ``ekf_impl`` (``"fast"``, the default: the batch EKF equations on floats; ``"filterpy"``: the
+    same filter through filterpy's ``ExtendedKalmanFilter``, the reference, about 10x slower).
 
     ## Version History
 

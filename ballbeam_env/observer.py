@@ -287,7 +287,7 @@ class EKF:
 
     def __init__(self, plant: PlantParams, tuning: EKFParams, dt: float, impl: str = "fast"):
         if impl not in EKF_IMPLS:
-            raise ValueError(f"EKF impl = {impl!r}; allowed: {list(EKF_IMPLS)}")
+            raise ValueError(f"EKF implementation (ekf_impl) = {impl!r}; allowed: {list(EKF_IMPLS)}")
         self.plant = plant
         self.tuning = tuning
         self.dt = dt

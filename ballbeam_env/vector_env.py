@@ -84,12 +84,18 @@ class BallBeamVectorEnv(VectorEnv):
         max_episode_steps: int | None = None,
         render_mode: str | None = None,
         autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
+        ekf_impl: str = "fast",
         **kwargs: Any,
     ):
         if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
             raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
         if "backend" in kwargs:
             raise ValueError("the vector env simulates its plants; a backend (a rig) needs BallBeamEnv")
+        if ekf_impl != "fast":
+            raise ValueError(
+                f"ekf_impl = {ekf_impl!r}: the vector env runs the batch EKF equations ('fast'); "
+                "filterpy's EKF, the reference, is available in BallBeamEnv(ekf_impl='filterpy')"
+            )
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode = {render_mode!r}; allowed: {self.metadata['render_modes']}")
         try:

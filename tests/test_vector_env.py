@@ -216,6 +216,8 @@ def test_bad_input_is_rejected_clearly():
         venv.step(np.zeros((3, 1)))
     with pytest.raises(ValueError, match="backend"):
         BallBeamVectorEnv(num_envs=2, backend=object())
+    with pytest.raises(ValueError, match="ekf_impl"):
+        BallBeamVectorEnv(num_envs=2, ekf_impl="filterpy")
     with pytest.raises(ValueError, match="num_envs"):
         BallBeamVectorEnv(num_envs=0)
     with pytest.raises(ballbeam_env.ConfigError, match="amplitude"):
