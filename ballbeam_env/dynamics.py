@@ -324,7 +324,7 @@ def step_components(z, dz, th, dth, u, dt: float, p: PlantParams, plant: str = "
     :func:`step`, the simulated backend and the vector env all call it. ``p`` may carry arrays
     for ``K`` and ``tau`` (per-env randomised plants).
     """
-    ops = ops_for(z, dz, th, dth, u, p.tau)
+    ops = ops_for(z, u, p.tau)  # (the components of x are all floats or all arrays)
     friction = plant == "friction"
     h = dt / substeps
     hh = 0.5 * h

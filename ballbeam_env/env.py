@@ -210,6 +210,8 @@ class BallBeamEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
         low, high = cfg.observation.bounds(u_max, cfg.duration)
         self.observation_space = spaces.Box(low, high, dtype=np.float64)
         self.score = StepScore(cfg)
+        spec = cfg.observation
+        self._layout = (spec.kind, spec.n_state, spec.preview, spec.u_prev, spec.time)
         self._times = np.concatenate(([0.0], cfg.observation.preview_offsets))
         # The reference on the sample grid, one evaluation per episode (None: preview points
         # between samples, evaluated at their exact times every step).
@@ -251,11 +253,12 @@ class BallBeamEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
         self._tracking_sum = 0.0
         self._energy_sum = 0.0
         self._unsafe = False
-        z_ref = self._fill_obs(x_hat, y, 0.0)
-        z, th = self._scored(y)
+        x = self.backend.state if self.backend.provides_state else None
+        z_ref = self._fill_obs(x_hat, y, 0.0, x)
+        z, th = self._scored(y, x)
         e = z - z_ref
         self._e0 = e * e
-        return self._obs.copy(), self._info(x_hat, y, z_ref, z, th)
+        return self._obs.copy(), self._info(x_hat, y, z_ref, z, th, x)
 
     def step(self, action: Any) -> tuple[NDArray[np.float64], SupportsFloat, bool, bool, dict[str, Any]]:
         if self._k < 0:
@@ -269,14 +272,15 @@ class BallBeamEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
         t = k * self.dt
         x_hat = self.ekf.step(u, y)
         self._u = u
-        z_ref = self._fill_obs(x_hat, y, t)
-        z, th = self._scored(y)
+        x = self.backend.state if self.backend.provides_state else None  # the true state, once
+        z_ref = self._fill_obs(x_hat, y, t, x)
+        z, th = self._scored(y, x)
         reward, safe, terminated, truncated, self._tracking_sum, self._energy_sum, self._unsafe = (
             self.score.step(
                 k, t, z, th, z_ref, u, self._e0, self._tracking_sum, self._energy_sum, self._unsafe
             )
         )
-        info = self._info(x_hat, y, z_ref, z, th, safe)
+        info = self._info(x_hat, y, z_ref, z, th, x, safe)
         if terminated:
             info["stop_reason"] = self.score.stop_reason(z)
         if terminated or truncated:
@@ -340,25 +344,24 @@ class BallBeamEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
                 f"the backend returned an invalid measurement {y!r}; expected finite [z, theta]"
             )
 
-    def _scored(self, y: NDArray) -> tuple[float, float]:
-        """Ball position and servo angle the score uses: the true ones, or the measured on a rig."""
-        if self.backend.provides_state:
-            x = self.backend.state
+    def _scored(self, y: NDArray, x: NDArray | None) -> tuple[float, float]:
+        """Ball position and servo angle the score uses: the true ones (``x``, from a backend that
+        provides its state), or the measured ones on a rig."""
+        if x is not None:
             return float(x[0]), float(x[2])
         return float(y[0]), float(y[1])
 
-    def _fill_obs(self, x_hat: NDArray, y: NDArray, t: float) -> float:
-        spec = self.obs_spec
+    def _fill_obs(self, x_hat: NDArray, y: NDArray, t: float, x: NDArray | None) -> float:
+        kind, s, preview, i_u, i_t = self._layout
         obs = self._obs
-        if spec.kind == "estimate":
+        if kind == "estimate":
             obs[0:4] = x_hat
-        elif spec.kind == "measurement":
+        elif kind == "measurement":
             obs[0:2] = y
         else:
-            obs[0:4] = self.backend.state
-        s = spec.n_state
+            obs[0:4] = x
         if self._grid is not None:
-            z_ref, obs[s + 1], obs[s + 2], obs[spec.preview] = self._grid.lookup_one(self._k)
+            z_ref, obs[s + 1], obs[s + 2], obs[preview] = self._grid.lookup_one(self._k)
             obs[s] = z_ref
         else:
             zr, dzr, ddzr = self.reference(t + self._times)
@@ -366,12 +369,12 @@ class BallBeamEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
             obs[s] = z_ref
             obs[s + 1] = dzr[0]
             obs[s + 2] = ddzr[0]
-            obs[spec.preview] = zr[1:]
-        obs[spec.u_prev] = self._u
-        obs[spec.time] = t
+            obs[preview] = zr[1:]
+        obs[i_u] = self._u
+        obs[i_t] = t
         return z_ref
 
-    def _info(self, x_hat, y, z_ref, z, th, safe=None) -> dict[str, Any]:
+    def _info(self, x_hat, y, z_ref, z, th, x, safe=None) -> dict[str, Any]:
         info = {
             "time": self._k * self.dt,
             "reference": z_ref,
@@ -380,8 +383,8 @@ class BallBeamEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
             "measurement": y.copy(),
             "safe": bool(self.score.safe(z, th) if safe is None else safe),
         }
-        if self.backend.provides_state:
-            info["state"] = self.backend.state
+        if x is not None:
+            info["state"] = x
         extra = self.backend.info()
         if extra:
             info.update(extra)

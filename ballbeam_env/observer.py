@@ -90,7 +90,7 @@ def ekf_predict_components(x, P, u, dt: float, plant: PlantParams, tuning: EKFPa
     """
     z, v, th, w = x
     P00, P01, P02, P03, P11, P12, P13, P22, P23, P33 = P
-    ops = dynamics.ops_for(z, th, w, u)
+    ops = dynamics.ops_for(z, u)
     s = ops.sin(th)
     c = ops.cos(th)
     alpha, beta, gamma = dynamics.jacobian_terms(z, s, c, w, plant)
