@@ -159,6 +159,8 @@ class BallBeamVectorEnv(VectorEnv):
         self._delay_head = 0
         self._rngs: list[np.random.Generator] | None = None
         self._rows = np.arange(n)
+        self._all_true = np.ones(n, dtype=bool)
+        self._all_true.setflags(write=False)
         self._k: NDArray | None = None  # None: reset() not called yet
         self._renderer = None
 
@@ -456,9 +458,10 @@ class BallBeamVectorEnv(VectorEnv):
         }
         if into is None:
             info: dict[str, Any] = {}
+            every = self._all_true
             for key, v in values.items():
                 info[key] = v if key in ("time", "estimate", "measurement", "state") else v.copy()
-                info["_" + key] = np.ones(self.num_envs, dtype=bool)
+                info["_" + key] = every  # every env has these keys (one read-only mask)
             return info
         for key, v in values.items():
             into[key][sel] = v
