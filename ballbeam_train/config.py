@@ -324,10 +324,10 @@ class StartStates:
 
     course: float = 0.5
     tester: float = 0.1
-    z: float = 0.18
-    dz: float = 0.2
-    theta: float = 0.96
-    dtheta: float = 2.0
+    z: float = 0.05
+    dz: float = 0.05
+    theta: float = 0.1
+    dtheta: float = 0.2
 
     @classmethod
     def from_mapping(cls, data: Any) -> StartStates:

@@ -4,14 +4,14 @@ BallBeam-v0:
   n_timesteps: 3.0e5
   policy: MlpPolicy
   n_envs: 2
-  normalize: {norm_obs: true, norm_reward: false}
+  normalize: {norm_obs: true, norm_reward: true}
   policy_kwargs:
     net_arch: {pi: [256, 256], qf: [256, 256]}
     activation_fn: relu
     log_std_init: -1.0
   env_kwargs:
-    duration: 20
-    termination_penalty: 1.0
+    duration: 30
+    termination_penalty: 100.0  # an early stop must cost more than any surviving run
   learning_rate: 3.0e-4
   buffer_size: 300000
   learning_starts: 10000
@@ -22,8 +22,8 @@ BallBeam-v0:
   gradient_steps: 8
   ent_coef: auto
   ballbeam:
-    reward_scale: 2000  # steps per 20 s episode: rewards become the score's cost rate
-    start: {course: 0.5, tester: 0.1, z: 0.18, dz: 0.2, theta: 0.96, dtheta: 2.0}
+    reward_scale: 3000  # steps per 30 s episode: rewards become the score's cost rate
+    start: {course: 0.5, tester: 0.1, z: 0.05, dz: 0.05, theta: 0.1, dtheta: 0.2}
     features: {preview_stride: 2, relative: true}
     eval: {freq: 50000, episodes: 5, seed: 9000, duration: 90}
     checkpoint_freq: 25000

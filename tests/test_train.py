@@ -69,8 +69,8 @@ def run(tmp_path, algo="ppo", out="run", *extra, cfg=None):
 
 # ---------------------------------------------------------------------------- configs
 def test_shipped_configs_validate():
-    for algo in ("ppo", "sac", "td3"):
-        cfg = load_config(REPO / "configs" / f"{algo}.yaml", algo)
+    for algo, name in (("ppo", "ppo"), ("ppo", "ppo_residual"), ("sac", "sac"), ("td3", "td3")):
+        cfg = load_config(REPO / "configs" / f"{name}.yaml", algo)
         assert cfg.algo == algo and cfg.n_timesteps > 0
         assert cfg.ballbeam.eval.duration == 90.0  # the course's runs
         again = parse_config(cfg.to_yaml_dict(), algo)  # the resolved form reads back the same
@@ -344,3 +344,17 @@ def test_native_vector_env_training(tmp_path):
     _, info = venv.reset(seed=0)
     theta = np.asarray(info["state"])[:, 2]
     assert 0 < np.sum(np.isclose(theta, math.radians(-55))) < 64
+
+
+def test_export_makes_a_small_loadable_folder(tmp_path):
+    from ballbeam_train.export import main as export_main
+
+    assert run(tmp_path, "ppo", "r") == 0
+    dest = tmp_path / "pre"
+    assert export_main([str(tmp_path / "r"), str(dest)]) == 0
+    assert sorted(p.name for p in dest.iterdir()) == sorted(
+        ["model.zip", "normalization.json", "run.json", "config.yaml", "evaluations.csv", "score.json"]
+    )
+    agent = agents.load(dest)
+    assert agent.meta["exported"]["model"] == "best"
+    assert export_main([str(tmp_path / "r"), str(dest)]) == 2  # not empty: refused without --force
