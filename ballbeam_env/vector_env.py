@@ -6,7 +6,8 @@ The vector env runs the single env's functions on arrays of shape ``(N,)``: the 
 reference evaluation (:class:`ballbeam_env.references.ReferenceGrid`, with the envs' random
 segment tables stacked into padded arrays) and the same reward (:class:`ballbeam_env.env.StepScore`).
 Env ``i`` of ``reset(seed=s)`` is therefore the single env after ``reset(seed=s + i)``, to
-rounding (``tests/test_vector_env.py`` checks 1e-12; on x86-64 they agree bit for bit).
+rounding: ``tests/test_vector_env.py`` checks 1e-12, and where ``math.sin`` and ``np.sin`` agree
+(they do on the machine of ``docs/benchmark.md``) the two agree bit for bit.
 """
 
 from __future__ import annotations
