@@ -141,6 +141,16 @@ def _num(name: str, value: Any, lo: float, hi: float, lo_open: bool = False) -> 
     return float(value)
 
 
+_PARAM_FIELDS = (
+    ("plant_params", PlantParams),
+    ("ekf", EKFParams),
+    ("weights", ScoreParams),
+    ("limits", LimitParams),
+    ("hardware", HardwareParams),
+    ("randomize", RandomizationParams),
+)
+
+
 @dataclass(frozen=True)
 class EnvConfig:
     """All settings of one ball-and-beam env; the defaults are the course benchmark."""
@@ -160,6 +170,18 @@ class EnvConfig:
     observation: ObservationSpec = ObservationSpec()
     termination_penalty: float = 100.0  # reward penalty when the run stops early
     substeps: int = 2  # RK4 substeps of the ball per control period
+
+    def __post_init__(self) -> None:
+        # Built directly (EnvConfig(limits={"u_max": 5})), mappings become their dataclasses,
+        # validated as in from_kwargs.
+        for name, typ in _PARAM_FIELDS:
+            value = getattr(self, name)
+            if not isinstance(value, typ):
+                object.__setattr__(self, name, from_mapping(typ, value, name))
+        if isinstance(self.observation, str):
+            object.__setattr__(self, "observation", ObservationSpec(self.observation))
+        elif isinstance(self.observation, Mapping):
+            object.__setattr__(self, "observation", from_mapping(ObservationSpec, self.observation, "observation"))
 
     @property
     def n_steps(self) -> int:
@@ -207,14 +229,7 @@ class EnvConfig:
                 preview_points=obs.preview_points if pp is None else pp,
             )
         out: dict[str, Any] = {"reference_params": rparams, "observation": obs}
-        for name, typ in (
-            ("plant_params", PlantParams),
-            ("ekf", EKFParams),
-            ("weights", ScoreParams),
-            ("limits", LimitParams),
-            ("hardware", HardwareParams),
-            ("randomize", RandomizationParams),
-        ):
+        for name, typ in _PARAM_FIELDS:
             if name in kw:
                 out[name] = from_mapping(typ, kw.pop(name), name)
         if "duration" in kw:

@@ -366,3 +366,11 @@ def test_render_human_opens_a_window_on_a_dummy_display(monkeypatch):
     assert env.unwrapped._renderer.window is not None
     env.close()
     assert env.unwrapped._renderer is None
+
+
+def test_env_config_built_directly_validates_its_mappings():
+    cfg = ballbeam_env.EnvConfig(limits={"u_max": 5}, observation="state")
+    assert cfg.limits == ballbeam_env.LimitParams(u_max=5.0)
+    assert cfg.observation.kind == "state"
+    with pytest.raises(ConfigError, match=r"unknown key\(s\) \['volts'\] in limits"):
+        ballbeam_env.EnvConfig(limits={"volts": 5})

@@ -186,8 +186,9 @@ def test_faults_stop_the_run_safely(rig_env, tmp_path, fault, match, reason):
 
 
 def test_move_reset_on_the_emulator_with_options_in_the_spec(rig_env):
-    env, backend = rig_env(duration=1.0, spec="emulator,reset_mode=move,ball_wait=0,z_max=0.25,u_max=4,"
-                                               "emulator.latency=0.01")
+    spec = "emulator,reset_mode=move,ball_wait=0,z_max=0.25,u_max=4,emulator.latency=0.01"
+    with pytest.warns(UserWarning, match=r"exceeds the rig's u_max \(4 V\)"):
+        env, backend = rig_env(duration=1.0, spec=spec)
     assert backend.u_max == 4 and backend.config.reset_mode == "move"
     obs, info = env.reset(seed=0)
     assert abs(info["measurement"][1] - math.radians(-55.0)) <= math.radians(1.5)
@@ -206,7 +207,7 @@ def test_rig_spec_options():
 
 
 def test_factory_rejects_bad_specs():
-    cfg = EnvConfig()
+    cfg = EnvConfig.from_kwargs(limits={"u_max": 5})  # the rig's default limit: no voltage warning
     with pytest.raises(ValueError, match="needs rig=SPEC"):
         make_backend("rig", cfg)
     with pytest.raises(ValueError, match="unknown rig 'bogus'"):
@@ -223,7 +224,7 @@ def test_serial_port_that_does_not_exist_is_a_clear_error():
     from ballbeam_env.backends.rig import LinkLost
 
     with pytest.raises(LinkLost, match="cannot open the rig's port"):
-        make_backend("rig", EnvConfig(), rig="serial:socket://127.0.0.1:1")
+        make_backend("rig", EnvConfig.from_kwargs(limits={"u_max": 5}), rig="serial:socket://127.0.0.1:1")
 
 
 # ---------------------------------------------------------------------- the emulated firmware, in-process
