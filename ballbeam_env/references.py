@@ -242,12 +242,16 @@ def _grid_tables(refs: Sequence[SegmentReference], dt: float) -> list[tuple[NDAr
     references are handled in one batch (a vector env resets many at once).
     """
     lengths = [len(ref.starts) for ref in refs]
-    at = np.cumsum(lengths)  # where each reference's extra segment goes
 
     def column(name: str, extra: Any) -> NDArray:
-        return np.insert(np.concatenate([getattr(ref, name) for ref in refs]), at, extra)
+        # Each reference's segments followed by its extra one, in one concatenation.
+        parts: list = []
+        for ref in refs:
+            parts.append(getattr(ref, name))
+            parts.append((ref.end,) if extra is None else (extra,))
+        return np.concatenate(parts)
 
-    starts = column("starts", [ref.end for ref in refs])
+    starts = column("starts", None)
     coefs = _coefficients(
         column("kinds", KIND_CONSTANT),
         column("amplitudes", 0.0),
@@ -321,10 +325,17 @@ class ReferenceGrid:
     window : int
         Samples per evaluation window (the episode's ``n_steps + 1`` for one env: one evaluation
         per episode).
+    aligned : bool
+        All rows share one window of table columns (a vector env's per-env random references):
+        a row assigned while the others are at column ``c`` starts its episode at column ``c``,
+        so every env reads the same column at every step (no gather) and all rows move to their
+        next window together. Without it (the default) each row has its own window, which
+        starts with ``first`` samples and doubles.
     """
 
-    def __init__(self, n: int, dt: float, stride: int, points: int, window: int):
+    def __init__(self, n: int, dt: float, stride: int, points: int, window: int, aligned: bool = False):
         self.n, self.dt, self.stride, self.points, self.window = n, dt, stride, points, window
+        self.aligned = aligned
         self.span = stride * points
         # z_ref in "phase planes": sample j of the window is zp[r, j % stride, j // stride], so
         # that the sample now and the preview points, stride samples apart, are contiguous.
@@ -332,8 +343,9 @@ class ReferenceGrid:
         self.zp = np.zeros((n, stride, self._planes))
         self.dz = np.zeros((n, window))
         self.ddz = np.zeros((n, window))
-        self.j0 = np.zeros(n, dtype=np.int64)
-        self.limit = np.zeros(n, dtype=np.int64)  # samples of the current window evaluated
+        self.j0 = np.zeros(n, dtype=np.int64)  # sample at column 0 of each row
+        self.limit = np.zeros(n, dtype=np.int64)  # columns of the current window evaluated
+        self.column = 0  # aligned: the column of the last lookup of all rows
         self.refs: list[Reference | None] = [None] * n
         self._tables: list[tuple[NDArray, NDArray] | None] = [None] * n  # per SegmentReference row
         self._rows = np.arange(n)
@@ -346,7 +358,8 @@ class ReferenceGrid:
     ) -> None:
         """Give ``rows`` new references and evaluate their windows from sample ``start``; only
         ``first`` samples of the first window (all by default) are evaluated, so that an episode
-        that ends early has not paid for a long window."""
+        that ends early has not paid for a long window. In an aligned grid, rows assigned while
+        the others are in a window join it (``first`` is not used)."""
         seg = [(r, ref) for r, ref in zip(rows, refs, strict=True) if isinstance(ref, SegmentReference)]
         tables = _grid_tables([ref for _, ref in seg], self.dt) if seg else []
         for r, ref in zip(rows, refs, strict=True):
@@ -354,11 +367,28 @@ class ReferenceGrid:
             self._tables[r] = None
         for (r, _), table in zip(seg, tables, strict=True):
             self._tables[r] = table
-        self._fill(np.asarray(rows, dtype=np.intp), np.full(len(rows), start, dtype=np.int64), first)
+        rows = np.asarray(rows, dtype=np.intp)
+        if not self.aligned:
+            self._fill(rows, np.full(len(rows), start, dtype=np.int64), first)
+            return
+        c = self.column
+        if len(rows) == self.n or c >= self.limit[0]:
+            # A fresh window for every row (the others keep their samples).
+            j0 = self.j0 + c
+            j0[rows] = start
+            self.column = 0
+            self._fill(self._rows, j0, self.window)
+        else:
+            # Join the current window at column c: sample ``start`` there.
+            n = int(self.limit[0]) - c
+            self._fill(rows, np.full(len(rows), start, dtype=np.int64), n, col=c)
+            self.j0[rows] = start - c
 
-    def _fill(self, rows: NDArray, j0: NDArray, first: int | None = None) -> None:
+    def _fill(self, rows: NDArray, j0: NDArray, first: int | None = None, col: int = 0) -> None:
+        """Evaluate ``rows`` from sample ``j0`` (per row) into table columns ``col`` onwards:
+        ``first`` samples (default the window) and the preview span after them."""
         refs = [self.refs[r] for r in rows]
-        n = self.window if first is None else min(first, self.window)
+        n = self.window - col if first is None else min(first, self.window - col)
         width = n + self.span
         tables = [self._tables[r] for r in rows]
         if all(table is not None for table in tables):
@@ -366,30 +396,51 @@ class ReferenceGrid:
             for a in range(0, len(rows), _FILL_CHUNK):
                 b = a + _FILL_CHUNK
                 z, dz, ddz = _segment_grid(tables[a:b], j0[a:b], width, n, self.dt)
-                self._store_z(rows[a:b], z)
-                self.dz[rows[a:b], :n] = dz
-                self.ddz[rows[a:b], :n] = ddz
+                self._store_z(rows[a:b], z, col)
+                self.dz[rows[a:b], col : col + n] = dz
+                self.ddz[rows[a:b], col : col + n] = ddz
         else:
             t = (j0[:, None] + np.arange(width)) * self.dt
             z, dz, ddz = evaluate_references(refs, t)
-            self._store_z(rows, z)
-            self.dz[rows, :n] = dz[:, :n]
-            self.ddz[rows, :n] = ddz[:, :n]
-        self.j0[rows] = j0
-        self.limit[rows] = n
+            self._store_z(rows, z, col)
+            self.dz[rows, col : col + n] = dz[:, :n]
+            self.ddz[rows, col : col + n] = ddz[:, :n]
+        self.j0[rows] = j0 - col
+        self.limit[rows] = col + n
 
-    def _store_z(self, rows: NDArray, z: NDArray) -> None:
+    def _store_z(self, rows: NDArray, z: NDArray, col: int = 0) -> None:
+        """Write ``z`` (one row per ``rows``) into the phase planes at columns ``col`` onwards."""
         st, m = self.stride, self._planes
-        padded = np.zeros((len(rows), st * m))
-        padded[:, : z.shape[1]] = z
-        self.zp[rows] = padded.reshape(len(rows), m, st).transpose(0, 2, 1)
+        if col == 0:
+            padded = np.zeros((len(rows), st * m))
+            padded[:, : z.shape[1]] = z
+            self.zp[rows] = padded.reshape(len(rows), m, st).transpose(0, 2, 1)
+            return
+        width = z.shape[1]
+        for p in range(st):
+            c = col + (p - col) % st  # the first column >= col in plane p
+            if c >= col + width:
+                continue
+            values = z[:, c - col :: st]
+            self.zp[rows[:, None], p, c // st + np.arange(values.shape[1])] = values
 
     def lookup(self, k: NDArray, rows: NDArray | None = None) -> tuple[NDArray, NDArray, NDArray, NDArray]:
         """``(z_now, dz_now, ddz_now, preview)`` at samples ``k`` (one per row of ``rows``, default
         all rows); ``preview`` has shape ``(len(k), points)``. The arrays may be views of the
         tables, valid until the next lookup or assign."""
+        every = rows is None or (len(rows) == self.n and rows is self._rows)
         rows = self._rows if rows is None else rows
         c = k - self.j0[rows]
+        if self.aligned and every:
+            c0 = int(c[0])
+            if c0 >= self.limit[0] or not (c == c0).all():
+                # The next window for every row, from its current sample (also realigns rows that
+                # were moved out of step).
+                self._fill(self._rows, np.asarray(k, dtype=np.int64).copy(), self.window)
+                c0 = 0
+            self.column = c0
+            block = self._view[:, c0 % self.stride, c0 // self.stride]
+            return block[:, 0], self.dz[:, c0], self.ddz[:, c0], block[:, 1:]
         stale = c >= self.limit[rows]
         if stale.any():
             # Only per-env rows move their window; a row shared by several envs must span the
@@ -397,12 +448,18 @@ class ReferenceGrid:
             sr = rows[stale]
             if len(np.unique(sr)) != len(sr):
                 raise RuntimeError("a shared reference row needs a window covering the episode")
-            # Each new window is twice the last (up to ``window``): short episodes stay cheap.
             ks = k[stale]
-            nxt = np.minimum(2 * self.limit[sr], self.window)
-            for n in np.unique(nxt).tolist():
-                pick = nxt == n
-                self._fill(sr[pick], ks[pick], int(n))
+            if self.aligned:  # (rows out of the shared window: realign everything)
+                kk = self.j0 + self.column
+                kk[rows] = k
+                self._fill(self._rows, kk, self.window)
+                self.column = 0
+            else:
+                # Each new window is twice the last (up to ``window``): short episodes stay cheap.
+                nxt = np.minimum(2 * self.limit[sr], self.window)
+                for n in np.unique(nxt).tolist():
+                    pick = nxt == n
+                    self._fill(sr[pick], ks[pick], int(n))
             c = k - self.j0[rows]
         c0 = c[0]
         if len(rows) == self.n and (c == c0).all() and (rows == self._rows).all():

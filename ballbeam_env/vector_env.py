@@ -41,8 +41,10 @@ __all__ = ["BallBeamVectorEnv"]
 
 INFO_KEYS = ("time", "reference", "voltage", "estimate", "measurement", "state", "safe")
 
-_WINDOW = 1024  # samples per reference evaluation window of a random reference
-_FIRST_WINDOW = 128  # samples of the first window after a reset (many episodes end early)
+# Samples per reference evaluation window of the envs' random references. The windows are
+# aligned (every env reads the same table column at each step, and all move to the next window
+# together); an env reset in the middle of a window only evaluates the rest of it.
+_WINDOW = 512
 
 
 class BallBeamVectorEnv(VectorEnv):
@@ -138,8 +140,8 @@ class BallBeamVectorEnv(VectorEnv):
         self._grid: ReferenceGrid | None = None
         self._grid_rows = np.arange(n) if self._random_ref else np.zeros(n, dtype=np.intp)
         if self._stride is not None:
-            rows, window = (n, min(self.n_steps + 1, _WINDOW)) if self._random_ref else (1, self.n_steps + 1)
-            self._grid = ReferenceGrid(rows, cfg.dt, self._stride, points, window)
+            rows, window = (n, min(self.n_steps + 2, _WINDOW)) if self._random_ref else (1, self.n_steps + 1)
+            self._grid = ReferenceGrid(rows, cfg.dt, self._stride, points, window, aligned=self._random_ref)
         self._times = np.concatenate(([0.0], spec.preview_offsets))
         if not self._random_ref:
             ref = make_reference(cfg.reference, np.random.default_rng(0), self._horizon, cfg.reference_params)
@@ -229,7 +231,7 @@ class BallBeamVectorEnv(VectorEnv):
         t = k * self.dt
         self._u = u
         # (An env that ended at the last step takes one more, discarded, step before its reset.)
-        self._ref = self._lookup(np.minimum(k, self.n_steps), self._rows)
+        self._ref = self._lookup(k if self._random_ref else np.minimum(k, self.n_steps), None)
         z, th = self._x[0], self._x[2]
         reward, self._safe, terminated, truncated_env, self._tsum, self._esum, self._unsafe = self.score.step(
             k, t, z, th, self._ref[0], u, self._e0, self._tsum, self._esum, self._unsafe
@@ -334,7 +336,7 @@ class BallBeamVectorEnv(VectorEnv):
             for i, ref in zip(rows, refs, strict=True):
                 self._refs[i] = ref
             if self._grid is not None:
-                self._grid.assign(rows, [self._refs[i] for i in rows], first=_FIRST_WINDOW)
+                self._grid.assign(rows, [self._refs[i] for i in rows])
         if cfg.randomize.active:
             for i in rows:
                 p = randomized_params(self._nominal, cfg.randomize, self._rngs[i])
@@ -371,9 +373,13 @@ class BallBeamVectorEnv(VectorEnv):
         self._e0[rows] = e * e
         self._safe[rows] = self.score.safe(z, th)
 
-    def _lookup(self, k: NDArray, rows: NDArray) -> tuple[NDArray, NDArray, NDArray, NDArray]:
+    def _lookup(self, k: NDArray, rows: NDArray | None) -> tuple[NDArray, NDArray, NDArray, NDArray]:
+        """The reference now and the preview at samples ``k`` of ``rows`` (None: every env)."""
         if self._grid is not None:
-            return self._grid.lookup(k, self._grid_rows[rows])
+            if rows is None and self._random_ref:
+                return self._grid.lookup(k)  # one row per env, all in step: views of the tables
+            return self._grid.lookup(k, self._grid_rows[self._rows if rows is None else rows])
+        rows = self._rows if rows is None else rows
         t = (k * self.dt)[:, None] + self._times
         zr, dzr, ddzr = evaluate_references([self._refs[i] for i in rows], t)
         return zr[:, 0], dzr[:, 0], ddzr[:, 0], zr[:, 1:]
