@@ -409,20 +409,17 @@ class ReferenceGrid:
         self.limit[rows] = col + n
 
     def _store_z(self, rows: NDArray, z: NDArray, col: int = 0) -> None:
-        """Write ``z`` (one row per ``rows``) into the phase planes at columns ``col`` onwards."""
+        """Write ``z`` (one row per ``rows``) into the phase planes at columns ``col`` onwards.
+
+        The block is written from the start of the plane column that holds ``col``; the columns
+        before ``col`` that this overwrites (with zeros) belong to samples already passed."""
         st, m = self.stride, self._planes
-        if col == 0:
-            padded = np.zeros((len(rows), st * m))
-            padded[:, : z.shape[1]] = z
-            self.zp[rows] = padded.reshape(len(rows), m, st).transpose(0, 2, 1)
-            return
-        width = z.shape[1]
-        for p in range(st):
-            c = col + (p - col) % st  # the first column >= col in plane p
-            if c >= col + width:
-                continue
-            values = z[:, c - col :: st]
-            self.zp[rows[:, None], p, c // st + np.arange(values.shape[1])] = values
+        off, m0 = col % st, col // st
+        mw = min(-(-(off + z.shape[1]) // st), m - m0)
+        padded = np.zeros((len(rows), mw * st))
+        w = min(z.shape[1], mw * st - off)
+        padded[:, off : off + w] = z[:, :w]
+        self.zp[rows, :, m0 : m0 + mw] = padded.reshape(len(rows), mw, st).transpose(0, 2, 1)
 
     def lookup(self, k: NDArray, rows: NDArray | None = None) -> tuple[NDArray, NDArray, NDArray, NDArray]:
         """``(z_now, dz_now, ddz_now, preview)`` at samples ``k`` (one per row of ``rows``, default
@@ -632,23 +629,18 @@ def random_segments_batch(
     amps = 0.0 + (np.where(is_sine, sine_amplitude_max, square_amplitude_max) - 0.0) * u[:, :, 1]
     kinds = np.where(is_sine, KIND_SINE, KIND_SQUARE)
     starts = np.concatenate((np.zeros((len(rngs), 1)), ends[:, :-1]), axis=1)
+    end = ends[np.arange(len(rngs)), np.asarray(counts) - 1].tolist()
+    zeros = np.zeros(ends.shape[1])
+    for block in (starts, kinds, amps, periods, zeros):
+        block.setflags(write=False)
     out = []
     for r, (rng, state, m) in enumerate(zip(rngs, saved, counts, strict=True)):
         rng.bit_generator.state = state
         rng.random(3 * m)  # consume exactly the draws used
-        st = starts[r, :m].copy()
-        # Local phase: each segment's time origin is its start.
-        out.append(
-            SegmentReference(
-                st,
-                kinds[r, :m].copy(),
-                amps[r, :m].copy(),
-                periods[r, :m].copy(),
-                st.copy(),
-                np.zeros(m),
-                float(ends[r, m - 1]),
-            )
-        )
+        st = starts[r, :m]
+        # Local phase: each segment's time origin is its start. (The arrays are row views of
+        # this batch's blocks, read-only.)
+        out.append(SegmentReference(st, kinds[r, :m], amps[r, :m], periods[r, :m], st, zeros[:m], end[r]))
     return out
 
 

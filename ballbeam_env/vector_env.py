@@ -44,7 +44,15 @@ INFO_KEYS = ("time", "reference", "voltage", "estimate", "measurement", "state",
 # Samples per reference evaluation window of the envs' random references. The windows are
 # aligned (every env reads the same table column at each step, and all move to the next window
 # together); an env reset in the middle of a window only evaluates the rest of it.
-_WINDOW = 512
+_WINDOW = 256
+
+
+def _columns(comps) -> NDArray:
+    """The components ``comps`` (arrays of shape (N,)) as the columns of an (N, len(comps)) array."""
+    out = np.empty((len(comps), len(comps[0])))
+    for j, c in enumerate(comps):
+        out[j] = c
+    return out.T
 
 
 class BallBeamVectorEnv(VectorEnv):
@@ -364,10 +372,16 @@ class BallBeamVectorEnv(VectorEnv):
         self._tsum[rows] = 0.0
         self._esum[rows] = 0.0
         self._unsafe[rows] = False
-        ref = self._lookup(self._k[rows], rows)
-        self._ref = tuple(np.array(comp) for comp in self._ref)  # (they may be views of the tables)
-        for comp, v in zip(self._ref, ref, strict=True):
-            comp[rows] = v
+        if self._random_ref and self._grid is not None:
+            # Aligned windows: the new episodes start at the column every env reads now, so a
+            # lookup of every env gives the references of all of them (views of the tables).
+            self._ref = self._lookup(self._k, None)
+            ref = tuple(comp[rows] for comp in self._ref)
+        else:
+            ref = self._lookup(self._k[rows], rows)
+            self._ref = tuple(np.array(comp) for comp in self._ref)  # (they may be views of the tables)
+            for comp, v in zip(self._ref, ref, strict=True):
+                comp[rows] = v
         z, th = self._x[0][rows], self._x[2][rows]
         e = z - ref[0]
         self._e0[rows] = e * e
@@ -418,8 +432,8 @@ class BallBeamVectorEnv(VectorEnv):
         if a.shape not in ((n, 1), (n,)):
             raise ValueError(f"actions must be voltages of shape ({n}, 1), got shape {a.shape}")
         a = a.reshape(n)
-        bad = ~np.isfinite(a)
-        if bad.any():
+        if not np.isfinite(a).all():
+            bad = ~np.isfinite(a)
             raise ValueError(
                 f"actions must be finite voltages; env(s) {np.flatnonzero(bad).tolist()} got "
                 f"{a[bad].tolist()}"
@@ -453,25 +467,31 @@ class BallBeamVectorEnv(VectorEnv):
 
     def _info(self, rows: NDArray | None = None, into: dict[str, Any] | None = None) -> dict[str, Any]:
         """The per-step info (of ``rows`` written into ``into``, or all, new)."""
-        sel = slice(None) if rows is None else rows
-        values = {
-            "time": self._k[sel] * self.dt,
-            "reference": self._ref[0][sel],
-            "voltage": self._u[sel],
-            "estimate": np.stack([c[sel] for c in self._xh], axis=-1),
-            "measurement": np.stack([c[sel] for c in self._y], axis=-1),
-            "state": np.stack([c[sel] for c in self._x], axis=-1),
-            "safe": self._safe[sel],
-        }
         if into is None:
-            info: dict[str, Any] = {}
+            # The (N, 4) and (N, 2) arrays are transposed views of fresh (4, N) and (2, N) blocks
+            # (one contiguous copy per component instead of a strided one).
             every = self._all_true
-            for key, v in values.items():
-                info[key] = v if key in ("time", "estimate", "measurement", "state") else v.copy()
+            info: dict[str, Any] = {
+                "time": self._k * self.dt,
+                "reference": self._ref[0].copy(),
+                "voltage": self._u.copy(),
+                "estimate": _columns(self._xh),
+                "measurement": _columns(self._y),
+                "state": _columns(self._x),
+                "safe": self._safe.copy(),
+            }
+            for key in INFO_KEYS:
                 info["_" + key] = every  # every env has these keys (one read-only mask)
             return info
-        for key, v in values.items():
-            into[key][sel] = v
+        sel = rows
+        into["time"][sel] = self._k[sel] * self.dt
+        into["reference"][sel] = self._ref[0][sel]
+        into["voltage"][sel] = self._u[sel]
+        for key, comps in (("estimate", self._xh), ("measurement", self._y), ("state", self._x)):
+            block = into[key]
+            for j, c in enumerate(comps):
+                block[sel, j] = c[sel]
+        into["safe"][sel] = self._safe[sel]
         return into
 
     def _add_episode_info(self, info: dict[str, Any], ended: NDArray, terminated: NDArray) -> None:
