@@ -24,8 +24,10 @@ __all__ = [
     "discrete_model",
     "dlqr",
     "ReferenceDerivatives",
+    "angle_barrier_terms",
     "servo_angle_interval",
     "servo_angle_rows",
+    "ServoAngleLimit",
     "VoltageRamp",
 ]
 
@@ -77,26 +79,37 @@ def dlqr(A: NDArray, B: NDArray, Q: NDArray, R: NDArray) -> tuple[NDArray, NDArr
     return np.asarray(K, dtype=float), np.asarray(P, dtype=float)
 
 
+def angle_barrier_terms(theta, dtheta, tau: float, m_sum: float, m_prod: float, theta_max: float):
+    """``B`` of the two angle-barrier rows ``A_u u + B >= 0`` (``s = +1`` then ``s = -1``), whose
+    ``A_u`` are ``-K / tau`` and ``+K / tau``; elementwise, for floats or arrays.
+
+    ``h = theta_max - s theta``, ``h'' + (m1 + m2) h' + m1 m2 h >= 0`` with
+    ``theta'' = (K u - dtheta) / tau``; ``m_sum = m1 + m2``, ``m_prod = m1 m2``.
+    """
+    wt = dtheta / tau
+    m = m_sum * dtheta
+    return wt - m + m_prod * (theta_max - theta), -wt + m + m_prod * (theta_max + theta)
+
+
 def servo_angle_rows(
     theta: float, dtheta: float, p, theta_max: float, rates: tuple[float, float]
 ) -> list[tuple[float, float]]:
     """The exact angle barrier of relative degree 2 for ``|theta| <= theta_max``: per side
     ``s = +1, -1`` the row ``(A_u, B)`` of ``A_u u + B >= 0``, from
     ``h'' + (m1 + m2) h' + m1 m2 h >= 0`` with ``h = theta_max - s theta`` and
-    ``theta'' = (K u - dtheta) / tau``."""
+    ``theta'' = (K u - dtheta) / tau`` (:func:`angle_barrier_terms`)."""
     m1, m2 = rates
     k_tau = p.K / p.tau
-    return [
-        (-s * k_tau, s * dtheta / p.tau - (m1 + m2) * s * dtheta + m1 * m2 * (theta_max - s * theta))
-        for s in (1.0, -1.0)
-    ]
+    b_up, b_lo = angle_barrier_terms(theta, dtheta, p.tau, m1 + m2, m1 * m2, theta_max)
+    return [(-k_tau, b_up), (k_tau, b_lo)]
 
 
 def servo_angle_interval(
     theta: float, dtheta: float, p, theta_max: float, rates: tuple[float, float] = (20.0, 20.0)
 ) -> tuple[float, float]:
     """The voltages ``[lo, hi]`` that keep ``|theta| <= theta_max`` by :func:`servo_angle_rows`
-    (for agents that must not drive the servo past its range even without the filter)."""
+    (for agents that must not drive the servo past its range even without the filter).
+    :class:`ServoAngleLimit` gives the same interval faster, for one state at a time."""
     lo, hi = -math.inf, math.inf
     for a_u, b in servo_angle_rows(theta, dtheta, p, theta_max, rates):
         if a_u > 0.0:
@@ -104,6 +117,36 @@ def servo_angle_interval(
         elif a_u < 0.0:
             hi = min(hi, -b / a_u)
     return lo, hi
+
+
+class ServoAngleLimit:
+    """``limit(theta, dtheta) -> (lo, hi)``: :func:`servo_angle_interval` for one state in plain
+    floats, with the constants computed once (the agents call it every step).
+
+    Parameters
+    ----------
+    p : PlantParams
+        The model (``K / tau > 0``).
+    theta_max : float
+        The angle bound, rad.
+    rates : (float, float)
+        ``m1, m2`` of the angle cascade, 1/s.
+    """
+
+    def __init__(self, p: PlantParams, theta_max: float, rates: tuple[float, float] = (20.0, 20.0)):
+        m1, m2 = rates
+        k_tau = p.K / p.tau
+        if not k_tau > 0.0:  # (PlantParams keeps K and tau positive)
+            raise ValueError(f"ServoAngleLimit needs K / tau > 0, got {k_tau}")
+        self._c = (p.tau, m1 + m2, m1 * m2, theta_max, k_tau)
+
+    def __call__(self, theta: float, dtheta: float) -> tuple[float, float]:
+        tau, m_sum, m_prod, theta_max, k_tau = self._c
+        b_up, b_lo = angle_barrier_terms(theta, dtheta, tau, m_sum, m_prod, theta_max)
+        # The rows (-K/tau, b_up) and (K/tau, b_lo), as in servo_angle_interval (a NaN bound is none).
+        hi = -b_up / -k_tau
+        lo = -b_lo / k_tau
+        return (lo if lo > -math.inf else -math.inf), (hi if hi < math.inf else math.inf)
 
 
 class ReferenceDerivatives:
