@@ -84,11 +84,12 @@ def _side_by_side(kwargs, n=3, steps=400, seed=7, kick=(1, 120)):
     "kwargs",
     [
         {},  # the default random reference, a different one per env
+        {"duration": 3.5},  # random, episodes longer than a reference window (256 samples)
         {"reference": "sine"},
         {"reference": "square"},
         {"reference": "tester", "x0": [-0.19, 0.0, 0.0, 0.0]},
     ],
-    ids=["random", "sine", "square", "tester"],
+    ids=["random", "random-long", "sine", "square", "tester"],
 )
 def test_vector_env_equals_single_envs(kwargs):
     # A 2 s horizon: each env is truncated and reset automatically within 400 steps, and env 1
