@@ -3,7 +3,7 @@
 #   python train.py --algo ppo --config configs/ppo.yaml --seed 0 --out runs/ppo-0 --vec native
 # docs/benchmark.md ("Learned agents") has the budget, the wall time and the scores.
 BallBeam-v0:
-  n_timesteps: 2.0e6
+  n_timesteps: 5.0e6    # about 10 minutes on 2 cores with the native vector env
   policy: MlpPolicy
   n_envs: 64
   normalize: {norm_obs: true, norm_reward: true}

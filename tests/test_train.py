@@ -358,3 +358,21 @@ def test_export_makes_a_small_loadable_folder(tmp_path):
     agent = agents.load(dest)
     assert agent.meta["exported"]["model"] == "best"
     assert export_main([str(tmp_path / "r"), str(dest)]) == 2  # not empty: refused without --force
+
+
+@pytest.mark.parametrize("name", ["ppo", "ppo_residual"])
+def test_pretrained_models_load_and_act(name):
+    path = REPO / "pretrained" / name
+    if not (path / "model.zip").is_file():
+        pytest.skip(f"pretrained/{name} is not there")
+    agent = agents.load(path, algo="ppo")
+    meta = json.loads((path / "run.json").read_text())
+    assert meta["status"] == "finished" and meta["exported"]["model"] == "best"
+    env = gym.make("BallBeam-v0", **{**agent.env_kwargs, "reference": "sine", "duration": 2.0})
+    obs, _ = env.reset(seed=0)
+    done = False
+    while not done:
+        act, _ = agent.predict(obs)
+        obs, _, term, trunc, info = env.step(act)
+        done = term or trunc
+    assert not term  # survives the course's start

@@ -1,0 +1,52 @@
+# resolved config of this run (ppo, seed 0); the command is in run.json
+BallBeam-v0:
+  n_timesteps: 2000000
+  policy: MlpPolicy
+  n_envs: 64
+  normalize:
+    norm_obs: true
+    norm_reward: true
+  policy_kwargs:
+    net_arch:
+      pi:
+      - 64
+      - 64
+      vf:
+      - 64
+      - 64
+    activation_fn: tanh
+    log_std_init: -1.5
+  env_kwargs:
+    duration: 30
+    termination_penalty: 100.0
+  learning_rate: 0.0001
+  n_steps: 256
+  batch_size: 1024
+  n_epochs: 5
+  gamma: 0.995
+  gae_lambda: 0.95
+  clip_range: 0.2
+  ent_coef: 0.0
+  vf_coef: 0.5
+  max_grad_norm: 0.5
+  ballbeam:
+    reward_scale: 3000.0
+    start:
+      course: 0.5
+      tester: 0.1
+      z: 0.05
+      dz: 0.05
+      theta: 0.1
+      dtheta: 0.2
+    features:
+      preview_stride: 2
+      relative: true
+    residual:
+      agent: preview_lqr
+      scale: 1.0
+    eval:
+      freq: 100000
+      episodes: 5
+      seed: 9000
+      duration: 90.0
+    checkpoint_freq: 100000
