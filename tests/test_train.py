@@ -376,3 +376,16 @@ def test_pretrained_models_load_and_act(name):
         obs, _, term, trunc, info = env.step(act)
         done = term or trunc
     assert not term  # survives the course's start
+
+
+def test_residual_policy_on_a_classical_agent(tmp_path, capsys):
+    assert run(tmp_path, "ppo", "bad", "--residual", "no_such_agent") == 2
+    assert "available" in capsys.readouterr().err
+    assert run(tmp_path, "ppo", "res", "--residual", "lqr", "--residual-scale", "0.5") == 0
+    agent = agents.load(tmp_path / "res")
+    assert agent.base_agent is not None and agent.interface.residual_scale == 0.5
+    env = gym.make("BallBeam-v0", **{**agent.env_kwargs, "duration": 1.0})
+    obs, _ = env.reset(seed=0)
+    base, _ = agent.base_agent.predict(obs, episode_start=np.array([True]))
+    act, _ = agent.predict(obs, episode_start=np.array([True]))
+    assert abs(float(act[0]) - float(base[0])) <= 0.5 + 1e-5  # a bounded correction
