@@ -117,6 +117,7 @@ class ClassicalAgent(Agent):
         self.obs_spec = self.context.obs
         self.name = self.kind
         self._clones: list[ClassicalAgent] | None = None
+        self._obs_shape = (self.obs_spec.size,)
         self.reset_state()
 
     # -- to implement
@@ -140,11 +141,11 @@ class ClassicalAgent(Agent):
         deterministic: bool = True,
     ) -> tuple[NDArray, Any]:
         obs = np.asarray(observation, dtype=float)
-        d = self.obs_spec.size
-        if obs.shape == (d,):
-            if episode_start is not None and bool(np.asarray(episode_start).reshape(-1)[0]):
+        if obs.shape == self._obs_shape:
+            if episode_start is not None and _first_flag(episode_start):
                 self.reset_state()
             return np.array([self._safe_act(obs)], dtype=np.float32), state
+        d = self._obs_shape[0]
         if obs.ndim == 2 and obs.shape[1] == d:
             n = obs.shape[0]
             if self._clones is None or len(self._clones) != n:
@@ -167,7 +168,9 @@ class ClassicalAgent(Agent):
         )
 
     def _safe_act(self, obs: NDArray) -> float:
-        if not np.all(np.isfinite(obs)):
+        # A finite sum means every entry is finite; a non-finite one (an entry, or an overflow of
+        # the sum) is checked entry by entry.
+        if not math.isfinite(sum(obs.tolist())) and not np.all(np.isfinite(obs)):
             bad = [self.obs_spec.names()[i] for i in np.flatnonzero(~np.isfinite(obs))[:5]]
             warnings.warn(
                 f"{self.name}: non-finite observation entries {bad}; commanding 0 V",
@@ -181,7 +184,15 @@ class ClassicalAgent(Agent):
                 f"{self.name}: computed a non-finite voltage; commanding 0 V", RuntimeWarning, stacklevel=3
             )
             return 0.0
-        return min(max(u, -self.context.u_max), self.context.u_max)
+        u_max = self.context.u_max
+        return -u_max if u < -u_max else (u_max if u > u_max else u)
+
+
+def _first_flag(flags: Any) -> bool:
+    """The first entry of an ``episode_start`` flag array, as a bool."""
+    if type(flags) is np.ndarray:
+        return bool(flags.item(0))
+    return bool(np.asarray(flags).reshape(-1)[0])
 
 
 # ---------------------------------------------------------------------------- presets

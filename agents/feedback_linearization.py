@@ -26,10 +26,11 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from agents.base import ClassicalAgent, register_agent
-from agents.common import ReferenceDerivatives, VoltageRamp, check_number, check_vector, servo_angle_interval
+from agents.common import ReferenceDerivatives, ServoAngleLimit, VoltageRamp, check_number, check_vector
+from ballbeam_env import dynamics
 from ballbeam_env.params import ConfigError, PlantParams
 
-__all__ = ["FLAgent", "FLConfig", "output_derivatives", "gains_from_poles"]
+__all__ = ["FLAgent", "FLConfig", "gains_from_poles", "model_constants", "output_derivatives", "output_terms"]
 
 
 def output_derivatives(
@@ -57,11 +58,26 @@ def output_derivatives(
     x = np.asarray(x, dtype=float)
     z, dz, th, w = x[..., 0], x[..., 1], x[..., 2], x[..., 3]
     sm = np.asarray(sigma_mu, dtype=float)
-    a = p.gain
+    xi3, xi4, lf4, lg4 = output_terms(z, dz, th, w, sm, model_constants(p, better), _ARRAY)
+    return z, dz, xi3, xi4, lf4, lg4
+
+
+def model_constants(p: PlantParams, better: bool) -> tuple[float, float, float, float, float]:
+    """``(a, b, L/2, tau, K)`` for :func:`output_terms` (``b = 0``: the worse approximation)."""
     b = (5.0 / 7.0) * (p.r_g / p.L) ** 2 if better else 0.0
-    tau = p.tau
-    s, c = np.sin(th), np.cos(th)
-    m = 0.5 * p.L - z
+    return p.gain, b, 0.5 * p.L, p.tau, p.K
+
+
+def output_terms(z, dz, th, w, sm, constants: tuple[float, float, float, float, float], ops):
+    """``xi3, xi4, lf4, lg4`` of :func:`output_derivatives`, elementwise: plain floats for one
+    state (``ops`` = the ``math`` namespace of :func:`ballbeam_env.dynamics.ops_for`) or arrays.
+
+    ``constants`` = :func:`model_constants`: ``a = 5 g r_g / (7 L)``, ``b = (5/7)(r_g / L)^2``
+    (0 for the worse approximation), ``L/2``, ``tau`` and ``K``.
+    """
+    a, b, half_L, tau, K = constants
+    s, c = ops.sin(th), ops.cos(th)
+    m = half_L - z
     w2 = w * w
     xi3 = a * (s - sm * c) - b * m * w2 * c * c
     xi4 = a * w * (c + sm * s) + b * (
@@ -74,8 +90,12 @@ def output_derivatives(
     )
     d4 = a * (c + sm * s) + b * (2.0 * c * c * w * dz + 6.0 * m * s * c * w2 + (4.0 / tau) * m * c * c * w)
     lf4 = d1 * dz + d2 * xi3 + d3 * w - d4 * w / tau
-    lg4 = d4 * p.K / tau
-    return z, dz, xi3, xi4, lf4, lg4
+    lg4 = d4 * K / tau
+    return xi3, xi4, lf4, lg4
+
+
+_SCALAR = dynamics.ops_for(0.0)
+_ARRAY = dynamics.ops_for(np.zeros(1))
 
 
 def gains_from_poles(poles: tuple[float, ...]) -> NDArray:
@@ -148,31 +168,40 @@ class FLAgent(ClassicalAgent):
         self._mu_r = p.mu_r if c.mu_r is None else c.mu_r
         self._ramp = VoltageRamp(c.v_sat_initial, c.v_sat_rate, c.v_sat_max)
         self._ref = self.obs_spec.ref.start
+        self._time = self.obs_spec.time
+        # What act needs, in plain floats.
+        self._model = model_constants(p, self._better)
+        self._gains = tuple(self.k.tolist())
+        self._angle_limit = ServoAngleLimit(p, c.theta_limit)
 
     def reset_state(self) -> None:
         self._derivs = ReferenceDerivatives(self.context.dt, self.config.jerk_max)
 
     def act(self, obs: NDArray) -> float:
-        c, p = self.config, self.context.plant
-        x = obs[0:4]
-        r, dr, ddr = obs[self._ref], obs[self._ref + 1], obs[self._ref + 2]
+        c = self.config
+        o = obs.tolist()
+        z, dz, th, w = o[0:4]
+        j = self._ref
+        r, dr, ddr = o[j], o[j + 1], o[j + 2]
         dddr, ddddr = self._derivs.update(ddr)
+        k0, k1, k2, k3 = self._gains
         sm = 0.0
         if c.friction:
-            dz = x[1]
             if abs(dz) > c.v_rest:
                 sm = math.copysign(self._mu_r, dz)
             else:
                 # At rest: friction opposes the motion the controller is about to start.
-                want = ddr - self.k[0] * (x[0] - r) - self.k[1] * (dz - dr)
+                want = ddr - k0 * (z - r) - k1 * (dz - dr)
                 sm = math.copysign(self._mu_s, want) if want != 0.0 else 0.0
-        k = self.k
-        xi1, xi2, xi3, xi4, lf4, lg4 = output_derivatives(x, p, self._better, sm)
-        v = ddddr - k[0] * (xi1 - r) - k[1] * (xi2 - dr) - k[2] * (xi3 - ddr) - k[3] * (xi4 - dddr)
-        lg = float(lg4)
-        if abs(lg) < 1e-6:
+        xi3, xi4, lf4, lg4 = output_terms(z, dz, th, w, sm, self._model, _SCALAR)
+        v = ddddr - k0 * (z - r) - k1 * (dz - dr) - k2 * (xi3 - ddr) - k3 * (xi4 - dddr)
+        if abs(lg4) < 1e-6:
             return 0.0
-        u = (v - float(lf4)) / lg
+        u = (v - lf4) / lg4
         # Keep the servo inside +-theta_limit (the linearisation degrades towards 90 deg).
-        lo, hi = servo_angle_interval(x[2], x[3], p, c.theta_limit)
-        return self._ramp(min(max(u, lo), hi), obs[self.obs_spec.time])
+        lo, hi = self._angle_limit(th, w)
+        if lo > u:
+            u = lo
+        if hi < u:
+            u = hi
+        return self._ramp(u, o[self._time])

@@ -9,7 +9,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agents.base import ClassicalAgent, register_agent
-from agents.common import ReferenceDerivatives, check_number, discrete_model, dlqr, servo_angle_interval
+from agents.common import ReferenceDerivatives, ServoAngleLimit, check_number, discrete_model, dlqr
 from ballbeam_env.params import ConfigError
 
 __all__ = ["LQRAgent", "LQRConfig", "score_lqr"]
@@ -68,23 +68,31 @@ class LQRAgent(ClassicalAgent):
         self.K, _, _, _ = score_lqr(ctx.plant, ctx.dt, q, r)
         self._a = ctx.plant.gain
         self._ref = self.obs_spec.ref.start
-        self._xref = np.zeros(4)
+        self._e = np.zeros(4)  # x_hat - x_ref, filled in place each step
+        self._aK = self._a * ctx.plant.K
+        self._angle_limit = ServoAngleLimit(ctx.plant, c.theta_limit)
 
     def reset_state(self) -> None:
         self._derivs = ReferenceDerivatives(self.context.dt, self.config.jerk_max)
 
     def act(self, obs: NDArray) -> float:
-        p = self.context.plant
-        xr = self._xref
-        r, dr, ddr = obs[self._ref], obs[self._ref + 1], obs[self._ref + 2]
-        xr[0] = r
-        u_ff = 0.0
+        o = obs.tolist()
+        z, dz, th, w = o[0:4]
+        j = self._ref
+        r, dr, ddr = o[j], o[j + 1], o[j + 2]
+        e = self._e
         if self.config.feedforward:
             dddr, ddddr = self._derivs.update(ddr)
-            xr[1] = dr
-            xr[2] = ddr / self._a
-            xr[3] = dddr / self._a
-            u_ff = (dddr + p.tau * ddddr) / (self._a * p.K)
-        u = u_ff - float(self.K @ (obs[0:4] - xr))
-        lo, hi = servo_angle_interval(obs[2], obs[3], p, self.config.theta_limit)
-        return min(max(u, lo), hi)
+            a = self._a
+            e[0], e[1], e[2], e[3] = z - r, dz - dr, th - ddr / a, w - dddr / a
+            u_ff = (dddr + self.context.plant.tau * ddddr) / self._aK
+        else:
+            e[0], e[1], e[2], e[3] = z - r, dz, th, w
+            u_ff = 0.0
+        u = u_ff - float(self.K.dot(e))
+        lo, hi = self._angle_limit(th, w)
+        if lo > u:
+            u = lo
+        if hi < u:
+            u = hi
+        return u

@@ -85,6 +85,12 @@ class PIDLQRAgent(ClassicalAgent):
         self._inv_gain = 1.0 / ctx.plant.gain
         self._ramp = VoltageRamp(c.v_sat_initial, c.v_sat_rate, c.v_sat_max)
         self._ref = self.obs_spec.ref.start
+        self._time = self.obs_spec.time
+        # Everything act needs, as plain floats (one step is a few dozen float operations).
+        self._c = (
+            c.kp1, c.ki1, c.kd1, c.kp2, c.ki2, c.kd2, c.kp3, c.ki3, c.kd3,
+            self._inv_gain, c.theta_limit, *self.G.tolist(), ctx.dt,
+        )  # fmt: skip
 
     def reset_state(self) -> None:
         self._i1 = self._i2 = self._i3 = 0.0
@@ -92,22 +98,27 @@ class PIDLQRAgent(ClassicalAgent):
         self._e3_prev: float | None = None
 
     def act(self, obs: NDArray) -> float:
-        c, dt = self.config, self.context.dt
-        x1, x2, x3, x4 = obs[0], obs[1], obs[2], obs[3]
-        r, dr, ddr = obs[self._ref], obs[self._ref + 1], obs[self._ref + 2]
+        kp1, ki1, kd1, kp2, ki2, kd2, kp3, ki3, kd3, inv_gain, theta_limit, g0, g1, dt = self._c
+        o = obs.tolist()
+        x1, x2, x3, x4 = o[0:4]
+        j = self._ref
+        r, dr, ddr = o[j], o[j + 1], o[j + 2]
         e1 = x1 - r
-        x2d = dr - c.kp1 * e1 - c.ki1 * self._i1 - c.kd1 * (x2 - dr)
+        x2d = dr - kp1 * e1 - ki1 * self._i1 - kd1 * (x2 - dr)
         e2 = x2 - x2d
         de2 = 0.0 if self._e2_prev is None else (e2 - self._e2_prev) / dt
-        x3d = self._inv_gain * (ddr - c.kp2 * e2 - c.ki2 * self._i2 - c.kd2 * de2)
-        x3d = min(max(x3d, -c.theta_limit), c.theta_limit)
+        x3d = inv_gain * (ddr - kp2 * e2 - ki2 * self._i2 - kd2 * de2)
+        if x3d < -theta_limit:
+            x3d = -theta_limit
+        elif x3d > theta_limit:
+            x3d = theta_limit
         e3 = x3 - x3d
         de3 = 0.0 if self._e3_prev is None else (e3 - self._e3_prev) / dt
-        x4d = -c.kp3 * e3 - c.ki3 * self._i3 - c.kd3 * de3
+        x4d = -kp3 * e3 - ki3 * self._i3 - kd3 * de3
         e4 = x4 - x4d
-        u = -(self.G[0] * e3 + self.G[1] * e4)
+        u = -(g0 * e3 + g1 * e4)
         self._i1 += e1 * dt
         self._i2 += e2 * dt
         self._i3 += e3 * dt
         self._e2_prev, self._e3_prev = e2, e3
-        return self._ramp(u, obs[self.obs_spec.time])
+        return self._ramp(u, o[self._time])

@@ -30,7 +30,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agents.base import ClassicalAgent, register_agent
-from agents.common import check_number, discrete_model, dlqr, servo_angle_interval
+from agents.common import ServoAngleLimit, check_number, discrete_model, dlqr
 from agents.lqr import score_lqr
 from ballbeam_env.params import ConfigError
 
@@ -159,17 +159,28 @@ class PreviewLQRAgent(ClassicalAgent):
         s = spec.ref.start
         self._idx = np.concatenate(([s], np.arange(spec.preview.start, spec.preview.stop)))
         self._x = np.zeros(self.K.size)
+        self._integral = self.K.size == 5
+        self._angle_limit = ServoAngleLimit(ctx.plant, c.theta_limit)
 
     def reset_state(self) -> None:
         self._xi = 0.0
 
     def act(self, obs: NDArray) -> float:
-        x = self._x
-        x[0:4] = obs[0:4]
-        if x.size == 5:
-            x[4] = self._xi
+        z, _, th, w = obs[0:4].tolist()
+        if self._integral:
+            x = self._x
+            x[0:4] = obs[0:4]
+            x[4] = xi = self._xi
             lim = self.config.integral_limit
-            self._xi = min(max(self._xi + self.context.dt * (obs[0] - obs[self._idx[0]]), -lim), lim)
-        u = float(self.ff_weights @ obs[self._idx] - self.K @ x)
-        lo, hi = servo_angle_interval(obs[2], obs[3], self.context.plant, self.config.theta_limit)
-        return min(max(u, lo), hi)
+            xi = xi + self.context.dt * (z - obs.item(self._idx[0]))
+            self._xi = -lim if xi < -lim else (lim if xi > lim else xi)
+            kx = self.K.dot(x)
+        else:
+            kx = self.K.dot(obs[0:4])
+        u = float(self.ff_weights.dot(obs[self._idx]) - kx)
+        lo, hi = self._angle_limit(th, w)
+        if lo > u:
+            u = lo
+        if hi < u:
+            u = hi
+        return u

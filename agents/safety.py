@@ -68,7 +68,7 @@ from typing import Any, NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
-from agents.base import Agent, AgentContext
+from agents.base import Agent, AgentContext, _first_flag
 from agents.common import angle_barrier_terms, check_number, check_vector
 from ballbeam_env import dynamics
 from ballbeam_env.params import ConfigError
@@ -414,7 +414,7 @@ class SafetyFilter(Agent):
         if self._n != n:
             self._forget(n)
         if n == 1:
-            if episode_start is not None and _first(episode_start):
+            if episode_start is not None and _first_flag(episode_start):
                 self._last1 = None
             action, state = self.agent.predict(observation, state, episode_start, deterministic)
             if type(action) is np.ndarray and action.dtype.kind == "f":
@@ -528,9 +528,3 @@ class SafetyFilter(Agent):
         out[use, 0] = u
         return out
 
-
-def _first(flags: Any) -> bool:
-    """The first entry of an ``episode_start`` flag array, as a bool."""
-    if type(flags) is np.ndarray:
-        return bool(flags.item(0))
-    return bool(np.asarray(flags, bool).reshape(-1)[0])
