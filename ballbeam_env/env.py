@@ -66,11 +66,12 @@ class StepScore:
         u2 = u2 + u2 * (k == self.n_steps)  # the sample k = N holds the last input
         cost = self.wt * e2 + self.we * u2
         w = self.weights
-        safe = self.safe(z, th)
+        az, ath = abs(z), abs(th)
+        safe = (az < w.z_unsafe) & (ath < w.theta_unsafe)  # (self.safe, sharing |z| and |theta|)
         charge = not_(safe) & (t > w.safety_after) & not_(unsafe)
         cost = cost + w.safety * charge
         lim = self.limits
-        terminated = not_((abs(z) <= lim.z_stop) & (abs(th) <= lim.theta_stop))
+        terminated = not_((az <= lim.z_stop) & (ath <= lim.theta_stop))
         truncated = not_(terminated) & (k >= self.n_steps)
         reward = -cost - self.penalty * terminated
         return reward, safe, terminated, truncated, tracking_sum + e2, energy_sum + u2, unsafe | charge
