@@ -527,4 +527,3 @@ class SafetyFilter(Agent):
         self._has_last[use] = True
         out[use, 0] = u
         return out
-
