@@ -288,8 +288,9 @@ def plot_leaderboard(entries: Sequence[Any], out_path: str | Path, title: str | 
     labels, columns = _order(entries)
     cells = {(e.label, e.column): e for e in entries}
     ncol = len(columns)
+    label_width = max(1.8, 0.085 * max(len(lab) for lab in labels))  # inches for the agent names
     fig, axes = plt.subplots(
-        1, ncol, figsize=(2.7 * ncol + 1.8, 0.36 * len(labels) + 1.5), sharey=True, squeeze=False
+        1, ncol, figsize=(2.7 * ncol + label_width, 0.36 * len(labels) + 1.5), sharey=True, squeeze=False
     )
     for ax, column in zip(axes[0], columns, strict=True):
         col = [cells[(lab, column)] for lab in labels if (lab, column) in cells]
