@@ -245,6 +245,8 @@ def load(
             preview_stride=int(desc["preview_stride"]),
             relative=bool(desc["relative"]),
             residual_scale=None if desc.get("residual_scale") is None else float(desc["residual_scale"]),
+            velocity_error=bool(desc.get("velocity_error", False)),
+            action_scale=None if desc.get("action_scale") is None else float(desc["action_scale"]),
         )
         env_kwargs = dict(meta["env_kwargs"])
     except (KeyError, TypeError, ValueError, ConfigError) as exc:

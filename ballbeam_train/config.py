@@ -361,15 +361,25 @@ class FeatureSettings:
 
     preview_stride: int = 1
     relative: bool = True
+    velocity_error: bool = False
+    action_scale: float | None = None  # V; None: the env's u_max
 
     @classmethod
     def from_mapping(cls, data: Any) -> FeatureSettings:
-        m = _mapping("ballbeam", "features", data, {"preview_stride", "relative"})
+        m = _mapping(
+            "ballbeam", "features", data, {"preview_stride", "relative", "velocity_error", "action_scale"}
+        )
         kw = {}
         if "preview_stride" in m:
             kw["preview_stride"] = _int("ballbeam.features", "preview_stride", m["preview_stride"], 1, 10_000)
         if "relative" in m:
             kw["relative"] = _bool("ballbeam.features", "relative", m["relative"])
+        if "velocity_error" in m:
+            kw["velocity_error"] = _bool("ballbeam.features", "velocity_error", m["velocity_error"])
+        if m.get("action_scale") is not None:
+            kw["action_scale"] = _float(
+                "ballbeam.features", "action_scale", m["action_scale"], 0.0, 100.0, lo_open=True
+            )
         return cls(**kw)
 
 
@@ -491,6 +501,12 @@ class TrainConfig:
             body["noise_std"] = self.noise_std
         body.update(_plain(self.hyperparams))
         bb = dataclasses.asdict(self.ballbeam)
+        # options added later are written only when set, so that older configs keep their digest
+        feats = bb["features"]
+        if not feats["velocity_error"]:
+            del feats["velocity_error"]
+        if feats["action_scale"] is None:
+            del feats["action_scale"]
         body["ballbeam"] = bb
         return {ENV_ID: body}
 

@@ -58,12 +58,24 @@ def make_interface(cfg: TrainConfig) -> PolicyInterface:
     """The policy interface of a config (observation layout from its env_kwargs)."""
     env_cfg = ballbeam_env.EnvConfig.from_kwargs(**cfg.env_kwargs)
     res = cfg.ballbeam.residual
+    feats = cfg.ballbeam.features
+    if feats.action_scale is not None:
+        if res is not None:
+            raise ConfigError(
+                "ballbeam.features.action_scale is for plain policies (a residual has its scale)"
+            )
+        if feats.action_scale > env_cfg.limits.u_max:
+            raise ConfigError(
+                f"ballbeam.features.action_scale = {feats.action_scale} V exceeds u_max = {env_cfg.limits.u_max} V"
+            )
     return PolicyInterface(
         obs=env_cfg.observation,
         u_max=env_cfg.limits.u_max,
         preview_stride=cfg.ballbeam.features.preview_stride,
         relative=cfg.ballbeam.features.relative,
         residual_scale=None if res is None else res.scale,
+        velocity_error=cfg.ballbeam.features.velocity_error,
+        action_scale=cfg.ballbeam.features.action_scale,
     )
 
 
@@ -97,7 +109,7 @@ class TrainingWrapper(gym.Wrapper):
         self.reward_scale = float(reward_scale)
         self.base_agent = base_agent
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(iface.size,), dtype=np.float32)
-        self.action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
+        self.action_space = spaces.Box(-iface.action_bound, iface.action_bound, shape=(1,), dtype=np.float32)
         self._start_rng: np.random.Generator | None = None
         self._u_agent = np.zeros(1)
 

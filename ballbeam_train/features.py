@@ -7,7 +7,8 @@ Features, from one env observation (layout :class:`ballbeam_env.ObservationSpec`
 
 ====================== =====================================================================
 state                  ``[z_hat, dz_hat, theta_hat, dtheta_hat]`` (or the measurement)
-reference              ``relative``: ``z_hat - z_ref``, else ``z_ref``; then ``dz_ref``, ``ddz_ref``
+reference              ``relative``: ``z_hat - z_ref``, else ``z_ref``; then ``dz_ref``
+                       (``velocity_error``: ``dz_hat - dz_ref`` instead), ``ddz_ref``
 preview                every ``preview_stride``-th preview point; ``relative``: minus ``z_ref(t)``
 u_prev / u_max         the last voltage, scaled to [-1, 1]
 u_agent / u_max        residual policies only: the classical agent's voltage now
@@ -17,7 +18,12 @@ The time since the start is dropped: the task is the same at every time, and a p
 on 20 s episodes must not see an input it never saw at t = 85 s.
 
 Actions: the policy acts in [-1, 1]; ``u = u_max * a``, or for a residual policy
-``u = clip(u_agent + scale * a, -u_max, u_max)``.
+``u = clip(u_agent + scale * a, -u_max, u_max)``. With ``action_scale`` (V) set, a plain policy
+acts in ``[-u_max / action_scale, u_max / action_scale]`` and ``u = action_scale * a``: the same
+voltage range, but the policy's unit (and its Gaussian exploration noise) is ``action_scale`` volts.
+
+Runs saved before ``velocity_error`` and ``action_scale`` existed have neither in their
+description; they load with the defaults (off, ``u_max``), which is what they were trained with.
 """
 
 from __future__ import annotations
@@ -45,6 +51,27 @@ class PolicyInterface:
     preview_stride: int = 1
     relative: bool = True
     residual_scale: float | None = None  # V; None: not a residual policy
+    velocity_error: bool = False  # dz_hat - dz_ref in place of dz_ref
+    action_scale: float | None = None  # V per unit of a plain policy's action; None: u_max
+
+    def __post_init__(self) -> None:
+        if self.action_scale is not None:
+            if not (np.isfinite(self.action_scale) and 0.0 < self.action_scale <= self.u_max):
+                raise ValueError(
+                    f"action_scale = {self.action_scale!r} V must be in (0, u_max = {self.u_max}]"
+                )
+            if self.residual:
+                raise ValueError("action_scale is for plain policies; a residual policy has residual_scale")
+
+    @property
+    def volts_per_unit(self) -> float:
+        """Volts per unit of a plain policy's action."""
+        return self.u_max if self.action_scale is None else float(self.action_scale)
+
+    @property
+    def action_bound(self) -> float:
+        """The policy's action space is ``[-action_bound, action_bound]``."""
+        return 1.0 if self.residual else self.u_max / self.volts_per_unit
 
     @property
     def residual(self) -> bool:
@@ -72,6 +99,8 @@ class PolicyInterface:
             "preview_stride": self.preview_stride,
             "relative": self.relative,
             "residual_scale": self.residual_scale,
+            "velocity_error": self.velocity_error,
+            "action_scale": self.action_scale,
             "u_max": self.u_max,
             "feature_size": self.size,
         }
@@ -103,6 +132,8 @@ class PolicyInterface:
         else:
             out[:, s] = z_ref
         out[:, s + 1 : s + 3] = obs[:, s + 1 : s + 3]
+        if self.velocity_error:
+            out[:, s + 1] = obs[:, 1] - obs[:, s + 1]
         idx = self.preview_index
         m = len(idx)
         prev = obs[:, idx]
@@ -115,14 +146,15 @@ class PolicyInterface:
         return out.astype(np.float32)
 
     def volts(self, action: NDArray, u_agent: NDArray | None = None) -> NDArray[np.float64]:
-        """Voltages (n,) for policy actions (n, 1) in [-1, 1]."""
-        a = np.clip(np.asarray(action, dtype=np.float64).reshape(-1), -1.0, 1.0)
+        """Voltages (n,) for policy actions (n, 1) in ``[-action_bound, action_bound]``."""
+        b = self.action_bound
+        a = np.clip(np.asarray(action, dtype=np.float64).reshape(-1), -b, b)
         if self.residual:
             if u_agent is None:
                 raise ValueError("a residual policy needs the classical agent's voltage")
             u = np.asarray(u_agent, dtype=np.float64).reshape(-1) + self.residual_scale * a
         else:
-            u = self.u_max * a
+            u = self.volts_per_unit * a
         return np.clip(u, -self.u_max, self.u_max)
 
 

@@ -63,7 +63,7 @@ class PolicyVecWrapper(VecEnvWrapper):
 
     def __init__(self, venv, iface: PolicyInterface, reward_scale: float = 1.0, base_agent: Any = None):
         obs_space = spaces.Box(-np.inf, np.inf, shape=(iface.size,), dtype=np.float32)
-        act_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
+        act_space = spaces.Box(-iface.action_bound, iface.action_bound, shape=(1,), dtype=np.float32)
         super().__init__(venv, observation_space=obs_space, action_space=act_space)
         if iface.residual and base_agent is None:
             raise ValueError("a residual interface needs a base agent")

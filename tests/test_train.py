@@ -389,3 +389,48 @@ def test_residual_policy_on_a_classical_agent(tmp_path, capsys):
     base, _ = agent.base_agent.predict(obs, episode_start=np.array([True]))
     act, _ = agent.predict(obs, episode_start=np.array([True]))
     assert abs(float(act[0]) - float(base[0])) <= 0.5 + 1e-5  # a bounded correction
+
+
+def test_velocity_error_and_action_scale(tmp_path):
+    feats = {"velocity_error": True, "action_scale": 2.0}
+    base = tiny("ppo")
+    cfg = tiny("ppo")
+    cfg["BallBeam-v0"]["ballbeam"]["features"] = feats
+    old, new = make_interface(parse_config(base, "ppo")), make_interface(parse_config(cfg, "ppo"))
+    assert new.size == old.size and new.action_bound == pytest.approx(5.0) and old.action_bound == 1.0
+    # a config without the new options keeps its digest (older runs still resume)
+    assert (
+        "velocity_error"
+        not in parse_config(base, "ppo").to_yaml_dict()["BallBeam-v0"]["ballbeam"]["features"]
+    )
+    obs = np.random.default_rng(0).normal(size=(3, old.obs.size))
+    s = old.obs.n_state
+    np.testing.assert_allclose(new.features(obs)[:, s + 1], obs[:, 1] - obs[:, s + 1], rtol=1e-6)
+    np.testing.assert_allclose(old.features(obs)[:, s + 1], obs[:, s + 1], rtol=1e-6)
+    # one unit of action is 2 V; the full voltage range stays reachable and clipped at u_max
+    np.testing.assert_allclose(new.volts(np.array([[0.5], [5.0], [-9.0]])), [1.0, 10.0, -10.0])
+    np.testing.assert_allclose(old.volts(np.array([[0.5], [5.0]])), [5.0, 10.0])
+    bad = tiny("ppo")
+    bad["BallBeam-v0"]["ballbeam"]["features"] = {"action_scale": 20.0}
+    with pytest.raises(ConfigError, match="action_scale"):
+        make_interface(parse_config(bad, "ppo"))
+    # trained and reloaded: the run records both, the loaded agent applies them
+    path = write(tmp_path, "ppo.yaml", cfg)
+    argv = [
+        "--algo",
+        "ppo",
+        "--config",
+        str(path),
+        "--out",
+        str(tmp_path / "v"),
+        "--vec",
+        "native",
+        "--no-progress",
+    ]
+    assert train.main(argv) == 0
+    desc = json.loads((tmp_path / "v" / "run.json").read_text())["interface"]
+    assert desc["velocity_error"] is True and desc["action_scale"] == 2.0
+    agent = agents.load(tmp_path / "v")
+    assert agent.interface == new
+    u, _ = agent.predict(np.zeros(old.obs.size, np.float32))
+    assert abs(float(u[0])) <= 10.0
