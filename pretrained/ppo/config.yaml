@@ -1,11 +1,11 @@
 # resolved config of this run (ppo, seed 0); the command is in run.json
 BallBeam-v0:
-  n_timesteps: 5000000
+  n_timesteps: 2000000
   policy: MlpPolicy
   n_envs: 64
   normalize:
     norm_obs: true
-    norm_reward: true
+    norm_reward: false
   policy_kwargs:
     net_arch:
       pi:
@@ -15,14 +15,14 @@ BallBeam-v0:
       - 64
       - 64
     activation_fn: tanh
-    log_std_init: -1.5
+    log_std_init: -1.0
   env_kwargs:
     duration: 30
-    termination_penalty: 100.0
+    termination_penalty: 10.0
   learning_rate: 0.0003
-  n_steps: 256
-  batch_size: 1024
-  n_epochs: 5
+  n_steps: 128
+  batch_size: 512
+  n_epochs: 10
   gamma: 0.995
   gae_lambda: 0.95
   clip_range: 0.2
@@ -30,7 +30,7 @@ BallBeam-v0:
   vf_coef: 0.5
   max_grad_norm: 0.5
   ballbeam:
-    reward_scale: 3000.0
+    reward_scale: 30.0
     start:
       course: 0.5
       tester: 0.1
@@ -41,6 +41,8 @@ BallBeam-v0:
     features:
       preview_stride: 2
       relative: true
+      velocity_error: true
+      action_scale: 2.0
     residual: null
     eval:
       freq: 100000
