@@ -363,7 +363,6 @@ class SafetyFilter(Agent):
             )
         self.name = getattr(agent, "name", type(agent).__name__)
         self._plant = ctx.plant
-        self._D = centripetal_bound(ctx.plant, self.config)
         self._k = _Constants.build(ctx.plant, self.config, ctx.u_max)
         self._d = ctx.obs.size
         self._forget(0)

@@ -199,12 +199,6 @@ def ekf_update_components(x_p, P_p, y_z, y_theta, R_z, R_theta, R_zt=None):
     return x, P
 
 
-def _full(P):
-    """The rows of the symmetric matrix from its 10 components."""
-    P00, P01, P02, P03, P11, P12, P13, P22, P23, P33 = P
-    return ((P00, P01, P02, P03), (P01, P11, P12, P13), (P02, P12, P22, P23), (P03, P13, P23, P33))
-
-
 def split_covariance(P: ArrayLike) -> tuple:
     """The 10 components (order :data:`P_UPPER`) of covariances of shape (..., 4, 4)."""
     P = np.asarray(P, dtype=float)
