@@ -12,6 +12,10 @@ The plant is the report's eq. (1)::
     dtheta/dt  = dtheta
     ddtheta/dt = -dtheta / tau + (K / tau) u
 
+A plant option of both plants, the servo motor's deadzone ``PlantParams.u_deadzone`` (0 by
+default), replaces ``u`` by :func:`deadzone` ``(u)`` in the servo equation; memoryless, so the
+held input stays constant over an interval.
+
 The servo subsystem is linear, so :func:`step` integrates it exactly under the zero-order-held
 input and integrates the ball with classical Runge-Kutta 4 driven by the exact servo trajectory.
 This matches an adaptive RK4(5) solution of eq. (1) at rtol 1e-10 to well below a micrometre
@@ -46,6 +50,7 @@ __all__ = [
     "friction_acceleration",
     "friction_direction",
     "ops_for",
+    "deadzone",
 ]
 
 PLANTS = ("ideal", "friction")
@@ -98,6 +103,15 @@ def ops_for(*values) -> type:
         if isinstance(v, nd):
             return _ArrayOps
     return _ScalarOps
+
+
+def deadzone(u, width, ops: type = _ArrayOps):
+    """The voltage that moves the servo through a motor deadzone of half-width ``width`` (V).
+
+    ``u_eff = sign(u) max(|u| - width, 0)``: no motion while ``|u| <= width`` (the motor and gear
+    friction the voltage must overcome), the excess beyond it. Elementwise (floats or arrays).
+    """
+    return ops.sign(u) * ops.maximum(abs(u) - width, 0.0)
 
 
 def accel_terms(s, c2, dtheta, p: PlantParams):
@@ -169,7 +183,10 @@ def continuous_dynamics(x: ArrayLike, u: ArrayLike, p: PlantParams, plant: str =
         a = ball_acceleration_friction(z, dz, th, dth, p)
     else:
         raise ValueError(f"unknown plant {plant!r}; known: {PLANTS}")
-    ddth = (-dth + p.K * np.asarray(u, dtype=float)) / p.tau
+    u = np.asarray(u, dtype=float)
+    if p.u_deadzone:
+        u = deadzone(u, p.u_deadzone)
+    ddth = (-dth + p.K * u) / p.tau
     return np.stack(np.broadcast_arrays(dz, a, dth, ddth), axis=-1)
 
 
@@ -240,7 +257,8 @@ def euler_jacobian(x: ArrayLike, dt: float, p: PlantParams) -> NDArray:
 def servo_response(
     theta0: ArrayLike, dtheta0: ArrayLike, u: ArrayLike, s: ArrayLike, p: PlantParams
 ) -> tuple[NDArray, NDArray]:
-    """Exact servo angle and rate a time ``s`` after (theta0, dtheta0) under a constant input ``u``.
+    """Exact servo angle and rate a time ``s`` after (theta0, dtheta0) under a constant input ``u``
+    (the voltage reaching the motor: after :func:`deadzone` when the plant has one).
 
     ``theta0``, ``dtheta0`` and ``u`` broadcast together (batch shape ``S``); ``s`` is a 1-D array
     of times (shape ``(m,)``); the result has shape ``S + (m,)``.
@@ -265,7 +283,8 @@ def step(
     """Advance the state by ``dt`` seconds with the input ``u`` held (zero-order hold).
 
     The servo is integrated exactly; the ball by RK4 with ``substeps`` steps driven by the exact
-    servo trajectory. With ``plant="friction"`` the friction branch of eqs. (17)-(18) is fixed
+    servo trajectory (driven by :func:`deadzone` ``(u)`` when ``p.u_deadzone`` > 0). With
+    ``plant="friction"`` the friction branch of eqs. (17)-(18) is fixed
     over each substep (from the velocity at its start), and a rolling ball whose velocity crosses
     zero stops there (its velocity is set to 0; static friction decides whether it starts again).
 
@@ -330,6 +349,9 @@ def step_components(z, dz, th, dth, u, dt: float, p: PlantParams, plant: str = "
     hh = 0.5 * h
     h6 = h / 6.0
     nodes, decay = _servo_nodes(dt, substeps, p.tau)
+    width = p.u_deadzone
+    if isinstance(width, np.ndarray) or width > 0.0:
+        u = deadzone(u, width, ops)
     w = p.K * u  # steady-state servo rate, rad/s
     d = dth - w
     dtau = d * p.tau

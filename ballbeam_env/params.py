@@ -49,6 +49,10 @@ class PlantParams:
     """Physical parameters of the ball and beam, eq. (1) of the report (Table I).
 
     The friction coefficients are used only by the ``"friction"`` plant (eqs. 17-18).
+
+    ``u_deadzone`` is a plant option of both plants (off by default): the servo motor's deadzone
+    (static friction of the SRV02's motor and gears), ``u_eff = sign(u) max(|u| - u_deadzone, 0)``
+    is the voltage that drives eq. (1)'s servo subsystem (:func:`ballbeam_env.dynamics.deadzone`).
     """
 
     g: float = 9.81  # gravitational acceleration, m/s^2
@@ -58,6 +62,7 @@ class PlantParams:
     tau: float = 0.025  # servo time constant, s
     mu_s: float = 0.15  # static friction coefficient, dimensionless (eq. 17)
     mu_r: float = 0.10  # rolling friction coefficient, dimensionless (eq. 18)
+    u_deadzone: float = 0.0  # servo motor deadzone: |u| up to it moves nothing, V (0: none)
 
     def __post_init__(self) -> None:
         _check_range("plant", "g", self.g, 0.0, 100.0, lo_open=True)
@@ -68,6 +73,7 @@ class PlantParams:
         # Above 1/sqrt(2) the friction model loses its well-defined relative degree (report, V-2).
         _check_range("plant", "mu_s", self.mu_s, 0.0, 1 / math.sqrt(2), hi_open=True)
         _check_range("plant", "mu_r", self.mu_r, 0.0, 1 / math.sqrt(2), hi_open=True)
+        _check_range("plant", "u_deadzone", self.u_deadzone, 0.0, 5.0)
 
     @property
     def gain(self) -> float:
@@ -185,24 +191,34 @@ class HardwareParams:
 
 @dataclass(frozen=True)
 class RandomizationParams:
-    """Per-episode randomisation of the plant for sim-to-real training (off by default).
+    """How the simulated plant differs from the model ``plant_params`` (off by default): a fixed
+    mismatch of the servo and a per-episode randomisation for sim-to-real training.
 
-    Each value is a relative half-width: at every reset ``K`` is drawn uniformly from
-    ``K * [1 - K_rel, 1 + K_rel]``, and likewise ``tau``, ``mu_s`` and ``mu_r``.
+    The EKF and the agents' design see ``plant_params``; the plant integrated is drawn at every
+    reset: ``K`` uniformly from ``K K_scale [1 - K_rel, 1 + K_rel]``, ``tau`` from
+    ``tau tau_scale [1 - tau_rel, 1 + tau_rel]``, ``mu_s`` from ``mu_s [1 - mu_s_rel, 1 + mu_s_rel]``
+    and likewise ``mu_r``. ``K_scale`` and ``tau_scale`` are the true servo's gain and time
+    constant relative to the model's (a rig's servo is not the datasheet's; ``configs/scenarios/*_hw.yaml``
+    carry the values fitted to the report's hardware results), the ``_rel`` values relative half-widths.
     """
 
     K_rel: float = 0.0  # relative half-width for the servo gain K
     tau_rel: float = 0.0  # relative half-width for the servo time constant tau
     mu_s_rel: float = 0.0  # relative half-width for the static friction coefficient
     mu_r_rel: float = 0.0  # relative half-width for the rolling friction coefficient
+    K_scale: float = 1.0  # true servo gain / model's K, dimensionless (centre of the K draw)
+    tau_scale: float = 1.0  # true servo time constant / model's tau, dimensionless
 
     def __post_init__(self) -> None:
-        for f in dataclasses.fields(self):
-            _check_range("randomize", f.name, getattr(self, f.name), 0.0, 0.9)
+        for name in ("K_rel", "tau_rel", "mu_s_rel", "mu_r_rel"):
+            _check_range("randomize", name, getattr(self, name), 0.0, 0.9)
+        for name in ("K_scale", "tau_scale"):
+            _check_range("randomize", name, getattr(self, name), 0.25, 4.0)
 
     @property
     def active(self) -> bool:
-        return any(getattr(self, f.name) for f in dataclasses.fields(self))
+        rel = any((self.K_rel, self.tau_rel, self.mu_s_rel, self.mu_r_rel))
+        return rel or self.K_scale != 1.0 or self.tau_scale != 1.0
 
 
 def _check_int(owner: str, name: str, value: Any, lo: int, hi: int) -> None:

@@ -17,13 +17,14 @@ __all__ = ["SimBackend", "measure", "randomized_params"]
 
 
 def randomized_params(p: PlantParams, r: RandomizationParams, rng: np.random.Generator) -> PlantParams:
-    """Draw K, tau, mu_s and mu_r uniformly within their relative ranges (one draw each, always,
-    so the random stream does not depend on which ranges are zero)."""
+    """Draw K, tau, mu_s and mu_r uniformly within their relative ranges around the true plant
+    (``K K_scale``, ``tau tau_scale``, ``mu_s``, ``mu_r``); one draw each, always, so the random
+    stream does not depend on which ranges are zero."""
     scale = rng.uniform(-1.0, 1.0, size=4)
     return dataclasses.replace(
         p,
-        K=p.K * (1.0 + r.K_rel * scale[0]),
-        tau=p.tau * (1.0 + r.tau_rel * scale[1]),
+        K=p.K * r.K_scale * (1.0 + r.K_rel * scale[0]),
+        tau=p.tau * r.tau_scale * (1.0 + r.tau_rel * scale[1]),
         mu_s=min(p.mu_s * (1.0 + r.mu_s_rel * scale[2]), 0.7),
         mu_r=min(p.mu_r * (1.0 + r.mu_r_rel * scale[3]), 0.7),
     )
