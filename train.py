@@ -13,7 +13,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from ballbeam_train.config import ALGOS
+from agents.run_record import ALGOS
 
 
 def build_parser() -> argparse.ArgumentParser:

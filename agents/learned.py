@@ -7,7 +7,7 @@
 >>> action, _ = agent.predict(obs, deterministic=True)   # volts, shape (1,)
 
 The agent takes the env's own observation: the features the policy was trained on (see
-:mod:`ballbeam_train.features`) and the saved normalisation are applied inside, and the policy's
+:mod:`agents.features`) and the saved normalisation are applied inside, and the policy's
 action in [-1, 1] is turned back into volts (for residual policies, added to the classical agent's).
 ``agent.env_kwargs`` holds the ``BallBeam-v0`` settings it expects (observation, plant, noise); the
 horizon and start are left at the course's.
@@ -26,19 +26,33 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agents.base import Agent, AgentContext
+from agents.features import LayoutError, Normalizer, PolicyInterface
+from agents.run_record import ALGOS, NORM_FILE, RUN_FILE, ModelFileError, read_run_record
 from ballbeam_env.config import EnvConfig, ObservationSpec
 from ballbeam_env.params import ConfigError
 
-__all__ = ["LearnedAgent", "load", "ModelFileError", "RUN_FILE", "MODEL_FILE", "NORM_FILE"]
+__all__ = [
+    "LearnedAgent",
+    "load",
+    "make_base_agent",
+    "ModelFileError",
+    "ALGOS",
+    "RUN_FILE",
+    "MODEL_FILE",
+    "NORM_FILE",
+]
 
-RUN_FILE = "run.json"
 MODEL_FILE = "model.zip"
-NORM_FILE = "normalization.json"
-ALGOS = ("ppo", "sac", "td3")
 
 
-class ModelFileError(ConfigError):
-    """A model file is missing, corrupt, or not what was asked for."""
+def make_base_agent(name: str, env_config: EnvConfig) -> Agent:
+    """The classical agent under a residual policy (no safety filter: it would hide the correction)."""
+    from agents.base import available, make
+
+    known = available()
+    if name not in known:
+        raise ConfigError(f"residual agent {name!r} is not a classical agent preset; available: {known}")
+    return make(name, context=AgentContext.from_env_config(env_config), safety=False)
 
 
 class LearnedAgent(Agent):
@@ -50,9 +64,9 @@ class LearnedAgent(Agent):
         The trained model; only ``model.predict`` is used.
     algo : str
         ``"ppo"``, ``"sac"`` or ``"td3"``.
-    interface : ballbeam_train.features.PolicyInterface
+    interface : agents.features.PolicyInterface
         Observation layout, feature map and action scaling the policy was trained with.
-    normalizer : ballbeam_train.features.Normalizer, optional
+    normalizer : agents.features.Normalizer, optional
         Observation normalisation statistics (``None``: the policy takes raw features).
     base_agent : Agent, optional
         The classical agent of a residual policy.
@@ -64,8 +78,8 @@ class LearnedAgent(Agent):
         self,
         model: Any,
         algo: str,
-        interface: Any,
-        normalizer: Any = None,
+        interface: PolicyInterface,
+        normalizer: Normalizer | None = None,
         base_agent: Agent | None = None,
         env_kwargs: Mapping[str, Any] | None = None,
         name: str | None = None,
@@ -206,18 +220,17 @@ def load(
     algo = algo.lower() if algo else None
     model_path, run_dir = _resolve(Path(path))
     run_file = run_dir / RUN_FILE
-    try:
-        meta = json.loads(run_file.read_text())
-    except OSError:
+    if not run_file.is_file():
         raise ModelFileError(
             f"{model_path}: no {RUN_FILE} in {run_dir}; a train.py run folder keeps one "
             "beside its model (it records the algorithm, features and env)"
-        ) from None
-    except ValueError as exc:
-        raise ModelFileError(f"{run_file} is corrupt: {exc}") from None
-    run_algo = meta.get("algo")
+        )
+    record = read_run_record(run_file)
+    meta, iface, env_kwargs = record.data, record.interface, record.env_kwargs
+    desc = meta["interface"]
+    run_algo = record.algo
     file_algo = _zip_algo(model_path)
-    if file_algo is not None and run_algo is not None and file_algo != run_algo:
+    if file_algo is not None and file_algo != run_algo:
         raise ModelFileError(
             f"{model_path} holds a {file_algo.upper()} model but its run {run_file} "
             f"records {str(run_algo).upper()}"
@@ -229,28 +242,6 @@ def load(
             f"(use {found}:{path})"
         )
     algo = found
-    if algo not in ALGOS:
-        raise ModelFileError(f"{model_path}: cannot tell which algorithm wrote it (found {algo!r})")
-
-    from ballbeam_train.envs import make_base_agent
-    from ballbeam_train.features import LayoutError, Normalizer, PolicyInterface
-
-    try:
-        desc = meta["interface"]
-        iface = PolicyInterface(
-            obs=ObservationSpec(
-                desc["observation"], float(desc["preview_horizon"]), int(desc["preview_points"])
-            ),
-            u_max=float(desc["u_max"]),
-            preview_stride=int(desc["preview_stride"]),
-            relative=bool(desc["relative"]),
-            residual_scale=None if desc.get("residual_scale") is None else float(desc["residual_scale"]),
-            velocity_error=bool(desc.get("velocity_error", False)),
-            action_scale=None if desc.get("action_scale") is None else float(desc["action_scale"]),
-        )
-        env_kwargs = dict(meta["env_kwargs"])
-    except (KeyError, TypeError, ValueError, ConfigError) as exc:
-        raise ModelFileError(f"{run_file}: missing or malformed entry ({exc})") from None
 
     from stable_baselines3 import PPO, SAC, TD3
 
@@ -269,7 +260,7 @@ def load(
         )
     normalizer = None
     norm_file = model_path.parent / NORM_FILE
-    if meta.get("normalize_obs", False):
+    if record.normalize_obs:
         try:
             normalizer = Normalizer.from_dict(json.loads(norm_file.read_text()), iface.size, str(norm_file))
         except OSError:
@@ -279,10 +270,9 @@ def load(
         except (ValueError, LayoutError) as exc:
             raise ModelFileError(f"{norm_file}: {exc}") from None
     base = None
-    residual = meta.get("residual")
-    if residual:
-        base = make_base_agent(residual, EnvConfig.from_kwargs(**env_kwargs))
-    name = meta.get("name") or f"{algo}:{Path(path)}"
+    if record.residual:
+        base = make_base_agent(record.residual, EnvConfig.from_kwargs(**env_kwargs))
+    name = record.name or f"{algo}:{Path(path)}"
     agent: Agent = LearnedAgent(model, algo, iface, normalizer, base, env_kwargs, name=name, meta=meta)
     if safety:
         from agents.safety import SafetyFilter

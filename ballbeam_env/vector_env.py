@@ -74,7 +74,7 @@ class BallBeamVectorEnv(VectorEnv):
     - ``AutoresetMode.SAME_STEP``: the ending step already returns the first observation of the
       next episode; the last one is in ``info["final_obs"]`` and its info in
       ``info["final_info"]`` (masks ``info["_final_obs"]``, ``info["_final_info"]``). The SB3
-      adapter (:mod:`ballbeam_env.sb3`) uses this mode.
+      adapter (:mod:`ballbeam_train.sb3`) uses this mode.
 
     Seeding: ``reset(seed=s)`` gives env ``i`` the generator of a single env reset with seed
     ``s + i`` (a list seeds each env); the random references, plant randomisation and sensor

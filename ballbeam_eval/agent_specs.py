@@ -26,11 +26,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from agents.run_record import ALGOS
 from ballbeam_env.params import ConfigError
 
 __all__ = ["AgentSpec", "AgentError", "parse_agent", "parse_agents", "build_agent", "LAYOUT_KEYS", "LEARNED"]
 
-LEARNED = ("ppo", "sac", "td3")
+LEARNED = ALGOS  # the one list, agents.run_record.ALGOS
 # The env settings a learned agent brings: its observation layout. Everything else (plant,
 # reference, noise, horizon, EKF, limits, weights) is the scenario's, the same for every agent.
 LAYOUT_KEYS = ("observation", "preview_horizon", "preview_points")

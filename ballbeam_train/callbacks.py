@@ -13,9 +13,9 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 
+from agents.features import Normalizer
 from ballbeam_train.config import EvalSettings
 from ballbeam_train.evaluation import course_scores, summarize
-from ballbeam_train.features import Normalizer
 
 __all__ = [
     "TrainingDiverged",

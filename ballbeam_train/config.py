@@ -35,6 +35,7 @@ from typing import Any
 
 import yaml
 
+from agents.run_record import ALGOS
 from ballbeam_env.config import EnvConfig
 from ballbeam_env.params import ConfigError
 
@@ -55,7 +56,6 @@ __all__ = [
 ]
 
 ENV_ID = "BallBeam-v0"
-ALGOS = ("ppo", "sac", "td3")
 ACTIVATIONS = ("tanh", "relu", "elu", "leaky_relu", "gelu", "silu")
 POLICIES = ("MlpPolicy",)
 # Env options that only shape the training episodes; the agent's ``env_kwargs`` (the env it
@@ -352,7 +352,7 @@ class StartStates:
 
 @dataclass(frozen=True)
 class FeatureSettings:
-    """How the env's observation becomes the policy's input (see :mod:`ballbeam_train.features`).
+    """How the env's observation becomes the policy's input (see :mod:`agents.features`).
 
     ``preview_stride`` keeps every k-th preview point; ``relative`` gives the reference as the
     tracking error ``z_hat - z_ref`` and the preview relative to ``z_ref(t)``. The time entry is

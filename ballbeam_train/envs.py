@@ -3,7 +3,7 @@
 Each training env is ``gym.make("BallBeam-v0", **env_kwargs)`` wrapped by :class:`TrainingWrapper`,
 which draws the initial state of each episode (:class:`~ballbeam_train.config.StartStates`), turns
 observations into the policy's features and the policy's action in [-1, 1] into volts (the same
-:class:`~ballbeam_train.features.PolicyInterface` the loaded agent uses), multiplies the reward by
+:class:`~agents.features.PolicyInterface` the loaded agent uses), multiplies the reward by
 ``reward_scale`` and, for residual policies, runs the classical agent beside the policy.
 """
 
@@ -19,9 +19,10 @@ import numpy as np
 from gymnasium import spaces
 
 import ballbeam_env  # noqa: F401  (registers BallBeam-v0)
+from agents.features import PolicyInterface
+from agents.learned import make_base_agent
 from ballbeam_env.params import ConfigError
 from ballbeam_train.config import ENV_ID, TRAINING_ONLY_ENV_KEYS, StartStates, TrainConfig
-from ballbeam_train.features import PolicyInterface
 
 __all__ = [
     "TrainingWrapper",
@@ -77,17 +78,6 @@ def make_interface(cfg: TrainConfig) -> PolicyInterface:
         velocity_error=cfg.ballbeam.features.velocity_error,
         action_scale=cfg.ballbeam.features.action_scale,
     )
-
-
-def make_base_agent(name: str, env_config: ballbeam_env.EnvConfig):
-    """The classical agent under a residual policy (no safety filter: it would hide the correction)."""
-    import agents
-    from agents.base import AgentContext
-
-    known = agents.available()
-    if name not in known:
-        raise ConfigError(f"residual agent {name!r} is not a classical agent preset; available: {known}")
-    return agents.make(name, context=AgentContext.from_env_config(env_config), safety=False)
 
 
 class TrainingWrapper(gym.Wrapper):

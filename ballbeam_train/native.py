@@ -3,7 +3,7 @@
 :class:`StartStateVectorEnv` is :class:`~ballbeam_env.vector_env.BallBeamVectorEnv` with the
 training start-state distribution at every (auto)reset; :class:`PolicyVecWrapper` is the batch
 form of :class:`~ballbeam_train.envs.TrainingWrapper` (features, action scaling, reward scale,
-residual agent), on top of the SB3 adapter :class:`~ballbeam_env.sb3.BallBeamSB3VecEnv`.
+residual agent), on top of the SB3 adapter :class:`~ballbeam_train.sb3.BallBeamSB3VecEnv`.
 
 One difference from the subprocess envs: for a residual policy, the classical agent's voltage in
 the features of a terminal observation (used only to bootstrap the value of a truncated episode)
@@ -21,10 +21,11 @@ from numpy.typing import NDArray
 from stable_baselines3.common.vec_env import VecEnvWrapper, VecMonitor
 
 import ballbeam_env
+from agents.features import PolicyInterface
+from agents.learned import make_base_agent
 from ballbeam_env.vector_env import BallBeamVectorEnv
 from ballbeam_train.config import StartStates, TrainConfig
-from ballbeam_train.envs import TESTER_X0, make_base_agent, make_interface
-from ballbeam_train.features import PolicyInterface
+from ballbeam_train.envs import TESTER_X0, make_interface
 
 __all__ = ["StartStateVectorEnv", "PolicyVecWrapper", "make_native_vec_env"]
 
@@ -110,7 +111,7 @@ class PolicyVecWrapper(VecEnvWrapper):
 
 def make_native_vec_env(cfg: TrainConfig, residual: str | None = None):
     """``cfg.n_envs`` training envs on the native vector env, as an SB3 VecEnv (VecMonitor-wrapped)."""
-    from ballbeam_env.sb3 import BallBeamSB3VecEnv
+    from ballbeam_train.sb3 import BallBeamSB3VecEnv
 
     iface = make_interface(cfg)
     kwargs = dict(cfg.env_kwargs)

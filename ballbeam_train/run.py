@@ -30,7 +30,8 @@ from typing import Any
 import yaml
 
 import ballbeam_env
-from agents.learned import MODEL_FILE, NORM_FILE, RUN_FILE, LearnedAgent
+from agents.features import Normalizer
+from agents.learned import MODEL_FILE, NORM_FILE, RUN_FILE, LearnedAgent, make_base_agent
 from ballbeam_env.params import ConfigError
 from ballbeam_train.callbacks import (
     CheckpointCallback,
@@ -41,8 +42,7 @@ from ballbeam_train.callbacks import (
     params_finite,
 )
 from ballbeam_train.config import ResidualSettings, TrainConfig, linear_schedule, load_config
-from ballbeam_train.envs import agent_env_kwargs, make_base_agent, make_interface, make_vec_env
-from ballbeam_train.features import Normalizer
+from ballbeam_train.envs import agent_env_kwargs, make_interface, make_vec_env
 
 __all__ = ["RunOptions", "train", "RunFolderError", "EXIT_OK", "EXIT_INTERRUPTED", "EXIT_DIVERGED"]
 

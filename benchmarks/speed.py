@@ -290,7 +290,7 @@ def bench_ppo(n_envs: int, total: int, n_steps: int) -> list[dict[str, Any]]:
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.vec_env import SubprocVecEnv
 
-    from ballbeam_env.sb3 import make_sb3_vec_env
+    from ballbeam_train.sb3 import make_sb3_vec_env
 
     torch.set_num_threads(1)
 
@@ -311,7 +311,7 @@ def bench_ppo(n_envs: int, total: int, n_steps: int) -> list[dict[str, Any]]:
 
     rows = []
     makers = {
-        "native vector env (ballbeam_env.sb3)": lambda: make_sb3_vec_env(n_envs, seed=0),
+        "native vector env (ballbeam_train.sb3)": lambda: make_sb3_vec_env(n_envs, seed=0),
         "SubprocVecEnv of gym.make": lambda: make_vec_env(
             "ballbeam_env:BallBeam-v0", n_envs=n_envs, seed=0, vec_env_cls=SubprocVecEnv
         ),

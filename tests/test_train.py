@@ -17,15 +17,19 @@ pytest.importorskip("torch")
 import agents  # noqa: E402
 import ballbeam_env  # noqa: E402, F401
 import train  # noqa: E402
+from agents.features import LayoutError  # noqa: E402
 from agents.learned import LearnedAgent, ModelFileError  # noqa: E402
 from ballbeam_env.params import ConfigError  # noqa: E402
 from ballbeam_train.config import load_config, parse_config  # noqa: E402
 from ballbeam_train.envs import TrainingWrapper, make_interface  # noqa: E402
 from ballbeam_train.evaluation import course_scores  # noqa: E402
-from ballbeam_train.features import LayoutError  # noqa: E402
 
 REPO = Path(__file__).resolve().parent.parent
 EVAL = {"freq": 10**9, "episodes": 1, "seed": 9000, "duration": 2.0}  # smoke tests: one short run
+# What float32 inference can promise: a batch and a single observation (or a saved and an
+# in-memory policy) may run different BLAS kernels, whose sums differ in the last bits (1.9e-7
+# relative was seen across batch sizes); through a few layers and the 10 V scale, 1e-5 V bounds it.
+F32 = {"rtol": 1e-5, "atol": 1e-5}
 
 
 def tiny(algo: str, **extra) -> dict:
@@ -170,7 +174,7 @@ def test_ppo_train_load_evaluate_resume(tmp_path):
     assert act.shape == (1,) and abs(act[0]) <= 10.0 and state is None
     batch, _ = agent.predict(np.stack([obs, obs]), episode_start=np.array([True, True]))
     assert batch.shape == (2, 1)
-    np.testing.assert_allclose(batch[0], act)
+    np.testing.assert_allclose(batch[0], act, **F32)
     with pytest.raises(LayoutError, match="preview_points=10"):
         agent.predict(np.zeros(49))  # the default layout (40 preview points) is not this policy's
     res = course_scores(agent, agent.env_kwargs, [1], duration=1.0)
@@ -278,6 +282,10 @@ def test_foreign_or_corrupt_model_files(tmp_path):
     # a run record that claims another observation layout than the model was trained on
     bad = {**meta, "interface": {**meta["interface"], "preview_points": 40}}
     (out / "run.json").write_text(json.dumps(bad))
+    with pytest.raises(ModelFileError, match=r"env_kwargs give observations of size 19, the interface 49"):
+        agents.load(out)
+    bad["env_kwargs"] = {**meta["env_kwargs"], "preview_points": 40}
+    (out / "run.json").write_text(json.dumps(bad))
     with pytest.raises(ModelFileError, match=r"takes \d+ inputs.*40 preview points"):
         agents.load(out)
     (out / "run.json").write_text(json.dumps({**meta, "algo": "sac"}))
@@ -318,7 +326,7 @@ def test_nan_loss_stops_with_last_good_checkpoint(tmp_path, monkeypatch, capsys)
 
 
 def test_native_vector_env_training(tmp_path):
-    pytest.importorskip("ballbeam_env.sb3")
+    pytest.importorskip("ballbeam_train.sb3")
     from ballbeam_train.native import StartStateVectorEnv
 
     cfg = tiny("ppo")

@@ -247,7 +247,7 @@ def test_sb3_adapter_trains_and_reports_terminal_observations():
     pytest.importorskip("stable_baselines3")
     from stable_baselines3 import PPO
 
-    from ballbeam_env.sb3 import make_sb3_vec_env
+    from ballbeam_train.sb3 import make_sb3_vec_env
 
     venv = make_sb3_vec_env(num_envs=2, seed=0, duration=0.2, reference="sine")
     obs = venv.reset()

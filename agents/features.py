@@ -2,6 +2,7 @@
 
 The same :class:`PolicyInterface` is used by the training wrappers and by the loaded agent
 (:mod:`agents.learned`), so that a trained policy sees at evaluation exactly what it saw in training.
+It lives in the agents layer: ``ballbeam_train`` imports it from here, never the reverse.
 
 Features, from one env observation (layout :class:`ballbeam_env.ObservationSpec`):
 
@@ -28,7 +29,9 @@ description; they load with the defaults (off, ``u_max``), which is what they we
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -40,6 +43,24 @@ __all__ = ["PolicyInterface", "Normalizer", "LayoutError"]
 
 class LayoutError(ValueError):
     """An observation does not have the layout a policy was trained on."""
+
+
+def _number(key: str, v: Any) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
+        raise ValueError(f"{key} must be a finite number, got {v!r}")
+    return float(v)
+
+
+def _integer(key: str, v: Any) -> int:
+    if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+        raise ValueError(f"{key} must be an integer >= 1, got {v!r}")
+    return v
+
+
+def _boolean(key: str, v: Any) -> bool:
+    if not isinstance(v, bool):
+        raise ValueError(f"{key} must be true or false, got {v!r}")
+    return v
 
 
 @dataclass(frozen=True)
@@ -104,6 +125,31 @@ class PolicyInterface:
             "u_max": self.u_max,
             "feature_size": self.size,
         }
+
+    @classmethod
+    def from_description(cls, desc: Mapping[str, Any]) -> PolicyInterface:
+        """The interface :meth:`describe` wrote (a run's ``interface`` entry); raises ``KeyError``,
+        ``TypeError`` or ``ValueError`` on a malformed description."""
+        if not isinstance(desc, Mapping):
+            raise TypeError(f"the interface must be a mapping, got {type(desc).__name__}")
+
+        def opt_float(key: str) -> float | None:
+            v = desc.get(key)
+            return None if v is None else _number(key, v)
+
+        return cls(
+            obs=ObservationSpec(
+                desc["observation"],
+                _number("preview_horizon", desc["preview_horizon"]),
+                desc["preview_points"],  # validated by ObservationSpec
+            ),
+            u_max=_number("u_max", desc["u_max"]),
+            preview_stride=_integer("preview_stride", desc["preview_stride"]),
+            relative=_boolean("relative", desc["relative"]),
+            residual_scale=opt_float("residual_scale"),
+            velocity_error=_boolean("velocity_error", desc.get("velocity_error", False)),
+            action_scale=opt_float("action_scale"),
+        )
 
     def check(self, obs: NDArray) -> NDArray[np.float64]:
         """The observation as a (n, d) float array, or :class:`LayoutError` naming both layouts."""

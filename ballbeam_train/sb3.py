@@ -6,7 +6,7 @@ autoreset mode, which :class:`~ballbeam_env.vector_env.BallBeamVectorEnv` provid
 the adapter only translates the info dict of arrays into SB3's list of per-env dicts::
 
     from stable_baselines3 import PPO
-    from ballbeam_env.sb3 import make_sb3_vec_env
+    from ballbeam_train.sb3 import make_sb3_vec_env
 
     venv = make_sb3_vec_env(num_envs=16, seed=0, reference="random")  # VecMonitor-wrapped
     PPO("MlpPolicy", venv).learn(100_000)
