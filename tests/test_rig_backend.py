@@ -22,6 +22,7 @@ from ballbeam_env.backends.rig import (
     RigTimeout,
     read_log,
 )
+from ballbeam_env.backends.rig_signals import close_all_at_exit
 from ballbeam_env.params import ConfigError
 
 RNG = np.random.default_rng(0)
@@ -94,8 +95,14 @@ def test_run_is_logged_and_close_writes_zero_once(make):
     for _ in range(20):
         b.apply(0.5)
     info = b.info()
-    assert set(info) >= {"rig_deadline_misses", "rig_lateness", "rig_max_lateness", "rig_round_trip", "rig_voltage",
-                         "rig_log"}
+    assert set(info) >= {
+        "rig_deadline_misses",
+        "rig_lateness",
+        "rig_max_lateness",
+        "rig_round_trip",
+        "rig_voltage",
+        "rig_log",
+    }
     path = b.log_path
     b.close()
     b.close()
@@ -329,5 +336,5 @@ def test_interpreter_exit_closes_open_backends(tmp_path):
     b = RigBackend(drv, 0.01, {"log_dir": str(tmp_path)})
     b.reset(X0, RNG)
     b.apply(1.0)
-    rigmod._close_all_at_exit()
+    close_all_at_exit()
     assert b.closed and drv.written[-1] == 0.0

@@ -98,11 +98,13 @@ def test_five_seconds_of_pid_lqr_in_real_time(rig_env):
     stats = backend.stats()
     log = backend.log_path
     env.close()
-    print(f"\nrig emulator, 5 s pid_lqr: wall {wall:.3f} s, misses {stats['deadline_misses']}/{stats['ticks']}, "
-          f"lateness mean {stats['lateness_mean'] * 1e3:.3f} ms p99 {stats['lateness_p99'] * 1e3:.3f} ms "
-          f"max {stats['lateness_max'] * 1e3:.3f} ms, round trip mean {stats['round_trip_mean'] * 1e3:.3f} ms "
-          f"max {stats['round_trip_max'] * 1e3:.3f} ms, score {info['episode_cost']['total']:.3f}, "
-          f"scheduler: {backend.priority_note}")
+    print(
+        f"\nrig emulator, 5 s pid_lqr: wall {wall:.3f} s, misses {stats['deadline_misses']}/{stats['ticks']}, "
+        f"lateness mean {stats['lateness_mean'] * 1e3:.3f} ms p99 {stats['lateness_p99'] * 1e3:.3f} ms "
+        f"max {stats['lateness_max'] * 1e3:.3f} ms, round trip mean {stats['round_trip_mean'] * 1e3:.3f} ms "
+        f"max {stats['round_trip_max'] * 1e3:.3f} ms, score {info['episode_cost']['total']:.3f}, "
+        f"scheduler: {backend.priority_note}"
+    )
     assert truncated and not terminated and steps == 500
     assert 4.5 <= wall <= 5.5
     assert stats["ticks"] == 500
@@ -163,7 +165,9 @@ def test_killing_the_emulator_stops_the_run_quickly_with_zero_volts(rig_env):
 )
 def test_faults_stop_the_run_safely(rig_env, tmp_path, fault, match, reason):
     record = tmp_path / "frames.csv"
-    env, backend = rig_env(duration=10.0, x0=[0.0, 0.0, 0.0, 0.0], emulator={"faults": [fault], "record": str(record)})
+    env, backend = rig_env(
+        duration=10.0, x0=[0.0, 0.0, 0.0, 0.0], emulator={"faults": [fault], "record": str(record)}
+    )
     agent = _agent(env)
     obs, _ = env.reset(seed=0)
     agent.reset()
@@ -197,7 +201,9 @@ def test_move_reset_on_the_emulator_with_options_in_the_spec(rig_env):
 
 def test_rig_spec_options():
     assert parse_rig_spec("quanser:q2_usb:0, u_max=1.5 ,quanser.ball_offset=-0.004,handle_signals=false") == (
-        "quanser:q2_usb:0", {"u_max": 1.5, "quanser": {"ball_offset": -0.004}, "handle_signals": False})
+        "quanser:q2_usb:0",
+        {"u_max": 1.5, "quanser": {"ball_offset": -0.004}, "handle_signals": False},
+    )
     with pytest.raises(ValueError, match="must be key=value"):
         parse_rig_spec("emulator,u_max")
     with pytest.raises(ValueError, match="only emulator. and quanser."):

@@ -13,9 +13,26 @@ from ballbeam_eval.store import Store
 def test_evaluate_runs_an_agent_on_the_emulator_and_stores_it_as_rig(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)  # the rig's run logs go to ./runs/rig
     db = tmp_path / "lb.sqlite"
-    code = evaluate.main(["--backend", "rig", "--rig", "emulator", "--agents", "pid_lqr_hw", "--scenarios",
-                          "sine_hw", "--seeds", "0", "--duration", "2", "--db", str(db), "--no-progress",
-                          "--no-plots"])
+    code = evaluate.main(
+        [
+            "--backend",
+            "rig",
+            "--rig",
+            "emulator",
+            "--agents",
+            "pid_lqr_hw",
+            "--scenarios",
+            "sine_hw",
+            "--seeds",
+            "0",
+            "--duration",
+            "2",
+            "--db",
+            str(db),
+            "--no-progress",
+            "--no-plots",
+        ]
+    )
     out, err = capsys.readouterr()
     assert code == 0, out + err
     with Store(db, create=False) as store:

@@ -97,8 +97,18 @@ def test_units_ball_gain_and_encoder():
 
 
 def test_configurable_channels_and_calibration():
-    drv, hil = _driver(ball_channel=3, encoder_channel=1, motor_channel=1, encoder_counts=2048, encoder_sign=-1,
-                       theta_at_zero=0.0, ball_gain=-0.05, ball_offset=0.01, amplifier_gain=2.0, watchdog=0.0)
+    drv, hil = _driver(
+        ball_channel=3,
+        encoder_channel=1,
+        motor_channel=1,
+        encoder_counts=2048,
+        encoder_sign=-1,
+        theta_at_zero=0.0,
+        ball_gain=-0.05,
+        ball_offset=0.01,
+        amplifier_gain=2.0,
+        watchdog=0.0,
+    )
     drv.open()
     hil.volts_in, hil.counts = 1.0, 512
     z, theta = drv.read()

@@ -23,7 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ballbeam_env.backends.rig import DriverError, RigDriver
+from ballbeam_env.backends.rig_driver import RigDriver
+from ballbeam_env.backends.rig_errors import DriverError
 
 __all__ = ["Calibration", "fit_ball_sensor", "collect", "main"]
 
@@ -44,7 +45,9 @@ class Calibration:
         return self.gain * raw + self.offset
 
 
-def fit_ball_sensor(raw: Sequence[float], positions: Sequence[float], noise: Sequence[float] = ()) -> Calibration:
+def fit_ball_sensor(
+    raw: Sequence[float], positions: Sequence[float], noise: Sequence[float] = ()
+) -> Calibration:
     """Least-squares line through ``(raw_i, positions_i)``; at least two distinct raw values."""
     r = np.asarray(raw, dtype=float)
     z = np.asarray(positions, dtype=float)
@@ -55,11 +58,18 @@ def fit_ball_sensor(raw: Sequence[float], positions: Sequence[float], noise: Seq
     gain, offset = np.polyfit(r, z, 1)
     err = gain * r + offset - z
     sd = tuple(abs(gain) * float(s) for s in noise) if len(noise) else tuple(0.0 for _ in r)
-    return Calibration(float(gain), float(offset), float(np.sqrt(np.mean(err**2))), float(np.max(np.abs(err))), sd)
+    return Calibration(
+        float(gain), float(offset), float(np.sqrt(np.mean(err**2))), float(np.max(np.abs(err))), sd
+    )
 
 
-def collect(driver: RigDriver, positions: Sequence[float], prompt: Callable[[str], object] = input,
-            seconds: float = 1.0, dt: float = 0.01) -> tuple[list[float], list[float]]:
+def collect(
+    driver: RigDriver,
+    positions: Sequence[float],
+    prompt: Callable[[str], object] = input,
+    seconds: float = 1.0,
+    dt: float = 0.01,
+) -> tuple[list[float], list[float]]:
     """Mean and standard deviation of the raw ball reading with the ball held at each position."""
     means, stds = [], []
     n = max(1, int(round(seconds / dt)))
@@ -84,8 +94,11 @@ def _raw_driver(spec: str) -> tuple[RigDriver, str, Callable[[], None]]:
         from ballbeam_env.backends.quanser import QuanserConfig, QuanserDriver
 
         board, _, ident = arg.partition(":")
-        drv = QuanserDriver(board, ident or "0", QuanserConfig(ball_gain=1.0, ball_offset=0.0, watchdog=0.0,
-                                                               zero_encoder=False))
+        drv = QuanserDriver(
+            board,
+            ident or "0",
+            QuanserConfig(ball_gain=1.0, ball_offset=0.0, watchdog=0.0, zero_encoder=False),
+        )
         return drv, "V", lambda: None
     if kind == "serial" and arg:
         from ballbeam_env.backends.serial_driver import SerialDriver
@@ -101,10 +114,15 @@ def _raw_driver(spec: str) -> tuple[RigDriver, str, Callable[[], None]]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m ballbeam_env.backends.calibrate", description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(
+        prog="python -m ballbeam_env.backends.calibrate", description=__doc__.split("\n")[0]
+    )
     ap.add_argument("--rig", required=True, help="quanser:CARD, serial:PORT or emulator")
-    ap.add_argument("--points", default=",".join(f"{p:g}" for p in DEFAULT_POINTS),
-                    help="ball positions to hold, m, comma-separated")
+    ap.add_argument(
+        "--points",
+        default=",".join(f"{p:g}" for p in DEFAULT_POINTS),
+        help="ball positions to hold, m, comma-separated",
+    )
     ap.add_argument("--seconds", type=float, default=1.0, help="averaging time per point, s")
     args = ap.parse_args(argv)
     try:
@@ -130,14 +148,19 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\n{'z held (m)':>11} {'raw (' + unit + ')':>18} {'fit (m)':>9} {'noise (mm)':>11}")
     for z, m, s in zip(points, means, cal.noise, strict=True):
         print(f"{z:+11.3f} {m:18.5f} {cal.apply(m):+9.4f} {s * 1e3:11.2f}")
-    print(f"\nz = {cal.gain:.6g} * raw + {cal.offset:.6g}   (rms error {cal.rms_error * 1e3:.2f} mm, "
-          f"max {cal.max_error * 1e3:.2f} mm)")
+    print(
+        f"\nz = {cal.gain:.6g} * raw + {cal.offset:.6g}   (rms error {cal.rms_error * 1e3:.2f} mm, "
+        f"max {cal.max_error * 1e3:.2f} mm)"
+    )
     if args.rig.startswith("quanser"):
         print(f"rig options: quanser.ball_gain={cal.gain:.6g},quanser.ball_offset={cal.offset:.6g}")
     else:
         print("put the gain and offset into the rig's firmware (it reports calibrated micrometres)")
     if cal.max_error > 0.005:
-        print("warning: a point is more than 5 mm off the line; check the positions and the sensor", file=sys.stderr)
+        print(
+            "warning: a point is more than 5 mm off the line; check the positions and the sensor",
+            file=sys.stderr,
+        )
     return 0
 
 

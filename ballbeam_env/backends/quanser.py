@@ -25,7 +25,8 @@ from typing import Any
 
 import numpy as np
 
-from ballbeam_env.backends.rig import DriverError, LinkLost, RigDriver
+from ballbeam_env.backends.rig_driver import RigDriver
+from ballbeam_env.backends.rig_errors import DriverError, LinkLost
 from ballbeam_env.params import ConfigError, _check_range, from_mapping
 
 __all__ = ["QuanserConfig", "QuanserDriver"]
@@ -112,8 +113,14 @@ class QuanserDriver(RigDriver):
 
     name = "quanser"
 
-    def __init__(self, board: str, identifier: str = "0", config: QuanserConfig = QuanserConfig(),
-                 L: float = 0.4255, hil_factory: Callable[[], Any] | None = None):
+    def __init__(
+        self,
+        board: str,
+        identifier: str = "0",
+        config: QuanserConfig = QuanserConfig(),
+        L: float = 0.4255,
+        hil_factory: Callable[[], Any] | None = None,
+    ):
         if not isinstance(board, str) or not board:
             raise ValueError(f"Quanser board type must be a name such as 'q2_usb', got {board!r}")
         self.board = board
@@ -139,7 +146,9 @@ class QuanserDriver(RigDriver):
         try:
             card.open(self.board, self.identifier)
         except Exception as exc:  # noqa: BLE001 - HILError and friends
-            raise LinkLost(f"cannot open Quanser card {self.board}:{self.identifier}: {_message(exc)}") from exc
+            raise LinkLost(
+                f"cannot open Quanser card {self.board}:{self.identifier}: {_message(exc)}"
+            ) from exc
         self._card = card
         try:
             self._ao_buf[0] = 0.0
@@ -152,7 +161,9 @@ class QuanserDriver(RigDriver):
                 card.watchdog_start(c.watchdog)
         except Exception as exc:  # noqa: BLE001
             self.close()
-            raise DriverError(f"cannot set up Quanser card {self.board}:{self.identifier}: {_message(exc)}") from exc
+            raise DriverError(
+                f"cannot set up Quanser card {self.board}:{self.identifier}: {_message(exc)}"
+            ) from exc
 
     def read(self) -> tuple[float, float]:
         card = self._require()
@@ -177,15 +188,23 @@ class QuanserDriver(RigDriver):
             raise LinkLost(f"writing the Quanser card failed: {_message(exc)}") from exc
 
     def describe(self) -> dict[str, Any]:
-        return {"driver": "quanser", "board": self.board, "identifier": self.identifier,
-                "ball_gain": self.ball_gain, **{k: v for k, v in vars(self.config).items() if k != "ball_gain"}}
+        return {
+            "driver": "quanser",
+            "board": self.board,
+            "identifier": self.identifier,
+            "ball_gain": self.ball_gain,
+            **{k: v for k, v in vars(self.config).items() if k != "ball_gain"},
+        }
 
     def close(self) -> None:
         card, self._card = self._card, None
         if card is None:
             return
-        for call in (lambda: card.write_analog(self._ao, 1, np.zeros(1, dtype=np.float64)),
-                     card.watchdog_stop if self.config.watchdog > 0 else None, card.close):
+        for call in (
+            lambda: card.write_analog(self._ao, 1, np.zeros(1, dtype=np.float64)),
+            card.watchdog_stop if self.config.watchdog > 0 else None,
+            card.close,
+        ):
             if call is None:
                 continue
             try:

@@ -19,7 +19,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ballbeam_env.backends import protocol as proto
-from ballbeam_env.backends.rig import DriverError, FrameError, LinkLost, RigDriver, RigTimeout
+from ballbeam_env.backends.rig_driver import RigDriver
+from ballbeam_env.backends.rig_errors import DriverError, FrameError, LinkLost, RigTimeout
 
 __all__ = ["SerialDriver"]
 
@@ -137,14 +138,18 @@ class SerialDriver(RigDriver):
                 continue
             if ident.version != proto.PROTOCOL_VERSION:
                 self.close()
-                raise FrameError(f"the rig speaks protocol version {ident.version}; this host speaks "
-                                 f"{proto.PROTOCOL_VERSION}")
+                raise FrameError(
+                    f"the rig speaks protocol version {ident.version}; this host speaks "
+                    f"{proto.PROTOCOL_VERSION}"
+                )
             self.identity = ident
             self.can_set_state = bool(ident.caps & proto.CAP_SET_STATE)
             return
         self.close()
-        raise RigTimeout(f"the rig at {self.url} did not identify itself within {self.connect_timeout:g} s "
-                         f"(last: {last_error})")
+        raise RigTimeout(
+            f"the rig at {self.url} did not identify itself within {self.connect_timeout:g} s "
+            f"(last: {last_error})"
+        )
 
     def _send(self, kind: str, *fields: int) -> int:
         if self._port is None:
@@ -176,8 +181,10 @@ class SerialDriver(RigDriver):
         if m.status & proto.STATUS_FATAL:
             raise DriverError(f"the rig reports: {m.status_text()} (status {m.status})")
         if self._last_vseq is not None and m.vseq != self._last_vseq:
-            raise FrameError(f"the rig did not acknowledge voltage command #{self._last_vseq} "
-                             f"(its last accepted is #{m.vseq})")
+            raise FrameError(
+                f"the rig did not acknowledge voltage command #{self._last_vseq} "
+                f"(its last accepted is #{m.vseq})"
+            )
         if not (math.isfinite(m.z) and math.isfinite(m.theta)):
             raise FrameError(f"non-finite measurement {bytes(raw)!r}")
         return m
