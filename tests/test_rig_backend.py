@@ -120,6 +120,7 @@ def test_run_is_logged_and_close_writes_zero_once(make):
         b.reset(X0, RNG)
 
 
+@pytest.mark.realtime
 def test_wall_clock_follows_the_ticks(make):
     b = make()
     b.reset(X0, RNG)

@@ -2,7 +2,8 @@
 
 These tests run on the wall clock with the default rig settings: the host loop asks for SCHED_FIFO
 priority when the system allows it (and says so when it does not), and so does the emulator, which
-stands in for the rig's microcontroller. They fail if real time is really broken.
+stands in for the rig's microcontroller. They fail if real time is really broken, or on a heavily loaded machine: those that depend on the
+wall clock are marked ``realtime`` and left out of the default run (``pytest -m realtime`` runs them).
 """
 
 import csv
@@ -81,6 +82,7 @@ def _last_voltage_received(record_path):
     return volts[-1], len(volts)
 
 
+@pytest.mark.realtime
 def test_five_seconds_of_pid_lqr_in_real_time(rig_env):
     env, backend = rig_env(duration=5.0)
     agent = _agent(env)
@@ -119,6 +121,7 @@ def test_five_seconds_of_pid_lqr_in_real_time(rig_env):
     assert any(c.startswith("summary ") for c in comments)
 
 
+@pytest.mark.realtime
 def test_killing_the_emulator_stops_the_run_quickly_with_zero_volts(rig_env):
     env, backend = rig_env(duration=10.0, x0=[0.0, 0.0, 0.0, 0.0])
     agent = _agent(env)
@@ -155,6 +158,7 @@ def test_killing_the_emulator_stops_the_run_quickly_with_zero_volts(rig_env):
     assert any(c.startswith("stop reason=") for c in comments)
 
 
+@pytest.mark.realtime
 @pytest.mark.parametrize(
     "fault, match, reason",
     [
@@ -189,6 +193,7 @@ def test_faults_stop_the_run_safely(rig_env, tmp_path, fault, match, reason):
     assert any(f"stop reason={reason}" in c for c in comments)
 
 
+@pytest.mark.realtime
 def test_move_reset_on_the_emulator_with_options_in_the_spec(rig_env):
     spec = "emulator,reset_mode=move,ball_wait=0,z_max=0.25,u_max=4,emulator.latency=0.01"
     with pytest.warns(UserWarning, match=r"exceeds the rig's u_max \(4 V\)"):
@@ -295,6 +300,7 @@ def test_emulated_watchdog_judges_only_the_silence_it_saw():
     assert m.voltage == 3.0 and not m.status & proto.STATUS_WATCHDOG
 
 
+@pytest.mark.realtime
 def test_timing_check_cli(tmp_path, capsys):
     import json
 

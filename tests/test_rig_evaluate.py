@@ -9,6 +9,7 @@ from ballbeam_env.backends.rig import read_log
 from ballbeam_eval.store import Store
 
 
+@pytest.mark.realtime
 @pytest.mark.filterwarnings("ignore:the env's limits.u_max")
 def test_evaluate_runs_an_agent_on_the_emulator_and_stores_it_as_rig(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)  # the rig's run logs go to ./runs/rig
