@@ -12,6 +12,7 @@ import pytest
 
 import agents
 import ballbeam_env  # noqa: F401
+from agents.actions import ActionError, check_action
 from agents.base import AgentContext
 from agents.feedback_linearization import output_derivatives
 from agents.rollout import run_episode
@@ -218,13 +219,78 @@ def test_non_finite_estimate_filters_against_the_prediction():
     assert float(a[0]) < 0.0  # still braking against the wall, from the model's prediction
 
 
-def test_non_finite_nominal_is_replaced_and_filtered():
+class FixedAction:
+    """A foreign policy returning one fixed object as its action, whatever the observation."""
+
+    def __init__(self, action):
+        self.action = action
+
+    def predict(self, observation, state=None, episode_start=None, deterministic=True):
+        return self.action, state
+
+
+BAD_ACTIONS = [
+    (np.array([np.nan], dtype=np.float32), "non-finite"),
+    (np.array([np.inf]), "non-finite"),
+    (-np.inf, "non-finite"),
+    (None, "None"),
+    ("3", "non-numeric"),
+    (np.array([True]), "non-numeric"),
+    (np.array([1.0, 2.0, 3.0]), "shape (3,)"),
+    (np.zeros((1, 2)), "shape (1, 2)"),
+    ([[1.0], [2.0]], "shape (2, 1)"),
+]
+
+
+@pytest.mark.parametrize("action, why", BAD_ACTIONS)
+def test_bad_nominal_action_raises_the_documented_error(action, why):
+    f = SafetyFilter(FixedAction(action), CTX)
+    messages = []
+    for step in range(2):  # the message does not depend on the step
+        with pytest.raises(ActionError) as exc:
+            f.predict(obs_at([0.01 * step, 0.0, 0.0, 0.0]))
+        assert isinstance(exc.value, ValueError)
+        messages.append(str(exc.value))
+    assert why in messages[0] and "shape (1,)" in messages[0] and "finite voltage" in messages[0]
+    assert messages[0] == messages[1]
+
+
+@pytest.mark.parametrize(
+    "action, why",
+    [
+        (np.array([[0.0], [np.nan]]), "non-finite"),
+        (None, "None"),
+        (np.array([["a"], ["b"]]), "non-numeric"),
+        (np.zeros(1), "shape (1,)"),
+        (np.zeros(3), "shape (3,)"),
+        (np.zeros((2, 2)), "shape (2, 2)"),
+    ],
+)
+def test_bad_nominal_action_in_a_batch_raises_the_documented_error(action, why):
+    f = SafetyFilter(FixedAction(action), CTX)
+    with pytest.raises(ActionError, match="shape \\(2, 1\\)") as exc:
+        f.predict(np.stack([obs_at([0.0, 0.0, 0.0, 0.0])] * 2))
+    assert why in str(exc.value)
+
+
+def test_bad_action_filter_off_is_the_same_error():
+    """Without the filter an evaluation calls the same check and gets the same error."""
+    for action, why in BAD_ACTIONS:
+        with pytest.raises(ActionError) as exc:
+            check_action(action, None, "agent")
+        assert why in str(exc.value)
+    assert check_action(np.array([2.5], dtype=np.float32), None).tolist() == [2.5]
+    assert check_action(np.array([[1.0], [2.0]]), 2).tolist() == [1.0, 2.0]
+
+
+def test_nominal_ignored_when_the_estimate_is_not_finite():
+    # No voltage comes from the NaN nominal: the filter filters 0 V against its prediction.
     f = SafetyFilter(ConstantPolicy(np.nan), CTX)
     with warnings.catch_warnings(record=True) as rec:
         warnings.simplefilter("always")
-        a, _ = f.predict(obs_at([0.0, 0.0, 0.0, 0.0]))
+        a, _ = f.predict(obs_at([np.nan, 0.0, 0.0, 0.0]))
     assert float(a[0]) == 0.0
-    assert any("not finite" in str(w.message) for w in rec)
+    assert any("non-finite state estimate" in str(w.message) for w in rec)
 
 
 def test_not_a_policy():

@@ -1,0 +1,245 @@
+"""The control-barrier-function math of the safety filter, written once for floats and arrays.
+
+Every function here is elementwise: it runs on Python floats for one state (with the ``math``
+namespace of :func:`ballbeam_env.dynamics.ops_for`) and on NumPy arrays for a batch (NumPy's
+ufuncs), giving the same numbers, as the dynamics kernels do. The wrapper that applies it to an
+agent is :class:`agents.safety.SafetyFilter`.
+
+Why the report's filter fails
+-----------------------------
+The report's CBF acts as if the voltage set the ball's acceleration. Under eq. (1) it sets the
+servo's angular acceleration: it first appears in the fourth derivative of ``z``. A barrier on
+``z`` needs the whole chain ``z -> dz -> z'' -> z''' -> u``.
+
+The barrier chain
+-----------------
+Write eq. (1) as a chain of four integrators plus one term (the worse approximation of Hauser et
+al., :func:`agents.feedback_linearization.output_derivatives`)::
+
+    z'' = zeta3 - d,    zeta3 = a sin(theta),   zeta4 = d zeta3/dt = a cos(theta) dtheta,
+    d zeta4/dt = lf(x) + lg(x) u,               lg = a K cos(theta) / tau  (> 0 for |theta| < 90 deg)
+
+with ``a = 5 g r_g / (7 L)`` and ``d = (5/7)(L/2 - z)(r_g/L)^2 dtheta^2 cos^2(theta)`` the
+centripetal term. For each wall ``s = +1, -1`` and ``h = z_max - s z`` the filter builds the
+exponential-CBF cascade (Nguyen and Sreenath 2016; Xiao and Belta 2019) with rates
+``lambda_1..4 > 0``::
+
+    psi_1 = h' + l1 h
+    psi_2 = -s zeta3 + (l1 + l2) h' + l1 l2 h - [s=-1] D
+    psi_3 = -s zeta4 - (l1 + l2) s zeta3 + l1 l2 h' - [s=-1] (l1 + l2) D + l3 psi_2
+
+and enforces ``d psi_3/dt + l4 psi_3 >= 0`` with ``d`` at its worst (0 for ``s = +1``, ``D`` for
+``s = -1``), affine in ``u`` with the coefficient ``-s lg``, which never vanishes. The neglected
+term ``d`` enters every level with the sign ``+s``: it is ``>= 0``, so it can only help against
+the upper wall (``s = +1``); against the lower wall it is bounded by
+``D = (5/7)(L/2 + z_max)(r_g/L)^2 W^2``, because a second barrier keeps the servo rate
+``|dtheta| <= W`` (exact, relative degree 1). A third keeps ``|theta| <= theta_max`` (exact,
+relative degree 2: ``h_th'' + (m1 + m2) h_th' + m1 m2 h_th >= 0``).
+
+A further bounded acceleration ``|f| <= F`` on the ball (friction, :attr:`Constants.F`) enters
+like ``d`` but with either sign: both walls then carry the margin (``F`` above, ``D + F`` below).
+
+The filter's input is the closest voltage to the nominal one that meets every row
+``A_u u + B >= 0`` within ``|u| <= u_max`` (:func:`safe_interval`): a one-dimensional quadratic
+programme, solved exactly. When the rows cannot all be met, they are kept in the priority order
+position walls, servo rate, servo angle.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+from numpy.typing import NDArray
+
+from agents.common import angle_barrier_terms
+from ballbeam_env import dynamics
+
+__all__ = [
+    "Constants",
+    "barrier_terms",
+    "centripetal_bound",
+    "position_cascade",
+    "safe_interval",
+    "worse_chain",
+    "SCALAR",
+    "ARRAY",
+]
+
+SCALAR = dynamics.ops_for(0.0)
+ARRAY = dynamics.ops_for(np.zeros(1))
+
+
+def worse_chain(theta: float, dtheta: float, p) -> tuple[float, float, float, float]:
+    """``zeta3, zeta4, lf, lg`` of the worse approximation for one state, in plain floats.
+
+    The same expressions as :func:`agents.feedback_linearization.output_derivatives` with
+    ``better=False`` (a test checks that they agree), written with ``math`` for speed.
+    """
+    a = p.gain
+    s, c = math.sin(theta), math.cos(theta)
+    return a * s, a * c * dtheta, -a * s * dtheta * dtheta - a * c * dtheta / p.tau, a * c * p.K / p.tau
+
+
+def centripetal_bound(p, z_max: float, rate_max: float) -> float:
+    """``D``: the largest centripetal deceleration for ``|z| <= z_max``, ``|dtheta| <= W``, m/s^2."""
+    return -float(dynamics.ball_acceleration(-z_max, 0.0, rate_max, p))
+
+
+class Constants(NamedTuple):
+    """Everything the barrier conditions need besides the state, computed once per filter."""
+
+    z_max: float  # position wall, m
+    l1: float  # rates of the position cascade, 1/s
+    c1: float  # l1 + l2
+    c0: float  # l1 l2
+    l3: float
+    l4: float
+    D: float  # centripetal_bound, m/s^2
+    c1D: float  # c1 D
+    a: float  # 5 g r_g / (7 L), m/s^2
+    K: float  # servo gain, rad/(s V)
+    tau: float  # servo time constant, s
+    k_tau: float  # K / tau
+    rate_max: float  # W, rad/s
+    rate_gain: float  # k of the servo-rate barrier, 1/s
+    theta_max: float  # servo angle wall, rad
+    m_sum: float  # m1 + m2 of the angle cascade, 1/s
+    m_prod: float  # m1 m2, 1/s^2
+    u_max: float  # input bound, V
+    F: float = 0.0  # bound on a further ball acceleration of either sign (friction), m/s^2
+    c1F: float = 0.0  # c1 F
+
+    @classmethod
+    def build(cls, p, cfg, u_max: float, F: float = 0.0) -> Constants:
+        """From the plant ``p``, a config with ``z_max, rate_max, rates, theta_rates, rate_gain,
+        theta_max`` (:class:`agents.safety.SafetyConfig`), the input bound and ``F``."""
+        l1, l2, l3, l4 = cfg.rates
+        m1, m2 = cfg.theta_rates
+        c1 = l1 + l2
+        D = centripetal_bound(p, cfg.z_max, cfg.rate_max)
+        k_tau = p.K / p.tau
+        return cls(
+            cfg.z_max, l1, c1, l1 * l2, l3, l4, D, c1 * D, p.gain, p.K, p.tau, k_tau,
+            cfg.rate_max, cfg.rate_gain, cfg.theta_max, m1 + m2, m1 * m2, float(u_max),
+            float(F), c1 * float(F),
+        )  # fmt: skip
+
+
+def barrier_terms(k: Constants, z, dz, th, w, ops):
+    """Every barrier quantity at the state ``(z, dz, th, w)``, elementwise: floats for one state
+    (``ops`` = :data:`SCALAR`) or arrays (:data:`ARRAY`).
+
+    Returns ``(h, psi1, psi2, psi3, A_u, B)`` of the upper wall (``s = +1``), the same of the lower
+    wall (``s = -1``, with the margin ``D``), then ``(A_u, B)`` of the servo-rate rows and of the
+    servo-angle rows (``s = +1`` then ``-1``): 20 values, each constraint being ``A_u u + B >= 0``
+    (module docstring). The walls' expressions are the cascade with ``s`` written out.
+    """
+    (z_max, l1, c1, c0, l3, l4, D, c1D, a, K, tau, k_tau, rate_max, rate_gain, theta_max, m_sum, m_prod, _, F, c1F) = k  # fmt: skip
+    # The worse approximation's chain (worse_chain): z'' = zeta3 - d, d zeta4/dt = lf + lg u.
+    ac = a * ops.cos(th)
+    zeta3 = a * ops.sin(th)
+    zeta4 = ac * w
+    lf = -zeta3 * w * w - zeta4 / tau
+    lg = ac * K / tau
+    # Upper wall, h = z_max - z, d at its worst (0), the further term at +F.
+    h_u = z_max - z
+    h1_u = -dz
+    psi2_u = -zeta3 + c1 * h1_u + c0 * h_u - F
+    psi3_u = -zeta4 - c1 * zeta3 + c0 * h1_u - c1F + l3 * psi2_u
+    h2_u = -zeta3 - F  # worst-case h''
+    dpsi2_u = -zeta4 + c1 * h2_u + c0 * h1_u
+    b_u = -lf - c1 * zeta4 + c0 * h2_u + l3 * dpsi2_u + l4 * psi3_u
+    # Lower wall, h = z_max + z, d at its worst (D), the further term at -F.
+    h_l = z_max + z
+    h1_l = dz
+    psi2_l = zeta3 + c1 * h1_l + c0 * h_l - D - F
+    psi3_l = zeta4 + c1 * zeta3 + c0 * h1_l - c1D - c1F + l3 * psi2_l
+    h2_l = zeta3 - D - F
+    dpsi2_l = zeta4 + c1 * h2_l + c0 * h1_l
+    b_l = lf + c1 * zeta4 + c0 * h2_l + l3 * dpsi2_l + l4 * psi3_l
+    # Servo rate |w| <= W: d/dt (W - s w) + k (W - s w) >= 0 with w' = (K u - w) / tau.
+    wt = w / tau
+    rate_u = wt + rate_gain * (rate_max - w)
+    rate_l = -wt + rate_gain * (rate_max + w)
+    # Servo angle |theta| <= theta_max (agents.common.angle_barrier_terms).
+    ang_u, ang_l = angle_barrier_terms(th, w, tau, m_sum, m_prod, theta_max)
+    return (
+        h_u, h1_u + l1 * h_u, psi2_u, psi3_u, -lg, b_u,
+        h_l, h1_l + l1 * h_l, psi2_l, psi3_l, lg, b_l,
+        -k_tau, rate_u, k_tau, rate_l,
+        -k_tau, ang_u, k_tau, ang_l,
+    )  # fmt: skip
+
+
+def _group_interval(rows, lo, hi, feasible, active, ops):
+    """Narrow ``[lo, hi]`` by one group of two rows ``((a1, b1), (a2, b2))`` (``a u + b >= 0``).
+
+    Returns the group's own interval ``(glo, ghi)`` and ``feasible`` with a zero-gain row that
+    cannot be met (``a == 0``, ``b < 0``) of an ``active`` state cleared.
+    """
+    glo, ghi = lo, hi
+    for a, b in rows:
+        pos = a > 0.0
+        neg = a < 0.0
+        v = -b / ops.where(pos | neg, a, 1.0)  # (a zero gain bounds nothing)
+        glo = ops.where(pos & (v > glo), v, glo)
+        ghi = ops.where(neg & (v < ghi), v, ghi)
+        feasible = feasible & ops.logical_not(active & ops.logical_not(pos | neg) & (b < 0.0))
+    return glo, ghi, feasible
+
+
+def safe_interval(t, u_max: float, ops):
+    """The voltages ``[lo, hi]`` meeting the rows of :func:`barrier_terms` (``t``) within
+    ``|u| <= u_max``, and whether all could be met; elementwise (floats or arrays).
+
+    The groups are taken in priority order: position walls, servo rate, servo angle. A group that
+    cannot be met inside the interval left by the earlier ones is met as nearly as that interval
+    allows (its nearer end; the midpoint of its own bounds, clipped, when it conflicts within
+    itself), and the later groups are dropped.
+    """
+    zero = 0.0 * t[4]  # (0.0, or zeros of the batch's shape: the input gain is finite)
+    lo = zero - u_max
+    hi = zero + u_max
+    feasible = zero == 0.0  # True, in the batch's shape
+    active = feasible  # states whose earlier groups were all met
+    groups = (
+        ((t[4], t[5]), (t[10], t[11])),
+        ((t[12], t[13]), (t[14], t[15])),
+        ((t[16], t[17]), (t[18], t[19])),
+    )
+    for rows in groups:
+        glo, ghi, feasible = _group_interval(rows, lo, hi, feasible, active, ops)
+        met = glo <= ghi
+        bad = active & ops.logical_not(met)
+        feasible = feasible & ops.logical_not(bad)
+        mid = 0.5 * (glo + ghi)
+        mid = ops.where(lo > mid, lo, mid)
+        mid = ops.where(hi < mid, hi, mid)
+        over = bad & (glo > hi)
+        under = bad & ops.logical_not(over) & (ghi < lo)
+        split = bad & ops.logical_not(over) & ops.logical_not(under)
+        take = active & met
+        lo, hi = (
+            ops.where(take, glo, ops.where(over, hi, ops.where(split, mid, lo))),
+            ops.where(take, ghi, ops.where(under, lo, ops.where(split, mid, hi))),
+        )
+        active = active & met
+    return lo, hi, feasible
+
+
+def clip_to(u_nom, lo, hi, ops):
+    """``u_nom`` moved into ``[lo, hi]`` (the minimal change), elementwise."""
+    u = ops.where(lo > u_nom, lo, u_nom)
+    return ops.where(hi < u, hi, u)
+
+
+def position_cascade(x: NDArray, p, cfg) -> tuple[NDArray, NDArray, NDArray, NDArray, NDArray]:
+    """The cascade of both walls at ``x`` (shape (..., 4)): ``h, psi1, psi2, psi3`` (each shape
+    (..., 2), for ``s = +1, -1``) and the constraint rows ``(A_u, B)`` stacked as shape
+    (..., 2, 2), meaning ``A_u u + B >= 0``."""
+    x = np.asarray(x, dtype=float)
+    t = barrier_terms(Constants.build(p, cfg, 1.0), x[..., 0], x[..., 1], x[..., 2], x[..., 3], ARRAY)
+    h, p1, p2, p3, a, b = (np.stack(np.broadcast_arrays(t[i], t[i + 6]), axis=-1) for i in range(6))
+    return h, p1, p2, p3, np.stack([a, b], axis=-1)
