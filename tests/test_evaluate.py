@@ -15,8 +15,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import evaluate
 from ballbeam_env.scoring import episode_cost
+from ballbeam_eval import cli as evaluate
 from ballbeam_eval import store as store_mod
 from ballbeam_eval.store import Store
 

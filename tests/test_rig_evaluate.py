@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-import evaluate
 from ballbeam_env.backends.rig import read_log
+from ballbeam_eval import cli as evaluate
 from ballbeam_eval.store import Store
 
 

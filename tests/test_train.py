@@ -16,10 +16,10 @@ pytest.importorskip("torch")
 
 import agents  # noqa: E402
 import ballbeam_env  # noqa: E402, F401
-import train  # noqa: E402
 from agents.features import LayoutError  # noqa: E402
 from agents.learned import LearnedAgent, ModelFileError  # noqa: E402
 from ballbeam_env.params import ConfigError  # noqa: E402
+from ballbeam_train import cli as train  # noqa: E402
 from ballbeam_train.config import load_config, parse_config  # noqa: E402
 from ballbeam_train.envs import TrainingWrapper, make_interface  # noqa: E402
 from ballbeam_train.evaluation import course_scores  # noqa: E402
@@ -228,7 +228,7 @@ def test_sac_train_load(tmp_path):
 
 
 def test_evaluate_py_runs_a_trained_agent(tmp_path):
-    evaluate = pytest.importorskip("evaluate")
+    evaluate = pytest.importorskip("ballbeam_eval.cli")
     assert run(tmp_path, "ppo", "ppo-0") == 0
     out = tmp_path / "ppo-0"
     rc = evaluate.main(

@@ -1,0 +1,258 @@
+"""Evaluate BallBeam-v0 agents on scenarios and keep leaderboards.
+
+    python evaluate.py                                   # the default leaderboard
+    python evaluate.py --agents pid_lqr ppo:runs/ppo-0 --scenarios sine eval_random --plots out/
+    python evaluate.py --backend rig --rig emulator --agents pid_lqr --scenarios sine_hw
+    python evaluate.py leaderboard [--db PATH] [--format md|csv|json]
+    python evaluate.py plot --agents pid_lqr --scenarios sine [--animate]
+    python evaluate.py list
+
+The same command is installed as ``ballbeam-evaluate``; ``evaluate.py`` at the top of the repo is a
+thin wrapper of :func:`main`. See docs/evaluation.md. The work is done by the ``ballbeam_eval`` package.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+COMMANDS = ("run", "leaderboard", "plot", "list")
+
+
+def _cores() -> int:
+    """The cores this process may use (its CPU affinity where the OS tells it)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
+def _names(values: list[str] | None) -> list[str] | None:
+    """``--agents a,b c`` -> ``["a", "b", "c"]``."""
+    if not values:
+        return None
+    return [p.strip() for v in values for p in v.split(",") if p.strip()]
+
+
+def _seeds(values: list[str] | None) -> tuple[int, ...] | None:
+    if not values:
+        return None
+    from ballbeam_eval.scenarios import parse_seeds
+
+    return parse_seeds(",".join(values))
+
+
+def _positive_int(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {n}")
+    return n
+
+
+def _duration(text: str) -> float:
+    try:
+        d = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected seconds, got {text!r}") from None
+    if not d > 0 or d != d or d == float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a positive number of seconds, got {text}")
+    return d
+
+
+def _run_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="evaluate.py",
+        description="Run agents on scenarios, store the runs, print the leaderboard, write plots. "
+        "Subcommands: leaderboard, plot, list (see `evaluate.py COMMAND --help`).",
+    )
+    p.add_argument(
+        "--agents",
+        nargs="+",
+        metavar="AGENT",
+        help="presets (see `evaluate.py list`), ppo:PATH / sac:PATH for trained models, "
+        "module:callable for your own factory; comma or space separated (default: every preset)",
+    )
+    p.add_argument(
+        "--scenarios",
+        nargs="+",
+        metavar="SCENARIO",
+        help="scenario names, groups (course, hardware, all) or YAML files (default: course)",
+    )
+    p.add_argument(
+        "--seeds",
+        nargs="+",
+        metavar="SEEDS",
+        help="seeds for every scenario, e.g. 0,1,2 or 0-9 (default: each scenario's own)",
+    )
+    p.add_argument("--backend", default="sim", help="sim (default) or rig")
+    p.add_argument("--rig", metavar="SPEC", help="with --backend rig: emulator, serial:PORT or quanser:CARD")
+    p.add_argument(
+        "--safety-filter",
+        choices=("on", "off"),
+        default="on",
+        help="run the agents behind the CBF safety filter (default: on)",
+    )
+    p.add_argument("--duration", type=_duration, metavar="SECONDS", help="override the scenarios' horizon")
+    p.add_argument(
+        "--db",
+        type=Path,
+        default=None,
+        metavar="PATH",
+        help="leaderboard database (default: results/leaderboard.sqlite)",
+    )
+    p.add_argument("--json", type=Path, metavar="PATH", help="also write this evaluation's runs as JSON")
+    p.add_argument(
+        "--plots",
+        type=Path,
+        metavar="DIR",
+        help="write a figure of every run and the comparisons of agents into DIR (default: only "
+        "the comparisons, into plots/ beside the database)",
+    )
+    p.add_argument("--no-plots", action="store_true", help="write no figures")
+    p.add_argument("--animate", action="store_true", help="also write a GIF of each run")
+    p.add_argument(
+        "--jobs",
+        type=_positive_int,
+        default=_cores(),
+        metavar="N",
+        help="parallel runs (default: the number of cores); results equal --jobs 1",
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--no-trajectories",
+        action="store_true",
+        help="do not save the runs' trajectories beside the database (about 0.6 MB per 90 s run)",
+    )
+    return p
+
+
+def _leaderboard_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="evaluate.py leaderboard", description="Print the leaderboard from the store and write <db>.md."
+    )
+    p.add_argument("--db", type=Path, default=None, metavar="PATH")
+    p.add_argument("--format", choices=("md", "csv", "json"), default="md")
+    p.add_argument("--agents", nargs="+", metavar="AGENT", help="only these agents")
+    p.add_argument("--scenarios", nargs="+", metavar="SCENARIO", help="only these scenarios")
+    p.add_argument("--backend", help="only runs on this backend")
+    p.add_argument("--plot", type=Path, metavar="PNG", help="also draw the table as a figure")
+    return p
+
+
+def _plot_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="evaluate.py plot", description="Plot stored runs again from their saved trajectories."
+    )
+    p.add_argument("--db", type=Path, default=None, metavar="PATH")
+    p.add_argument(
+        "--out", type=Path, default=None, metavar="DIR", help="default: plots/ beside the database"
+    )
+    p.add_argument("--agents", nargs="+", metavar="AGENT")
+    p.add_argument("--scenarios", nargs="+", metavar="SCENARIO")
+    p.add_argument("--seeds", nargs="+", metavar="SEEDS")
+    p.add_argument("--backend")
+    p.add_argument("--animate", action="store_true")
+    p.add_argument("--window", nargs=2, type=float, metavar=("T0", "T1"), help="only this time span, s")
+    p.add_argument("--compare-only", action="store_true", help="only the comparison figures")
+    return p
+
+
+def _list() -> None:
+    import agents
+    from agents.base import load_preset
+    from ballbeam_eval.scenarios import resolve_scenarios
+
+    print("agents (presets in configs/agents/):")
+    for name in agents.available():
+        desc = " ".join(str(load_preset(name).get("description", "")).split())
+        print(f"  {name:<20} {desc[:88] + '...' if len(desc) > 90 else desc}")
+    print("  ppo:PATH, sac:PATH    a trained model (train.py --out PATH)")
+    print("  module:callable       your factory: callable(AgentContext) -> object with predict")
+    print("scenarios (configs/scenarios/):")
+    for s in resolve_scenarios(["all"]):
+        tags = f" [{', '.join(s.tags)}]" if s.tags else ""
+        print(f"  {s.name:<16} {s.duration:>5g} s, seeds {list(s.seeds)}{tags}")
+    print("groups: course (the default leaderboard), hardware, all")
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Command-line entry point; returns the exit code (0 ok, 1 some runs errored, 2 bad input,
+    130 interrupted)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    command = argv.pop(0) if argv and argv[0] in COMMANDS else "run"
+    try:
+        from ballbeam_env.params import ConfigError
+        from ballbeam_eval.evaluation import (
+            DEFAULT_DB,
+            EvalOptions,
+            UserError,
+            evaluate,
+            replot,
+            show_leaderboard,
+        )
+    except KeyboardInterrupt:
+        return 130
+    try:
+        if command == "leaderboard":
+            a = _leaderboard_parser().parse_args(argv)
+            show_leaderboard(
+                a.db or DEFAULT_DB, a.format, _names(a.agents), _names(a.scenarios), a.backend, plot=a.plot
+            )
+            return 0
+        if command == "plot":
+            a = _plot_parser().parse_args(argv)
+            db = a.db or DEFAULT_DB
+            replot(
+                db,
+                a.out or db.parent / "plots",
+                _names(a.agents),
+                _names(a.scenarios),
+                _seeds(a.seeds),
+                a.backend,
+                a.animate,
+                tuple(a.window) if a.window else None,
+                a.compare_only,
+            )
+            return 0
+        if command == "list":
+            _list()
+            return 0
+        a = _run_parser().parse_args(argv)
+        db = a.db or DEFAULT_DB
+        opts = EvalOptions(
+            agents=_names(a.agents),
+            scenarios=_names(a.scenarios),
+            seeds=_seeds(a.seeds),
+            backend=a.backend,
+            rig=a.rig,
+            safety=a.safety_filter == "on",
+            duration=a.duration,
+            db=db,
+            json_path=a.json,
+            plots=None if a.no_plots else (a.plots or db.parent / "plots"),
+            run_plots=a.plots is not None,
+            animate=a.animate,
+            jobs=a.jobs,
+            progress=not a.no_progress,
+            trajectories=not a.no_trajectories,
+        )
+        if a.animate and a.no_plots:
+            raise UserError("--animate writes into the plots folder; drop --no-plots")
+        summary = evaluate(opts)
+        return summary.exit_code
+    except SystemExit as exc:  # argparse: --help (0) or a usage error (2), already printed
+        return exc.code if isinstance(exc.code, int) else 2
+    except (UserError, ConfigError) as exc:
+        print(f"evaluate.py: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:  # the output went to `head` or the like, which stopped reading
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
