@@ -181,7 +181,9 @@ class EnvConfig:
         if isinstance(self.observation, str):
             object.__setattr__(self, "observation", ObservationSpec(self.observation))
         elif isinstance(self.observation, Mapping):
-            object.__setattr__(self, "observation", from_mapping(ObservationSpec, self.observation, "observation"))
+            object.__setattr__(
+                self, "observation", from_mapping(ObservationSpec, self.observation, "observation")
+            )
 
     @property
     def n_steps(self) -> int:

@@ -152,8 +152,19 @@ def parse_rig_spec(spec: str) -> tuple[str, dict[str, Any]]:
     return rig, options
 
 
-_EMULATOR_KEYS = ("latency", "seed", "plant", "faults", "record", "z_std", "z_std_servo_end", "encoder_counts",
-                  "u_limit", "theta_stop", "realtime_priority")
+_EMULATOR_KEYS = (
+    "latency",
+    "seed",
+    "plant",
+    "faults",
+    "record",
+    "z_std",
+    "z_std_servo_end",
+    "encoder_counts",
+    "u_limit",
+    "theta_stop",
+    "realtime_priority",
+)
 
 
 def _emulator_args(cfg, opts: dict[str, Any]) -> list[str]:
@@ -162,8 +173,11 @@ def _emulator_args(cfg, opts: dict[str, Any]) -> list[str]:
         raise ValueError(f"unknown emulator option(s) {unknown}; allowed: {sorted(_EMULATOR_KEYS)}")
     p = cfg.plant_params
     hw = cfg.hardware
-    noise = {"z_std": hw.z_std, "z_std_servo_end": hw.z_std_servo_end, "encoder_counts": hw.encoder_counts} if (
-        hw.z_std or hw.z_std_servo_end or hw.encoder_counts) else {}
+    noise = (
+        {"z_std": hw.z_std, "z_std_servo_end": hw.z_std_servo_end, "encoder_counts": hw.encoder_counts}
+        if (hw.z_std or hw.z_std_servo_end or hw.encoder_counts)
+        else {}
+    )
     args = ["--K", repr(p.K), "--tau", repr(p.tau), "--mu-s", repr(p.mu_s), "--mu-r", repr(p.mu_r)]
     for key, value in {**noise, **opts}.items():
         if key == "faults":

@@ -89,11 +89,20 @@ class EmulatedRig:
         Longest integration step, s.
     """
 
-    def __init__(self, params: PlantParams = PlantParams(), plant: str = "friction",
-                 hardware: HardwareParams = HardwareParams(), latency: float = 0.005, seed: int = 0,
-                 theta_stop: float = math.radians(56.0), u_limit: float = 10.0,
-                 watchdog: float = proto.RIG_WATCHDOG_S, faults: tuple[Fault, ...] = (), max_step: float = 0.005,
-                 now: float = 0.0):
+    def __init__(
+        self,
+        params: PlantParams = PlantParams(),
+        plant: str = "friction",
+        hardware: HardwareParams = HardwareParams(),
+        latency: float = 0.005,
+        seed: int = 0,
+        theta_stop: float = math.radians(56.0),
+        u_limit: float = 10.0,
+        watchdog: float = proto.RIG_WATCHDOG_S,
+        faults: tuple[Fault, ...] = (),
+        max_step: float = 0.005,
+        now: float = 0.0,
+    ):
         if plant not in dynamics.PLANTS:
             raise ValueError(f"unknown plant {plant!r}; known: {dynamics.PLANTS}")
         self.p = params
@@ -244,8 +253,9 @@ class EmulatedRig:
 
 
 # ---------------------------------------------------------------------- the process
-def _serve(rig: EmulatedRig, conn: socket.socket, record: IO[str] | None, idle_timeout: float,
-           max_time: float) -> str:
+def _serve(
+    rig: EmulatedRig, conn: socket.socket, record: IO[str] | None, idle_timeout: float, max_time: float
+) -> str:
     """Serve one connection until it closes; the reason it ended."""
     conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
     conn.setblocking(False)
@@ -317,8 +327,10 @@ def _loopback(host: str) -> str:
 
 
 def _parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="python -m ballbeam_env.backends.emulator",
-                                 description="BallBeam rig emulator on a loopback TCP socket.")
+    ap = argparse.ArgumentParser(
+        prog="python -m ballbeam_env.backends.emulator",
+        description="BallBeam rig emulator on a loopback TCP socket.",
+    )
     ap.add_argument("--host", default="127.0.0.1", help="loopback address to listen on")
     ap.add_argument("--port", type=int, default=0, help="TCP port (0: pick a free one)")
     ap.add_argument("--once", action="store_true", help="exit when the first connection closes")
@@ -328,8 +340,12 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--K", type=float, default=PlantParams.K, help="servo gain, rad/(s V)")
     ap.add_argument("--tau", type=float, default=PlantParams.tau, help="servo time constant, s")
     ap.add_argument("--z-std", type=float, default=0.001, help="ball-sensor noise std, m")
-    ap.add_argument("--z-std-servo-end", type=float, default=0.004, help="extra noise std at the servo end, m")
-    ap.add_argument("--encoder-counts", type=int, default=4096, help="encoder counts per revolution (0: none)")
+    ap.add_argument(
+        "--z-std-servo-end", type=float, default=0.004, help="extra noise std at the servo end, m"
+    )
+    ap.add_argument(
+        "--encoder-counts", type=int, default=4096, help="encoder counts per revolution (0: none)"
+    )
     ap.add_argument("--latency", type=float, default=0.005, help="actuation delay, s")
     ap.add_argument("--theta-stop", type=float, default=56.0, help="servo hard stops, deg")
     ap.add_argument("--u-limit", type=float, default=10.0, help="the rig's own voltage limit, V")
@@ -339,8 +355,12 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--accept-timeout", type=float, default=60.0, help="exit if nobody connects within, s")
     ap.add_argument("--idle-timeout", type=float, default=30.0, help="drop a silent connection after, s")
     ap.add_argument("--max-time", type=float, default=4 * 3600.0, help="longest connection, s")
-    ap.add_argument("--realtime-priority", type=int, default=40,
-                    help="SCHED_FIFO priority, as the rig's microcontroller answers in bounded time (0: none)")
+    ap.add_argument(
+        "--realtime-priority",
+        type=int,
+        default=40,
+        help="SCHED_FIFO priority, as the rig's microcontroller answers in bounded time (0: none)",
+    )
     return ap
 
 
@@ -351,8 +371,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         faults = tuple(Fault.parse(f) for f in args.fault)
         params = PlantParams(K=args.K, tau=args.tau, mu_s=args.mu_s, mu_r=args.mu_r)
-        hw = HardwareParams(z_std=args.z_std, z_std_servo_end=args.z_std_servo_end,
-                            encoder_counts=args.encoder_counts)
+        hw = HardwareParams(
+            z_std=args.z_std, z_std_servo_end=args.z_std_servo_end, encoder_counts=args.encoder_counts
+        )
     except ValueError as exc:
         print(f"emulator: {exc}", file=sys.stderr)
         return 2
@@ -360,7 +381,10 @@ def main(argv: list[str] | None = None) -> int:
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.realtime_priority))
         except (AttributeError, OSError) as exc:
-            print(f"emulator: SCHED_FIFO refused ({exc}); on a busy computer it may answer late", file=sys.stderr)
+            print(
+                f"emulator: SCHED_FIFO refused ({exc}); on a busy computer it may answer late",
+                file=sys.stderr,
+            )
     gc.collect()
     gc.freeze()  # the imports' objects stay out of later collections: short pauses while serving
     srv = socket.create_server((host, args.port))
@@ -374,8 +398,17 @@ def main(argv: list[str] | None = None) -> int:
             except TimeoutError:
                 print("emulator: nobody connected; exiting", file=sys.stderr)
                 return 0
-            rig = EmulatedRig(params, args.plant, hw, args.latency, args.seed, math.radians(args.theta_stop),
-                              args.u_limit, faults=faults, now=time.perf_counter())
+            rig = EmulatedRig(
+                params,
+                args.plant,
+                hw,
+                args.latency,
+                args.seed,
+                math.radians(args.theta_stop),
+                args.u_limit,
+                faults=faults,
+                now=time.perf_counter(),
+            )
             with conn:
                 reason = _serve(rig, conn, record, args.idle_timeout, args.max_time)
             print(f"emulator: connection ended ({reason})", file=sys.stderr)
@@ -421,8 +454,9 @@ class EmulatorProcess:
                 stream.close()
 
 
-def spawn_emulator(args: list[str] | tuple[str, ...] = (), start_timeout: float = 30.0,
-                   stderr: Any = None) -> EmulatorProcess:
+def spawn_emulator(
+    args: list[str] | tuple[str, ...] = (), start_timeout: float = 30.0, stderr: Any = None
+) -> EmulatorProcess:
     """Start ``python -m ballbeam_env.backends.emulator --port 0 --once ARGS`` and wait until it listens.
 
     Raises
@@ -430,8 +464,17 @@ def spawn_emulator(args: list[str] | tuple[str, ...] = (), start_timeout: float 
     RuntimeError
         If the process exits or does not report its port within ``start_timeout`` seconds.
     """
-    cmd = [sys.executable, "-m", "ballbeam_env.backends.emulator", "--host", "127.0.0.1", "--port", "0",
-           "--once", *args]
+    cmd = [
+        sys.executable,
+        "-m",
+        "ballbeam_env.backends.emulator",
+        "--host",
+        "127.0.0.1",
+        "--port",
+        "0",
+        "--once",
+        *args,
+    ]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=stderr, text=True)
     deadline = time.monotonic() + start_timeout
     line = ""
@@ -445,7 +488,7 @@ def spawn_emulator(args: list[str] | tuple[str, ...] = (), start_timeout: float 
                 break
         if not line.startswith(READY_PREFIX):
             raise RuntimeError(f"the rig emulator did not start (exit code {proc.poll()}, said {line!r})")
-        host, _, port = line[len(READY_PREFIX):].strip().rpartition(":")
+        host, _, port = line[len(READY_PREFIX) :].strip().rpartition(":")
         return EmulatorProcess(proc, host, int(port))
     except BaseException:
         EmulatorProcess(proc, "127.0.0.1", 0).stop()

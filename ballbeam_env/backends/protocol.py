@@ -214,8 +214,13 @@ class Identity:
 def measurement_frame(seq: int, z: float, theta: float, voltage: float, vseq: int, status: int = 0) -> bytes:
     """The ``M`` frame for a measurement in SI units (what a rig's firmware sends)."""
     return encode(
-        "M", seq % SEQ_MOD, int(round(z * 1e6)), int(round(theta * 1e6)), int(round(voltage * 1000.0)),
-        vseq % SEQ_MOD, int(status),
+        "M",
+        seq % SEQ_MOD,
+        int(round(z * 1e6)),
+        int(round(theta * 1e6)),
+        int(round(voltage * 1000.0)),
+        vseq % SEQ_MOD,
+        int(status),
     )
 
 
@@ -225,7 +230,9 @@ def parse_measurement(kind: str, fields: list[int | str], raw: bytes = b"") -> M
         code = fields[1] if len(fields) > 1 else None
         raise ProtocolError(f"the rig answered with an error frame: {ERROR_CODES.get(code, code)!r} {raw!r}")
     if kind != "M" or len(fields) != 6 or not all(isinstance(f, int) for f in fields):
-        raise ProtocolError(f"expected a measurement frame $M,seq,z_um,theta_urad,mV,vseq,status; got {raw!r}")
+        raise ProtocolError(
+            f"expected a measurement frame $M,seq,z_um,theta_urad,mV,vseq,status; got {raw!r}"
+        )
     seq, z_um, th_urad, mv, vseq, status = fields  # type: ignore[misc]
     if not (0 <= seq < SEQ_MOD and 0 <= vseq < SEQ_MOD and 0 <= status < 256):
         raise ProtocolError(f"measurement frame field out of range: {raw!r}")

@@ -41,11 +41,17 @@ def measure(backend: RigBackend, seconds: float) -> dict[str, float]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m ballbeam_env.backends.timing", description=__doc__.split("\n")[0])
-    ap.add_argument("--rig", required=True, help="emulator, serial:PORT or quanser:CARD (with ,key=value options)")
+    ap = argparse.ArgumentParser(
+        prog="python -m ballbeam_env.backends.timing", description=__doc__.split("\n")[0]
+    )
+    ap.add_argument(
+        "--rig", required=True, help="emulator, serial:PORT or quanser:CARD (with ,key=value options)"
+    )
     ap.add_argument("--seconds", type=float, default=10.0, help="length of the run, s")
     ap.add_argument("--dt", type=float, default=0.01, help="control period, s")
-    ap.add_argument("--priority", type=int, default=None, help="SCHED_FIFO priority (0: none; default: the rig's)")
+    ap.add_argument(
+        "--priority", type=int, default=None, help="SCHED_FIFO priority (0: none; default: the rig's)"
+    )
     ap.add_argument("--log-dir", default="runs/rig", help="where the run's log goes")
     ap.add_argument("--json", action="store_true", help="print JSON only")
     args = ap.parse_args(argv)
@@ -63,12 +69,15 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(stats, sort_keys=True))
         return 0
     ms = 1e3
-    print(f"{stats['ticks']} ticks of {args.dt * ms:g} ms in {stats['wall']:.3f} s ({stats['scheduler']})\n"
-          f"deadline misses: {stats['deadline_misses']} ({100 * stats['miss_fraction']:.2f} %)\n"
-          f"lateness: mean {stats['lateness_mean'] * ms:.3f} ms, std {stats['lateness_std'] * ms:.3f} ms, "
-          f"p99 {stats['lateness_p99'] * ms:.3f} ms, max {stats['lateness_max'] * ms:.3f} ms\n"
-          f"read round trip: mean {stats['round_trip_mean'] * ms:.3f} ms, max {stats['round_trip_max'] * ms:.3f} ms\n"
-          f"log: {stats['log']}", file=sys.stdout)
+    print(
+        f"{stats['ticks']} ticks of {args.dt * ms:g} ms in {stats['wall']:.3f} s ({stats['scheduler']})\n"
+        f"deadline misses: {stats['deadline_misses']} ({100 * stats['miss_fraction']:.2f} %)\n"
+        f"lateness: mean {stats['lateness_mean'] * ms:.3f} ms, std {stats['lateness_std'] * ms:.3f} ms, "
+        f"p99 {stats['lateness_p99'] * ms:.3f} ms, max {stats['lateness_max'] * ms:.3f} ms\n"
+        f"read round trip: mean {stats['round_trip_mean'] * ms:.3f} ms, max {stats['round_trip_max'] * ms:.3f} ms\n"
+        f"log: {stats['log']}",
+        file=sys.stdout,
+    )
     return 0
 
 
