@@ -23,9 +23,10 @@ from typing import Any, TextIO
 from ballbeam_env.params import ConfigError
 from ballbeam_eval import leaderboard as lb
 from ballbeam_eval.agent_specs import parse_agents
-from ballbeam_eval.runner import RunResult, RunTask, WorkerDied, Workers, result_view, run_episode
+from ballbeam_eval.runner import RunResult, RunTask, error_result, result_view, run_episode
 from ballbeam_eval.scenarios import Scenario, resolve_scenarios
 from ballbeam_eval.store import Store, StoreError, json_record
+from ballbeam_eval.workers import WorkerDied, Workers
 
 __all__ = [
     "EvalOptions",
@@ -194,10 +195,15 @@ def _record(
 
 
 def _write_json(path: Path, rows: Sequence[Mapping[str, Any]]) -> None:
+    """Write ``rows`` to ``path`` through ``path.tmp``, which is removed on every failure."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps([json_record(r) for r in rows], indent=2, allow_nan=False) + "\n")
-    os.replace(tmp, path)
+    try:
+        tmp.write_text(json.dumps([json_record(r) for r in rows], indent=2, allow_nan=False) + "\n")
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def _comparison_groups(runs: Sequence[Mapping[str, Any]], out_dir: Path) -> list[tuple[list, Path]]:
@@ -226,8 +232,10 @@ def _comparison_task(job: tuple[list, Path]) -> str:
 def evaluate(opts: EvalOptions, out: TextIO | None = None) -> EvalSummary:
     """Run the evaluation ``opts`` asks for, storing each run as it finishes.
 
-    Ctrl-C (``KeyboardInterrupt``) ends the evaluation with ``summary.interrupted`` set and
-    every finished run stored; it is not raised.
+    Every option, file and the database are checked before the first run. A run that fails
+    (the agent raises, returns a bad action, exits, or its worker dies) is stored with status
+    ``"error"`` and the evaluation goes on. Ctrl-C (``KeyboardInterrupt``) ends the evaluation
+    with ``summary.interrupted`` set and every finished run stored; it is not raised.
 
     Raises
     ------
@@ -236,6 +244,28 @@ def evaluate(opts: EvalOptions, out: TextIO | None = None) -> EvalSummary:
     """
     out = out if out is not None else sys.stdout
     start = time.perf_counter()
+    tasks, jobs = _plan(opts, out)
+    store = _open_store(opts)
+    try:
+        _check_outputs(opts)
+    except UserError:
+        store.close()
+        raise
+    session = _Session(opts, store, len(tasks))
+    try:
+        session.run(tasks, jobs)
+    finally:
+        session.close()
+    session.summary.wall_time = time.perf_counter() - start
+    if session.summary.interrupted:
+        _report_interrupt(session, out)
+    else:
+        _report(session, jobs, out)
+    return session.summary
+
+
+def _plan(opts: EvalOptions, out: TextIO) -> tuple[list[RunTask], int]:
+    """The runs ``opts`` asks for, every option checked, and the number of parallel jobs."""
     try:
         agents = parse_agents(opts.agents)
         scenarios = resolve_scenarios(opts.scenarios)
@@ -247,19 +277,6 @@ def evaluate(opts: EvalOptions, out: TextIO | None = None) -> EvalSummary:
     if opts.backend != "sim" and jobs > 1:
         print(f"note: --backend {opts.backend} runs one run at a time (--jobs {jobs} ignored)", file=out)
         jobs = 1
-    try:
-        store = Store(opts.db)
-    except StoreError as exc:
-        raise UserError(str(exc)) from None
-    for folder, what in ((opts.plots, "--plots"), (opts.json_path and Path(opts.json_path).parent, "--json")):
-        if folder is not None:
-            try:
-                Path(folder).mkdir(parents=True, exist_ok=True)
-            except OSError as exc:
-                store.close()
-                raise UserError(f"{what}: cannot create {folder}: {exc.strerror or exc}") from None
-    version = code_version()
-    evaluation = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ-") + uuid.uuid4().hex[:6]
     run_plot_dir = str(opts.plots) if opts.plots is not None and (opts.run_plots or opts.animate) else None
     tasks: list[RunTask] = []
     for a in agents:
@@ -279,54 +296,78 @@ def evaluate(opts: EvalOptions, out: TextIO | None = None) -> EvalSummary:
                         animate=opts.animate,
                     )
                 )
-    summary = EvalSummary(evaluation=evaluation, planned=len(tasks))
-    views: dict[int, dict[str, Any]] = {}
-    index_of: dict[int, int] = {}  # row id -> task index
-    from tqdm.auto import tqdm
+    return tasks, jobs
 
-    bar = tqdm(
-        total=len(tasks),
-        desc="evaluate",
-        unit="run",
-        disable=not opts.progress,
-        file=sys.stderr,
-        dynamic_ncols=True,
-    )
+
+def _check_outputs(opts: EvalOptions) -> None:
+    """The figures folder and the JSON file can be written (before any run)."""
+    if opts.json_path is not None and Path(opts.json_path).is_dir():
+        raise UserError(
+            f"--json {opts.json_path}: is a folder; give a file name (e.g. {opts.json_path}/runs.json)"
+        )
+    for folder, what in ((opts.plots, "--plots"), (opts.json_path and Path(opts.json_path).parent, "--json")):
+        if folder is None:
+            continue
+        try:
+            Path(folder).mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise UserError(f"{what}: cannot create {folder}: {exc.strerror or exc}") from None
+        if not os.access(folder, os.W_OK):
+            raise UserError(f"{what}: cannot write into {folder}: permission denied")
+
+
+def _open_store(opts: EvalOptions) -> Store:
+    """The database, checked writable (and its trajectories' folder) before any run."""
     try:
+        store = Store(opts.db)
+    except StoreError as exc:
+        raise UserError(str(exc)) from None
+    try:
+        store.check_writable(trajectories=opts.trajectories)
+    except StoreError as exc:
+        store.close()
+        raise UserError(str(exc)) from None
+    return store
+
+
+class _Session:
+    """One evaluation in progress: the store, the progress bar, and what has been stored."""
+
+    def __init__(self, opts: EvalOptions, store: Store, planned: int):
+        from tqdm.auto import tqdm
+
+        self.opts = opts
+        self.store = store
+        self.version = code_version()
+        evaluation = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ-") + uuid.uuid4().hex[:6]
+        self.summary = EvalSummary(evaluation=evaluation, planned=planned)
+        self.views: dict[int, dict[str, Any]] = {}  # task index -> run (for the comparison figures)
+        self.index_of: dict[int, int] = {}  # row id -> task index
+        self.bar = tqdm(
+            total=planned,
+            desc="evaluate",
+            unit="run",
+            disable=not opts.progress,
+            file=sys.stderr,
+            dynamic_ncols=True,
+        )
+
+    def run(self, tasks: Sequence[RunTask], jobs: int) -> None:
+        """Run ``tasks`` and store each result; Ctrl-C stores the run in progress (in this process)."""
+        summary = self.summary
         with Workers(jobs) as workers:
             try:
-                for result in workers.imap_unordered(run_episode, tasks):
-                    t = result.task
-                    try:
-                        row_id = store.add_run(
-                            _record(result, evaluation, version),
-                            result.trajectory if opts.trajectories else None,
-                        )
-                    except StoreError as exc:
-                        raise UserError(str(exc)) from None
-                    index_of[row_id] = t.index
-                    summary.errors += result.status == "error"
-                    summary.failed += result.status == "failed"
-                    summary.plots.extend(result.plots)
-                    if opts.plots is not None:  # keep the trajectories only for the comparison figures
-                        views[t.index] = result_view(result)
-                    score = f"{result.total:.3f}" if math.isfinite(result.total) else result.status
-                    bar.set_postfix_str(f"{t.agent.name} {t.scenario.name} s{t.seed}: {score}", refresh=False)
-                    bar.update(1)
-                    if result.status == "error":
-                        bar.write(
-                            f"error: {t.agent.name} on {t.scenario.name} (seed {t.seed}): "
-                            f"{result.stop_reason}",
-                            file=sys.stderr,
-                        )
+                for result in workers.imap_unordered(run_episode, tasks, on_death=error_result):
+                    self.keep(result)
                     if result.fatal:
+                        t = result.task
                         summary.stopped = f"the {t.backend} backend cannot go on: {result.stop_reason}"
                         break
-                bar.close()
-                if opts.plots is not None and views:
-                    ordered = [views[i] for i in sorted(views)]
-                    jobs_ = _comparison_groups(ordered, Path(opts.plots))
-                    summary.plots.extend(workers.imap_unordered(_comparison_task, jobs_))
+                self.bar.close()
+                if self.opts.plots is not None and self.views:
+                    ordered = [self.views[i] for i in sorted(self.views)]
+                    groups = _comparison_groups(ordered, Path(self.opts.plots))
+                    summary.plots.extend(workers.imap_unordered(_comparison_task, groups))
             except WorkerDied as exc:
                 summary.stopped = str(exc)
             except KeyboardInterrupt as exc:
@@ -334,34 +375,76 @@ def evaluate(opts: EvalOptions, out: TextIO | None = None) -> EvalSummary:
                 partial = getattr(exc, "result", None)  # the run in progress (in this process)
                 if partial is not None and partial.steps:
                     try:
-                        row_id = store.add_run(
-                            _record(partial, evaluation, version),
-                            partial.trajectory if opts.trajectories else None,
-                        )
-                        index_of[row_id] = partial.task.index
+                        self.store_result(partial)
                         summary.kept_partial = True
-                    except (StoreError, KeyboardInterrupt):
+                    except (UserError, KeyboardInterrupt):
                         pass
-    finally:
-        bar.close()
-        rows = [r for r in store.runs(evaluation=evaluation) if r["id"] in index_of] if index_of else []
+
+    def store_result(self, result: RunResult) -> None:
+        try:
+            row_id = self.store.add_run(
+                _record(result, self.summary.evaluation, self.version),
+                result.trajectory if self.opts.trajectories else None,
+            )
+        except StoreError as exc:
+            raise UserError(str(exc)) from None
+        self.index_of[row_id] = result.task.index
+
+    def keep(self, result: RunResult) -> None:
+        """Store one finished run, count it, show it."""
+        t = result.task
+        self.store_result(result)
+        summary = self.summary
+        summary.errors += result.status == "error"
+        summary.failed += result.status == "failed"
+        summary.plots.extend(result.plots)
+        if self.opts.plots is not None:  # keep the trajectories only for the comparison figures
+            self.views[t.index] = result_view(result)
+        score = f"{result.total:.3f}" if math.isfinite(result.total) else result.status
+        self.bar.set_postfix_str(f"{t.agent.name} {t.scenario.name} s{t.seed}: {score}", refresh=False)
+        self.bar.update(1)
+        if result.status == "error":
+            self.bar.write(
+                f"error: {t.agent.name} on {t.scenario.name} (seed {t.seed}): {result.stop_reason}",
+                file=sys.stderr,
+            )
+
+    def close(self) -> None:
+        """Read back this evaluation's rows, close the store, write the JSON file."""
+        self.bar.close()
+        summary, index_of = self.summary, self.index_of
+        try:
+            rows = [r for r in self.store.runs(evaluation=summary.evaluation) if r["id"] in index_of]
+        finally:
+            self.store.close()
         summary.rows = sorted(rows, key=lambda r: index_of[r["id"]])
-        store.close()
-        if opts.json_path is not None:
-            _write_json(Path(opts.json_path), summary.rows)
-    summary.wall_time = time.perf_counter() - start
-    if summary.interrupted:
-        finished = len(index_of) - summary.kept_partial
-        print(
-            f"interrupted: {finished} of {len(tasks)} runs finished and are stored in {opts.db}"
-            + (
-                "; the run in progress is stored as 'interrupted' (not on the leaderboard)"
-                if summary.kept_partial
-                else ""
-            ),
-            file=out,
-        )
-        return summary
+        if self.opts.json_path is not None:
+            try:
+                _write_json(Path(self.opts.json_path), summary.rows)
+            except OSError as exc:
+                summary.stopped = summary.stopped or (
+                    f"--json {self.opts.json_path}: cannot write it ({exc.strerror or exc}); "
+                    f"the runs are in {self.opts.db}"
+                )
+
+
+def _report_interrupt(session: _Session, out: TextIO) -> None:
+    summary, opts = session.summary, session.opts
+    finished = len(session.index_of) - summary.kept_partial
+    print(
+        f"interrupted: {finished} of {summary.planned} runs finished and are stored in {opts.db}"
+        + (
+            "; the run in progress is stored as 'interrupted' (not on the leaderboard)"
+            if summary.kept_partial
+            else ""
+        ),
+        file=out,
+    )
+
+
+def _report(session: _Session, jobs: int, out: TextIO) -> None:
+    """Print the table, draw the leaderboard figure, rewrite ``<db>.md``, print the totals."""
+    summary, opts = session.summary, session.opts
     entries = lb.aggregate(summary.rows)
     summary.table = lb.pivot_markdown(entries)
     print(summary.table, file=out, end="")
@@ -369,23 +452,27 @@ def evaluate(opts: EvalOptions, out: TextIO | None = None) -> EvalSummary:
         from ballbeam_eval.plots import plot_leaderboard
 
         summary.plots.append(str(plot_leaderboard(entries, Path(opts.plots) / "leaderboard.png")))
-    _write_store_table(Path(opts.db))
+    note = _try_write_store_table(Path(opts.db))
     n_plots = len(summary.plots)
     cpu = sum(float(r["extra"].get("cpu_time", 0.0)) for r in summary.rows)
     print(
-        f"\n{len(index_of)} runs ({summary.failed} stopped early, {summary.errors} errors) in "
+        f"\n{len(session.index_of)} runs ({summary.failed} stopped early, {summary.errors} errors) in "
         f"{summary.wall_time:.1f} s with {jobs} job{'s' if jobs > 1 else ''} (the runs took {cpu:.1f} CPU s); "
         f"stored in {opts.db}" + (f"; {n_plots} figures in {opts.plots}" if n_plots else ""),
         file=out,
     )
+    if note:
+        print(note, file=out)
     if summary.stopped:
         print(f"stopped early: {summary.stopped}", file=out)
-    return summary
 
 
 def _write_store_table(db: Path) -> Path:
-    """Rewrite ``<db>.md`` (``results/leaderboard.md``) from every run in the store."""
-    with Store(db, create=False) as store:
+    """Rewrite ``<db>.md`` (``results/leaderboard.md``) from every run in the store.
+
+    Raises ``OSError`` if the file cannot be written (nothing half-written is left).
+    """
+    with Store(db, create=False, readonly=True) as store:
         entries = lb.aggregate(store.runs())
     path = db.with_suffix(".md")
     text = (
@@ -393,8 +480,30 @@ def _write_store_table(db: Path) -> Path:
         f"`{db.name}`: the total score J_total (lower is better), mean ± std over seeds.\n\n"
         + lb.format_table(entries, "md")
     )
-    path.write_text(text)
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        tmp.write_text(text)
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            tmp.unlink(missing_ok=True)
+        except OSError:
+            pass
+        raise
     return path
+
+
+def _try_write_store_table(db: Path) -> str | None:
+    """:func:`_write_store_table`, or a note saying why ``<db>.md`` was not written."""
+    try:
+        _write_store_table(db)
+    except OSError as exc:
+        return (
+            f"note: {db.with_suffix('.md')} not written ({exc.strerror or exc}); the table above is complete"
+        )
+    except StoreError as exc:
+        return f"note: {db.with_suffix('.md')} not written ({exc})"
+    return None
 
 
 def _select(
@@ -422,18 +531,22 @@ def show_leaderboard(
     plot: Path | None = None,
 ) -> Path:
     """Print the store's leaderboard in ``fmt`` and write ``<db>.md`` (and the figure ``plot``);
-    return the Markdown file's path."""
+    return the Markdown file's path. A database that is read-only (or in a read-only folder)
+    is only read: the table is printed and a note on stderr says ``<db>.md`` was not written."""
     out = out if out is not None else sys.stdout
     if fmt not in lb.FORMATS:
         raise UserError(f"--format {fmt!r}; allowed: {list(lb.FORMATS)}")
     try:
-        with Store(db, create=False) as store:
+        with Store(db, create=False, readonly=True) as store:
             rows = _select(store.runs(), agents, scenarios, backend)
-        path = _write_store_table(db)
     except StoreError as exc:
         raise UserError(str(exc)) from None
     entries = lb.aggregate(rows)
     print(lb.format_table(entries, fmt), file=out, end="")
+    path = db.with_suffix(".md")
+    note = _try_write_store_table(db)
+    if note:  # a read-only database or folder: the table is printed, not saved
+        print(note, file=sys.stderr)
     if plot is not None:
         if not entries:
             raise UserError("no runs to plot")
@@ -469,7 +582,7 @@ def replot(
     if window is not None and not window[1] > window[0]:
         raise UserError(f"--window {window[0]:g} {window[1]:g}: the end must come after the start")
     try:
-        with Store(db, create=False) as store:
+        with Store(db, create=False, readonly=True) as store:
             rows = _select(store.runs(), agents, scenarios, backend)
             if seeds:
                 rows = [r for r in rows if r["seed"] in seeds]

@@ -9,12 +9,9 @@ from __future__ import annotations
 
 import math
 import os
-import signal
 import time
 import traceback
-from collections.abc import Callable, Iterator, Mapping, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
-from concurrent.futures.process import BrokenProcessPool
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -22,6 +19,7 @@ import numpy as np
 
 from ballbeam_eval.agent_specs import LEARNED, AgentError, AgentSpec, build_agent, env_kwargs_for
 from ballbeam_eval.scenarios import Scenario
+from ballbeam_eval.workers import WorkerDied, Workers
 
 __all__ = [
     "WorkerDied",
@@ -29,6 +27,7 @@ __all__ = [
     "RunResult",
     "RunInterrupted",
     "Workers",
+    "error_result",
     "run_episode",
     "run_tasks",
     "TRAJECTORY_KEYS",
@@ -99,33 +98,41 @@ def _make_env(kwargs: dict[str, Any], backend_name: str, options: Mapping[str, A
 
 
 class RunInterrupted(KeyboardInterrupt):
-    """Ctrl-C during a run; ``result`` holds the run up to there (status ``"interrupted"``)."""
+    """Ctrl-C (or SIGTERM) during a run; ``result`` holds the run up to there (status ``"interrupted"``)."""
 
     def __init__(self, result: RunResult):
         super().__init__()
         self.result = result
 
 
-def run_episode(task: RunTask) -> RunResult:
-    """Run one episode and record it. Agent and backend failures are recorded, not raised
-    (status ``"error"``); Ctrl-C raises :class:`RunInterrupted` with the run so far."""
-    from ballbeam_env.backends import BackendError
+class _Recording:
+    """What one run has seen so far: the samples, the backend's series, the outcome."""
 
-    start = time.perf_counter()
-    cpu_start = time.process_time()
-    scenario_kwargs = task.scenario.env_kwargs(task.duration)
-    horizon = float(scenario_kwargs.get("duration", 90.0))
-    rec: dict[str, list] = {k: [] for k in ("t", "z_ref", "u", "estimate", "measurement", "state", "safe")}
-    backend_series: dict[str, list] = {}
-    extra: dict[str, Any] = {}
-    env = None
-    status, reason, cost = "error", None, None
-    fatal = False
-    interrupted = False
-    filtered = task.safety  # until the agent is built: what was asked
-    steps = 0
+    def __init__(self, task: RunTask):
+        self.task = task
+        self.start = time.perf_counter()
+        self.cpu_start = time.process_time()
+        scenario_kwargs = task.scenario.env_kwargs(task.duration)
+        self.scenario_kwargs = scenario_kwargs
+        self.horizon = float(scenario_kwargs.get("duration", 90.0))
+        self.kwargs: dict[str, Any] = dict(scenario_kwargs)
+        self.rec: dict[str, list] = {
+            k: [] for k in ("t", "z_ref", "u", "estimate", "measurement", "state", "safe")
+        }
+        self.backend_series: dict[str, list] = {}
+        self.extra: dict[str, Any] = {}
+        self.env: Any = None
+        self.status, self.reason = "error", None
+        self.cost: dict[str, float] | None = None
+        self.fatal = False
+        self.filtered = task.safety  # until the agent is built: what was asked
 
-    def record(info: dict[str, Any]) -> None:
+    @property
+    def steps(self) -> int:
+        return max(len(self.rec["t"]) - 1, 0)
+
+    def record(self, info: dict[str, Any]) -> None:
+        rec = self.rec
         rec["t"].append(info["time"])
         rec["z_ref"].append(info["reference"])
         rec["u"].append(info["voltage"])
@@ -137,102 +144,164 @@ def run_episode(task: RunTask) -> RunResult:
         for key, value in info.items():
             if key in _INFO_KEYS or isinstance(value, bool) or not isinstance(value, (int, float)):
                 continue
-            backend_series.setdefault(key, []).append(float(value))
+            self.backend_series.setdefault(key, []).append(float(value))
 
+
+def run_episode(task: RunTask) -> RunResult:
+    """Run one episode and record it.
+
+    Whatever the agent or the backend does (raises, returns a bad action, calls ``sys.exit``),
+    the run ends with a result: status ``"error"`` and the reason (with the step) in
+    ``stop_reason``. Ctrl-C, or a rig stopped by SIGINT/SIGTERM, raises :class:`RunInterrupted`
+    with the run so far (status ``"interrupted"``).
+    """
+    run = _Recording(task)
+    interrupted = False
     try:
-        if task.agent.kind in LEARNED:
-            _one_torch_thread()
-        kwargs, loaded = env_kwargs_for(task.agent, scenario_kwargs)
-        if task.backend == "rig":
-            kwargs = _rig_limits(kwargs, task.backend_options)
-            extra["u_max"] = kwargs["limits"]["u_max"]
-        env = _make_env(kwargs, task.backend, task.backend_options)
-        agent = build_agent(task.agent, env.unwrapped.config, task.safety, loaded)
-        filtered = _is_filtered(agent)
-        obs, info = env.reset(seed=task.seed)
-        if hasattr(agent, "reset"):
-            agent.reset()
-        record(info)
-        state = None
-        episode_start = np.ones((1,), dtype=bool)
-        while True:
-            action, state = agent.predict(obs, state=state, episode_start=episode_start, deterministic=True)
-            episode_start = np.zeros((1,), dtype=bool)
-            obs, _, terminated, truncated, info = env.step(action)
-            steps += 1
-            record(info)
-            if terminated or truncated:
-                break
-        cost = dict(info["episode_cost"])
-        if terminated:
-            status, reason = "failed", info.get("stop_reason", "stopped early")
-        else:
-            status = "completed"
-        stats = getattr(agent, "stats", None)  # the safety filter's interventions
-        if isinstance(stats, Mapping):
-            extra["safety_filter_stats"] = {
-                k: float(v) for k, v in stats.items() if isinstance(v, (int, float))
-            }
-        for key, value in info.items():  # the backend's run statistics (a rig's deadline misses, ...)
-            if key not in _INFO_KEYS and isinstance(value, (int, float, str)):
-                extra[key] = value
+        _play(run)
     except KeyboardInterrupt:
         interrupted = True
-        status, reason = "interrupted", f"interrupted (Ctrl-C) after {steps} steps"
-    except BackendError as exc:
-        reason, fatal = f"backend error: {exc}", True
-    except AgentError as exc:
-        reason = str(exc)
-    except Exception as exc:  # noqa: BLE001 - an agent or env failure must not end the evaluation
-        tb = traceback.extract_tb(exc.__traceback__)
-        where = f" at {tb[-1].filename.rsplit(os.sep, 1)[-1]}:{tb[-1].lineno}" if tb else ""
-        reason = f"{type(exc).__name__}: {exc}{where}"
+        run.status, run.reason = "interrupted", f"interrupted (Ctrl-C or SIGTERM) after {run.steps} steps"
+    except BaseException as exc:  # noqa: BLE001 - the run's failure is recorded, the evaluation goes on
+        interrupted = _failed(run, exc)
     finally:
-        if env is not None:
-            try:
-                env.close()
-            except Exception as exc:  # noqa: BLE001 - closing must not hide the run's result
-                extra["close_error"] = f"{type(exc).__name__}: {exc}"
+        _close_env(run)
+    result = _result(run)
+    if interrupted:
+        raise RunInterrupted(result)
+    if task.plot_dir and run.steps:
+        _plot(result, run.kwargs)
+    return result
+
+
+def _play(run: _Recording) -> None:
+    """Build the env and the agent, run the episode, keep its score and statistics."""
+    from agents.rollout import run_episode as play_episode
+
+    task = run.task
+    if task.agent.kind in LEARNED:
+        _one_torch_thread()
+    kwargs, loaded = env_kwargs_for(task.agent, run.scenario_kwargs)
+    if task.backend == "rig":
+        kwargs = _rig_limits(kwargs, task.backend_options)
+        run.extra["u_max"] = kwargs["limits"]["u_max"]
+    run.kwargs = kwargs
+    run.env = _make_env(kwargs, task.backend, task.backend_options)
+    agent = build_agent(task.agent, run.env.unwrapped.config, task.safety, loaded)
+    run.filtered = _is_filtered(agent)
+    episode = play_episode(agent, run.env, seed=task.seed, on_sample=run.record)
+    run.cost = dict(episode.cost)
+    if episode.terminated:
+        run.status, run.reason = "failed", episode.stop_reason
+    else:
+        run.status = "completed"
+    stats = getattr(agent, "stats", None)  # the safety filter's interventions
+    if isinstance(stats, Mapping):
+        run.extra["safety_filter_stats"] = {
+            k: float(v) for k, v in stats.items() if isinstance(v, (int, float))
+        }
+    for key, value in episode.info.items():  # the backend's run statistics (a rig's deadline misses, ...)
+        if key not in _INFO_KEYS and isinstance(value, (int, float, str)):
+            run.extra[key] = value
+
+
+def _failed(run: _Recording, exc: BaseException) -> bool:
+    """Record why the run failed; True if it was a rig stopped by a signal (an interrupt)."""
+    from agents.rollout import BadAction
+    from ballbeam_env.backends import BackendError
+
+    if isinstance(exc, BackendError) and getattr(exc, "reason", None) == "signal":
+        run.status, run.reason = "interrupted", str(exc)  # SIGINT/SIGTERM on a rig: 0 V written
+        return True
+    if isinstance(exc, BadAction):
+        run.reason = f"the agent returned a bad action: {exc}"
+        run.extra["bad_action"] = {"step": exc.step, "value": exc.value}
+    elif isinstance(exc, BackendError):
+        run.reason, run.fatal = f"backend error: {exc}", True
+    elif isinstance(exc, AgentError):
+        run.reason = str(exc)
+    elif isinstance(exc, SystemExit):
+        run.reason = f"the agent called sys.exit({exc.code!r}) at step {run.steps}"
+    else:
+        run.reason = f"{type(exc).__name__}: {exc}{_where(exc)} at step {run.steps}"
+    if isinstance(exc, Exception) and not isinstance(exc, (BadAction, BackendError, AgentError)):
+        run.extra["exception"] = type(exc).__name__
+    return False
+
+
+def _where(exc: BaseException) -> str:
+    tb = traceback.extract_tb(exc.__traceback__)
+    return f" ({tb[-1].filename.rsplit(os.sep, 1)[-1]}:{tb[-1].lineno})" if tb else ""
+
+
+def _close_env(run: _Recording) -> None:
+    if run.env is None:
+        return
+    try:
+        run.env.close()
+    except Exception as exc:  # noqa: BLE001 - closing must not hide the run's result
+        run.extra["close_error"] = f"{type(exc).__name__}: {exc}"
+
+
+def _result(run: _Recording) -> RunResult:
+    cost = run.cost
     if cost is None:
         partial = {"tracking": math.nan, "energy": math.nan, "safety": math.nan}
-        if env is not None and steps:
+        if run.env is not None and run.steps:
             try:
-                partial = env.unwrapped.episode_cost(completed=False)
+                partial = run.env.unwrapped.episode_cost(completed=False)
             except Exception:  # noqa: BLE001
                 pass
         cost = {**partial, "total": math.inf}
-    extra["cpu_time"] = time.process_time() - cpu_start  # this process's CPU seconds for the run
-    traj = _trajectory(rec, backend_series)
-    dt = float(env.unwrapped.config.dt) if env is not None else 0.01
-    result = RunResult(
-        task=task,
-        status=status,
-        stop_reason=reason,
+    run.extra["cpu_time"] = time.process_time() - run.cpu_start  # this process's CPU seconds for the run
+    dt = float(run.env.unwrapped.config.dt) if run.env is not None else 0.01
+    return RunResult(
+        task=run.task,
+        status=run.status,
+        stop_reason=run.reason,
         tracking=float(cost["tracking"]),
         energy=float(cost["energy"]),
         safety=float(cost["safety"]),
         total=float(cost["total"]),
-        duration=horizon,
-        sim_time=steps * dt,
-        steps=steps,
-        wall_time=time.perf_counter() - start,
-        trajectory=traj,
-        extra=extra,
-        fatal=fatal,
-        safety_filter=filtered,
+        duration=run.horizon,
+        sim_time=run.steps * dt,
+        steps=run.steps,
+        wall_time=time.perf_counter() - run.start,
+        trajectory=_trajectory(run.rec, run.backend_series),
+        extra=run.extra,
+        fatal=run.fatal,
+        safety_filter=run.filtered,
     )
-    if interrupted:
-        raise RunInterrupted(result)
-    if task.plot_dir and steps:
-        from ballbeam_eval import plots
 
-        try:
-            result.plots.append(str(plots.plot_run(result_view(result), task.plot_dir)))
-            if task.animate:
-                result.plots.append(str(plots.animate_run(result_view(result), task.plot_dir, kwargs)))
-        except Exception as exc:  # noqa: BLE001 - a failed figure must not lose the run
-            result.extra["plot_error"] = f"{type(exc).__name__}: {exc}"
-    return result
+
+def _plot(result: RunResult, env_kwargs: Mapping[str, Any]) -> None:
+    from ballbeam_eval import plots
+
+    try:
+        result.plots.append(str(plots.plot_run(result_view(result), result.task.plot_dir)))
+        if result.task.animate:
+            result.plots.append(str(plots.animate_run(result_view(result), result.task.plot_dir, env_kwargs)))
+    except Exception as exc:  # noqa: BLE001 - a failed figure must not lose the run
+        result.extra["plot_error"] = f"{type(exc).__name__}: {exc}"
+
+
+def error_result(task: RunTask, message: str) -> RunResult:
+    """The result of a run that produced none (its worker died): status ``"error"``."""
+    nan = math.nan
+    return RunResult(
+        task=task,
+        status="error",
+        stop_reason=message,
+        tracking=nan,
+        energy=nan,
+        safety=nan,
+        total=math.inf,
+        duration=float(task.scenario.env_kwargs(task.duration).get("duration", 90.0)),
+        sim_time=0.0,
+        steps=0,
+        wall_time=0.0,
+        safety_filter=task.safety,
+    )
 
 
 def _is_filtered(agent: Any) -> bool:
@@ -274,14 +343,12 @@ def _trajectory(rec: dict[str, list], backend_series: dict[str, list]) -> dict[s
     n = len(rec["t"])
     if n == 0:
         return {}
-    u = np.asarray(rec["u"], dtype=float)
-    # info["voltage"] at sample k is the input applied over [t_{k-1}, t_k]: shift it to the
-    # sample where it was computed, and hold the last one (the score's convention).
-    u = np.concatenate((u[1:], u[-1:])) if n > 1 else u
+    from agents.rollout import inputs_at_samples
+
     out = {
         "t": np.asarray(rec["t"], dtype=float),
         "z_ref": np.asarray(rec["z_ref"], dtype=float),
-        "u": u,
+        "u": inputs_at_samples(rec["u"]),
         "estimate": np.asarray(rec["estimate"], dtype=float).reshape(n, -1),
         "measurement": np.asarray(rec["measurement"], dtype=float).reshape(n, -1),
         "safe": np.asarray(rec["safe"], dtype=bool),
@@ -315,12 +382,6 @@ def result_view(result: RunResult) -> dict[str, Any]:
 
 
 # ---------------------------------------------------------------------------- many runs
-def _worker_init() -> None:
-    # The parent handles Ctrl-C: it keeps finished runs and stops the workers.
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    os.environ.setdefault("OMP_NUM_THREADS", "1")  # one thread per worker for torch policies
-
-
 def _one_torch_thread() -> None:
     """Run torch policies on one thread, in workers and in this process alike: the workers
     already use every core, and a different thread count may sum a layer in another order,
@@ -334,97 +395,13 @@ def _one_torch_thread() -> None:
         pass
 
 
-# Imported once by the fork server (a missing one is skipped); torch is left out on purpose.
-_PRELOAD = [
-    "__main__",
-    "gymnasium",
-    "ballbeam_env",
-    "agents",
-    "agents.classical",
-    "agents.safety",
-    "ballbeam_eval.runner",
-    "ballbeam_eval.plots",
-    "matplotlib.pyplot",
-]
-
-
-def _pool_context():
-    import multiprocessing as mp
-
-    methods = mp.get_all_start_methods()
-    if "forkserver" not in methods:
-        return mp.get_context("spawn")
-    # forkserver: workers start from a clean process (no torch threads or open files inherited),
-    # forked from a server that has imported the env, the agents and matplotlib once (not torch).
-    ctx = mp.get_context("forkserver")
-    ctx.set_forkserver_preload(_PRELOAD)
-    return ctx
-
-
-class WorkerDied(RuntimeError):
-    """A worker process ended without a result (killed, out of memory, a crash in native code)."""
-
-
-class Workers:
-    """Runs functions over items, in this process (``jobs == 1``) or in a pool of processes.
-
-    Use as a context manager; leaving it stops the workers, also on an exception
-    (``KeyboardInterrupt`` included). Functions and items must be picklable. A worker that dies
-    raises :class:`WorkerDied` from :meth:`imap_unordered` (a plain ``multiprocessing.Pool`` would
-    wait for its result forever).
-    """
-
-    def __init__(self, jobs: int = 1):
-        self.jobs = max(1, int(jobs))
-        self._executor: ProcessPoolExecutor | None = None
-
-    def __enter__(self) -> Workers:
-        return self
-
-    def imap_unordered(self, fn: Callable[[Any], Any], items: Sequence[Any]) -> Iterator[Any]:
-        """Yield ``fn(item)`` for every item as each finishes (in any order when ``jobs > 1``)."""
-        if self.jobs <= 1 or len(items) <= 1:
-            for item in items:
-                yield fn(item)
-            return
-        if self._executor is None:
-            self._executor = ProcessPoolExecutor(
-                max_workers=self.jobs, mp_context=_pool_context(), initializer=_worker_init
-            )
-        futures = [self._executor.submit(fn, item) for item in items]
-        try:
-            for future in as_completed(futures):
-                yield future.result()
-        except BrokenProcessPool:
-            raise WorkerDied(
-                "a worker process died without finishing its run (killed, out of memory, or a crash in "
-                "native code)"
-            ) from None
-        finally:
-            for future in futures:
-                future.cancel()
-
-    def __exit__(self, exc_type: Any, *exc: Any) -> None:
-        ex, self._executor = self._executor, None
-        if ex is None:
-            return
-        # Every result wanted has been consumed, or the caller gave up: stop the workers now,
-        # runs in progress included (they ignore SIGINT; the parent decides).
-        procs = list((getattr(ex, "_processes", None) or {}).values())
-        ex.shutdown(wait=False, cancel_futures=True)
-        for p in procs:
-            if p.is_alive():
-                p.terminate()
-        for p in procs:
-            p.join(timeout=5)
-
-
 def run_tasks(tasks: Sequence[RunTask], jobs: int = 1) -> Iterator[RunResult]:
     """Run ``tasks``, yielding results as they finish (in any order when ``jobs > 1``).
 
-    With ``jobs == 1`` the runs execute in this process, one after the other. On
-    ``KeyboardInterrupt`` the workers are terminated and the exception propagates; every
-    result yielded before it is complete.
+    With ``jobs == 1`` the runs execute in this process, one after the other; with more, in
+    worker processes, where a run that kills its worker is an error result and a new worker
+    takes over. On ``KeyboardInterrupt`` the workers are stopped and the exception propagates;
+    every result yielded before it is complete.
     """
     with Workers(jobs) as workers:
-        yield from workers.imap_unordered(run_episode, tasks)
+        yield from workers.imap_unordered(run_episode, tasks, on_death=error_result)

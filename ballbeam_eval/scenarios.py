@@ -62,6 +62,7 @@ __all__ = [
     "parse_scenario",
     "resolve_scenarios",
     "DEFAULT_SUITE",
+    "MAX_SEEDS",
 ]
 
 DEFAULT_SUITE = "course"  # the tag of the default leaderboard's scenarios
@@ -330,39 +331,63 @@ def _check_env_value(key: str, value: Any) -> Any:
     return value  # plant, substeps: checked by EnvConfig.from_kwargs
 
 
+MAX_SEEDS = 100_000  # seeds of one scenario in one evaluation (a run takes about a second)
+
+
 def parse_seeds(value: Any) -> tuple[int, ...]:
-    """Seeds from an int, a list of ints, or a string ``"0,1,2"`` / ``"0-4"`` (ranges inclusive)."""
+    """Seeds from an int, a list of ints, or a string ``"0,1,2"`` / ``"0-4"`` (ranges inclusive).
+
+    Seeds are integers in ``[0, 2**32)``, duplicates dropped (first one kept), at most
+    :data:`MAX_SEEDS` of them; the count is checked before any list is built.
+    """
     if isinstance(value, bool):
         raise ConfigError(f"seeds must be integers, got {value!r}")
     if isinstance(value, int):
         items: list[Any] = [value]
     elif isinstance(value, str):
+        items = _seed_ranges(value)
+    elif isinstance(value, Iterable) and not isinstance(value, (bytes, Mapping)):
         items = []
-        for part in value.split(","):
-            part = part.strip()
-            m = re.fullmatch(r"(\d+)\s*-\s*(\d+)", part)
-            if m:
-                lo, hi = int(m.group(1)), int(m.group(2))
-                if hi < lo:
-                    raise ConfigError(f"seed range {part!r} is empty")
-                items.extend(range(lo, hi + 1))
-            elif re.fullmatch(r"\d+", part):
-                items.append(int(part))
-            else:
-                raise ConfigError(f"seeds = {value!r}; expected integers like '0,1,2' or '0-4'")
-    elif isinstance(value, Iterable):
-        items = list(value)
+        for s in value:
+            items.append(s)
+            if len(items) > MAX_SEEDS:
+                raise ConfigError(
+                    f"seeds: more than {MAX_SEEDS} seeds; evaluate at most {MAX_SEEDS} at a time"
+                )
     else:
         raise ConfigError(f"seeds must be a list of integers, got {value!r}")
     if not items:
         raise ConfigError("seeds must not be empty")
-    out = []
     for s in items:
         if isinstance(s, bool) or not isinstance(s, int) or not 0 <= s < 2**32:
             raise ConfigError(f"seeds must be integers in [0, 2**32), got {s!r}")
-        if s not in out:
-            out.append(s)
-    return tuple(out)
+    return tuple(dict.fromkeys(items))  # duplicates dropped in one pass, order kept
+
+
+def _seed_ranges(value: str) -> list[int]:
+    """``"0,1,5-9"`` -> ``[0, 1, 5, 6, 7, 8, 9]``, refusing more than :data:`MAX_SEEDS` seeds."""
+    parts: list[tuple[int, int]] = []
+    count = 0
+    for part in value.split(","):
+        part = part.strip()
+        m = re.fullmatch(r"(\d+)\s*-\s*(\d+)", part)
+        if m:
+            lo, hi = int(m.group(1)), int(m.group(2))
+            if hi < lo:
+                raise ConfigError(f"seed range {part!r} is empty")
+        elif re.fullmatch(r"\d+", part):
+            lo = hi = int(part)
+        else:
+            raise ConfigError(f"seeds = {value!r}; expected integers like '0,1,2' or '0-4'")
+        if hi >= 2**32:
+            raise ConfigError(f"seeds must be integers in [0, 2**32), got {hi} in {part!r}")
+        count += hi - lo + 1
+        if count > MAX_SEEDS:
+            raise ConfigError(
+                f"seeds = {value!r} asks for more than {MAX_SEEDS} seeds; evaluate at most {MAX_SEEDS} at a time"
+            )
+        parts.append((lo, hi))
+    return [s for lo, hi in parts for s in range(lo, hi + 1)]
 
 
 def resolve_scenarios(specs: Sequence[str] | None) -> list[Scenario]:

@@ -22,17 +22,20 @@ import math
 import os
 import shutil
 import sqlite3
+import sys
 import tempfile
+import time
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-__all__ = ["Store", "StoreError", "SCHEMA_VERSION", "COLUMNS", "MIGRATIONS", "LOCK_TIMEOUT"]
+__all__ = ["Store", "StoreError", "SCHEMA_VERSION", "COLUMNS", "MIGRATIONS", "LOCK_TIMEOUT", "LOCK_GIVE_UP"]
 
 SCHEMA_VERSION = 1
 LOCK_TIMEOUT = 10.0  # s to wait for another writer before saying the database is locked
+LOCK_GIVE_UP = 600.0  # s a finished run waits (retrying) for a lock before its row is given up
 
 # (name, SQL type, meaning)
 COLUMNS: tuple[tuple[str, str, str], ...] = (
@@ -81,6 +84,13 @@ class StoreError(RuntimeError):
     """The database cannot be used (locked, corrupt, not a leaderboard, of another schema)."""
 
 
+def _probe_folder(folder: Path) -> None:
+    """Create and remove a file in ``folder`` (``os.access`` says yes to root on a read-only mount)."""
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".write-probe-")
+    os.close(fd)
+    os.unlink(tmp)
+
+
 def _is_sqlite(path: Path) -> bool:
     with open(path, "rb") as fh:
         return fh.read(16) == b"SQLite format 3\x00"
@@ -95,10 +105,14 @@ class Store:
         The SQLite file; created (with its folder) if it does not exist and ``create`` is True.
     create : bool
         False to refuse a missing database (``evaluate.py leaderboard``).
+    readonly : bool
+        Open for reading only (the leaderboard and plot commands): works on a read-only file or
+        folder; :meth:`add_run` then fails.
     """
 
-    def __init__(self, path: str | os.PathLike[str], create: bool = True):
+    def __init__(self, path: str | os.PathLike[str], create: bool = True, readonly: bool = False):
         self.path = Path(path)
+        self.readonly = readonly
         self.runs_dir = self.path.with_name(self.path.stem + "_runs")
         if self.path.exists():
             if self.path.is_dir():
@@ -108,7 +122,7 @@ class Store:
                     f"{self.path} is not an SQLite database (corrupt, or another file); "
                     "move it aside or pass --db with another path"
                 )
-        elif not create:
+        elif not create or readonly:
             raise StoreError(
                 f"no leaderboard database at {self.path}; run `python evaluate.py` first or pass --db PATH"
             )
@@ -118,7 +132,11 @@ class Store:
             except OSError as exc:
                 raise StoreError(f"cannot create the folder of {self.path}: {exc.strerror or exc}") from None
         try:
-            self.conn = sqlite3.connect(self.path, timeout=LOCK_TIMEOUT, isolation_level=None)
+            if readonly:  # never writes, so a read-only file or folder is fine
+                uri = f"{self.path.resolve().as_uri()}?mode=ro"
+                self.conn = sqlite3.connect(uri, timeout=LOCK_TIMEOUT, isolation_level=None, uri=True)
+            else:
+                self.conn = sqlite3.connect(self.path, timeout=LOCK_TIMEOUT, isolation_level=None)
         except sqlite3.Error as exc:
             raise StoreError(f"cannot open {self.path}: {exc}") from None
         self.conn.row_factory = sqlite3.Row
@@ -145,7 +163,8 @@ class Store:
     # ------------------------------------------------------------------ schema
     def _prepare(self) -> None:
         conn = self.conn
-        conn.execute("BEGIN IMMEDIATE")  # fails (after LOCK_TIMEOUT) if another writer holds the file
+        # BEGIN IMMEDIATE fails (after LOCK_TIMEOUT) if another writer holds the file
+        conn.execute("BEGIN" if self.readonly else "BEGIN IMMEDIATE")
         try:
             version = conn.execute("PRAGMA user_version").fetchone()[0]
             tables = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
@@ -174,7 +193,41 @@ class Store:
                 conn.execute("ROLLBACK")
             raise
         if version < SCHEMA_VERSION:
+            if self.readonly:
+                raise StoreError(
+                    f"{self.path} has schema version {version} and must be migrated to version "
+                    f"{SCHEMA_VERSION} first: run evaluate.py on it once with write access"
+                )
             self._migrate(version)
+
+    def check_writable(self, trajectories: bool = True) -> None:
+        """Raise :class:`StoreError` unless a run can be stored: the database file, its folder
+        (SQLite's journal) and, if ``trajectories``, the trajectories' folder are writable.
+        Called before the first run, so that no computed run is lost to a read-only store."""
+        what = "the database"
+        try:
+            if self.readonly:
+                raise StoreError(f"{self.path} was opened read-only")
+            self.conn.execute("BEGIN IMMEDIATE")
+            try:
+                self.conn.execute(f"PRAGMA user_version = {self.version}")  # a write, rolled back
+            finally:
+                self.conn.execute("ROLLBACK")
+            what = "its folder"
+            _probe_folder(self.path.parent)
+            if trajectories:
+                what = "the trajectories' folder"
+                self.runs_dir.mkdir(parents=True, exist_ok=True)
+                _probe_folder(self.runs_dir)
+        except sqlite3.OperationalError as exc:
+            raise StoreError(
+                f"cannot write to {self.path} ({exc}); make it writable or pass --db with another path"
+            ) from None
+        except OSError as exc:
+            raise StoreError(
+                f"cannot store runs in {self.path}: {what} is not writable ({exc.strerror or exc}); "
+                "pass --db with another path"
+            ) from None
 
     def _migrate(self, version: int) -> None:
         missing = [v for v in range(version, SCHEMA_VERSION) if v not in MIGRATIONS]
@@ -236,16 +289,33 @@ class Store:
             raise ValueError(f"unknown run field(s) {unknown}")
         values = [row.get(n) for n in names]
         sql = f"INSERT INTO runs ({', '.join(names)}) VALUES ({', '.join('?' * len(names))})"
-        try:
-            with self.conn:  # one transaction: committed, or rolled back on any error
-                self.conn.execute("BEGIN IMMEDIATE")
-                cur = self.conn.execute(sql, values)
-        except sqlite3.OperationalError as exc:
-            raise StoreError(
-                f"cannot write the run to {self.path}: {exc} (its trajectory is kept in "
-                f"{row.get('trajectory')})"
-            ) from None
-        return int(cur.lastrowid)
+        return self._insert(sql, values, row.get("trajectory"))
+
+    def _insert(self, sql: str, values: list[Any], trajectory: str | None) -> int:
+        """Insert one row in its own transaction; while another process holds the lock, wait
+        and retry (saying so on stderr) for up to :data:`LOCK_GIVE_UP` seconds."""
+        give_up = time.monotonic() + LOCK_GIVE_UP
+        told = False
+        while True:
+            try:
+                with self.conn:  # one transaction: committed, or rolled back on any error
+                    self.conn.execute("BEGIN IMMEDIATE")
+                    cur = self.conn.execute(sql, values)
+                return int(cur.lastrowid)
+            except sqlite3.OperationalError as exc:
+                locked = "locked" in str(exc) or "busy" in str(exc)
+                if not locked or time.monotonic() > give_up:
+                    raise StoreError(
+                        f"cannot write the run to {self.path}: {exc} (its trajectory is kept in {trajectory})"
+                    ) from None
+                if not told:
+                    print(
+                        f"store: {self.path} is locked by another process; waiting to store the run "
+                        f"(up to {LOCK_GIVE_UP:g} s)",
+                        file=sys.stderr,
+                    )
+                    told = True
+                time.sleep(min(1.0, LOCK_TIMEOUT))
 
     # ------------------------------------------------------------------ reading
     def runs(self, evaluation: str | None = None, ids: Iterable[int] | None = None) -> list[dict[str, Any]]:

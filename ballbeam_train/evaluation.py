@@ -14,6 +14,7 @@ import gymnasium as gym
 import numpy as np
 
 import ballbeam_env  # noqa: F401  (registers BallBeam-v0)
+from agents.rollout import run_episodes
 from ballbeam_train.config import ENV_ID
 
 __all__ = ["course_scores", "summarize"]
@@ -43,27 +44,14 @@ def course_scores(
     try:
         for _ in range(n):
             envs.append(gym.make(ENV_ID, max_episode_steps=n_steps, disable_env_checker=True, **kw))
-        obs = np.stack([e.reset(seed=int(s))[0] for e, s in zip(envs, seeds, strict=True)])
-        if hasattr(agent, "reset"):
-            agent.reset()
-        active = np.ones(n, bool)
-        results: list[dict[str, float] | None] = [None] * n
-        start = np.ones(n, bool)
-        while active.any():
-            act, _ = agent.predict(obs, episode_start=start, deterministic=True)
-            start[:] = False
-            act = np.asarray(act, dtype=np.float32).reshape(n, 1)
-            for i in np.flatnonzero(active):
-                o, _, term, trunc, info = envs[i].step(act[i])
-                obs[i] = o
-                if term or trunc:
-                    active[i] = False
-                    res = dict(info["episode_cost"])
-                    if term:
-                        res["stop_reason"] = info.get("stop_reason", "stopped")
-                        res["stop_time"] = float(info["time"])
-                    results[i] = res
-        return results  # type: ignore[return-value]
+        results = []
+        for ep in run_episodes(agent, envs, seeds):
+            res = dict(ep.cost)
+            if ep.terminated:
+                res["stop_reason"] = ep.stop_reason
+                res["stop_time"] = float(ep.t[-1])
+            results.append(res)
+        return results
     finally:
         for e in envs:
             e.close()

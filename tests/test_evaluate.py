@@ -672,12 +672,19 @@ def test_no_trajectories(tmp_path, capsys):
     assert code == 2 and "no stored run with a trajectory" in err
 
 
-def test_a_worker_that_dies_stops_the_evaluation_cleanly(tmp_path, capsys):
-    code, out, err = run(capsys, *base(tmp_path), "--agents", f"{AGENTS}:die", LQR, "--scenarios", "sine",
+def test_a_worker_that_dies_costs_its_run_only(tmp_path, capsys):
+    """os._exit in one run kills its worker: that run is an error, a new worker runs the rest."""
+    die = f"{AGENTS}:die"
+    code, out, err = run(capsys, *base(tmp_path), "--agents", die, LQR, "--scenarios", "sine", "square",
                          "--duration", "1", "--no-plots", "--jobs", "2")  # fmt: skip
-    assert code == 1
-    assert "a worker process died" in out and "Traceback" not in err
-    assert all(r["agent"] == LQR for r in rows(tmp_path / "lb.sqlite"))
+    assert code == 1, err
+    assert "Traceback" not in err and "worker process died" in err and "exit code 3" in err
+    got = {(r["agent"], r["scenario"]): r for r in rows(tmp_path / "lb.sqlite")}
+    assert len(got) == 4
+    for scenario in ("sine", "square"):
+        assert got[(die, scenario)]["status"] == "error" and got[(die, scenario)]["total"] == math.inf
+        assert "exit code 3" in got[(die, scenario)]["stop_reason"]
+        assert got[(LQR, scenario)]["status"] == "completed"
 
 
 def test_list_and_leaderboard_filters(tmp_path, capsys):
