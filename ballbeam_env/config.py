@@ -26,6 +26,7 @@ from ballbeam_env.params import (
     from_mapping,
 )
 from ballbeam_env.references import Reference, validate_reference_spec
+from ballbeam_env.scoring import StepScore
 
 __all__ = ["EnvConfig", "ObservationSpec", "OBSERVATIONS", "DEFAULT_X0"]
 
@@ -189,6 +190,10 @@ class EnvConfig:
     def n_steps(self) -> int:
         """Steps per episode, N = round(T / dt)."""
         return int(round(self.duration / self.dt))
+
+    def step_score(self) -> StepScore:
+        """The per-step reward share of this config's score (the single and the vector env's)."""
+        return StepScore(self.n_steps, self.dt, self.weights, self.limits, self.termination_penalty)
 
     @classmethod
     def from_kwargs(cls, **kw: Any) -> EnvConfig:

@@ -13,79 +13,11 @@ from numpy.typing import NDArray
 from ballbeam_env.backends.base import Backend
 from ballbeam_env.backends.sim import SimBackend
 from ballbeam_env.config import EnvConfig, check_x0
-from ballbeam_env.dynamics import ops_for
 from ballbeam_env.observer import EKF
-from ballbeam_env.references import Reference, ReferenceGrid, grid_stride, make_reference
+from ballbeam_env.reference_grid import ReferenceGrid, grid_stride
+from ballbeam_env.references import Reference, make_reference, reference_is_random
 
-__all__ = ["BallBeamEnv", "StepScore", "reference_is_random"]
-
-
-def reference_is_random(spec: Any) -> bool:
-    """True if the reference ``spec`` is drawn from the env's ``np_random`` at each reset (the
-    ``"random"`` generator); every other reference is the same function in every episode."""
-    if isinstance(spec, str):
-        return spec == "random"
-    if isinstance(spec, dict) or hasattr(spec, "keys"):
-        return spec.get("kind") == "random"
-    return False
-
-
-class StepScore:
-    """The per-sample share of the course score, for one env (floats) or a batch (arrays).
-
-    The single env and the vector env both call :meth:`step`, so their rewards are the same
-    numbers. ``J_total``'s sums over the samples k = 0..N are accumulated as the episode runs.
-    """
-
-    def __init__(self, cfg: EnvConfig):
-        self.n_steps = cfg.n_steps
-        span = self.n_steps * cfg.dt
-        self.wt = cfg.weights.tracking * cfg.dt / span  # w dt / T per sample
-        self.we = cfg.weights.energy * cfg.dt / span
-        self.weights = cfg.weights
-        self.limits = cfg.limits
-        self.penalty = cfg.termination_penalty
-
-    def safe(self, z, th):
-        """The sample is inside |z| < z_unsafe and |theta| < theta_unsafe."""
-        w = self.weights
-        return (abs(z) < w.z_unsafe) & (abs(th) < w.theta_unsafe)
-
-    def step(self, k, t, z, th, z_ref, u, e0, tracking_sum, energy_sum, unsafe):
-        """Score sample ``k`` (time ``t``): ball ``z``, servo ``th``, reference ``z_ref`` and the
-        input ``u`` applied over the interval that ended there; ``e0`` is sample 0's squared
-        tracking error (charged at k = 1).
-
-        Returns ``(reward, safe, terminated, truncated, tracking_sum, energy_sum, unsafe)``.
-        """
-        not_ = ops_for(z, k, u).logical_not
-        # (A bool times a float is the float or 0.0, for Python floats and arrays alike.)
-        e = z - z_ref
-        e2 = e * e + e0 * (k == 1)
-        u2 = u * u
-        u2 = u2 + u2 * (k == self.n_steps)  # the sample k = N holds the last input
-        cost = self.wt * e2 + self.we * u2
-        w = self.weights
-        az, ath = abs(z), abs(th)
-        safe = (az < w.z_unsafe) & (ath < w.theta_unsafe)  # (self.safe, sharing |z| and |theta|)
-        charge = not_(safe) & (t > w.safety_after) & not_(unsafe)
-        cost = cost + w.safety * charge
-        lim = self.limits
-        terminated = not_((az <= lim.z_stop) & (ath <= lim.theta_stop))
-        truncated = not_(terminated) & (k >= self.n_steps)
-        reward = -cost - self.penalty * terminated
-        return reward, safe, terminated, truncated, tracking_sum + e2, energy_sum + u2, unsafe | charge
-
-    def episode_cost(self, tracking_sum: float, energy_sum: float, unsafe: bool, completed: bool) -> dict:
-        """``tracking``, ``energy``, ``safety`` and ``total`` (inf if not completed) of one env."""
-        tracking = self.wt * tracking_sum
-        energy = self.we * energy_sum
-        safety = self.weights.safety if unsafe else 0.0
-        total = tracking + energy + safety if completed else math.inf
-        return {"tracking": tracking, "energy": energy, "safety": safety, "total": total}
-
-    def stop_reason(self, z) -> str:
-        return "ball off the beam" if abs(z) > self.limits.z_stop else "servo past its range"
+__all__ = ["BallBeamEnv"]
 
 
 class BallBeamEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
@@ -210,7 +142,7 @@ class BallBeamEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
         self.action_space = spaces.Box(-u_max, u_max, shape=(1,), dtype=np.float32)
         low, high = cfg.observation.bounds(u_max, cfg.duration)
         self.observation_space = spaces.Box(low, high, dtype=np.float64)
-        self.score = StepScore(cfg)
+        self.score = cfg.step_score()
         spec = cfg.observation
         self._layout = (spec.kind, spec.n_state, spec.preview, spec.u_prev, spec.time)
         self._times = np.concatenate(([0.0], cfg.observation.preview_offsets))

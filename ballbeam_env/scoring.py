@@ -21,9 +21,10 @@ import math
 import numpy as np
 from numpy.typing import ArrayLike
 
-from ballbeam_env.params import ScoreParams
+from ballbeam_env.dynamics import ops_for
+from ballbeam_env.params import LimitParams, ScoreParams
 
-__all__ = ["episode_cost", "COST_KEYS"]
+__all__ = ["episode_cost", "StepScore", "COST_KEYS"]
 
 COST_KEYS = ("tracking", "energy", "safety", "total")
 
@@ -72,3 +73,74 @@ def episode_cost(
     safety = weights.safety * float(bool(np.any(unsafe)))
     total = tracking + energy + safety if completed else math.inf
     return {"tracking": tracking, "energy": energy, "safety": safety, "total": total}
+
+
+class StepScore:
+    """The per-sample share of the course score, for one env (floats) or a batch (arrays).
+
+    The single env and the vector env both call :meth:`step`, so their rewards are the same
+    numbers. ``J_total``'s sums over the samples k = 0..N are accumulated as the episode runs.
+    """
+
+    def __init__(
+        self,
+        n_steps: int,
+        dt: float,
+        weights: ScoreParams = ScoreParams(),
+        limits: LimitParams = LimitParams(),
+        termination_penalty: float = 100.0,
+    ):
+        self.n_steps = n_steps
+        span = n_steps * dt
+        self.wt = weights.tracking * dt / span  # w dt / T per sample
+        self.we = weights.energy * dt / span
+        self.weights = weights
+        self.limits = limits
+        self.penalty = termination_penalty
+
+    def safe(self, z, th):
+        """The sample is inside |z| < z_unsafe and |theta| < theta_unsafe."""
+        w = self.weights
+        return (abs(z) < w.z_unsafe) & (abs(th) < w.theta_unsafe)
+
+    def step(self, k, t, z, th, z_ref, u, e0, tracking_sum, energy_sum, unsafe):
+        """Score sample ``k`` (time ``t``): ball ``z``, servo ``th``, reference ``z_ref`` and the
+        input ``u`` applied over the interval that ended there; ``e0`` is sample 0's squared
+        tracking error (charged at k = 1).
+
+        Returns ``(reward, safe, terminated, truncated, tracking_sum, energy_sum, unsafe)``.
+        """
+        not_ = ops_for(z, k, u).logical_not
+        # (A bool times a float is the float or 0.0, for Python floats and arrays alike.)
+        e = z - z_ref
+        e2 = e * e + e0 * (k == 1)
+        u2 = u * u
+        u2 = u2 + u2 * (k == self.n_steps)  # the sample k = N holds the last input
+        cost = self.wt * e2 + self.we * u2
+        w = self.weights
+        az, ath = abs(z), abs(th)
+        safe = (az < w.z_unsafe) & (ath < w.theta_unsafe)  # (self.safe, sharing |z| and |theta|)
+        charge = not_(safe) & (t > w.safety_after) & not_(unsafe)
+        cost = cost + w.safety * charge
+        lim = self.limits
+        terminated = not_((az <= lim.z_stop) & (ath <= lim.theta_stop))
+        truncated = not_(terminated) & (k >= self.n_steps)
+        reward = -cost - self.penalty * terminated
+        return reward, safe, terminated, truncated, tracking_sum + e2, energy_sum + u2, unsafe | charge
+
+    def episode_cost(self, tracking_sum, energy_sum, unsafe, completed) -> dict:
+        """``tracking``, ``energy``, ``safety`` and ``total`` (inf where not ``completed``) from the
+        sums of :meth:`step`: floats for one env, arrays for a batch."""
+        tracking = self.wt * tracking_sum
+        energy = self.we * energy_sum
+        safety = self.weights.safety * unsafe  # (a bool times a float: the float or 0.0)
+        total = tracking + energy + safety
+        if isinstance(total, np.ndarray):
+            total = np.where(completed, total, math.inf)
+        elif not completed:
+            total = math.inf
+        return {"tracking": tracking, "energy": energy, "safety": safety, "total": total}
+
+    def stop_reason(self, z) -> str:
+        """Why a run whose ball is at ``z`` stopped early."""
+        return "ball off the beam" if abs(z) > self.limits.z_stop else "servo past its range"

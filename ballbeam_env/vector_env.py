@@ -3,8 +3,8 @@
 The vector env runs the single env's functions on arrays of shape ``(N,)``: the same integrator
 (:func:`ballbeam_env.dynamics.step_components`), the same EKF equations
 (:func:`ballbeam_env.observer.ekf_predict_components` / ``ekf_update_components``), the same
-reference evaluation (:class:`ballbeam_env.references.ReferenceGrid`, with the envs' random
-segment tables stacked into padded arrays) and the same reward (:class:`ballbeam_env.env.StepScore`).
+reference evaluation (:class:`ballbeam_env.reference_grid.ReferenceGrid`, with the envs' random
+segment tables stacked into padded arrays) and the same reward (:class:`ballbeam_env.scoring.StepScore`).
 Env ``i`` of ``reset(seed=s)`` is therefore the single env after ``reset(seed=s + i)``, to
 rounding: ``tests/test_vector_env.py`` checks 1e-12, and where ``math.sin`` and ``np.sin`` agree
 (they do on the machine of ``docs/benchmark.md``) the two agree bit for bit.
@@ -25,17 +25,11 @@ from gymnasium.vector.utils import batch_space
 from numpy.typing import NDArray
 
 from ballbeam_env import dynamics
-from ballbeam_env.backends.sim import measure, randomized_params
 from ballbeam_env.config import EnvConfig, check_x0
-from ballbeam_env.env import StepScore, reference_is_random
 from ballbeam_env.observer import ekf_predict_components, ekf_update_components, measurement_variances
-from ballbeam_env.references import (
-    ReferenceGrid,
-    evaluate_references,
-    grid_stride,
-    make_reference,
-    make_references,
-)
+from ballbeam_env.reference_grid import ReferenceGrid, grid_stride
+from ballbeam_env.references import evaluate_references, make_reference, make_references, reference_is_random
+from ballbeam_env.sensors import measure, randomized_params
 
 __all__ = ["BallBeamVectorEnv"]
 
@@ -130,7 +124,7 @@ class BallBeamVectorEnv(VectorEnv):
         ):
             raise ValueError(f"max_episode_steps must be an integer or None, got {max_episode_steps!r}")
         self.max_episode_steps = max_episode_steps
-        self.score = StepScore(cfg)
+        self.score = cfg.step_score()
 
         u_max = cfg.limits.u_max
         self.single_action_space = spaces.Box(-u_max, u_max, shape=(1,), dtype=np.float32)

@@ -19,7 +19,8 @@ RIG_SPECS = ("emulator", "serial:PORT", "quanser:CARD")
 
 
 def make_backend(name: str = "sim", config=None, **options: Any):
-    """Build a backend by name for an env of ``config`` (an :class:`~ballbeam_env.EnvConfig`).
+    """Build a backend by name for an env of ``config`` (an :class:`~ballbeam_env.EnvConfig`,
+    required for a rig: its ``dt``, limits, plant parameters and sensor noise are used).
 
     ``"sim"`` returns None: the env builds its own simulator from its config.
 
@@ -60,9 +61,10 @@ def make_backend(name: str = "sim", config=None, **options: Any):
 
 def _make_rig(config, options: dict[str, Any]):
     from ballbeam_env.backends.rig import RigBackend, RigConfig
-    from ballbeam_env.config import EnvConfig
 
-    cfg = config if config is not None else EnvConfig()
+    if config is None:
+        raise ValueError("the rig backend needs the env's config (make_backend('rig', config, rig=SPEC))")
+    cfg = config
     spec = options.pop("rig", None)
     if not isinstance(spec, str) or not spec:
         raise ValueError(f"the rig backend needs rig=SPEC, one of {list(RIG_SPECS)}; got {spec!r}")

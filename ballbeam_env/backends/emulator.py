@@ -36,8 +36,8 @@ import numpy as np
 
 from ballbeam_env import dynamics
 from ballbeam_env.backends import protocol as proto
-from ballbeam_env.backends.sim import measure
 from ballbeam_env.params import HardwareParams, PlantParams
+from ballbeam_env.sensors import measure
 
 __all__ = ["EmulatedRig", "Fault", "FAULTS", "EmulatorProcess", "spawn_emulator", "main"]
 

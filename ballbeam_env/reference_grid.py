@@ -1,0 +1,290 @@
+"""The references of one or many envs on the sample grid, evaluated ahead in windows.
+
+A performance cache over :mod:`ballbeam_env.references`: the observation needs the reference now
+and at the preview points at every step; :class:`ReferenceGrid` evaluates each reference once per
+sample, a window at a time, so that a step only reads tables. The numbers are those of the
+references themselves (the same :func:`~ballbeam_env.references.segment_values` formula).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ballbeam_env.references import (
+    KIND_CONSTANT,
+    Reference,
+    SegmentReference,
+    evaluate_references,
+    segment_coefficients,
+)
+
+__all__ = ["ReferenceGrid", "grid_stride"]
+
+_FILL_CHUNK = 64  # rows per evaluation chunk of ReferenceGrid
+_BIG = np.int64(2**62)
+
+
+def _grid_tables(refs: Sequence[SegmentReference], dt: float) -> list[tuple[NDArray, NDArray]]:
+    """For each reference, where its segments start on the sample grid ``t_j = j dt`` and their
+    coefficients, with a zero segment appended for the time after ``ref.end``.
+
+    Segment ``i`` is active at sample ``j`` if ``b[i] <= j < b[i + 1]``, where ``b[i]`` is the first
+    sample with ``j dt >= starts[i]``: exactly the test of :meth:`SegmentReference.__call__`. All
+    references are handled in one batch (a vector env resets many at once).
+    """
+    lengths = [len(ref.starts) for ref in refs]
+
+    def column(name: str, extra: Any) -> NDArray:
+        # Each reference's segments followed by its extra one, in one concatenation.
+        parts: list = []
+        for ref in refs:
+            parts.append(getattr(ref, name))
+            parts.append((ref.end,) if extra is None else (extra,))
+        return np.concatenate(parts)
+
+    starts = column("starts", None)
+    coefs = segment_coefficients(
+        column("kinds", KIND_CONSTANT),
+        column("amplitudes", 0.0),
+        column("periods", 1.0),
+        column("phase_origins", 0.0),
+        column("offsets", 0.0),
+    )
+    sizes = np.asarray(lengths) + 1
+    b = np.ceil(starts / dt)
+    finite = np.isfinite(b) & (b < 2.0**62)
+    b = np.where(finite, b, 2.0**62).astype(np.int64)
+    # ceil(start / dt) may be one sample off after rounding; settle it with the exact test.
+    b = np.where(finite & ((b - 1) * dt >= starts), b - 1, b)
+    b = np.where(finite & (b * dt < starts), b + 1, b)
+    ends = np.cumsum(sizes).tolist()
+    out = []
+    lo = 0
+    for hi in ends:
+        b[lo] = -_BIG  # before the first start, the first segment applies
+        out.append((b[lo:hi], coefs[:, lo:hi]))
+        lo = hi
+    return out
+
+
+def _segment_grid(
+    tables: Sequence[tuple[NDArray, NDArray]], j0: NDArray, width: int, n_deriv: int, dt: float
+):
+    """``z`` at samples ``j0[r] .. j0[r] + width - 1`` of each reference, and ``dz``, ``ddz`` at
+    the first ``n_deriv`` of them: :func:`segment_values` with each segment's coefficients
+    repeated over the samples where it is active (no per-sample search)."""
+    bounds, coefs = zip(*tables, strict=True)
+    sizes = [len(b) for b in bounds]
+    b = np.concatenate(bounds)
+    lo = np.repeat(j0, sizes)
+    hi = lo + width
+    b_next = np.empty_like(b)
+    b_next[:-1] = b[1:]
+    b_next[np.cumsum(sizes) - 1] = _BIG  # after a reference's last segment
+    counts = np.clip(b_next, lo, hi) - np.clip(b, lo, hi)
+    c = np.repeat(np.concatenate(coefs, axis=1), counts, axis=1).reshape(7, len(tables), width)
+    t = (j0[:, None] + np.arange(width)) * dt
+    w, a_sine, a_square, aw, aww, origin, offset = c
+    phase = w * (t - origin)
+    s = np.sin(phase)
+    z = a_sine * s + a_square * np.sign(s) + offset
+    d = slice(0, n_deriv)
+    dz = aw[:, d] * np.cos(phase[:, d])
+    ddz = aww[:, d] * s[:, d]
+    return z, dz, ddz
+
+
+class ReferenceGrid:
+    """The references of ``n`` envs on the sample grid ``t_j = j dt``, computed ahead in windows.
+
+    The observation needs ``z_ref, dz_ref, ddz_ref`` at the current sample and ``z_ref`` at the
+    preview points, ``stride`` samples apart. Evaluating them at every step dominated the env's
+    cost; here each reference is evaluated once per sample, ``window`` samples at a time (plus the
+    preview span), and a step only reads the tables. The preview point ``i`` at step ``k`` is
+    ``z_ref((k + i stride) dt)``: exactly the reference that sample will be scored against.
+
+    Parameters
+    ----------
+    n : int
+        Number of rows (envs; 1 for a reference shared by all of them).
+    dt : float
+        Sample period, s.
+    stride : int
+        Samples between preview points.
+    points : int
+        Number of preview points.
+    window : int
+        Samples per evaluation window (the episode's ``n_steps + 1`` for one env: one evaluation
+        per episode).
+    aligned : bool
+        All rows share one window of table columns (a vector env's per-env random references):
+        a row assigned while the others are at column ``c`` starts its episode at column ``c``,
+        so every env reads the same column at every step (no gather) and all rows move to their
+        next window together. Without it (the default) each row has its own window, which
+        starts with ``first`` samples and doubles.
+    """
+
+    def __init__(self, n: int, dt: float, stride: int, points: int, window: int, aligned: bool = False):
+        self.n, self.dt, self.stride, self.points, self.window = n, dt, stride, points, window
+        self.aligned = aligned
+        self.span = stride * points
+        # z_ref in "phase planes": sample j of the window is zp[r, j % stride, j // stride], so
+        # that the sample now and the preview points, stride samples apart, are contiguous.
+        self._planes = -(-(window + self.span) // stride) + 1
+        self.zp = np.zeros((n, stride, self._planes))
+        self.dz = np.zeros((n, window))
+        self.ddz = np.zeros((n, window))
+        self.j0 = np.zeros(n, dtype=np.int64)  # sample at column 0 of each row
+        self.limit = np.zeros(n, dtype=np.int64)  # columns of the current window evaluated
+        self.column = 0  # aligned: the column of the last lookup of all rows
+        self.refs: list[Reference | None] = [None] * n
+        self._tables: list[tuple[NDArray, NDArray] | None] = [None] * n  # per SegmentReference row
+        self._rows = np.arange(n)
+        # view[r, c] = z[r, c : c + span + 1 : stride]: the sample now and the preview points.
+        # view[r, j % stride, j // stride] = z_ref at samples j, j + stride, ..., j + span.
+        self._view = np.lib.stride_tricks.sliding_window_view(self.zp, points + 1, axis=2)
+
+    def assign(
+        self, rows: Sequence[int], refs: Sequence[Reference], start: int = 0, first: int | None = None
+    ) -> None:
+        """Give ``rows`` new references and evaluate their windows from sample ``start``; only
+        ``first`` samples of the first window (all by default) are evaluated, so that an episode
+        that ends early has not paid for a long window. In an aligned grid, rows assigned while
+        the others are in a window join it (``first`` is not used)."""
+        seg = [(r, ref) for r, ref in zip(rows, refs, strict=True) if isinstance(ref, SegmentReference)]
+        tables = _grid_tables([ref for _, ref in seg], self.dt) if seg else []
+        for r, ref in zip(rows, refs, strict=True):
+            self.refs[r] = ref
+            self._tables[r] = None
+        for (r, _), table in zip(seg, tables, strict=True):
+            self._tables[r] = table
+        rows = np.asarray(rows, dtype=np.intp)
+        if not self.aligned:
+            self._fill(rows, np.full(len(rows), start, dtype=np.int64), first)
+            return
+        c = self.column
+        if len(rows) == self.n or c >= self.limit[0]:
+            # A fresh window for every row (the others keep their samples).
+            j0 = self.j0 + c
+            j0[rows] = start
+            self.column = 0
+            self._fill(self._rows, j0, self.window)
+        else:
+            # Join the current window at column c: sample ``start`` there.
+            n = int(self.limit[0]) - c
+            self._fill(rows, np.full(len(rows), start, dtype=np.int64), n, col=c)
+            self.j0[rows] = start - c
+
+    def _fill(self, rows: NDArray, j0: NDArray, first: int | None = None, col: int = 0) -> None:
+        """Evaluate ``rows`` from sample ``j0`` (per row) into table columns ``col`` onwards:
+        ``first`` samples (default the window) and the preview span after them."""
+        refs = [self.refs[r] for r in rows]
+        n = self.window - col if first is None else min(first, self.window - col)
+        width = n + self.span
+        tables = [self._tables[r] for r in rows]
+        if all(table is not None for table in tables):
+            # In chunks of rows, so that the temporaries stay in the cache.
+            for a in range(0, len(rows), _FILL_CHUNK):
+                b = a + _FILL_CHUNK
+                z, dz, ddz = _segment_grid(tables[a:b], j0[a:b], width, n, self.dt)
+                self._store_z(rows[a:b], z, col)
+                self.dz[rows[a:b], col : col + n] = dz
+                self.ddz[rows[a:b], col : col + n] = ddz
+        else:
+            t = (j0[:, None] + np.arange(width)) * self.dt
+            z, dz, ddz = evaluate_references(refs, t)
+            self._store_z(rows, z, col)
+            self.dz[rows, col : col + n] = dz[:, :n]
+            self.ddz[rows, col : col + n] = ddz[:, :n]
+        self.j0[rows] = j0 - col
+        self.limit[rows] = col + n
+
+    def _store_z(self, rows: NDArray, z: NDArray, col: int = 0) -> None:
+        """Write ``z`` (one row per ``rows``) into the phase planes at columns ``col`` onwards.
+
+        The block is written from the start of the plane column that holds ``col``; the columns
+        before ``col`` that this overwrites (with zeros) belong to samples already passed."""
+        st, m = self.stride, self._planes
+        off, m0 = col % st, col // st
+        mw = min(-(-(off + z.shape[1]) // st), m - m0)
+        padded = np.zeros((len(rows), mw * st))
+        w = min(z.shape[1], mw * st - off)
+        padded[:, off : off + w] = z[:, :w]
+        self.zp[rows, :, m0 : m0 + mw] = padded.reshape(len(rows), mw, st).transpose(0, 2, 1)
+
+    def lookup(self, k: NDArray, rows: NDArray | None = None) -> tuple[NDArray, NDArray, NDArray, NDArray]:
+        """``(z_now, dz_now, ddz_now, preview)`` at samples ``k`` (one per row of ``rows``, default
+        all rows); ``preview`` has shape ``(len(k), points)``. The arrays may be views of the
+        tables, valid until the next lookup or assign."""
+        every = rows is None or (len(rows) == self.n and rows is self._rows)
+        rows = self._rows if rows is None else rows
+        c = k - self.j0[rows]
+        if self.aligned and every:
+            c0 = int(c[0])
+            if c0 >= self.limit[0] or not (c == c0).all():
+                # The next window for every row, from its current sample (also realigns rows that
+                # were moved out of step).
+                self._fill(self._rows, np.asarray(k, dtype=np.int64).copy(), self.window)
+                c0 = 0
+            self.column = c0
+            block = self._view[:, c0 % self.stride, c0 // self.stride]
+            return block[:, 0], self.dz[:, c0], self.ddz[:, c0], block[:, 1:]
+        stale = c >= self.limit[rows]
+        if stale.any():
+            # Only per-env rows move their window; a row shared by several envs must span the
+            # whole episode.
+            sr = rows[stale]
+            if len(np.unique(sr)) != len(sr):
+                raise RuntimeError("a shared reference row needs a window covering the episode")
+            ks = k[stale]
+            if self.aligned:  # (rows out of the shared window: realign everything)
+                kk = self.j0 + self.column
+                kk[rows] = k
+                self._fill(self._rows, kk, self.window)
+                self.column = 0
+            else:
+                # Each new window is twice the last (up to ``window``): short episodes stay cheap.
+                nxt = np.minimum(2 * self.limit[sr], self.window)
+                for n in np.unique(nxt).tolist():
+                    pick = nxt == n
+                    self._fill(sr[pick], ks[pick], int(n))
+            c = k - self.j0[rows]
+        c0 = c[0]
+        if len(rows) == self.n and (c == c0).all() and (rows == self._rows).all():
+            # Envs in step with each other (all started together): views, no gather. They are
+            # valid until the next lookup or assign; copy them to keep them longer.
+            block = self._view[:, c0 % self.stride, c0 // self.stride]
+            return block[:, 0], self.dz[:, c0], self.ddz[:, c0], block[:, 1:]
+        block = self._view[rows, c % self.stride, c // self.stride]
+        return block[:, 0], self.dz[rows, c], self.ddz[rows, c], block[:, 1:]
+
+    def lookup_one(self, k: int) -> tuple[float, float, float, NDArray]:
+        """:meth:`lookup` for row 0 at one sample ``k``, without fancy indexing (one env)."""
+        c = k - int(self.j0[0])
+        if c >= self.limit[0]:
+            n = min(2 * int(self.limit[0]), self.window)
+            self._fill(np.zeros(1, dtype=np.intp), np.array([k], dtype=np.int64), n)
+            c = 0
+        plane = self.zp[0, c % self.stride]
+        m = c // self.stride
+        return (
+            float(plane[m]),
+            float(self.dz[0, c]),
+            float(self.ddz[0, c]),
+            plane[m + 1 : m + 1 + self.points],
+        )
+
+
+def grid_stride(dt: float, spacing: float, points: int) -> int | None:
+    """Samples between preview points if the spacing is a whole number of ``dt`` (1 without
+    preview points), else None (the preview is then evaluated at its exact times every step)."""
+    if points == 0:
+        return 1
+    m = round(spacing / dt)
+    if m >= 1 and abs(m * dt - spacing) <= 1e-9 * spacing:
+        return int(m)
+    return None
