@@ -15,7 +15,6 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
-import os
 import warnings
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -26,6 +25,7 @@ import numpy as np
 import yaml
 from numpy.typing import NDArray
 
+from ballbeam_configs import config_path
 from ballbeam_env.config import EnvConfig, ObservationSpec
 from ballbeam_env.params import ConfigError, PlantParams, ScoreParams
 
@@ -197,10 +197,8 @@ def _first_flag(flags: Any) -> bool:
 
 # ---------------------------------------------------------------------------- presets
 def config_dir() -> Path:
-    """The folder of agent presets: ``$BALLBEAM_CONFIGS/agents`` or the repo's ``configs/agents``."""
-    root = os.environ.get("BALLBEAM_CONFIGS")
-    base = Path(root) if root else Path(__file__).resolve().parent.parent / "configs"
-    return base / "agents"
+    """The folder of agent presets: ``$BALLBEAM_CONFIGS/agents`` or the shipped ``configs/agents``."""
+    return config_path("agents")
 
 
 def available() -> list[str]:

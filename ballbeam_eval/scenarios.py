@@ -40,6 +40,7 @@ from typing import Any
 
 import yaml
 
+from ballbeam_configs import config_path
 from ballbeam_env.config import DEFAULT_X0, EnvConfig
 from ballbeam_env.params import (
     ConfigError,
@@ -153,10 +154,8 @@ class Scenario:
 
 # ---------------------------------------------------------------------------- files
 def scenario_dir() -> Path:
-    """The folder of scenarios: ``$BALLBEAM_CONFIGS/scenarios`` or the repo's ``configs/scenarios``."""
-    root = os.environ.get("BALLBEAM_CONFIGS")
-    base = Path(root) if root else Path(__file__).resolve().parent.parent / "configs"
-    return base / "scenarios"
+    """The folder of scenarios: ``$BALLBEAM_CONFIGS/scenarios`` or the shipped ``configs/scenarios``."""
+    return config_path("scenarios")
 
 
 def available_scenarios() -> list[str]:

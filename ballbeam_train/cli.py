@@ -16,6 +16,7 @@ import sys
 from pathlib import Path
 
 from agents.run_record import ALGOS
+from ballbeam_configs import config_path
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -66,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
     from ballbeam_env.params import ConfigError
     from ballbeam_train.run import RunOptions, train
 
-    config = args.config or Path(__file__).resolve().parent.parent / "configs" / f"{args.algo}.yaml"
+    config = args.config or config_path(f"{args.algo}.yaml")
     opts = RunOptions(
         algo=args.algo,
         config=config,
