@@ -1,0 +1,482 @@
+"""The oracle of a run: the lowest course score any controller could reach on it.
+
+For one scenario, seed and horizon, the oracle knows everything a controller on the rig does not:
+the whole reference, the exact plant drawn for that run (parameters after randomisation,
+friction, input delay) and the true state, without noise. It is the solution of the optimal
+control problem::
+
+    minimise   1800/N sum_{k=0..N} (z_k - r_k)^2  +  5/N (sum_{k=0..N-1} u_k^2 + u_{N-1}^2)
+    subject to x_{k+1} = F(x_k, u_{k-d})  (u_j = 0 for j < 0: the delay line starts empty)
+               x_0 = the run's initial state,  |u_k| <= u_max,
+               |z_k| <= 0.19 m - margin and |theta_k| <= 60 deg - margin for t_k > 1 s,
+               |z_k| <= 0.25 m and |theta_k| <= pi/2 - 0.01 before,
+
+the course score of a safe run (``u_N = u_{N-1}``, the env's convention), by direct multiple
+shooting with CasADi and IPOPT. ``F`` is :func:`ballbeam_env.dynamics.step_components` written
+on CasADi symbols from the same pure functions (exact servo, RK4 for the ball with
+``substeps`` steps per interval, the input held); it equals the NumPy step to 1e-12
+(``tests/test_oracle.py``).
+
+Friction (eqs. 17-18) is not smooth; the oracle optimises a smooth approximation of it::
+
+    ddz = a - n (mu_r + (mu_s - mu_r) exp(-(dz / v_s)^2)) tanh(dz / v_eps)
+
+with ``a`` the frictionless acceleration, ``n = (5 g / 7)(r_g / L)|cos(theta)|``,
+``v_eps = 1 mm/s`` and ``v_s = 5 v_eps``: rolling friction with a tanh in place of the sign,
+and static friction as a Stribeck-like bump near rest (a "stuck" ball creeps at about v_eps).
+It equals the true model wherever |dz| >> v_s. The optimal inputs are then replayed open-loop
+in the true plant (the env itself); both numbers are kept, and the leaderboard's reference is
+the lower of the two (the replay is reachable in the true plant, so the true optimum is at
+most the replay).
+
+What the oracle is not: a controller. It knows the future and the drawn plant; it is a bound on
+what full knowledge buys, so that every score can be read as a ratio to it.
+
+CasADi is an optional dependency (``pip install ballbeam-env[oracle]``); without it
+:func:`solve` raises :class:`OracleUnavailable` and the leaderboard shows no ratios.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ballbeam_env import dynamics
+from ballbeam_env.params import PlantParams
+
+__all__ = [
+    "ORACLE_VERSION",
+    "OracleUnavailable",
+    "OracleSettings",
+    "OracleProblem",
+    "OracleResult",
+    "OracleTask",
+    "casadi_step",
+    "problem_for",
+    "solve",
+    "solve_task",
+    "replay",
+]
+
+ORACLE_VERSION = 1  # bump when the problem or the solver changes the numbers (part of the cache key)
+
+
+class OracleUnavailable(RuntimeError):
+    """CasADi (with IPOPT) is not installed."""
+
+
+def _casadi():
+    try:
+        import casadi
+    except ImportError as exc:  # pragma: no cover - depends on the installation
+        raise OracleUnavailable(
+            f"the oracle needs CasADi with IPOPT (pip install 'ballbeam-env[oracle]'): {exc}"
+        ) from None
+    return casadi
+
+
+@dataclass(frozen=True)
+class OracleSettings:
+    """The smoothing of friction and IPOPT's settings (all part of the cache key)."""
+
+    v_eps: float = 1e-3  # velocity scale of the tanh replacing sign(dz), m/s
+    v_static: float = 5e-3  # velocity scale of the static-friction bump, m/s
+    safety_margin: float = 1e-4  # kept inside the unsafe bounds (m for z, rad for theta)
+    tol: float = 1e-8  # IPOPT's tolerance
+    max_iter: int = 200  # IPOPT's iteration limit
+    max_cpu_time: float = 600.0  # IPOPT's time limit, s
+    linear_solver: str = "mumps"
+
+
+@dataclass(frozen=True)
+class OracleProblem:
+    """Everything the oracle of one run depends on (see :meth:`key`)."""
+
+    plant: PlantParams  # the plant drawn for the run
+    plant_kind: str  # "ideal" or "friction"
+    dt: float  # s
+    substeps: int
+    delay: int  # input delay, steps
+    u_max: float  # V
+    x0: tuple[float, float, float, float]
+    r: NDArray = field(repr=False)  # reference at t_k, k = 0..N, m
+    weights: Mapping[str, float] = field(default_factory=dict)  # the score's weights and thresholds
+    limits: Mapping[str, float] = field(default_factory=dict)  # stop limits
+    warm: tuple[NDArray, NDArray] | None = field(default=None, repr=False, compare=False)
+
+    @property
+    def n_steps(self) -> int:
+        return int(self.r.size - 1)
+
+    def key(self, settings: OracleSettings) -> dict[str, Any]:
+        """The cache key: plant, reference (digest), horizon, x0, delay, limits, weights, solver
+        settings and :data:`ORACLE_VERSION`."""
+        return {
+            "version": ORACLE_VERSION,
+            "plant": dataclasses.asdict(self.plant),
+            "plant_kind": self.plant_kind,
+            "dt": self.dt,
+            "substeps": self.substeps,
+            "delay": self.delay,
+            "u_max": self.u_max,
+            "x0": list(self.x0),
+            "n_steps": self.n_steps,
+            "reference_sha256": hashlib.sha256(np.ascontiguousarray(self.r, dtype="<f8").tobytes()).hexdigest(),
+            "weights": dict(self.weights),
+            "limits": dict(self.limits),
+            "settings": dataclasses.asdict(settings),
+        }
+
+    def key_hash(self, settings: OracleSettings) -> str:
+        blob = json.dumps(self.key(settings), sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(blob.encode()).hexdigest()[:20]
+
+
+@dataclass
+class OracleResult:
+    """The oracle of one run."""
+
+    key_hash: str
+    key: dict[str, Any]
+    status: str  # "solved", "not converged" (IPOPT stopped: the value is still an upper bound) or "error"
+    total: float  # score of the optimal inputs in the oracle's (smoothed) model
+    tracking: float
+    energy: float
+    replay_total: float  # the same inputs applied open-loop in the true plant
+    replay_status: str
+    iterations: int
+    solve_time: float  # s (wall, this process)
+    message: str = ""
+    u: NDArray | None = field(default=None, repr=False)
+    scenario: str = ""
+    scenario_hash: str = ""
+    seed: int = 0
+    duration: float = 0.0
+
+    @property
+    def reference_total(self) -> float:
+        """The leaderboard's limit: the lower of the optimum and its replay in the true plant."""
+        vals = [v for v in (self.total, self.replay_total) if v is not None and math.isfinite(v)]
+        return min(vals) if vals else math.inf
+
+
+# ---------------------------------------------------------------------------- the model on symbols
+def _smooth_ball_acceleration(a, N, v, p: PlantParams, settings: OracleSettings, ca):
+    """The smoothed eqs. (17)-(18) (module docstring) at ball velocity ``v``."""
+    mu = p.mu_r + (p.mu_s - p.mu_r) * ca.exp(-((v / settings.v_static) ** 2))
+    return a - N * mu * ca.tanh(v / settings.v_eps)
+
+
+def casadi_step(
+    p: PlantParams,
+    dt: float,
+    plant: str = "ideal",
+    substeps: int = 2,
+    settings: OracleSettings = OracleSettings(),
+):
+    """``F(x, u) -> x+``: :func:`ballbeam_env.dynamics.step_components` as a CasADi function
+    (SX), built from the same pure functions (``_servo_nodes``, ``_servo_at``, ``accel_terms``);
+    friction is the smooth approximation of the module docstring."""
+    ca = _casadi()
+    x = ca.SX.sym("x", 4)
+    u = ca.SX.sym("u")
+    z, dz, th, dth = x[0], x[1], x[2], x[3]
+    friction = plant == "friction"
+    h = dt / substeps
+    hh, h6 = 0.5 * h, h / 6.0
+    nodes, decay = dynamics._servo_nodes(dt, substeps, p.tau)
+    w = p.K * u
+    d = dth - w
+    dtau = d * p.tau
+    half_L = 0.5 * p.L
+    G, C, Nf = [], [], []
+    fs = 5.0 / 7.0 * p.g * (p.r_g / p.L)
+    for s, e in zip(nodes, decay, strict=True):
+        th_end, dth_end = dynamics._servo_at(th, w, d, dtau, s, e)
+        sn = ca.sin(th_end)
+        c2 = 1.0 - sn * sn
+        g_j, c_j = dynamics.accel_terms(sn, c2, dth_end, p)
+        G.append(g_j)
+        C.append(c_j)
+        Nf.append(fs * ca.sqrt(c2))
+
+    def acc(j, zz, v):
+        a = G[j] - (half_L - zz) * C[j]
+        return _smooth_ball_acceleration(a, Nf[j], v, p, settings, ca) if friction else a
+
+    for i in range(substeps):
+        j = 2 * i
+        k1v = acc(j, z, dz)
+        k2z = dz + hh * k1v
+        k2v = acc(j + 1, z + hh * dz, k2z)
+        k3z = dz + hh * k2v
+        k3v = acc(j + 1, z + hh * k2z, k3z)
+        k4z = dz + h * k3v
+        k4v = acc(j + 2, z + h * k3z, k4z)
+        z = z + h6 * (dz + 2.0 * k2z + 2.0 * k3z + k4z)
+        dz = dz + h6 * (k1v + 2.0 * k2v + 2.0 * k3v + k4v)
+    return ca.Function("F", [x, u], [ca.vertcat(z, dz, th_end, dth_end)])
+
+
+# ---------------------------------------------------------------------------- the problem of a run
+def _env(kwargs: Mapping[str, Any]):
+    import gymnasium as gym
+
+    import ballbeam_env  # noqa: F401 - registers BallBeam-v0
+
+    return gym.make("BallBeam-v0", disable_env_checker=True, **dict(kwargs)).unwrapped
+
+
+def problem_for(env_kwargs: Mapping[str, Any], seed: int, warm_start: bool = True) -> OracleProblem:
+    """The oracle problem of the run of a scenario with ``seed``: the env is built and reset with
+    the seed exactly as a run does, and the plant, reference, x0 and delay are read from it (the
+    drawn parameters of a randomised plant included). The warm start is the preview tracker
+    (with integral action on a friction plant) on the true state, noise-free, in the same plant."""
+    env = _env(env_kwargs)
+    env.reset(seed=seed)
+    cfg = env.config
+    n = cfg.n_steps
+    t = np.arange(n + 1) * cfg.dt
+    r = np.asarray(env.reference(t)[0], dtype=float)
+    backend = env.backend
+    plant = backend.params
+    prob = OracleProblem(
+        plant=plant,
+        plant_kind=cfg.plant,
+        dt=cfg.dt,
+        substeps=cfg.substeps,
+        delay=cfg.hardware.input_delay_steps,
+        u_max=cfg.limits.u_max,
+        x0=tuple(float(v) for v in backend.state),
+        r=r,
+        weights=dataclasses.asdict(cfg.weights),
+        limits={"z_stop": cfg.limits.z_stop, "theta_stop": cfg.limits.theta_stop},
+    )
+    env.close()
+    if warm_start:
+        prob = dataclasses.replace(prob, warm=_warm_start(env_kwargs, seed, prob))
+    return prob
+
+
+def _warm_start(env_kwargs: Mapping[str, Any], seed: int, prob: OracleProblem) -> tuple[NDArray, NDArray]:
+    """States and inputs of the preview tracker in the run's plant, on the true state."""
+    from agents.base import AgentContext
+    from agents.preview import PreviewLQRAgent, PreviewLQRConfig
+
+    kw = dict(env_kwargs)
+    kw["observation"] = "state"
+    hw = dict(kw.get("hardware") or {})
+    kw["hardware"] = {"input_delay_steps": hw.get("input_delay_steps", 0)}  # no noise, same delay
+    env = _env(kw)
+    obs, _ = env.reset(seed=seed)
+    if env.backend.params != prob.plant or not np.array_equal(env.reference(np.arange(prob.n_steps + 1) * prob.dt)[0], prob.r):
+        raise RuntimeError("the warm-start env drew another plant or reference than the run")  # pragma: no cover
+    ctx = dataclasses.replace(AgentContext.from_env_config(env.config), plant=prob.plant)
+    cfg = PreviewLQRConfig(integral=1e4 if prob.plant_kind == "friction" else 0.0)
+    agent = PreviewLQRAgent(cfg, ctx)
+    agent.reset()
+    xs = [np.asarray(env.backend.state)]
+    us = []
+    for _ in range(prob.n_steps):
+        a, _ = agent.predict(obs, deterministic=True)
+        u = float(np.clip(a[0], -prob.u_max, prob.u_max))
+        obs, _, terminated, _, _ = env.step(np.array([u]))
+        us.append(u)
+        xs.append(np.asarray(env.backend.state))
+        if terminated:  # pragma: no cover - the tracker keeps the ball on the beam
+            break
+    env.close()
+    X = np.array(xs)
+    U = np.array(us)
+    if len(U) < prob.n_steps:  # pragma: no cover
+        U = np.concatenate((U, np.zeros(prob.n_steps - len(U))))
+        X = np.concatenate((X, np.repeat(X[-1:], prob.n_steps + 1 - len(X), axis=0)))
+    return X, U
+
+
+def _score(prob: OracleProblem, z: NDArray, u: NDArray) -> tuple[float, float]:
+    """Tracking and energy parts of the course score (module docstring)."""
+    n = prob.n_steps
+    w = prob.weights
+    e = z - prob.r
+    tracking = w.get("tracking", 1800.0) * float(e @ e) / n
+    energy = w.get("energy", 5.0) * (float(u @ u) + float(u[-1] ** 2)) / n
+    return tracking, energy
+
+
+def solve(prob: OracleProblem, settings: OracleSettings = OracleSettings(), verbose: bool = False) -> OracleResult:
+    """Solve the oracle problem by multiple shooting (module docstring) and replay the inputs.
+
+    With static friction (``mu_s != mu_r``) the problem is solved twice: first with rolling
+    friction only (smooth, a few iterations from the preview tracker's warm start), then with
+    the static-friction bump from that solution (a homotopy: far fewer iterations than a cold
+    start on the bump)."""
+    start = time.perf_counter()
+    iterations = 0
+    guess = None
+    if prob.plant_kind == "friction" and prob.plant.mu_s != prob.plant.mu_r:
+        rolling = dataclasses.replace(prob.plant, mu_s=prob.plant.mu_r)
+        v, _, it, _ = _ipopt(dataclasses.replace(prob, plant=rolling), settings, None, verbose)
+        iterations += it
+        guess = v
+    v, ok, it, message = _ipopt(prob, settings, guess, verbose)
+    iterations += it
+    n = prob.n_steps
+    Xo = v[: 4 * (n + 1)].reshape(n + 1, 4)
+    Uo = v[4 * (n + 1) :]
+    tracking, energy = _score(prob, Xo[:, 0], Uo)
+    replay_total, replay_status = replay(prob, Uo)
+    return OracleResult(
+        key_hash=prob.key_hash(settings),
+        key=prob.key(settings),
+        status="solved" if ok else "not converged",
+        total=tracking + energy,
+        tracking=tracking,
+        energy=energy,
+        replay_total=replay_total,
+        replay_status=replay_status,
+        iterations=iterations,
+        solve_time=time.perf_counter() - start,
+        message=message,
+        u=Uo,
+    )
+
+
+def _ipopt(
+    prob: OracleProblem, settings: OracleSettings, guess: NDArray | None, verbose: bool
+) -> tuple[NDArray, bool, int, str]:
+    """One IPOPT solve of the multiple-shooting problem; returns the primal solution
+    ``[vec(X), U]``, success, the iteration count and IPOPT's status."""
+    ca = _casadi()
+    n, d = prob.n_steps, prob.delay
+    F = casadi_step(prob.plant, prob.dt, prob.plant_kind, prob.substeps, settings)
+    X = ca.MX.sym("X", 4, n + 1)
+    U = ca.MX.sym("U", n)
+    applied = ca.vertcat(ca.MX.zeros(d), U[: n - d]) if d else U
+    g = F.map(n, "serial")(X[:, :n], applied.T) - X[:, 1:]
+    w = prob.weights
+    e = X[0, :].T - prob.r
+    obj = w.get("tracking", 1800.0) / n * ca.sumsqr(e) + w.get("energy", 5.0) / n * (
+        ca.sumsqr(U) + U[n - 1] ** 2
+    )
+    V = ca.vertcat(ca.vec(X), U)
+    lbx, ubx = _bounds(prob, settings)
+    if guess is not None:
+        x_init = guess
+    elif prob.warm is not None:
+        Xw, Uw = prob.warm
+        x_init = np.concatenate((Xw.reshape(-1), Uw))  # vec(X) is column-major: x_0, x_1, ...
+    else:
+        x_init = np.concatenate((np.tile(prob.x0, n + 1), np.zeros(n)))
+    x_init = np.clip(x_init, lbx, ubx)
+    opts = {
+        "ipopt.tol": settings.tol,
+        "ipopt.max_iter": settings.max_iter,
+        "ipopt.max_cpu_time": settings.max_cpu_time,
+        "ipopt.linear_solver": settings.linear_solver,
+        "ipopt.print_level": 5 if verbose else 0,
+        "ipopt.sb": "yes",
+        "print_time": verbose,
+        "ipopt.mu_strategy": "adaptive",
+    }
+    solver = ca.nlpsol("oracle", "ipopt", {"x": V, "f": obj, "g": ca.vec(g)}, opts)
+    sol = solver(x0=x_init, lbx=lbx, ubx=ubx, lbg=0.0, ubg=0.0)
+    stats = solver.stats()
+    v = np.asarray(sol["x"]).reshape(-1)
+    return v, bool(stats.get("success")), int(stats.get("iter_count", 0)), str(stats.get("return_status", ""))
+
+
+def _bounds(prob: OracleProblem, settings: OracleSettings) -> tuple[NDArray, NDArray]:
+    """Bounds of ``[vec(X), U]``: x_0 fixed, the safe region after ``safety_after``, |u| <= u_max."""
+    n = prob.n_steps
+    w, lim = prob.weights, prob.limits
+    t = np.arange(n + 1) * prob.dt
+    late = t > w.get("safety_after", 1.0)
+    z_max = np.where(late, w.get("z_unsafe", 0.19) - settings.safety_margin, lim.get("z_stop", 0.25))
+    th_max = np.where(
+        late, w.get("theta_unsafe", math.radians(60.0)) - settings.safety_margin, lim.get("theta_stop", 1.56)
+    )
+    ub = np.full((n + 1, 4), np.inf)
+    ub[:, 0] = z_max
+    ub[:, 2] = th_max
+    lb = -ub
+    lb[0] = ub[0] = prob.x0
+    ulim = np.full(n, prob.u_max)
+    return np.concatenate((lb.reshape(-1), -ulim)), np.concatenate((ub.reshape(-1), ulim))
+
+
+def replay(prob: OracleProblem, u: NDArray) -> tuple[float, str]:
+    """The score of the inputs ``u`` applied open-loop in the true plant (the NumPy model, the
+    run's delay), and the run's status."""
+    from ballbeam_env.scoring import episode_cost
+
+    n, d = prob.n_steps, prob.delay
+    applied = np.concatenate((np.zeros(d), u[: n - d])) if d else u
+    x = tuple(prob.x0)
+    xs = [x]
+    status = "completed"
+    lim = prob.limits
+    for k in range(n):
+        x = dynamics.step_components(*x, float(applied[k]), prob.dt, prob.plant, prob.plant_kind, prob.substeps)
+        xs.append(x)
+        if abs(x[0]) > lim.get("z_stop", 0.25) or abs(x[2]) > lim.get("theta_stop", 1.56):
+            status = "failed"
+            break
+    X = np.array(xs)
+    if status != "completed":
+        return math.inf, status
+    from ballbeam_env.params import ScoreParams
+
+    weights = ScoreParams(**dict(prob.weights))
+    t = np.arange(n + 1) * prob.dt
+    uu = np.concatenate((u, u[-1:]))
+    cost = episode_cost(t, X[:, 0], prob.r, X[:, 2], uu, weights)
+    return float(cost["total"]), status
+
+
+# ---------------------------------------------------------------------------- one task (a worker's job)
+@dataclass(frozen=True)
+class OracleTask:
+    """The oracle of one scenario, seed and horizon (picklable, for the evaluation's workers)."""
+
+    scenario: Any  # ballbeam_eval.scenarios.Scenario
+    seed: int
+    duration: float | None = None
+    settings: OracleSettings = OracleSettings()
+
+
+def solve_task(task: OracleTask) -> OracleResult:
+    """:func:`solve` for a task; failures are returned as status ``"error"``, never raised."""
+    kwargs = task.scenario.env_kwargs(task.duration)
+    start = time.perf_counter()
+    try:
+        prob = problem_for(kwargs, task.seed)
+        res = solve(prob, task.settings)
+    except Exception as exc:  # noqa: BLE001 - an oracle failure must not end the evaluation
+        res = OracleResult(
+            key_hash="",
+            key={},
+            status="error",
+            total=math.nan,
+            tracking=math.nan,
+            energy=math.nan,
+            replay_total=math.nan,
+            replay_status="",
+            iterations=0,
+            solve_time=time.perf_counter() - start,
+            message=f"{type(exc).__name__}: {exc}",
+        )
+    res.scenario = task.scenario.name
+    res.scenario_hash = task.scenario.config_hash
+    res.seed = task.seed
+    res.duration = float(kwargs.get("duration", 90.0))
+    return res
