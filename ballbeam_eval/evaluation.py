@@ -64,6 +64,7 @@ class EvalOptions:
     jobs: int = 1
     progress: bool = True
     trajectories: bool = True  # save each run's trajectory beside the database
+    oracle: bool = True  # the oracle of every simulated run, cached in the store (ratios)
 
 
 @dataclass
@@ -252,16 +253,41 @@ def evaluate(opts: EvalOptions, out: TextIO | None = None) -> EvalSummary:
         store.close()
         raise
     session = _Session(opts, store, len(tasks))
+    oracles = _start_oracles(opts, store, tasks, jobs)
+    oracle_map = {} if opts.oracle else None  # (a rig's runs: none, and the table says so)
     try:
         session.run(tasks, jobs)
+        if oracles is not None and not session.summary.interrupted:
+            oracle_map = oracles.collect(store)
     finally:
+        if oracles is not None:
+            oracles.close()
         session.close()
     session.summary.wall_time = time.perf_counter() - start
     if session.summary.interrupted:
         _report_interrupt(session, out)
     else:
-        _report(session, jobs, out)
+        _report(session, jobs, out, oracle_map, oracles.note if oracles is not None else "")
     return session.summary
+
+
+def _start_oracles(opts: EvalOptions, store: Store, tasks: Sequence[RunTask], jobs: int):
+    """The oracles of the evaluation's simulated runs (:class:`ballbeam_eval.oracle.OracleJobs`),
+    solved in a background process while the runs go on when they run in parallel (else after
+    them); None without oracles (``--no-oracle``, a rig)."""
+    if not opts.oracle or opts.backend != "sim" or not tasks:
+        return None
+    from ballbeam_eval.oracle import OracleJobs
+
+    scenarios = list({(t.scenario.name, t.scenario.config_hash): t.scenario for t in tasks}.values())
+    return OracleJobs(store, scenarios, opts.seeds, opts.duration, parallel=jobs > 1)
+
+
+def _oracle_map(store: Store) -> dict:
+    """Every stored oracle by run (``(scenario_hash, seed, duration) -> total``)."""
+    from ballbeam_eval.oracle import latest_by_run, stored_oracles
+
+    return latest_by_run(stored_oracles(store))
 
 
 def _plan(opts: EvalOptions, out: TextIO) -> tuple[list[RunTask], int]:
@@ -442,12 +468,17 @@ def _report_interrupt(session: _Session, out: TextIO) -> None:
     )
 
 
-def _report(session: _Session, jobs: int, out: TextIO) -> None:
-    """Print the table, draw the leaderboard figure, rewrite ``<db>.md``, print the totals."""
+def _report(
+    session: _Session, jobs: int, out: TextIO, oracle_map: dict | None = None, oracle_note: str = ""
+) -> None:
+    """Print the table (with the ratios to ``oracle_map``), draw the leaderboard figure, rewrite
+    ``<db>.md``, print the totals."""
     summary, opts = session.summary, session.opts
-    entries = lb.aggregate(summary.rows)
+    entries = lb.aggregate(summary.rows, oracle_map)
     summary.table = lb.pivot_markdown(entries)
     print(summary.table, file=out, end="")
+    if oracle_note:
+        print(oracle_note, file=out)
     if opts.plots is not None and entries:
         from ballbeam_eval.plots import plot_leaderboard
 
@@ -473,7 +504,7 @@ def _write_store_table(db: Path) -> Path:
     Raises ``OSError`` if the file cannot be written (nothing half-written is left).
     """
     with Store(db, create=False, readonly=True) as store:
-        entries = lb.aggregate(store.runs())
+        entries = lb.aggregate(store.runs(), _oracle_map(store))
     path = db.with_suffix(".md")
     text = (
         "# BallBeam-v0 leaderboard\n\nProduced by `python evaluate.py leaderboard` from "
@@ -539,9 +570,10 @@ def show_leaderboard(
     try:
         with Store(db, create=False, readonly=True) as store:
             rows = _select(store.runs(), agents, scenarios, backend)
+            oracle_map = _oracle_map(store)
     except StoreError as exc:
         raise UserError(str(exc)) from None
-    entries = lb.aggregate(rows)
+    entries = lb.aggregate(rows, oracle_map)
     print(lb.format_table(entries, fmt), file=out, end="")
     path = db.with_suffix(".md")
     note = _try_write_store_table(db)

@@ -15,6 +15,14 @@ Aggregation, from the rows of :class:`~ballbeam_eval.store.Store`:
 A row label is the agent's name, with `` [no filter]`` when it ran without the safety filter and
 `` @rig`` for the backend; a column is the scenario, with ``[N s]`` when it ran with a horizon
 other than its own.
+
+Ratios to the oracle (:mod:`ballbeam_eval.oracle`, the lowest score any controller could reach
+on the same run: the same plant draw, reference, horizon and initial state): given the oracles
+``(scenario_hash, seed, duration) -> total``, each group gets ``ratio`` = the mean over its seeds
+of ``total_seed / oracle_seed`` (so a random-reference group weighs every seed's difficulty
+alike), infinite if a seed failed, absent unless every seed has an oracle. Each column gets a
+reference row :data:`ORACLE_LABEL` (the mean of the oracles over the column's seeds), never
+ranked and never in bold. Runs on a rig have no oracle (the plant is not known) and say so.
 """
 
 from __future__ import annotations
@@ -29,9 +37,11 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["Entry", "aggregate", "format_table", "FORMATS"]
+__all__ = ["Entry", "aggregate", "format_table", "FORMATS", "ORACLE_LABEL"]
 
 FORMATS = ("md", "csv", "json")
+ORACLE_LABEL = "oracle (limit)"
+NO_ORACLE_RIG = "no oracle on a rig"
 
 
 @dataclass
@@ -61,6 +71,10 @@ class Entry:
     run_ids: list[int]
     last: str
     order: int = 100  # the scenario's position in its group (columns are sorted by it)
+    ratio: float | None = None  # mean over seeds of total / oracle total of the same run
+    oracle_mean: float | None = None  # mean over the seeds of the oracle's total
+    oracle_note: str = ""  # why there is no ratio ("no oracle on a rig", ...)
+    reference: bool = False  # the oracle's reference row (not an agent)
 
 
 def _label(row: Mapping[str, Any]) -> str:
@@ -87,8 +101,11 @@ def _mean(values: Sequence[float]) -> float:
     return float(np.mean(arr))
 
 
-def aggregate(rows: Iterable[Mapping[str, Any]]) -> list[Entry]:
-    """Leaderboard entries (see the module docstring), in the order agents and scenarios first appear."""
+def aggregate(
+    rows: Iterable[Mapping[str, Any]], oracles: Mapping[tuple[str, int, float], float] | None = None
+) -> list[Entry]:
+    """Leaderboard entries (see the module docstring), in the order agents and scenarios first
+    appear, then the oracle's reference rows when ``oracles`` is given."""
     groups: dict[tuple, dict[int, Mapping[str, Any]]] = {}
     for row in rows:  # oldest first: later runs of a seed replace earlier ones
         if row["status"] == "interrupted":  # stopped by the user: says nothing about the agent
@@ -145,10 +162,81 @@ def aggregate(rows: Iterable[Mapping[str, Any]]) -> list[Entry]:
             last=max(str(r["created"]) for r in runs),
             order=int((first.get("scenario_config") or {}).get("order", 100)),
         )
+        if oracles is not None:
+            _add_ratio(e, runs, oracles)
         cell = (e.label, e.column)
         if cell not in best or (-e.n, e.total_mean) < (-best[cell].n, best[cell].total_mean):
             best[cell] = e
-    return list(best.values())
+    out = list(best.values())
+    if oracles is not None:
+        out.extend(_reference_rows(out, oracles))
+    return out
+
+
+def _add_ratio(
+    e: Entry, runs: Sequence[Mapping[str, Any]], oracles: Mapping[tuple[str, int, float], float]
+) -> None:
+    """Set ``e.ratio`` and ``e.oracle_mean`` from the oracles of its runs (module docstring)."""
+    if e.backend != "sim":
+        e.oracle_note = NO_ORACLE_RIG
+        return
+    refs = [oracles.get((e.scenario_hash, int(r["seed"]), e.duration)) for r in runs]
+    if any(v is None or not math.isfinite(v) or v <= 0.0 for v in refs):
+        e.oracle_note = "no oracle"
+        return
+    e.oracle_mean = float(np.mean(refs))
+    ratios = [
+        (float(r["total"]) if r["status"] == "completed" and r["total"] is not None else math.inf) / v
+        for r, v in zip(runs, refs, strict=True)
+    ]
+    e.ratio = float(np.mean(ratios))
+
+
+def _reference_rows(entries: Sequence[Entry], oracles: Mapping[tuple[str, int, float], float]) -> list[Entry]:
+    """One :data:`ORACLE_LABEL` row per simulated column: the oracles of the column's seeds."""
+    seeds: dict[str, tuple[Entry, set[int]]] = {}
+    for e in entries:
+        if e.backend == "sim" and not e.reference:
+            first, have = seeds.setdefault(e.column, (e, set()))
+            have.update(e.seeds)
+    out = []
+    for column, (e, have) in seeds.items():
+        vals = {s: oracles.get((e.scenario_hash, s, e.duration)) for s in sorted(have)}
+        vals = {s: v for s, v in vals.items() if v is not None and math.isfinite(v)}
+        if not vals:
+            continue
+        totals = list(vals.values())
+        out.append(
+            Entry(
+                agent="oracle",
+                label=ORACLE_LABEL,
+                agent_hash="",
+                scenario=e.scenario,
+                column=column,
+                scenario_hash=e.scenario_hash,
+                backend="sim",
+                safety_filter=False,
+                duration=e.duration,
+                seeds=sorted(vals),
+                n=len(totals),
+                failed=0,
+                errors=0,
+                total_mean=float(np.mean(totals)),
+                total_std=float(np.std(totals)),
+                total_best=min(totals),
+                total_worst=max(totals),
+                tracking_mean=math.nan,
+                energy_mean=math.nan,
+                safety_mean=math.nan,
+                run_ids=[],
+                last="",
+                order=e.order,
+                ratio=1.0,
+                oracle_mean=float(np.mean(totals)),
+                reference=True,
+            )
+        )
+    return out
 
 
 def _fmt(x: float, digits: int = 3) -> str:
@@ -159,8 +247,22 @@ def _fmt(x: float, digits: int = 3) -> str:
     return f"{x:.{digits}g}" if abs(x) >= 1000 else f"{x:.{digits}f}"
 
 
-def cell_text(e: Entry) -> str:
-    """A table cell: ``0.250``, ``2.310 ± 0.402``, ``failed``, ``inf (1/3 failed)``, ``error``."""
+def ratio_text(e: Entry) -> str:
+    """``2.51x``, ``inf x``, ``no oracle on a rig`` or ``""`` (no oracle given)."""
+    if e.ratio is None:
+        return e.oracle_note
+    return "inf x" if math.isinf(e.ratio) else f"{e.ratio:.2f}x"
+
+
+def cell_text(e: Entry, ratio: bool = True) -> str:
+    """A table cell: ``0.250``, ``2.310 ± 0.402``, ``failed``, ``inf (1/3 failed)``, ``error``;
+    with its ratio to the oracle when known: ``2.310 ± 0.402 (2.51x)``."""
+    text = _cell_total(e)
+    r = ratio_text(e) if ratio and not e.reference else ""
+    return f"{text} ({r})" if r else text
+
+
+def _cell_total(e: Entry) -> str:
     if e.errors == e.n:
         return "error"
     if e.failed == e.n:
@@ -184,7 +286,8 @@ def _order(entries: Sequence[Entry]) -> tuple[list[str], list[str]]:
     def key(label: str) -> tuple:
         es = by_label[label]
         failed = sum(1 for e in es if not math.isfinite(e.total_mean))
-        return (failed, sum(e.total_mean for e in es if math.isfinite(e.total_mean)), label)
+        reference = any(e.reference for e in es)  # the oracle's row comes first, unranked
+        return (not reference, failed, sum(e.total_mean for e in es if math.isfinite(e.total_mean)), label)
 
     return sorted(by_label, key=key), columns
 
@@ -198,7 +301,9 @@ def pivot_markdown(entries: Sequence[Entry], bold_best: bool = True) -> str:
     cells = {(e.label, e.column): e for e in entries}
     best: dict[str, float] = {}
     for c in columns:
-        means = [e.total_mean for e in entries if e.column == c and math.isfinite(e.total_mean)]
+        means = [
+            e.total_mean for e in entries if e.column == c and math.isfinite(e.total_mean) and not e.reference
+        ]
         if bold_best and len(labels) > 1 and means:
             best[c] = min(means)
     header = "| agent | " + " | ".join(columns) + " |"
@@ -209,10 +314,17 @@ def pivot_markdown(entries: Sequence[Entry], bold_best: bool = True) -> str:
         for c in columns:
             e = cells.get((label, c))
             text = cell_text(e) if e is not None else ""
-            if e is not None and c in best and e.total_mean == best[c]:
+            if e is not None and c in best and e.total_mean == best[c] and not e.reference:
                 text = f"**{text}**"
             row.append(text)
         lines.append(f"| {label} | " + " | ".join(row) + " |")
+    if any(e.reference or e.ratio is not None or e.oracle_note for e in entries):
+        lines.append("")
+        lines.append(
+            f"In brackets: the ratio to the oracle of the same runs (row '{ORACLE_LABEL}': the lowest "
+            "score reachable with the whole reference, the exact plant drawn and the true state known), "
+            "the mean over seeds of each seed's ratio. Runs on a rig have no oracle."
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -223,14 +335,16 @@ def details_markdown(entries: Sequence[Entry]) -> str:
     col = {c: i for i, c in enumerate(columns)}
     lines = [
         "| agent | scenario | seeds | tracking | energy | safety | total (mean) | total (std) | "
-        "best | worst | failed | agent hash |",
-        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|",
+        "best | worst | failed | oracle | ratio | agent hash |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|",
     ]
     for e in sorted(entries, key=lambda e: (rank[e.label], col[e.column])):
         lines.append(
             f"| {e.label} | {e.column} | {e.n} | {_fmt(e.tracking_mean)} | {_fmt(e.energy_mean)} | "
             f"{_fmt(e.safety_mean)} | {_fmt(e.total_mean)} | {_fmt(e.total_std) if e.n > 1 else '-'} | "
-            f"{_fmt(e.total_best)} | {_fmt(e.total_worst)} | {e.failed} | {e.agent_hash} |"
+            f"{_fmt(e.total_best)} | {_fmt(e.total_worst)} | {e.failed} | "
+            f"{_fmt(e.oracle_mean) if e.oracle_mean is not None else '-'} | {ratio_text(e) or '-'} | "
+            f"{e.agent_hash} |"
         )
     return "\n".join(lines) + "\n"
 

@@ -65,6 +65,14 @@ __all__ = [
     "solve",
     "solve_task",
     "replay",
+    "reference_total",
+    "plan",
+    "store_result",
+    "stored_oracles",
+    "ORACLE_TABLE",
+    "OracleJobs",
+    "available",
+    "latest_by_run",
 ]
 
 ORACLE_VERSION = 1  # bump when the problem or the solver changes the numbers (part of the cache key)
@@ -90,6 +98,7 @@ class OracleSettings:
 
     v_eps: float = 1e-3  # velocity scale of the tanh replacing sign(dz), m/s
     v_static: float = 5e-3  # velocity scale of the static-friction bump, m/s
+    u_eps: float = 1e-3  # voltage scale of the smoothed servo deadzone (when the plant has one), V
     safety_margin: float = 1e-4  # kept inside the unsafe bounds (m for z, rad for theta)
     tol: float = 1e-8  # IPOPT's tolerance
     max_iter: int = 200  # IPOPT's iteration limit
@@ -130,7 +139,9 @@ class OracleProblem:
             "u_max": self.u_max,
             "x0": list(self.x0),
             "n_steps": self.n_steps,
-            "reference_sha256": hashlib.sha256(np.ascontiguousarray(self.r, dtype="<f8").tobytes()).hexdigest(),
+            "reference_sha256": hashlib.sha256(
+                np.ascontiguousarray(self.r, dtype="<f8").tobytes()
+            ).hexdigest(),
             "weights": dict(self.weights),
             "limits": dict(self.limits),
             "settings": dataclasses.asdict(settings),
@@ -164,9 +175,16 @@ class OracleResult:
 
     @property
     def reference_total(self) -> float:
-        """The leaderboard's limit: the lower of the optimum and its replay in the true plant."""
-        vals = [v for v in (self.total, self.replay_total) if v is not None and math.isfinite(v)]
-        return min(vals) if vals else math.inf
+        """The leaderboard's limit: the lower of the optimum and its replay in the true plant
+        (only the replay, a score reached in the true plant, when IPOPT did not converge)."""
+        return reference_total(self.status, self.total, self.replay_total)
+
+
+def reference_total(status: str, total: float | None, replay_total: float | None) -> float:
+    """See :attr:`OracleResult.reference_total` (inf when there is none)."""
+    vals = [replay_total] if status != "solved" else [total, replay_total]
+    vals = [float(v) for v in vals if v is not None and math.isfinite(v)]
+    return min(vals) if vals and status != "error" else math.inf
 
 
 # ---------------------------------------------------------------------------- the model on symbols
@@ -174,6 +192,23 @@ def _smooth_ball_acceleration(a, N, v, p: PlantParams, settings: OracleSettings,
     """The smoothed eqs. (17)-(18) (module docstring) at ball velocity ``v``."""
     mu = p.mu_r + (p.mu_s - p.mu_r) * ca.exp(-((v / settings.v_static) ** 2))
     return a - N * mu * ca.tanh(v / settings.v_eps)
+
+
+def _smooth_ops(eps: float, ca) -> type:
+    """Elementwise functions for :func:`ballbeam_env.dynamics.deadzone` on CasADi symbols, smooth
+    at the scale ``eps``: ``sign(u) = tanh(u / eps)``, ``max(a, 0) = eps log(1 + exp(a / eps))``."""
+
+    class SmoothOps:
+        @staticmethod
+        def sign(v):
+            return ca.tanh(v / eps)
+
+        @staticmethod
+        def maximum(a, b):
+            # (written as max + softplus of minus the gap: no overflow, the same smooth function)
+            return ca.fmax(a, b) + eps * ca.log1p(ca.exp(-ca.fabs(a - b) / eps))
+
+    return SmoothOps
 
 
 def casadi_step(
@@ -188,12 +223,14 @@ def casadi_step(
     friction is the smooth approximation of the module docstring."""
     ca = _casadi()
     x = ca.SX.sym("x", 4)
-    u = ca.SX.sym("u")
+    u_sym = u = ca.SX.sym("u")
     z, dz, th, dth = x[0], x[1], x[2], x[3]
     friction = plant == "friction"
     h = dt / substeps
     hh, h6 = 0.5 * h, h / 6.0
     nodes, decay = dynamics._servo_nodes(dt, substeps, p.tau)
+    if p.u_deadzone > 0.0:
+        u = dynamics.deadzone(u, p.u_deadzone, _smooth_ops(settings.u_eps, ca))
     w = p.K * u
     d = dth - w
     dtau = d * p.tau
@@ -224,7 +261,7 @@ def casadi_step(
         k4v = acc(j + 2, z + h * k3z, k4z)
         z = z + h6 * (dz + 2.0 * k2z + 2.0 * k3z + k4z)
         dz = dz + h6 * (k1v + 2.0 * k2v + 2.0 * k3v + k4v)
-    return ca.Function("F", [x, u], [ca.vertcat(z, dz, th_end, dth_end)])
+    return ca.Function("F", [x, u_sym], [ca.vertcat(z, dz, th_end, dth_end)])
 
 
 # ---------------------------------------------------------------------------- the problem of a run
@@ -278,8 +315,12 @@ def _warm_start(env_kwargs: Mapping[str, Any], seed: int, prob: OracleProblem) -
     kw["hardware"] = {"input_delay_steps": hw.get("input_delay_steps", 0)}  # no noise, same delay
     env = _env(kw)
     obs, _ = env.reset(seed=seed)
-    if env.backend.params != prob.plant or not np.array_equal(env.reference(np.arange(prob.n_steps + 1) * prob.dt)[0], prob.r):
-        raise RuntimeError("the warm-start env drew another plant or reference than the run")  # pragma: no cover
+    if env.backend.params != prob.plant or not np.array_equal(
+        env.reference(np.arange(prob.n_steps + 1) * prob.dt)[0], prob.r
+    ):
+        raise RuntimeError(
+            "the warm-start env drew another plant or reference than the run"
+        )  # pragma: no cover
     ctx = dataclasses.replace(AgentContext.from_env_config(env.config), plant=prob.plant)
     cfg = PreviewLQRConfig(integral=1e4 if prob.plant_kind == "friction" else 0.0)
     agent = PreviewLQRAgent(cfg, ctx)
@@ -313,7 +354,9 @@ def _score(prob: OracleProblem, z: NDArray, u: NDArray) -> tuple[float, float]:
     return tracking, energy
 
 
-def solve(prob: OracleProblem, settings: OracleSettings = OracleSettings(), verbose: bool = False) -> OracleResult:
+def solve(
+    prob: OracleProblem, settings: OracleSettings = OracleSettings(), verbose: bool = False
+) -> OracleResult:
     """Solve the oracle problem by multiple shooting (module docstring) and replay the inputs.
 
     With static friction (``mu_s != mu_r``) the problem is solved twice: first with rolling
@@ -426,7 +469,9 @@ def replay(prob: OracleProblem, u: NDArray) -> tuple[float, str]:
     status = "completed"
     lim = prob.limits
     for k in range(n):
-        x = dynamics.step_components(*x, float(applied[k]), prob.dt, prob.plant, prob.plant_kind, prob.substeps)
+        x = dynamics.step_components(
+            *x, float(applied[k]), prob.dt, prob.plant, prob.plant_kind, prob.substeps
+        )
         xs.append(x)
         if abs(x[0]) > lim.get("z_stop", 0.25) or abs(x[2]) > lim.get("theta_stop", 1.56):
             status = "failed"
@@ -480,3 +525,255 @@ def solve_task(task: OracleTask) -> OracleResult:
     res.seed = task.seed
     res.duration = float(kwargs.get("duration", 90.0))
     return res
+
+
+# ---------------------------------------------------------------------------- the cache (in the store)
+ORACLE_TABLE = """CREATE TABLE IF NOT EXISTS oracles (
+    key_hash TEXT NOT NULL,
+    key TEXT NOT NULL,
+    scenario TEXT NOT NULL,
+    scenario_hash TEXT NOT NULL,
+    seed INTEGER NOT NULL,
+    duration REAL NOT NULL,
+    version INTEGER NOT NULL,
+    status TEXT NOT NULL,
+    total REAL,
+    tracking REAL,
+    energy REAL,
+    replay_total REAL,
+    replay_status TEXT,
+    reference_total REAL,
+    iterations INTEGER,
+    solve_time REAL,
+    message TEXT,
+    created TEXT NOT NULL,
+    PRIMARY KEY (key_hash, scenario_hash, seed, duration)
+)"""
+"""The oracle cache, beside the ``runs`` table of the leaderboard database: one row per problem
+(:meth:`OracleProblem.key_hash`) and run it belongs to (scenario settings, seed, horizon; the
+seeds of a fixed reference on a fixed plant share one problem, solved once). Created when first
+written; a store without it has no oracles. Errors are not cached (they are tried again)."""
+
+
+def _table_exists(conn) -> bool:
+    row = conn.execute("SELECT 1 FROM sqlite_master WHERE type = 'table' AND name = 'oracles'").fetchone()
+    return row is not None
+
+
+def store_result(
+    store: Any, res: OracleResult, runs: list[tuple[str, str, int, float]] | None = None
+) -> None:
+    """Write a solved (or not converged) oracle into the store's ``oracles`` table, once for
+    each run ``(scenario, scenario_hash, seed, duration)`` it is the oracle of (default: its own)."""
+
+    if res.status == "error" or not res.key_hash:
+        return
+    runs = runs or [(res.scenario, res.scenario_hash, res.seed, res.duration)]
+    rows = [_row(res, run) for run in runs]
+    names = list(rows[0])
+    sql = f"INSERT OR REPLACE INTO oracles ({', '.join(names)}) VALUES ({', '.join('?' * len(names))})"
+    conn = store.conn
+    with conn:
+        conn.execute("BEGIN IMMEDIATE")
+        conn.execute(ORACLE_TABLE)
+        conn.executemany(sql, [[r[n] for n in names] for r in rows])
+
+
+def _row(res: OracleResult, run: tuple[str, str, int, float]) -> dict[str, Any]:
+    import datetime as _dt
+
+    scenario, scenario_hash, seed, duration = run
+    return {
+        "key_hash": res.key_hash,
+        "key": json.dumps(res.key, sort_keys=True),
+        "scenario": scenario,
+        "scenario_hash": scenario_hash,
+        "seed": int(seed),
+        "duration": float(duration),
+        "version": ORACLE_VERSION,
+        "status": res.status,
+        "total": _finite(res.total),
+        "tracking": _finite(res.tracking),
+        "energy": _finite(res.energy),
+        "replay_total": _finite(res.replay_total),
+        "replay_status": res.replay_status,
+        "reference_total": _finite(res.reference_total),
+        "iterations": res.iterations,
+        "solve_time": res.solve_time,
+        "message": res.message,
+        "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+    }
+
+
+def _finite(v: float | None) -> float | None:
+    return float(v) if v is not None and math.isfinite(v) else None
+
+
+def stored_oracles(store: Any, key_hashes: list[str] | None = None) -> list[dict[str, Any]]:
+    """Rows of the ``oracles`` table (all, or those of ``key_hashes``), oldest first."""
+    conn = store.conn
+    if not _table_exists(conn):
+        return []
+    sql, args = "SELECT * FROM oracles", []
+    if key_hashes is not None:
+        if not key_hashes:
+            return []
+        sql += f" WHERE key_hash IN ({', '.join('?' * len(key_hashes))})"
+        args = list(key_hashes)
+    return [dict(r) for r in conn.execute(sql + " ORDER BY created, rowid", args).fetchall()]
+
+
+def latest_by_run(oracle_rows: list[dict[str, Any]]) -> dict[RunKey, float]:
+    """``(scenario_hash, seed, duration) -> reference total`` from stored oracle rows, the latest
+    of the current :data:`ORACLE_VERSION` for each (what ``evaluate.py leaderboard`` shows)."""
+    out: dict[tuple[str, int, float], float] = {}
+    for r in oracle_rows:
+        if r["version"] != ORACLE_VERSION:
+            continue
+        ref = r["reference_total"]
+        out[(r["scenario_hash"], int(r["seed"]), float(r["duration"]))] = math.inf if ref is None else ref
+    return out
+
+
+RunKey = tuple[str, int, float]  # (scenario_hash, seed, duration): how a run finds its oracle
+
+
+def plan(
+    store: Any,
+    scenarios: list[Any],
+    seeds: tuple[int, ...] | None,
+    duration: float | None,
+    settings: OracleSettings = OracleSettings(),
+) -> tuple[list[tuple[OracleTask, list[tuple[str, str, int, float]]]], dict[RunKey, float]]:
+    """The oracles an evaluation needs: the problems to solve (not in the cache; one task per
+    distinct problem, with the runs ``(scenario, scenario_hash, seed, duration)`` it is the oracle
+    of) and the cached ones as ``(scenario_hash, seed, duration) -> reference total``."""
+    by_key: dict[str, list[tuple[Any, int, tuple[str, str, int, float]]]] = {}
+    for s in scenarios:
+        kwargs = s.env_kwargs(duration)
+        horizon = float(kwargs.get("duration", 90.0))
+        for seed in seeds or s.seeds:
+            kh = problem_for(kwargs, seed, warm_start=False).key_hash(settings)
+            by_key.setdefault(kh, []).append((s, seed, (s.name, s.config_hash, seed, horizon)))
+    cached: dict[str, float] = {}
+    stored: set[tuple] = set()
+    for r in stored_oracles(store, sorted(by_key)):
+        ref = r["reference_total"]
+        cached[r["key_hash"]] = math.inf if ref is None else float(ref)
+        stored.add((r["key_hash"], r["scenario_hash"], int(r["seed"]), float(r["duration"])))
+    known: dict[RunKey, float] = {}
+    tasks = []
+    for kh, runs in by_key.items():
+        if kh not in cached:
+            s, seed, _ = runs[0]
+            tasks.append((OracleTask(s, seed, duration, settings), [run for _, _, run in runs]))
+            continue
+        missing = [run for _, _, run in runs if (kh, run[1], run[2], run[3]) not in stored]
+        if missing:  # a known problem reached from another run (a new seed of a fixed reference)
+            _copy_rows(store, kh, missing)
+        for _, _, run in runs:
+            known[(run[1], run[2], run[3])] = cached[kh]
+    return tasks, known
+
+
+def _copy_rows(store: Any, key_hash: str, runs: list[tuple[str, str, int, float]]) -> None:
+    """Record a cached oracle for more runs (the same problem)."""
+    conn = store.conn
+    src = dict(conn.execute("SELECT * FROM oracles WHERE key_hash = ? LIMIT 1", [key_hash]).fetchone())
+    rows = []
+    for scenario, scenario_hash, seed, duration in runs:
+        rows.append(
+            {**src, "scenario": scenario, "scenario_hash": scenario_hash, "seed": seed, "duration": duration}
+        )
+    names = list(rows[0])
+    sql = f"INSERT OR REPLACE INTO oracles ({', '.join(names)}) VALUES ({', '.join('?' * len(names))})"
+    with conn:
+        conn.execute("BEGIN IMMEDIATE")
+        conn.executemany(sql, [[r[n] for n in names] for r in rows])
+
+
+# ---------------------------------------------------------------------------- in an evaluation
+def _ignore_sigint() -> None:
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides (it stops the solver on Ctrl-C)
+
+
+def available() -> bool:
+    """True if CasADi (the oracle's solver) can be imported."""
+    try:
+        _casadi()
+    except OracleUnavailable:
+        return False
+    return True
+
+
+class OracleJobs:
+    """The oracles of an evaluation: planned from the cache, the missing ones solved while the
+    runs go on (in one background process when the evaluation runs in parallel, else in this
+    process after the runs), stored as they finish.
+
+    Use ``jobs = OracleJobs(store, scenarios, seeds, duration, parallel)``, run the evaluation,
+    then ``jobs.collect(store)`` gives ``(scenario_hash, seed, duration) -> reference total`` for
+    :func:`ballbeam_eval.leaderboard.aggregate`. ``note`` says why there are none, if so.
+    """
+
+    def __init__(
+        self,
+        store: Any,
+        scenarios: list[Any],
+        seeds: tuple[int, ...] | None,
+        duration: float | None,
+        parallel: bool,
+        settings: OracleSettings = OracleSettings(),
+    ):
+        self.note = ""
+        self.tasks: list[tuple[OracleTask, list[tuple[str, str, int, float]]]] = []
+        self.known: dict[RunKey, float] = {}
+        self.solved: list[OracleResult] = []
+        self._executor = None
+        self._futures: list = []
+        if not available():
+            self.note = "no oracle ratios: CasADi is not installed (pip install 'ballbeam-env[oracle]')"
+            return
+        self.tasks, self.known = plan(store, scenarios, seeds, duration, settings)
+        self.tasks.sort(key=lambda t: -(t[0].duration or t[0].scenario.duration))  # the longest first
+        if parallel and self.tasks:
+            import multiprocessing as mp
+            from concurrent.futures import ProcessPoolExecutor
+
+            self._executor = ProcessPoolExecutor(
+                max_workers=1, mp_context=mp.get_context("spawn"), initializer=_ignore_sigint
+            )
+            self._futures = [self._executor.submit(solve_task, t) for t, _ in self.tasks]
+
+    def collect(self, store: Any) -> dict[tuple[str, int, float], float]:
+        """Wait for (or compute) the missing oracles, store them, return every oracle of the runs."""
+        if self._executor is not None:
+            try:
+                results = [f.result() for f in self._futures]
+            finally:
+                self.close()
+        else:
+            results = [solve_task(t) for t, _ in self.tasks]
+        for res, (_, runs) in zip(results, self.tasks, strict=True):
+            self.solved.append(res)
+            if res.status != "error":
+                store_result(store, res, runs)
+                for _, scenario_hash, seed, horizon in runs:
+                    self.known[(scenario_hash, seed, horizon)] = res.reference_total
+        errors = [r for r in results if r.status == "error"]
+        if errors:
+            self.note = f"{len(errors)} oracle(s) failed: " + "; ".join(
+                f"{r.scenario} s{r.seed}: {r.message}" for r in errors[:3]
+            )
+        return dict(self.known)
+
+    def close(self) -> None:
+        """Stop the background solves (Ctrl-C, an error)."""
+        ex, self._executor = self._executor, None
+        if ex is not None:
+            ex.shutdown(wait=False, cancel_futures=True)
+            for p in list((getattr(ex, "_processes", None) or {}).values()):
+                if p.is_alive():
+                    p.terminate()

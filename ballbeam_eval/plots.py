@@ -276,9 +276,11 @@ def animate_run(
 
 def plot_leaderboard(entries: Sequence[Any], out_path: str | Path, title: str | None = None) -> Path:
     """The leaderboard as a picture: one panel per scenario, one row per agent with its mean
-    total over seeds (dot, log scale, lower is better) and the range from its best to its worst
-    seed; failed runs are written in red. ``entries`` are :class:`ballbeam_eval.leaderboard.Entry`."""
-    from ballbeam_eval.leaderboard import _order
+    total over seeds (dot, log scale, lower is better), the range from its best to its worst
+    seed, and its ratio to the oracle of the same runs when known; the oracle's reference row is
+    a black diamond with a dotted line across the panel; failed runs are written in red.
+    ``entries`` are :class:`ballbeam_eval.leaderboard.Entry`."""
+    from ballbeam_eval.leaderboard import _order, ratio_text
 
     plt = _plt()
     from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
@@ -290,24 +292,26 @@ def plot_leaderboard(entries: Sequence[Any], out_path: str | Path, title: str | 
     ncol = len(columns)
     label_width = max(1.8, 0.085 * max(len(lab) for lab in labels))  # inches for the agent names
     fig, axes = plt.subplots(
-        1, ncol, figsize=(2.7 * ncol + label_width, 0.36 * len(labels) + 1.5), sharey=True, squeeze=False
+        1, ncol, figsize=(3.1 * ncol + label_width, 0.36 * len(labels) + 1.5), sharey=True, squeeze=False
     )
     for ax, column in zip(axes[0], columns, strict=True):
         col = [cells[(lab, column)] for lab in labels if (lab, column) in cells]
         vals = [v for e in col for v in (e.total_best, e.total_worst) if math.isfinite(v) and v > 0]
-        lo, hi = (min(vals) / 1.6, max(vals) * 4.0) if vals else (0.1, 10.0)
+        lo, hi = (min(vals) / 1.6, max(vals) * 6.0) if vals else (0.1, 10.0)
         for i, label in enumerate(labels):
             e = cells.get((label, column))
             if e is None:
                 continue
-            color = f"C{i % 10}"
+            color = "k" if e.reference else f"C{i % 10}"
             if math.isfinite(e.total_mean):
                 if e.n > 1:
                     ax.plot([e.total_best, e.total_worst], [i, i], color=color, lw=2.0, alpha=0.5)
-                ax.plot(e.total_mean, i, "o", color=color, ms=6)
-                ax.text(
-                    max(e.total_worst, e.total_mean) * 1.12, i, f"{e.total_mean:.3g}", va="center", fontsize=8
-                )
+                ax.plot(e.total_mean, i, "D" if e.reference else "o", color=color, ms=6)
+                if e.reference:
+                    ax.axvline(e.total_mean, color="k", ls=":", lw=1.0, alpha=0.6)
+                r = "" if e.reference else ratio_text(e)
+                text = f"{e.total_mean:.3g}" + (f" ({r})" if r and e.ratio is not None else "")
+                ax.text(max(e.total_worst, e.total_mean) * 1.12, i, text, va="center", fontsize=8)
             else:
                 text = "failed" if e.failed == e.n else f"{e.failed}/{e.n} failed"
                 ax.text(lo * 1.1, i, text, va="center", ha="left", fontsize=8, color="C3")
@@ -322,8 +326,13 @@ def plot_leaderboard(entries: Sequence[Any], out_path: str | Path, title: str | 
         ax.grid(True, axis="y", alpha=0.15)
     axes[0][0].set_yticks(np.arange(len(labels)), labels)
     axes[0][0].set_ylim(len(labels) - 0.5, -0.5)
+    has_ratio = any(e.reference for e in entries)
     fig.suptitle(
-        title or "Leaderboard: mean J_total over seeds (lower is better; bars: best to worst seed)",
+        title
+        or (
+            "Leaderboard: mean J_total over seeds (lower is better; bars: best to worst seed"
+            + ("; in brackets: ratio to the oracle, the dotted line)" if has_ratio else ")")
+        ),
         fontsize=11,
     )
     fig.tight_layout()

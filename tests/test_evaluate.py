@@ -38,7 +38,8 @@ def rows(db: Path) -> list[dict]:
 
 
 def base(tmp_path: Path, *extra: str) -> list[str]:
-    return ["--db", tmp_path / "lb.sqlite", "--no-progress", "--safety-filter", "off", *extra]
+    # (no oracle: its ratios are tested in test_oracle.py)
+    return ["--db", tmp_path / "lb.sqlite", "--no-progress", "--safety-filter", "off", "--no-oracle", *extra]
 
 
 # ---------------------------------------------------------------------------- runs and store

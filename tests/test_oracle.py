@@ -1,0 +1,207 @@
+"""The oracle (ballbeam_eval.oracle): its model against the env's, its optimum against an LQ
+solution and the course figures, its cache, and the leaderboard's ratios to it."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import re
+
+import numpy as np
+import pytest
+
+pytest.importorskip("casadi")
+
+from agents.common import discrete_model  # noqa: E402
+from ballbeam_env import dynamics  # noqa: E402
+from ballbeam_env.params import PlantParams  # noqa: E402
+from ballbeam_eval import oracle  # noqa: E402
+from ballbeam_eval.leaderboard import ORACLE_LABEL, aggregate, pivot_markdown  # noqa: E402
+from ballbeam_eval.scenarios import parse_scenario  # noqa: E402
+from ballbeam_eval.store import Store  # noqa: E402
+
+
+def _max_step_error(p: PlantParams, plant: str, states: np.ndarray, inputs: np.ndarray) -> float:
+    F = oracle.casadi_step(p, 0.01, plant, 2)
+    err = 0.0
+    for x, u in zip(states, inputs, strict=True):
+        got = np.asarray(F(x, u)).reshape(4)
+        err = max(err, float(np.max(np.abs(got - dynamics.step(x, u, 0.01, p, plant)))))
+    return err
+
+
+def test_casadi_step_equals_the_env_step():
+    rng = np.random.default_rng(3)
+    x = rng.uniform([-0.2, -0.5, -1.0, -5.0], [0.2, 0.5, 1.0, 5.0], size=(100, 4))
+    u = rng.uniform(-10.0, 10.0, size=100)
+    assert _max_step_error(PlantParams(K=1.3, tau=0.03), "ideal", x, u) < 1e-12
+    # Friction: where the ball rolls fast (|dz| >> the smoothing scale) the smoothed model is the true one.
+    xr = x.copy()
+    xr[:, 1] = np.sign(x[:, 1]) * (0.1 + np.abs(x[:, 1]))
+    assert _max_step_error(PlantParams(mu_s=0.15, mu_r=0.1), "friction", xr, u) < 1e-12
+    # A servo deadzone, away from its corners.
+    keep = np.abs(np.abs(u) - 0.4) > 0.05
+    assert _max_step_error(PlantParams(u_deadzone=0.4), "ideal", x[keep], u[keep]) < 1e-12
+
+
+def test_smoothed_friction_differs_only_near_rest():
+    p = PlantParams(mu_s=0.15, mu_r=0.1)
+    F = oracle.casadi_step(p, 0.01, "friction", 2)
+    x = np.array([0.0, 0.0, 0.05, 0.0])  # a ball at rest on a slope below the static threshold
+    x_next = np.asarray(F(x, 0.0)).reshape(4)
+    assert abs(x_next[1]) < 3e-3  # creeps at about v_eps (the true model keeps it still)
+    assert dynamics.step(x, 0.0, 0.01, p, "friction")[1] == 0.0
+
+
+def _lq_optimum(prob: oracle.OracleProblem) -> float:
+    """The finite-horizon LQ tracking optimum on the linearised zero-order-hold model (batch least squares)."""
+    Ad, Bd = discrete_model(prob.plant, prob.dt)
+    n = prob.n_steps
+    Phi = np.zeros((n + 1, 4))
+    Gam = np.zeros((n + 1, n))
+    Phi[0] = [1, 0, 0, 0]
+    Ak = np.eye(4)
+    cols = [Bd.reshape(4)]
+    for k in range(1, n + 1):
+        Ak = Ad @ Ak
+        Phi[k] = Ak[0]
+        for j in range(k):  # z_k depends on u_j through A^(k-1-j) B
+            Gam[k, j] = cols[k - 1 - j][0]
+        cols.append(Ad @ cols[-1])
+    x0 = np.asarray(prob.x0)
+    wt, we = 1800.0 / n, 5.0 / n
+    W = np.eye(n)
+    W[-1, -1] = 2.0  # u_N = u_{N-1} counts twice
+    H = wt * Gam.T @ Gam + we * W
+    b = wt * Gam.T @ (prob.r - Phi @ x0)
+    u = np.linalg.solve(H, b)
+    e = Phi @ x0 + Gam @ u - prob.r
+    return wt * float(e @ e) + we * float(u @ W @ u)
+
+
+def test_short_horizon_matches_the_lq_optimum():
+    """For a 1 mm sine from rest the plant is linear to 1e-4: the oracle is the LQ optimum."""
+    s = parse_scenario(
+        "reference: {kind: sine, amplitude: 0.001, period: 2.0}\nx0: [0, 0, 0, 0]\nduration: 2\n", "tiny"
+    )
+    prob = oracle.problem_for(s.env_kwargs(), 0)
+    res = oracle.solve(prob)
+    lq = _lq_optimum(prob)
+    assert res.status == "solved"
+    assert res.total == pytest.approx(lq, rel=2e-4)
+    assert res.replay_total == pytest.approx(res.total, rel=1e-6)
+
+
+def test_delay_costs_something_and_is_replayed_exactly():
+    text = "reference: {kind: square, amplitude: 0.05, period: 4.0}\nx0: [0, 0, 0, 0]\nduration: 3\n"
+    s0 = parse_scenario(text, "a")
+    s2 = parse_scenario(text + "hardware: {input_delay_steps: 2}\n", "b")
+    r0 = oracle.solve(oracle.problem_for(s0.env_kwargs(), 0))
+    r2 = oracle.solve(oracle.problem_for(s2.env_kwargs(), 0))
+    assert r0.status == r2.status == "solved"
+    assert r2.total > r0.total
+    assert r2.replay_total == pytest.approx(r2.total, rel=1e-6)  # the replay applies the same delay
+
+
+def test_cache_in_the_store(tmp_path):
+    s = parse_scenario(
+        "reference: random\nduration: 1\nplant: friction\nrandomize: {K_rel: 0.2}\nseeds: [5, 6]\n", "rnd"
+    )
+    with Store(tmp_path / "lb.sqlite") as store:
+        tasks, known = oracle.plan(store, [s], None, None)
+        assert len(tasks) == 2 and not known  # two seeds, two plants and references: two problems
+        for t, runs in tasks:
+            oracle.store_result(store, oracle.solve_task(t), runs)
+        tasks2, known2 = oracle.plan(store, [s], None, None)
+        assert not tasks2 and set(known2) == {(s.config_hash, seed, 1.0) for seed in (5, 6)}
+        assert all(math.isfinite(v) and v > 0 for v in known2.values())
+        assert oracle.latest_by_run(oracle.stored_oracles(store)) == known2
+        # A fixed reference on a fixed plant: every seed is the same problem, solved once.
+        fixed = parse_scenario("reference: sine\nduration: 0.5\nseeds: [0, 1, 2]\n", "fixed")
+        tasks3, _ = oracle.plan(store, [fixed], None, None)
+        assert len(tasks3) == 1 and len(tasks3[0][1]) == 3
+        oracle.store_result(store, oracle.solve_task(tasks3[0][0]), tasks3[0][1])
+        tasks4, known4 = oracle.plan(store, [fixed], (0, 1, 2, 7), None)
+        assert not tasks4 and len(set(known4.values())) == 1 and (fixed.config_hash, 7, 0.5) in known4
+
+
+def _row(agent, seed, total, backend="sim", status="completed", i=0):
+    return {
+        "id": i,
+        "agent": agent,
+        "agent_hash": "h",
+        "safety_filter": 1,
+        "backend": backend,
+        "scenario": "sine_hw",
+        "scenario_hash": "abc",
+        "scenario_config": {"env": {"duration": 20.0}, "order": 110},
+        "duration": 20.0,
+        "seed": seed,
+        "status": status,
+        "total": total,
+        "tracking": total,
+        "energy": 0.0,
+        "safety": 0.0,
+        "created": "t",
+    }
+
+
+def test_leaderboard_ratios_and_reference_row():
+    rows = [_row("a", 0, 2.0, i=1), _row("a", 1, 6.0, i=2), _row("b", 0, 1.5, i=3), _row("b", 1, 3.0, i=4)]
+    rows.append(_row("a", 0, 9.0, backend="rig", i=5))
+    oracles = {("abc", 0, 20.0): 1.0, ("abc", 1, 20.0): 2.0}
+    entries = {(e.label, e.column): e for e in aggregate(rows, oracles)}
+    a = entries[("a", "sine_hw")]
+    assert a.ratio == pytest.approx((2.0 / 1.0 + 6.0 / 2.0) / 2)  # the mean of the per-seed ratios
+    assert a.oracle_mean == pytest.approx(1.5)
+    ref = entries[(ORACLE_LABEL, "sine_hw")]
+    assert ref.reference and ref.total_mean == pytest.approx(1.5) and ref.seeds == [0, 1]
+    assert entries[("a @rig", "sine_hw")].ratio is None
+    assert "rig" in entries[("a @rig", "sine_hw")].oracle_note
+    md = pivot_markdown(list(entries.values()))
+    lines = md.splitlines()
+    assert lines[2].startswith(f"| {ORACLE_LABEL} |") and "**" not in lines[2]  # first, never in bold
+    assert "(2.50x)" in md and "**2.250 ± 0.750 (1.50x)**" in md
+    failed = aggregate(rows[:1] + [_row("a", 1, math.inf, status="failed", i=9)], oracles)
+    assert math.isinf(next(e for e in failed if not e.reference).ratio)
+
+
+@pytest.mark.slow
+def test_square_90s_matches_the_course_figure():
+    s = parse_scenario("reference: {kind: square, amplitude: 0.05, period: 8.0}\nduration: 90\n", "square")
+    res = oracle.solve(oracle.problem_for(s.env_kwargs(), 0))
+    assert res.status == "solved"
+    assert res.total == pytest.approx(0.8841, rel=1e-3)
+
+
+@pytest.mark.slow
+def test_sine_hw_as_in_the_issue_matches_its_figure():
+    """The issue's plant: 20 s, rolling friction mu_r = 0.10 (smoothed by tanh(dz / 1 mm/s)),
+    mu_s = 0, one step of input delay (pinned here, whatever the _hw scenario files say now)."""
+    s = parse_scenario(
+        "reference: {kind: sine, amplitude: 0.075, period: 8.0}\nduration: 20\nplant: friction\n"
+        "plant_params: {mu_s: 0.0, mu_r: 0.10}\nhardware: {input_delay_steps: 1}\n",
+        "sine_hw_issue",
+    )
+    prob = oracle.problem_for(s.env_kwargs(), 0)
+    assert prob.delay == 1 and prob.plant.mu_s == 0.0 and prob.plant_kind == "friction"
+    res = oracle.solve(dataclasses.replace(prob))
+    assert res.status == "solved"
+    assert res.total == pytest.approx(0.871, rel=1e-2)
+
+
+def test_evaluate_prints_ratios_and_caches_the_oracle(tmp_path, capsys):
+    import evaluate
+
+    args = ["--db", str(tmp_path / "lb.sqlite"), "--no-progress", "--no-plots", "--agents", "preview_lqr"]
+    args += ["--scenarios", "sine_hw", "--seeds", "0", "--duration", "1", "--jobs", "1"]
+    assert evaluate.main(args) == 0
+    out = capsys.readouterr().out
+    assert f"| {ORACLE_LABEL} |" in out and re.search(r"\(\d+\.\d\dx\)", out)
+    with Store(tmp_path / "lb.sqlite", create=False) as store:
+        (row,) = oracle.stored_oracles(store)
+    assert evaluate.main(args) == 0  # the second time from the cache: the same row, not solved again
+    with Store(tmp_path / "lb.sqlite", create=False) as store:
+        assert oracle.stored_oracles(store) == [row]
+    assert evaluate.main(["leaderboard", "--db", str(tmp_path / "lb.sqlite")]) == 0
+    assert f"| {ORACLE_LABEL} |" in capsys.readouterr().out
