@@ -124,6 +124,12 @@ def _run_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument(
+        "--no-oracle",
+        action="store_true",
+        help="no oracle (the lowest reachable score of each run, cached in the database; needs CasADi): "
+        "no ratios on the leaderboard",
+    )
+    p.add_argument(
         "--no-trajectories",
         action="store_true",
         help="do not save the runs' trajectories beside the database (about 0.6 MB per 90 s run)",
@@ -240,6 +246,7 @@ def main(argv: list[str] | None = None) -> int:
             jobs=a.jobs,
             progress=not a.no_progress,
             trajectories=not a.no_trajectories,
+            oracle=not a.no_oracle,
         )
         if a.animate and a.no_plots:
             raise UserError("--animate writes into the plots folder; drop --no-plots")
