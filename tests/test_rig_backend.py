@@ -1,13 +1,16 @@
-"""RigBackend against an in-process fake driver: timing, watchdog, signals, log, reset strategies."""
+"""RigBackend against an in-process fake driver: timing, watchdog, signals, log, reset strategies.
+
+The backend runs on simulated time (``SimClock``) except in the tests marked ``realtime``.
+"""
 
 import math
 import os
 import signal
-import threading
 import time
 
 import numpy as np
 import pytest
+from fake_hil import SimClock
 
 from ballbeam_env import BallBeamEnv
 from ballbeam_env.backends import rig as rigmod
@@ -18,6 +21,7 @@ from ballbeam_env.backends.rig import (
     RigBackend,
     RigConfig,
     RigDriver,
+    RigInterrupted,
     RigStopped,
     RigTimeout,
     read_log,
@@ -54,6 +58,9 @@ class FakeDriver(RigDriver):
         f = self.faults.get(self.reads)
         if isinstance(f, BaseException):
             raise f
+        if callable(f):
+            f()
+            f = None
         if f is not None:
             self.z, self.theta = f
         return self.z, self.theta
@@ -76,9 +83,10 @@ class FakeDriver(RigDriver):
 def make(tmp_path):
     made = []
 
-    def _make(driver=None, **options):
+    def _make(driver=None, clock="sim", **options):
         options.setdefault("log_dir", str(tmp_path))
-        b = RigBackend(driver or FakeDriver(), 0.01, options)
+        options.setdefault("realtime_priority", 0)
+        b = RigBackend(driver or FakeDriver(), 0.01, options, clock=SimClock() if clock == "sim" else clock)
         made.append(b)
         return b
 
@@ -122,7 +130,7 @@ def test_run_is_logged_and_close_writes_zero_once(make):
 
 @pytest.mark.realtime
 def test_wall_clock_follows_the_ticks(make):
-    b = make()
+    b = make(clock=None)
     b.reset(X0, RNG)
     t0 = time.perf_counter()
     for _ in range(30):
@@ -220,7 +228,7 @@ def test_late_ticks_are_counted_as_misses(make):
     b = make()
     b.reset(X0, RNG)
     b.apply(0.0)
-    time.sleep(0.025)  # a slow agent: ticks 2 and 3 are sampled late
+    b.clock.sleep(0.025)  # a slow agent: ticks 2 and 3 are sampled late
     b.apply(0.0)
     b.apply(0.0)
     s = b.stats()
@@ -234,7 +242,7 @@ def test_a_stalled_loop_stops_the_run(make):
     b = make(drv)
     b.reset(X0, RNG)
     b.apply(1.0)
-    time.sleep(0.15)
+    b.clock.sleep(0.15)
     with pytest.raises(RigStopped, match="stalled"):
         b.apply(1.0)
     assert drv.written[-1] == 0.0
@@ -246,18 +254,19 @@ def test_signals_write_zero_and_stop(make, sig):
     drv = FakeDriver()
     b = make(drv)
     b.reset(X0, RNG)
-    timer = threading.Timer(0.05, os.kill, (os.getpid(), sig))
-    timer.start()
-    try:
-        with pytest.raises(RigStopped, match=f"stopped by {sig.name}") as err:
-            for _ in range(100):
-                b.apply(1.0)
-    finally:
-        timer.cancel()
+    drv.faults[drv.reads + 5] = lambda: os.kill(os.getpid(), sig)  # the signal arrives during a read
+    with pytest.raises(RigStopped, match=f"stopped by {sig.name}") as err:
+        for _ in range(100):
+            b.apply(1.0)
     assert err.value.reason == "signal"
+    # distinguishable from a rig fault: a KeyboardInterrupt, so an evaluation records "interrupted"
+    assert isinstance(err.value, RigInterrupted) and isinstance(err.value, KeyboardInterrupt)
+    assert err.value.signal == sig.name
     assert drv.written[-1] == 0.0
-    assert len(drv.written) < 30  # stopped within a few ticks of the signal
-    with pytest.raises(RigStopped, match=sig.name):
+    assert len(drv.written) <= 7  # stopped at the next step after the signal
+    with pytest.raises(RigInterrupted, match=sig.name):
+        b.apply(1.0)
+    with pytest.raises(RigInterrupted, match=sig.name):
         b.reset(X0, RNG)  # a signal ends the session
     b.close()
     assert signal.getsignal(sig) is before
@@ -317,7 +326,7 @@ def test_config_rejects_bad_values():
 
 def test_env_scores_the_measurement_and_omits_the_state(tmp_path):
     drv = FakeDriver()
-    backend = RigBackend(drv, 0.01, {"log_dir": str(tmp_path)})
+    backend = RigBackend(drv, 0.01, {"log_dir": str(tmp_path), "realtime_priority": 0}, clock=SimClock())
     env = BallBeamEnv(backend=backend, reference="constant", level=0.0, duration=0.05, x0=[0.01, 0, 0, 0])
     try:
         _, info = env.reset(seed=0)
@@ -334,7 +343,7 @@ def test_env_scores_the_measurement_and_omits_the_state(tmp_path):
 
 def test_interpreter_exit_closes_open_backends(tmp_path):
     drv = FakeDriver()
-    b = RigBackend(drv, 0.01, {"log_dir": str(tmp_path)})
+    b = RigBackend(drv, 0.01, {"log_dir": str(tmp_path), "realtime_priority": 0}, clock=SimClock())
     b.reset(X0, RNG)
     b.apply(1.0)
     close_all_at_exit()

@@ -119,7 +119,8 @@ def _make_rig(config, options: dict[str, Any]):
 
         board, _, ident = arg.partition(":")
         qcfg = QuanserConfig.from_options(quanser_opts)
-        return RigBackend(QuanserDriver(board, ident or "0", qcfg, L=cfg.plant_params.L), cfg.dt, rig_cfg)
+        driver = QuanserDriver(board, ident or "0", qcfg, L=cfg.plant_params.L, lower_stop=rig_cfg.lower_stop)
+        return RigBackend(driver, cfg.dt, rig_cfg)
     raise ValueError(f"unknown rig {spec!r}; known: {list(RIG_SPECS)}")
 
 

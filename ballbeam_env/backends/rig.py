@@ -41,7 +41,6 @@ import gc
 import json
 import math
 import os
-import time
 from collections.abc import Callable, Mapping
 from datetime import datetime, timezone
 from pathlib import Path
@@ -50,6 +49,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from ballbeam_env.backends import rig_realtime
 from ballbeam_env.backends.base import Backend, BackendError
 from ballbeam_env.backends.rig_config import RESET_MODES, RigConfig
 from ballbeam_env.backends.rig_driver import RigDriver
@@ -57,12 +57,14 @@ from ballbeam_env.backends.rig_errors import (
     DriverError,
     FrameError,
     LinkLost,
+    RigInterrupted,
     RigStopped,
     RigTimeout,
     stop_error,
 )
+from ballbeam_env.backends.rig_limits import BallContact, PinnedServo, check_limits
 from ballbeam_env.backends.rig_log import LOG_COLUMNS, RunLog, read_log
-from ballbeam_env.backends.rig_realtime import RealtimePriority, TickStats, wait_until
+from ballbeam_env.backends.rig_realtime import Clock, RealtimePriority, TickStats, wait_until
 from ballbeam_env.backends.rig_signals import SignalGuard, register_for_exit, unregister_for_exit
 from ballbeam_env.backends.rig_start_pose import PoseIO, StartPoseMove
 from ballbeam_env.params import _check_range
@@ -75,6 +77,7 @@ __all__ = [
     "LinkLost",
     "FrameError",
     "RigStopped",
+    "RigInterrupted",
     "RigBackend",
     "RESET_MODES",
     "LOG_COLUMNS",
@@ -95,6 +98,9 @@ class RigBackend(Backend):
         Limits, timing, start-pose strategy and log settings.
     on_close : callable, optional
         Called once at the end of :meth:`close` (e.g. to stop an emulator process).
+    clock : Clock, optional
+        The loop's clock (default: ``time.perf_counter`` and ``time.sleep``; tests pass a
+        simulated one).
 
     Notes
     -----
@@ -102,6 +108,13 @@ class RigBackend(Backend):
     ``info["state"]`` out. :meth:`info` adds ``rig_deadline_misses`` (count in this run),
     ``rig_lateness`` (this tick, s), ``rig_max_lateness`` (s), ``rig_round_trip`` (read time of
     this tick, s), ``rig_voltage`` (voltage sent, V) and ``rig_log`` (path of the run's log).
+
+    One backend runs any number of runs, one per :meth:`reset`. Each run arms the rig's own
+    watchdog (:meth:`RigDriver.start_run`) and takes ``SCHED_FIFO`` priority; each stop writes
+    0 V, then disarms the watchdog and gives the priority back, so nothing expires and no thread
+    runs at real-time priority between runs. Ctrl-C and SIGTERM raise
+    :class:`~ballbeam_env.backends.rig_errors.RigInterrupted`, which is both a
+    :class:`~ballbeam_env.backends.rig_errors.RigStopped` and a ``KeyboardInterrupt``.
     """
 
     name = "rig"
@@ -113,6 +126,7 @@ class RigBackend(Backend):
         dt: float = 0.01,
         config: RigConfig | Mapping[str, Any] | None = None,
         on_close: Callable[[], None] | None = None,
+        clock: Clock | None = None,
     ):
         _check_range("rig", "dt", dt, 1e-4, 1.0)
         self.driver = driver
@@ -120,6 +134,7 @@ class RigBackend(Backend):
         self.config = config if isinstance(config, RigConfig) else RigConfig.from_options(config)
         self.u_max = self.config.u_max
         self._on_close = on_close
+        self.clock = clock if clock is not None else rig_realtime.SYSTEM_CLOCK
         self._closed = False
         self._stopped: RigStopped | None = None  # set when a run was stopped
         self._signals = SignalGuard(self._on_signal)
@@ -133,9 +148,11 @@ class RigBackend(Backend):
         self.last_command_ok = True
         self._ticks = TickStats(self.dt, self.config.deadline_tolerance)
         self._priority = RealtimePriority(self.config.realtime_priority)
+        self._pinned = PinnedServo(self.config, self.dt)
+        self._contact = BallContact(self.config, None)
+        self._u_sent = 0.0  # the voltage applied over the tick being waited for, V
         self.driver.open()
         register_for_exit(self)
-        self._priority.acquire()
 
     # ------------------------------------------------------------------ Backend API
     def reset(self, x0: NDArray, rng: np.random.Generator) -> NDArray:
@@ -150,7 +167,8 @@ class RigBackend(Backend):
         """
         self._check_open()
         if self._signals.received is not None:
-            raise self._stopped or RigStopped(f"the rig was stopped by {self._signals.received}", "signal")
+            name = self._signals.received
+            raise self._stopped or RigInterrupted(f"the rig was stopped by {name}", name)
         self._finish_run()
         self._stopped = None
         if self.config.handle_signals:
@@ -159,12 +177,18 @@ class RigBackend(Backend):
         self._runs += 1
         self._open_log(x0)
         self._ticks.reset(0.0)
+        self._pinned.reset()
+        self._contact = BallContact(self.config, self.driver.z_no_contact)
         try:
+            self._io(self.driver.start_run)  # the rig's watchdog: armed for this run
+            self._priority.acquire()
             y = self._start_pose(x0)
             if self.config.freeze_gc:
                 gc.collect()
                 gc.freeze()
-            self._ticks.reset(time.perf_counter())
+            self._contact.start(float(y[0]))
+            self._u_sent = 0.0
+            self._ticks.reset(self.clock.now())
             self._k = 0
             self._y = y
             self._pending = ("run", 0, 0.0, 0.0, self._ticks.last_rtt, y[0], y[1])
@@ -174,6 +198,8 @@ class RigBackend(Backend):
 
     def apply(self, u: float) -> NDArray:
         """Write ``u`` now, wait for the next tick and return its measurement ``[z, theta]``."""
+        if isinstance(self._stopped, RigInterrupted):
+            raise self._stopped
         if self._stopped is not None:
             raise RigStopped(f"{self._stopped} (call reset() to start a new run)", self._stopped.reason)
         self._check_open()
@@ -190,6 +216,7 @@ class RigBackend(Backend):
                 )
             u_sent = min(max(u_cmd, -self.u_max), self.u_max)
             self._write(u_sent)
+            self._u_sent = u_sent
             self._log_pending(u_cmd, u_sent)
             self._k += 1
             return self._sample_tick()
@@ -220,7 +247,7 @@ class RigBackend(Backend):
             if self._stopped is None and self._k >= 0:
                 self._safe_stop("closed", "run closed by the host")
             else:
-                self._zero()
+                self._end_run()
             self._finish_run()
         finally:
             self._signals.restore()
@@ -263,21 +290,25 @@ class RigBackend(Backend):
             y = self._io(lambda: self.driver.set_state(x0))
         elif mode == "move":
             io = PoseIO(
-                write=self._write, sample=self._sample_servo, wait=self._wait_until, log=self._log_row
+                write=self._write,
+                sample=self._sample_servo,
+                wait=self._wait_until,
+                log=self._log_row,
+                now=self.clock.now,
             )
-            y = StartPoseMove(self.config, self.dt, io).run(float(x0[2]), float(x0[0]))
+            y = StartPoseMove(self.config, self.dt, io, self._contact).run(float(x0[2]), float(x0[0]))
         else:
             self._write(0.0)
             y = self._io(self.driver.read)
         y = np.array(y, dtype=float)
-        self._check_limits(y, 0.0, check_z=mode != "move")
+        check_limits(self.config, float(y[0]), float(y[1]), 0.0, check_z=mode != "move")
         return y
 
     def _sample_tick(self) -> NDArray:
         """Wait for tick ``k``, sample it, account for its timing and check the limits."""
         tick = self._ticks.t0 + self._k * self.dt
         self._wait_until(tick)
-        start = time.perf_counter()
+        start = self.clock.now()
         late = start - tick
         if late > self.config.stall_timeout:
             raise RigStopped(
@@ -286,46 +317,28 @@ class RigBackend(Backend):
                 "stall",
             )
         z, th = self._io(self.driver.read)
-        rtt = time.perf_counter() - start
+        rtt = self.clock.now() - start
         y = np.array((z, th), dtype=float)
         self._ticks.account(self._k, late, rtt)
         self._y = y
         self._pending = ("run", self._k, self._k * self.dt, late, rtt, z, th)
-        self._check_limits(y, self._k * self.dt)
+        t = self._k * self.dt
+        check_limits(self.config, float(z), float(th), t)
+        self._pinned.update(float(th), self._u_sent, t)
+        self._contact.update(float(z), t)
         return y.copy()
 
     def _sample_servo(self) -> NDArray:
         y = np.array(self._io(self.driver.read), dtype=float)
-        self._check_limits(y, 0.0, check_z=False)  # the ball may rest on an end stop meanwhile
+        check_limits(
+            self.config, float(y[0]), float(y[1]), 0.0, check_z=False
+        )  # the ball may rest on an end stop
         return y
 
     def _wait_until(self, tick: float) -> None:
-        wait_until(tick, self.config.spin, self._signals.check)
+        wait_until(tick, self.config.spin, self._signals.check, self.clock)
 
     # ------------------------------------------------------------------ safety
-    def _check_limits(self, y: NDArray, t: float, check_z: bool = True) -> None:
-        z, th = float(y[0]), float(y[1])
-        cfg = self.config
-        if not (math.isfinite(z) and math.isfinite(th)):
-            raise RigStopped(
-                f"rig watchdog: non-finite reading z = {z!r}, theta = {th!r} at t = {t:.2f} s; "
-                "0 V written and the run stopped",
-                "bad reading",
-            )
-        if check_z and abs(z) > cfg.z_max:
-            raise RigStopped(
-                f"rig watchdog: ball position z = {z:+.4f} m is outside |z| <= {cfg.z_max:g} m at t = {t:.2f} s; "
-                "0 V written and the run stopped",
-                "z limit",
-            )
-        if abs(th) > cfg.theta_max:
-            raise RigStopped(
-                f"rig watchdog: servo angle theta = {math.degrees(th):+.1f} deg is outside "
-                f"|theta| <= {math.degrees(cfg.theta_max):.1f} deg at t = {t:.2f} s; 0 V written and the run "
-                "stopped",
-                "theta limit",
-            )
-
     def _fail(self, exc: BaseException) -> BackendError:
         """Stop the run after ``exc``: 0 V, log, flush; the error to raise."""
         if isinstance(exc, KeyboardInterrupt) and self._signals.received is None:
@@ -337,8 +350,9 @@ class RigBackend(Backend):
         return err
 
     def _safe_stop(self, reason: str, message: str) -> None:
-        """0 V first, then the log: the pending sample's voltage is the 0 V just sent."""
-        self._zero()
+        """0 V first, then the rig's watchdog off and the priority back, then the log: the pending
+        sample's voltage is the 0 V just sent."""
+        self._end_run()
         if self._log is not None:
             try:
                 if self._pending is None and self._k >= 0:  # the failed tick has no reading
@@ -355,6 +369,15 @@ class RigBackend(Backend):
                 pass
         if self._stopped is None:
             self._stopped = RigStopped(message, reason)
+
+    def _end_run(self) -> None:
+        """0 V, the rig's watchdog disarmed and the scheduler restored; never raising."""
+        self._zero()
+        try:
+            self._io(self.driver.end_run)
+        except Exception:  # noqa: BLE001 - the card may be gone; its watchdog then still zeroes it
+            pass
+        self._priority.release()
 
     def _zero(self) -> None:
         """Command 0 V, never raising (the link may be gone)."""
@@ -402,7 +425,7 @@ class RigBackend(Backend):
             "rig_hw": self.driver.describe(),
             "scheduler": self.priority_note,
         }
-        self._log = RunLog(path, header, cfg.flush_interval)
+        self._log = RunLog(path, header, cfg.flush_interval, self.clock.now)
 
     def _log_row(self, row: tuple) -> None:
         if self._log is not None:

@@ -26,6 +26,13 @@ class RigConfig:
     u_max: float = 5.0  # voltage limit on the rig, V (the agent's voltage is clipped to it)
     z_max: float = 0.21  # watchdog: |z| beyond this stops the run, m (the ball's travel is about +-0.20 m)
     theta_max: float = math.radians(60.0)  # watchdog: |theta| beyond this stops the run, rad
+    lower_stop: float = math.radians(-56.0)  # the servo's lower hard stop (Quanser's THETA_OFF), rad
+    upper_stop: float = math.radians(56.0)  # the servo's upper hard stop, rad
+    stop_margin: float = math.radians(2.0)  # within this of a stop the servo counts as at the stop, rad
+    pinned_voltage: float = 1.0  # pushing into a stop with at least this much voltage ..., V
+    pinned_time: float = 0.5  # ... for this long without moving stops the run (0: no check), s
+    ball_contact_band: float = 0.002  # readings this close to the sensor's no-contact value are suspect, m
+    ball_jump: float = 0.03  # a jump of more than this in one tick onto a suspect reading: ball lost, m
     read_timeout: float = 0.05  # the rig must answer a read within this, s
     deadline_tolerance: float = 0.001  # a tick sampled later than this after schedule is a miss, s
     stall_timeout: float = 0.1  # a tick later than this stops the run, s
@@ -42,7 +49,9 @@ class RigConfig:
     ball_wait: float = 60.0  # "move" reset: wait up to this long for the ball at z0 (0: do not wait), s
     ball_tolerance: float = 0.01  # the ball is at the start position within this, m
     ball_settle: float = 0.5  # ... for this long, s
-    realtime_priority: int = 50  # SCHED_FIFO priority of the loop's thread while open (Linux; 0: do not ask)
+    realtime_priority: int = (
+        50  # SCHED_FIFO priority of the loop's thread while a run is in its loop (Linux; 0: off)
+    )
     handle_signals: bool = True  # SIGINT/SIGTERM write 0 V and stop the run (main thread only)
     freeze_gc: bool = True  # gc.freeze() at reset so collections stay short during a run
 
@@ -50,6 +59,13 @@ class RigConfig:
         _check_range("rig", "u_max", self.u_max, 0.0, 24.0, lo_open=True)
         _check_range("rig", "z_max", self.z_max, 0.0, 1.0, lo_open=True)
         _check_range("rig", "theta_max", self.theta_max, 0.0, math.pi, lo_open=True)
+        _check_range("rig", "lower_stop", self.lower_stop, -math.pi, 0.0, hi_open=True)
+        _check_range("rig", "upper_stop", self.upper_stop, 0.0, math.pi, lo_open=True)
+        _check_range("rig", "stop_margin", self.stop_margin, 0.0, math.radians(10.0))
+        _check_range("rig", "pinned_voltage", self.pinned_voltage, 0.0, 24.0, lo_open=True)
+        _check_range("rig", "pinned_time", self.pinned_time, 0.0, 10.0)
+        _check_range("rig", "ball_contact_band", self.ball_contact_band, 0.0, 0.05)
+        _check_range("rig", "ball_jump", self.ball_jump, 0.0, 1.0, lo_open=True)
         _check_range("rig", "read_timeout", self.read_timeout, 0.0, 1.0, lo_open=True)
         _check_range("rig", "deadline_tolerance", self.deadline_tolerance, 0.0, 1.0)
         _check_range("rig", "stall_timeout", self.stall_timeout, 0.0, 10.0, lo_open=True)

@@ -22,6 +22,9 @@ class RigDriver(abc.ABC):
 
     name: str = "driver"
     can_set_state: bool = False  # True for the emulator: reset may put it in any state
+    z_no_contact: float | None = (
+        None  # the ball position the sensor reports without a ball (None: it can tell)
+    )
 
     @abc.abstractmethod
     def open(self) -> None:
@@ -34,6 +37,12 @@ class RigDriver(abc.ABC):
     @abc.abstractmethod
     def write(self, u: float) -> None:
         """Command the motor voltage ``u`` (V, already limited)."""
+
+    def start_run(self) -> None:  # noqa: B027 - optional hook, a no-op by default
+        """A run starts: arm the rig's own watchdog (called by ``reset()`` before its first write)."""
+
+    def end_run(self) -> None:  # noqa: B027 - optional hook, a no-op by default
+        """A run ended and 0 V was written: disarm the rig's watchdog (idempotent, best effort)."""
 
     def set_state(self, x: NDArray) -> tuple[float, float]:
         """Put the rig in the state ``x`` and return its measurement (emulator only)."""

@@ -4,7 +4,16 @@ from __future__ import annotations
 
 from ballbeam_env.backends.base import BackendError
 
-__all__ = ["DriverError", "RigTimeout", "LinkLost", "FrameError", "RigStopped", "SignalStop", "stop_error"]
+__all__ = [
+    "DriverError",
+    "RigTimeout",
+    "LinkLost",
+    "FrameError",
+    "RigStopped",
+    "RigInterrupted",
+    "SignalStop",
+    "stop_error",
+]
 
 
 class DriverError(BackendError):
@@ -29,6 +38,19 @@ class RigStopped(BackendError):
     def __init__(self, message: str, reason: str):
         super().__init__(message)
         self.reason = reason
+
+
+class RigInterrupted(RigStopped, KeyboardInterrupt):
+    """A run stopped by Ctrl-C or SIGTERM after 0 V was written.
+
+    Both a :class:`RigStopped` (so code that handles rig stops sees it) and a
+    ``KeyboardInterrupt`` (so an evaluation records the run as interrupted rather than as a
+    rig fault); ``signal`` is ``"SIGINT"`` or ``"SIGTERM"``.
+    """
+
+    def __init__(self, message: str, signal: str):
+        super().__init__(message, "signal")
+        self.signal = signal
 
 
 class SignalStop(BaseException):
@@ -61,11 +83,11 @@ def stop_error(exc: BaseException, t: float, signal_name: str | None) -> RigStop
             "malformed frame",
         )
     if isinstance(exc, KeyboardInterrupt):
-        return RigStopped(
-            f"rig stopped by {signal_name or 'SIGINT'} (Ctrl-C) at t = {t:.2f} s; 0 V written", "signal"
-        )
+        name = signal_name or "SIGINT"
+        return RigInterrupted(f"rig stopped by {name} (Ctrl-C) at t = {t:.2f} s; 0 V written", name)
     if isinstance(exc, SignalStop):
-        return RigStopped(f"rig stopped by {signal_name} at t = {t:.2f} s; 0 V written", "signal")
+        name = signal_name or str(exc)
+        return RigInterrupted(f"rig stopped by {name} at t = {t:.2f} s; 0 V written", name)
     if isinstance(exc, BackendError):
         return RigStopped(f"rig stopped at t = {t:.2f} s: {exc}; 0 V written", "error")
     return RigStopped(

@@ -6,6 +6,7 @@ import csv
 import json
 import os
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -33,20 +34,23 @@ class RunLog:
     comment lines (the stop reason, the summary).
     """
 
-    def __init__(self, path: Path, header: dict[str, Any], interval: float):
+    def __init__(
+        self, path: Path, header: dict[str, Any], interval: float, now: Callable[[], float] = time.monotonic
+    ):
         path.parent.mkdir(parents=True, exist_ok=True)
         self.path = path
         self._f = open(path, "w", newline="", buffering=1 << 16)  # noqa: SIM115 - closed in close()
         self._w = csv.writer(self._f)
         self._interval = interval
+        self._now = now
         self._f.write(f"{_HEADER}{json.dumps(header, sort_keys=True)}\n")
         self._w.writerow(LOG_COLUMNS)
         self._f.flush()
-        self._last_flush = time.monotonic()
+        self._last_flush = now()
 
     def row(self, values: tuple) -> None:
         self._w.writerow(values)
-        now = time.monotonic()
+        now = self._now()
         if now - self._last_flush >= self._interval:
             self.flush(now)
 
@@ -55,7 +59,7 @@ class RunLog:
 
     def flush(self, now: float | None = None) -> None:
         self._f.flush()
-        self._last_flush = time.monotonic() if now is None else now
+        self._last_flush = self._now() if now is None else now
 
     @property
     def closed(self) -> bool:

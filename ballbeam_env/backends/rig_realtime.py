@@ -10,17 +10,32 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["wait_until", "TickStats", "RealtimePriority"]
+__all__ = ["Clock", "SYSTEM_CLOCK", "wait_until", "TickStats", "RealtimePriority"]
 
 
-def wait_until(tick: float, spin: float, check: Callable[[], None] = lambda: None) -> None:
-    """Sleep until ``spin`` s before ``tick`` (a ``time.perf_counter()`` time), call ``check``,
-    then busy-wait to ``tick``: a sleeping process may wake late, a spinning one does not."""
-    remaining = tick - time.perf_counter()
+class Clock:
+    """The loop's clock: :meth:`now` (s, monotonic) and :meth:`sleep`. Tests pass a simulated one."""
+
+    def now(self) -> float:
+        return time.perf_counter()
+
+    def sleep(self, seconds: float) -> None:
+        time.sleep(seconds)
+
+
+SYSTEM_CLOCK = Clock()
+
+
+def wait_until(
+    tick: float, spin: float, check: Callable[[], None] = lambda: None, clock: Clock = SYSTEM_CLOCK
+) -> None:
+    """Sleep until ``spin`` s before ``tick`` (a ``clock.now()`` time), call ``check``, then
+    busy-wait to ``tick``: a sleeping process may wake late, a spinning one does not."""
+    remaining = tick - clock.now()
     if remaining > spin:
-        time.sleep(remaining - spin)
+        clock.sleep(remaining - spin)
     check()
-    while time.perf_counter() < tick:
+    while clock.now() < tick:
         pass
 
 

@@ -3,14 +3,15 @@
 The start state ``x0`` cannot be forced on a rig. :class:`StartPoseMove` moves the servo to
 ``theta0 = x0[2]`` at the control rate, limited to ``reset_u_max``, holds it there for
 ``reset_settle`` s and, if ``ball_wait > 0``, keeps holding until the ball has been within
-``ball_tolerance`` of ``z0 = x0[0]`` for ``ball_settle`` s (the operator places it).
+``ball_tolerance`` of ``z0 = x0[0]`` for ``ball_settle`` s (the operator places it). A ball
+sensor that reads its no-contact value does not count as a ball until the ball has been seen
+elsewhere (:class:`~ballbeam_env.backends.rig_limits.BallContact`): roll the ball in from an end.
 """
 
 from __future__ import annotations
 
 import math
 import sys
-import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -18,6 +19,7 @@ from numpy.typing import NDArray
 
 from ballbeam_env.backends.rig_config import RigConfig
 from ballbeam_env.backends.rig_errors import RigStopped
+from ballbeam_env.backends.rig_limits import BallContact
 
 __all__ = ["PoseIO", "StartPoseMove"]
 
@@ -28,7 +30,8 @@ class PoseIO:
 
     write: Callable[[float], None]  # command a voltage, V
     sample: Callable[[], NDArray]  # read [z, theta] and check the servo's limits
-    wait: Callable[[float], None]  # wait until a perf_counter time (and check for signals)
+    wait: Callable[[float], None]  # wait until a time of ``now`` (and check for signals)
+    now: Callable[[], float]  # the loop's clock, s
     log: Callable[
         [tuple], None
     ]  # one log row: (phase, k, t, lateness, round_trip, z, theta, u_cmd, u_sent, miss)
@@ -37,10 +40,11 @@ class PoseIO:
 class StartPoseMove:
     """One move to the start pose (see the module docstring); :meth:`run` returns the last measurement."""
 
-    def __init__(self, config: RigConfig, dt: float, io: PoseIO):
+    def __init__(self, config: RigConfig, dt: float, io: PoseIO, contact: BallContact | None = None):
         self.cfg = config
         self.dt = dt
         self.io = io
+        self.contact = contact if contact is not None else BallContact(config, None)
         self.k = 0
         self.t_start = self.tick = 0.0
         self.prev_th = 0.0
@@ -48,7 +52,7 @@ class StartPoseMove:
     def run(self, theta0: float, z0: float) -> NDArray:
         self.io.write(0.0)
         y = self.io.sample()
-        self.t_start = self.tick = time.perf_counter()
+        self.t_start = self.tick = self.io.now()
         self.k = 0
         self.prev_th = y[1]
         y = self._servo(theta0, y)
@@ -99,11 +103,20 @@ class StartPoseMove:
         held = 0.0
         for _ in range(int(math.ceil(cfg.ball_wait / self.dt)) + 2):  # bounded: ball_wait
             y = self._hold(theta0, y)
-            held = held + self.dt if abs(y[0] - z0) <= cfg.ball_tolerance else 0.0
+            self.contact.place(float(y[0]))
+            present = self.contact.seen and abs(y[0] - z0) <= cfg.ball_tolerance
+            held = held + self.dt if present else 0.0
             if held >= cfg.ball_settle:
                 return y
             if self.tick - self.t_start - t_ball > cfg.ball_wait:
                 break
+        if not self.contact.seen:
+            raise RigStopped(
+                f"rig reset: no ball seen within {cfg.ball_wait:g} s: the sensor reads z = {y[0]:+.4f} m, its "
+                "no-contact value (a lifted ball reads 0 V); roll the ball in from an end of the beam to "
+                f"z = {z0:+.3f} m; 0 V written",
+                "reset",
+            )
         raise RigStopped(
             f"rig reset: the ball was not held within {cfg.ball_tolerance * 100:g} cm of "
             f"z = {z0:+.3f} m within {cfg.ball_wait:g} s (at {y[0]:+.3f} m); 0 V written",
