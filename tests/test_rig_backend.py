@@ -348,3 +348,33 @@ def test_interpreter_exit_closes_open_backends(tmp_path):
     b.apply(1.0)
     close_all_at_exit()
     assert b.closed and drv.written[-1] == 0.0
+
+
+def test_realtime_priority_only_while_a_run_is_in_its_loop(make, monkeypatch):
+    policy = {"now": "other"}
+    monkeypatch.setattr(os, "sched_getscheduler", lambda pid: policy["now"], raising=False)
+    monkeypatch.setattr(os, "sched_getparam", lambda pid: 0, raising=False)
+    monkeypatch.setattr(os, "SCHED_FIFO", "fifo", raising=False)
+    monkeypatch.setattr(os, "sched_param", lambda prio: prio, raising=False)
+
+    def setscheduler(pid, pol, param):
+        policy["now"] = pol
+
+    monkeypatch.setattr(os, "sched_setscheduler", setscheduler, raising=False)
+    seen = []
+    drv = FakeDriver()
+    drv.faults = {n: (lambda: seen.append(policy["now"])) for n in range(1, 200)}
+    b = make(drv, realtime_priority=50)
+    assert policy["now"] == "other"  # building the backend (and then the agent's threads): normal
+    b.reset(X0, RNG)
+    for _ in range(5):
+        b.apply(0.0)
+    assert set(seen) == {"fifo"} and b.priority_note == "SCHED_FIFO priority 50"
+    drv.faults[drv.reads + 1] = (0.5, 0.0)  # a stop: the priority goes back with the 0 V
+    with pytest.raises(RigStopped):
+        b.apply(0.0)
+    assert policy["now"] == "other"
+    b.reset(X0, RNG)
+    assert policy["now"] == "fifo"
+    b.close()
+    assert policy["now"] == "other"

@@ -60,3 +60,53 @@ def test_cli_rejects_bad_arguments(capsys):
     with pytest.raises(SystemExit, match="--rig must be"):
         main(["--rig", "usb"])
     assert main(["--rig", "emulator", "--points", "a,b"]) == 2
+
+
+# ---------------------------------------------------------------------------------------- signs (Quanser)
+
+
+def _quanser_card(monkeypatch, motor_dir=1, count_dir=-1, moves=True):
+    import math
+
+    from fake_hil import FakeCard, FakeHIL, SimClock
+
+    from ballbeam_env.backends import quanser, rig_realtime
+
+    clock = SimClock()
+    card = FakeCard(clock.now, motor_dir=motor_dir, count_dir=count_dir, theta=math.radians(-56.0))
+    if not moves:
+        card.motor_dir = 0  # the amplifier is off
+    monkeypatch.setattr(quanser, "_default_hil", lambda: FakeHIL(card))
+    monkeypatch.setattr(rig_realtime, "SYSTEM_CLOCK", clock)
+    monkeypatch.setattr("builtins.input", lambda message: "")
+    return card
+
+
+@pytest.mark.parametrize("motor_dir, count_dir", [(1, -1), (-1, -1), (1, 1), (-1, 1)])
+def test_signs_are_measured_by_a_small_bounded_move(monkeypatch, capsys, motor_dir, count_dir):
+    import math
+
+    card = _quanser_card(monkeypatch, motor_dir, count_dir)
+    assert main(["--rig", "quanser:q2_usb", "--signs"]) == 0
+    out = capsys.readouterr().out
+    assert f"rig options: quanser.motor_sign={motor_dir},quanser.encoder_sign={count_dir}" in out
+    assert max(abs(v) for _, v in card.writes) <= 1.0  # --volts
+    assert card.theta <= math.radians(-56.0 + 5.0)  # let back down near its stop
+    assert card.out == 0.0 and not card.started and not card.is_open
+
+
+def test_a_reversed_motor_is_caught_by_calibration(monkeypatch, capsys):
+    _quanser_card(monkeypatch, motor_dir=-1)  # a stock SRV02 with its motor leads swapped
+    code = main(["--rig", "quanser:q2_usb,quanser.motor_sign=1,quanser.encoder_sign=-1", "--signs"])
+    out, err = capsys.readouterr()
+    assert code == 1
+    assert "motor_sign: configured 1, measured -1" in err and "encoder_sign" not in err.split("wrong")[1]
+    assert "quanser.motor_sign=-1,quanser.encoder_sign=-1" in out
+
+
+def test_a_servo_that_does_not_move_gives_no_signs(monkeypatch, capsys):
+    card = _quanser_card(monkeypatch, moves=False)
+    assert main(["--rig", "quanser:q2_usb", "--signs"]) == 1
+    assert "moved less than 2 deg" in capsys.readouterr().err
+    assert card.out == 0.0
+    assert main(["--rig", "emulator", "--signs"]) == 2

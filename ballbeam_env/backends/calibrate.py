@@ -1,10 +1,18 @@
-"""Calibrate a rig's ball sensor: hold the ball at known positions, fit ``z = gain * raw + offset``.
+"""Calibrate a rig: its ball sensor (``z = gain * raw + offset``) and, on a Quanser rig, its signs.
 
 ::
 
+    python -m ballbeam_env.backends.calibrate --rig quanser:q2_usb --signs
     python -m ballbeam_env.backends.calibrate --rig quanser:q2_usb
     python -m ballbeam_env.backends.calibrate --rig serial:/dev/ttyACM0 --points -0.2,-0.1,0,0.1,0.2
 
+``--signs`` (Quanser only): with the beam resting on its lower stop, a small bounded test move
+(:mod:`~ballbeam_env.backends.calibrate_signs`: at most ``--volts`` V for 0.3 s, 15 deg) measures
+``motor_sign`` and ``encoder_sign`` and prints the options to use. Signs already given on the
+spec (``quanser:q2_usb,quanser.motor_sign=1,...``) are checked: a mismatch (a reversed motor, a
+reversed encoder) is reported and the tool exits with status 1.
+
+Ball sensor:
 The motor is held at 0 V throughout. At each prompt, hold the ball still at the position named
 (metres from the beam's centre, positive away from the servo; the ends are the ball against
 the end stops, about +-0.200 m on a BB01) and press Enter; the sensor is averaged for
@@ -113,6 +121,58 @@ def _raw_driver(spec: str) -> tuple[RigDriver, str, Callable[[], None]]:
     raise SystemExit(f"calibrate: --rig must be quanser:CARD, serial:PORT or emulator, got {spec!r}")
 
 
+def _signs(spec: str, volts: float) -> int:
+    """``--signs``: measure the motor and encoder signs of a Quanser rig; 0 if they agree with the spec's."""
+    import math
+
+    from ballbeam_env.backends import parse_rig_spec, rig_realtime
+    from ballbeam_env.backends.calibrate_signs import measure_signs, sign_mismatches
+    from ballbeam_env.backends.quanser import QuanserConfig, QuanserDriver
+
+    rig, options = parse_rig_spec(spec)
+    kind, _, arg = rig.partition(":")
+    if kind != "quanser" or not arg:
+        print(
+            "calibrate: --signs is for quanser:CARD rigs (a serial rig's firmware owns its signs)",
+            file=sys.stderr,
+        )
+        return 2
+    wanted = dict(options.get("quanser") or {})
+    raw = {
+        **wanted,
+        "motor_sign": 1,
+        "encoder_sign": 1,
+        "zero_encoder": False,
+        "encoder_offset": 0,
+        "amplifier_gain": 1.0,
+    }
+    board, _, ident = arg.partition(":")
+    driver = QuanserDriver(board, ident or "0", QuanserConfig.from_options(raw), lower_stop=0.0)
+    try:
+        driver.open()
+        input("let the beam rest on its lower stop (servo end down), keep clear of it, and press Enter ")
+        signs = measure_signs(driver, volts=volts, sleep=rig_realtime.SYSTEM_CLOCK.sleep)
+    except (DriverError, ValueError) as exc:
+        print(f"calibrate: {exc}", file=sys.stderr)
+        return 1
+    finally:
+        driver.close()
+    print(
+        f"a {'positive' if signs.motor_sign > 0 else 'negative'} DAC voltage lifted the servo by "
+        f"{math.degrees(signs.lift):.1f} deg; the counts went {'up' if signs.encoder_sign > 0 else 'down'}"
+    )
+    print(f"rig options: {signs.options()}")
+    bad = sign_mismatches(signs, wanted)
+    if bad:
+        print(
+            "calibrate: the configured signs are wrong (" + "; ".join(bad) + "): a reversed motor or "
+            "encoder; use the measured ones or rewire",
+            file=sys.stderr,
+        )
+        return 1
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
         prog="python -m ballbeam_env.backends.calibrate", description=__doc__.split("\n")[0]
@@ -124,7 +184,13 @@ def main(argv: list[str] | None = None) -> int:
         help="ball positions to hold, m, comma-separated",
     )
     ap.add_argument("--seconds", type=float, default=1.0, help="averaging time per point, s")
+    ap.add_argument("--signs", action="store_true", help="measure a Quanser rig's motor and encoder signs")
+    ap.add_argument(
+        "--volts", type=float, default=1.0, help="with --signs: the test move's DAC voltage (<= 3 V)"
+    )
     args = ap.parse_args(argv)
+    if args.signs:
+        return _signs(args.rig, args.volts)
     try:
         points = [float(p) for p in args.points.split(",")]
     except ValueError:
