@@ -47,3 +47,86 @@ def test_evaluate_runs_an_agent_on_the_emulator_and_stores_it_as_rig(tmp_path, m
     header, rows, comments = read_log(logs[0])
     assert header["backend"] == "rig" and [r["k"] for r in rows] == list(range(201))
     assert "@rig" in out  # the leaderboard labels rig runs
+
+
+def test_evaluate_on_a_quanser_card_finishes_every_episode_with_zero_volts_at_every_stop(
+    tmp_path, monkeypatch, capsys
+):
+    """The issue's Done-when: a multi-episode ``--backend rig --rig quanser:...`` evaluation on the
+    stricter fake card (simulated time), each episode a new backend on the same card."""
+    import math
+
+    from fake_hil import FakeCard, FakeHIL, SimClock
+
+    from ballbeam_env.backends import quanser, rig_realtime
+
+    clock = SimClock()
+    card = FakeCard(clock.now, theta=math.radians(-20.0), z=0.0)  # powered on mid-travel, counts 0 there
+
+    def hand(t):  # the operator: at each arming, roll the ball in from 6 cm to the centre, hold it, let go
+        t_arm = max((c[0] for c in card.log if c[1] == "watchdog_start"), default=t)
+        s = t - t_arm
+        if s < 0.5:
+            return 0.06
+        return 0.06 * (1 - (s - 0.5) / 0.3) if s < 0.8 else (0.0 if s < 1.6 else None)
+
+    card.hand = hand
+    monkeypatch.setattr(quanser, "_default_hil", lambda: FakeHIL(card))
+    monkeypatch.setattr(rig_realtime, "SYSTEM_CLOCK", clock)
+    quanser.forget_session_zeros()
+    monkeypatch.chdir(tmp_path)
+    db = tmp_path / "lb.sqlite"
+    spec = (
+        "quanser:q2_usb,quanser.motor_sign=1,quanser.encoder_sign=-1,u_max=3,ball_wait=5,realtime_priority=0"
+    )
+    argv = [
+        "--backend",
+        "rig",
+        "--rig",
+        spec,
+        "--agents",
+        "pid_lqr_hw",
+        "--scenarios",
+        "sine_hw",
+        "--seeds",
+        "0,1,2",
+        "--duration",
+        "2",
+        "--db",
+        str(db),
+        "--no-progress",
+        "--no-plots",
+    ]
+    try:
+        code = evaluate.main(argv)
+    finally:
+        quanser.forget_session_zeros()
+    out, err = capsys.readouterr()
+    assert code == 0, out + err
+    with Store(db, create=False) as store:
+        runs = store.runs()
+    assert len(runs) == 3 and {r["status"] for r in runs} == {"completed"}, [
+        (r["status"], r["stop_reason"]) for r in runs
+    ]
+    assert {r["backend"] for r in runs} == {"rig"}
+    # one card, opened once per episode; the encoder zeroed once, at the lower stop, before the first
+    assert card.opens == 3 and [c[1] for c in card.log].count("set_encoder_counts") == 1
+    # every stop (each run's end, the homing's end) writes 0 V before the watchdog stops; every close too
+    names = [c[1] for c in card.log]
+    stops = [i for i, n in enumerate(names) if n == "watchdog_stop"]
+    assert len(stops) == 4
+    for i in stops:
+        last_write = max(j for j in range(i) if names[j] == "write_analog")
+        assert card.log[last_write][2][1] == 0.0
+    closes = [i for i, n in enumerate(names) if n == "close"]
+    assert len(closes) == 3 and all(
+        card.log[max(j for j in range(i) if names[j] == "write_analog")][2][1] == 0.0 for i in closes
+    )
+    assert not card.expired and card.out == 0.0
+    logs = sorted((tmp_path / "runs" / "rig").glob("rig_*.csv"))
+    assert len(logs) == 3
+    for path in logs:
+        _, rows, comments = read_log(path)
+        run = [r for r in rows if r["phase"] == "run"]
+        assert [r["k"] for r in run] == list(range(201)) and run[-1]["u_sent"] == 0.0
+        assert any(c.startswith("stop reason=closed") for c in comments)

@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import dataclasses
 import gc
+import itertools
 import json
 import math
 import os
@@ -68,6 +69,8 @@ from ballbeam_env.backends.rig_realtime import Clock, RealtimePriority, TickStat
 from ballbeam_env.backends.rig_signals import SignalGuard, register_for_exit, unregister_for_exit
 from ballbeam_env.backends.rig_start_pose import PoseIO, StartPoseMove
 from ballbeam_env.params import _check_range
+
+_RUN_NUMBERS = itertools.count(1)  # run logs of this process
 
 __all__ = [
     "RigConfig",
@@ -415,7 +418,8 @@ class RigBackend(Backend):
     def _open_log(self, x0: NDArray) -> None:
         cfg = self.config
         stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%S")
-        path = Path(cfg.log_dir).resolve() / f"rig_{stamp}_{os.getpid()}_{self._runs:03d}.csv"
+        # numbered across the process: each episode of an evaluation builds a new backend
+        path = Path(cfg.log_dir).resolve() / f"rig_{stamp}_{os.getpid()}_{next(_RUN_NUMBERS):03d}.csv"
         header = {
             "backend": "rig",
             "started_utc": datetime.now(timezone.utc).isoformat(timespec="milliseconds"),

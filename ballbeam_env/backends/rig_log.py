@@ -29,6 +29,7 @@ _HEADER = "# ballbeam rig run "
 
 class RunLog:
     """One run's CSV log, written as it goes and flushed at least every ``interval`` seconds.
+    A log never replaces an existing file.
 
     The file holds a JSON header line, one row of :data:`LOG_COLUMNS` per sample and ``#``
     comment lines (the stop reason, the summary).
@@ -39,7 +40,7 @@ class RunLog:
     ):
         path.parent.mkdir(parents=True, exist_ok=True)
         self.path = path
-        self._f = open(path, "w", newline="", buffering=1 << 16)  # noqa: SIM115 - closed in close()
+        self._f = open(path, "x", newline="", buffering=1 << 16)  # noqa: SIM115 - closed in close()
         self._w = csv.writer(self._f)
         self._interval = interval
         self._now = now

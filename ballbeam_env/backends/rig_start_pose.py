@@ -79,7 +79,9 @@ class StartPoseMove:
         self.k += 1
         self.tick += self.dt
         self.io.wait(self.tick)
-        return self.io.sample()
+        y = self.io.sample()
+        self.contact.place(float(y[0]))  # the ball may be rolled in while the servo still moves
+        return y
 
     def _servo(self, theta0: float, y: NDArray) -> NDArray:
         cfg = self.cfg
@@ -103,7 +105,6 @@ class StartPoseMove:
         held = 0.0
         for _ in range(int(math.ceil(cfg.ball_wait / self.dt)) + 2):  # bounded: ball_wait
             y = self._hold(theta0, y)
-            self.contact.place(float(y[0]))
             present = self.contact.seen and abs(y[0] - z0) <= cfg.ball_tolerance
             held = held + self.dt if present else 0.0
             if held >= cfg.ball_settle:
