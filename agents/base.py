@@ -1,4 +1,4 @@
-"""The agent protocol, the registry of agent classes, and ``make`` / ``available``.
+"""The agent protocol, the context an agent may know, and the registry of agent classes.
 
 Every agent, classical or learned, has stable-baselines3's signature::
 
@@ -16,29 +16,22 @@ import copy
 import dataclasses
 import math
 import warnings
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any, ClassVar
 
 import numpy as np
-import yaml
 from numpy.typing import NDArray
 
-from ballbeam_configs import config_path
 from ballbeam_env.config import EnvConfig, ObservationSpec
-from ballbeam_env.params import ConfigError, PlantParams, ScoreParams
+from ballbeam_env.params import PlantParams, ScoreParams
 
 __all__ = [
     "Agent",
     "ClassicalAgent",
     "AgentContext",
     "register_agent",
-    "agent_classes",
-    "available",
-    "make",
-    "load_preset",
-    "config_dir",
+    "registered",
 ]
 
 
@@ -93,10 +86,9 @@ def register_agent(kind: str) -> Callable[[type[ClassicalAgent]], type[Classical
     return deco
 
 
-def agent_classes() -> dict[str, type[ClassicalAgent]]:
-    """Registered agent classes by kind."""
-    _import_builtin()
-    return {k: v[0] for k, v in _REGISTRY.items()}
+def registered() -> dict[str, tuple[type[ClassicalAgent], type]]:
+    """The registered ``kind -> (agent class, config class)`` (a copy; see :mod:`agents.presets`)."""
+    return dict(_REGISTRY)
 
 
 class ClassicalAgent(Agent):
@@ -193,88 +185,3 @@ def _first_flag(flags: Any) -> bool:
     if type(flags) is np.ndarray:
         return bool(flags.item(0))
     return bool(np.asarray(flags).reshape(-1)[0])
-
-
-# ---------------------------------------------------------------------------- presets
-def config_dir() -> Path:
-    """The folder of agent presets: ``$BALLBEAM_CONFIGS/agents`` or the shipped ``configs/agents``."""
-    return config_path("agents")
-
-
-def available() -> list[str]:
-    """Names of the agent presets (the files ``configs/agents/*.yaml``)."""
-    d = config_dir()
-    return sorted(p.stem for p in d.glob("*.yaml")) if d.is_dir() else []
-
-
-def load_preset(name: str) -> dict[str, Any]:
-    """Read a preset file: ``{"agent": kind, "params": {...}, "safety": {...} or false, ...}``."""
-    names = available()
-    if name not in names:
-        raise ConfigError(f"unknown agent {name!r}; available: {names}")
-    path = config_dir() / f"{name}.yaml"
-    try:
-        data = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"{path}: malformed YAML: {exc}") from None
-    if not isinstance(data, Mapping) or "agent" not in data:
-        raise ConfigError(f"{path}: a preset must be a mapping with an 'agent' key")
-    allowed = {"agent", "description", "params", "safety"}
-    unknown = sorted(set(data) - allowed)
-    if unknown:
-        raise ConfigError(f"{path}: unknown key(s) {unknown}; allowed: {sorted(allowed)}")
-    return dict(data)
-
-
-def _import_builtin() -> None:
-    # Importing the modules registers their classes.
-    import agents.classical  # noqa: F401
-
-
-def make(
-    name: str,
-    context: AgentContext | None = None,
-    safety: bool | Mapping[str, Any] = True,
-    **overrides: Any,
-) -> Agent:
-    """Build the agent of preset ``name``, behind the CBF safety filter unless ``safety=False``.
-
-    Parameters
-    ----------
-    name : str
-        A preset of :func:`available`.
-    context : AgentContext, optional
-        Plant parameters and observation layout (default: the env's defaults).
-    safety : bool or Mapping
-        ``False`` for no filter; a mapping overrides the preset's filter settings.
-    **overrides
-        Fields of the agent's config; unknown fields are an error.
-    """
-    _import_builtin()
-    preset = load_preset(name)
-    kind = preset["agent"]
-    if kind not in _REGISTRY:
-        raise ConfigError(f"preset {name!r} names agent class {kind!r}; known: {sorted(_REGISTRY)}")
-    cls, cfg_cls = _REGISTRY[kind]
-    params = dict(preset.get("params") or {})
-    params.update(overrides)
-    fields = {f.name for f in dataclasses.fields(cfg_cls)}
-    unknown = sorted(set(params) - fields)
-    if unknown:
-        raise ConfigError(f"unknown field(s) {unknown} for agent {name!r}; allowed: {sorted(fields)}")
-    try:
-        cfg = cfg_cls(**params)
-    except TypeError as exc:
-        raise ConfigError(f"agent {name!r}: {exc}") from None
-    ctx = context if context is not None else AgentContext()
-    agent: Agent = cls(cfg, ctx)
-    agent.name = name
-    preset_safety = preset.get("safety", {})
-    if safety is False or preset_safety is False and safety is True:
-        return agent
-    from agents.safety import SafetyFilter
-
-    sopts = dict(preset_safety or {})
-    if isinstance(safety, Mapping):
-        sopts.update(safety)
-    return SafetyFilter(agent, ctx, **sopts)

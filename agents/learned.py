@@ -47,7 +47,7 @@ MODEL_FILE = "model.zip"
 
 def make_base_agent(name: str, env_config: EnvConfig) -> Agent:
     """The classical agent under a residual policy (no safety filter: it would hide the correction)."""
-    from agents.base import available, make
+    from agents.presets import available, make
 
     known = available()
     if name not in known:

@@ -199,7 +199,7 @@ def parse_agent(spec: str, known: list[str] | None = None) -> AgentSpec:
             config["source_sha256"] = hashlib.sha256(Path(src).read_bytes()).hexdigest()
         return AgentSpec(name=spec, kind="callable", target=spec, config=config)
     if spec in known:
-        from agents.base import load_preset
+        from agents.presets import load_preset
 
         return AgentSpec(
             name=spec,

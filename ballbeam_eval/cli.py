@@ -170,7 +170,7 @@ def _plot_parser() -> argparse.ArgumentParser:
 
 def _list() -> None:
     import agents
-    from agents.base import load_preset
+    from agents.presets import load_preset
     from ballbeam_eval.scenarios import resolve_scenarios
 
     print("agents (presets in configs/agents/):")

@@ -221,7 +221,7 @@ def bench_episode(repeats: int, reference: str = "sine") -> dict[str, Any]:
     """One 90 s episode of the pid_lqr agent (behind its CBF filter) on ``reference``."""
     env = gym.make("BallBeam-v0", reference=reference)
     try:
-        from agents.base import AgentContext, make
+        from agents import AgentContext, make
 
         agent = make("pid_lqr", AgentContext.from_env_config(env.unwrapped.config))
         label = "pid_lqr (agents.make, CBF safety filter on)"
