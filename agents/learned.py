@@ -1,7 +1,7 @@
 """Policies trained by ``train.py`` (stable-baselines3) behind the agents' ``predict`` protocol.
 
 >>> import agents, gymnasium as gym
->>> agent = agents.load("pretrained/ppo")            # or "runs/ppo-0", "sac:runs/sac-0", a model.zip
+>>> agent = agents.load("pretrained/ppo")            # or "runs/ppo-0", "sac:runs/sac-0"
 >>> env = gym.make("BallBeam-v0", **{**agent.env_kwargs, "reference": "sine"})
 >>> obs, info = env.reset(seed=0)
 >>> action, _ = agent.predict(obs, deterministic=True)   # volts, shape (1,)
@@ -11,6 +11,9 @@ The agent takes the env's own observation: the features the policy was trained o
 action in [-1, 1] is turned back into volts (for residual policies, added to the classical agent's).
 ``agent.env_kwargs`` holds the ``BallBeam-v0`` settings it expects (observation, plant, noise); the
 horizon and start are left at the course's.
+
+Loading unpickles nothing (:mod:`agents.model_file`); a plain stable-baselines3 ``model.zip``
+needs ``agents.load(path, trusted=True)``, because SB3's own loader unpickles its data entries.
 """
 
 from __future__ import annotations
@@ -27,7 +30,16 @@ from numpy.typing import NDArray
 
 from agents.base import Agent, AgentContext
 from agents.features import LayoutError, Normalizer, PolicyInterface
-from agents.run_record import ALGOS, NORM_FILE, RUN_FILE, ModelFileError, read_run_record
+from agents.model_file import MODEL_JSON, MODEL_PT, UNSAFE_ZIP, load_policy
+from agents.run_record import (
+    ALGOS,
+    NORM_FILE,
+    RUN_FILE,
+    ModelFileError,
+    RunRecord,
+    read_json,
+    read_run_record,
+)
 from ballbeam_env.config import EnvConfig, ObservationSpec
 from ballbeam_env.params import ConfigError
 
@@ -39,10 +51,12 @@ __all__ = [
     "ALGOS",
     "RUN_FILE",
     "MODEL_FILE",
+    "MODEL_JSON",
+    "MODEL_PT",
     "NORM_FILE",
 ]
 
-MODEL_FILE = "model.zip"
+MODEL_FILE = "model.zip"  # a stable-baselines3 zip: loaded only with trusted=True
 
 
 def make_base_agent(name: str, env_config: EnvConfig) -> Agent:
@@ -60,8 +74,8 @@ class LearnedAgent(Agent):
 
     Parameters
     ----------
-    model : stable_baselines3.common.base_class.BaseAlgorithm
-        The trained model; only ``model.predict`` is used.
+    model : stable_baselines3.common.policies.BasePolicy or BaseAlgorithm
+        The trained policy (or an SB3 model); only ``model.predict(x, deterministic=...)`` is used.
     algo : str
         ``"ppo"``, ``"sac"`` or ``"td3"``.
     interface : agents.features.PolicyInterface
@@ -152,7 +166,8 @@ class LearnedAgent(Agent):
 
 # ---------------------------------------------------------------------------- loading
 def _zip_algo(path: Path) -> str | None:
-    """The algorithm that wrote an SB3 model zip, from its policy class's module."""
+    """The algorithm that wrote an SB3 model zip, from its policy class's module (read as JSON text,
+    never unpickled)."""
     try:
         with zipfile.ZipFile(path) as zf:
             data = json.loads(zf.read("data").decode())
@@ -169,32 +184,125 @@ def _zip_algo(path: Path) -> str | None:
     return None
 
 
-def _resolve(path: Path) -> tuple[Path, Path]:
-    """(model file, run folder) for a run folder, a ``best/`` folder or a model zip."""
+def _resolve(path: Path) -> tuple[Path, Path, bool]:
+    """(model folder or zip, run folder, safe) for a run folder, a ``best/`` folder or a model file.
+
+    A folder's safe model (``model.json`` + ``model.pt``) is preferred to an SB3 ``model.zip``, its
+    ``best/`` model to its final one.
+    """
     if path.is_dir():
-        if (path / "best" / MODEL_FILE).is_file():
-            return path / "best" / MODEL_FILE, path
-        if (path / MODEL_FILE).is_file():
-            return path / MODEL_FILE, path if (path / RUN_FILE).is_file() else path.parent
+        for folder in (path / "best", path):
+            if (folder / MODEL_JSON).is_file():
+                return folder, path if folder != path or (path / RUN_FILE).is_file() else path.parent, True
+            if (folder / MODEL_FILE).is_file():
+                run = path if folder != path or (path / RUN_FILE).is_file() else path.parent
+                return folder / MODEL_FILE, run, False
         raise ModelFileError(
-            f"{path} holds no trained model ({MODEL_FILE} or best/{MODEL_FILE}); is it a train.py run folder?"
+            f"{path} holds no trained model ({MODEL_JSON} + {MODEL_PT}, best/{MODEL_JSON}, or a "
+            f"stable-baselines3 {MODEL_FILE}); is it a train.py run folder?"
         )
     if path.is_file():
         run = path.parent if (path.parent / RUN_FILE).is_file() else path.parent.parent
-        return path, run
+        if path.name in (MODEL_JSON, MODEL_PT):
+            return path.parent, run, True
+        return path, run, False
     raise ModelFileError(f"no such model file or run folder: {path}")
 
 
+def _load_sb3_zip(path: Path, algo: str, device: str) -> Any:
+    """A stable-baselines3 zip through SB3's own ``load``: this unpickles; trusted files only."""
+    from stable_baselines3 import PPO, SAC, TD3
+
+    cls = {"ppo": PPO, "sac": SAC, "td3": TD3}[algo]
+    custom = {"learning_rate": 0.0, "lr_schedule": lambda _: 0.0, "clip_range": lambda _: 0.0}
+    try:
+        return cls.load(str(path), device=device, custom_objects=custom)
+    except Exception as exc:  # noqa: BLE001 - SB3 raises many kinds on a corrupt or foreign zip
+        raise ModelFileError(f"{path}: cannot load as a {algo.upper()} model: {exc}") from None
+
+
+def _parse_spec(path: str | Path, algo: str | None) -> tuple[str, str | None]:
+    """``"ppo:PATH"`` or a path, and the asked algorithm, checked."""
+    spec = str(path)
+    head, sep, rest = spec.partition(":")
+    if sep and head.lower() in ALGOS:
+        if algo is not None and algo.lower() != head.lower():
+            raise ModelFileError(f"{spec!r} names {head} but algo={algo!r} was asked")
+        return rest, head.lower()
+    if algo is not None and algo.lower() not in ALGOS:
+        raise ModelFileError(f"unknown algorithm {algo!r}; allowed: {list(ALGOS)}")
+    return spec, algo.lower() if algo else None
+
+
+def _policy(target: Path, safe: bool, record: RunRecord, asked: str | None, trusted: bool, device: str):
+    """The policy (or SB3 model) at ``target``, checked against the run record and the asked algorithm."""
+    run_file = f"its run's {RUN_FILE}"
+    if safe:
+        policy, mrec = load_policy(target, device)
+        found, size = mrec.algo, mrec.observation_size
+        if mrec.action_bound != record.interface.action_bound:
+            raise ModelFileError(
+                f"{target / MODEL_JSON}: action bound {mrec.action_bound}, but {run_file} interface "
+                f"gives {record.interface.action_bound}"
+            )
+    else:
+        found = _zip_algo(target)
+        if not trusted:
+            raise ModelFileError(UNSAFE_ZIP.format(path=target))
+    if found is not None and found != record.algo:
+        raise ModelFileError(
+            f"{target} holds a {found.upper()} model but {run_file} records {record.algo.upper()}"
+        )
+    found = found or record.algo
+    if asked is not None and found != asked:
+        raise ModelFileError(
+            f"{target} holds a {found.upper()} model, not {asked.upper()} as asked (use {found}:PATH)"
+        )
+    if not safe:
+        policy = _load_sb3_zip(target, found, device)
+        size = policy.observation_space.shape[0]
+    if size != record.interface.size:
+        d = record.data["interface"]
+        raise ModelFileError(
+            f"{target}: the policy takes {size} inputs, but the observation layout "
+            f"of its run ({d['observation']!r}, {d['preview_points']} preview points over "
+            f"{d['preview_horizon']} s, stride {d['preview_stride']}) gives {record.interface.size}"
+        )
+    return policy, found
+
+
+def _normalizer(folder: Path, record: RunRecord) -> Normalizer | None:
+    if not record.normalize_obs:
+        return None
+    norm_file = folder / NORM_FILE
+    if not norm_file.is_file():
+        raise ModelFileError(f"{folder}: its run normalises observations but {norm_file} is missing")
+    try:
+        return Normalizer.from_dict(
+            read_json(norm_file, "normalisation file"), record.interface.size, str(norm_file)
+        )
+    except LayoutError as exc:
+        raise ModelFileError(f"{norm_file}: {exc}") from None
+
+
 def load(
-    path: str | Path, algo: str | None = None, safety: bool | Mapping[str, Any] = False, device: str = "cpu"
+    path: str | Path,
+    algo: str | None = None,
+    safety: bool | Mapping[str, Any] = False,
+    device: str = "cpu",
+    trusted: bool = False,
 ) -> Agent:
     """Load a policy trained by ``train.py`` as an agent with the ``predict`` protocol.
+
+    Nothing is unpickled: the policy is rebuilt from the run's ``run.json`` and the model's
+    ``model.json`` (validated JSON) and its weights read from ``model.pt`` with ``weights_only``
+    (:mod:`agents.model_file`).
 
     Parameters
     ----------
     path : str or Path
-        A run folder (its ``best/`` model if there is one, else its final ``model.zip``), a model
-        zip inside one, or ``"ppo:PATH"`` / ``"sac:PATH"`` / ``"td3:PATH"``.
+        A run folder (its ``best/`` model if there is one, else its final model), a model folder
+        or file inside one, or ``"ppo:PATH"`` / ``"sac:PATH"`` / ``"td3:PATH"``.
     algo : str, optional
         The algorithm the file must hold (also given by the ``algo:`` prefix).
     safety : bool or Mapping
@@ -202,78 +310,35 @@ def load(
         the filter's options.
     device : str
         Torch device for the policy.
+    trusted : bool
+        Also load a plain stable-baselines3 ``model.zip`` (runs saved before the safe format, or
+        made elsewhere) through SB3's ``load``. **That unpickles the zip's data entries, which can
+        run any code the file's author chose.** Only for files you made or trust; without it such
+        a zip is refused with a :class:`ModelFileError`.
 
     Raises
     ------
     ModelFileError
-        Missing or corrupt files, or a model of another algorithm or observation layout than
-        asked or than its run records (the message names both).
+        Missing, corrupt or (without ``trusted``) unsafe files, or a model of another algorithm or
+        observation layout than asked or than its run records (the message names both).
     """
-    spec = str(path)
-    head, sep, rest = spec.partition(":")
-    if sep and head.lower() in ALGOS:
-        if algo is not None and algo.lower() != head.lower():
-            raise ModelFileError(f"{spec!r} names {head} but algo={algo!r} was asked")
-        algo, path = head.lower(), rest
-    elif algo is not None and algo.lower() not in ALGOS:
-        raise ModelFileError(f"unknown algorithm {algo!r}; allowed: {list(ALGOS)}")
-    algo = algo.lower() if algo else None
-    model_path, run_dir = _resolve(Path(path))
+    path, asked = _parse_spec(path, algo)
+    target, run_dir, safe = _resolve(Path(path))
     run_file = run_dir / RUN_FILE
     if not run_file.is_file():
         raise ModelFileError(
-            f"{model_path}: no {RUN_FILE} in {run_dir}; a train.py run folder keeps one "
+            f"{target}: no {RUN_FILE} in {run_dir}; a train.py run folder keeps one "
             "beside its model (it records the algorithm, features and env)"
         )
     record = read_run_record(run_file)
-    meta, iface, env_kwargs = record.data, record.interface, record.env_kwargs
-    desc = meta["interface"]
-    run_algo = record.algo
-    file_algo = _zip_algo(model_path)
-    if file_algo is not None and file_algo != run_algo:
-        raise ModelFileError(
-            f"{model_path} holds a {file_algo.upper()} model but its run {run_file} "
-            f"records {str(run_algo).upper()}"
-        )
-    found = file_algo or run_algo
-    if algo is not None and found != algo:
-        raise ModelFileError(
-            f"{model_path} holds a {str(found).upper()} model, not {algo.upper()} as asked "
-            f"(use {found}:{path})"
-        )
-    algo = found
-
-    from stable_baselines3 import PPO, SAC, TD3
-
-    cls = {"ppo": PPO, "sac": SAC, "td3": TD3}[algo]
-    custom = {"learning_rate": 0.0, "lr_schedule": lambda _: 0.0, "clip_range": lambda _: 0.0}
-    try:
-        model = cls.load(str(model_path), device=device, custom_objects=custom)
-    except Exception as exc:  # SB3 raises many kinds on a corrupt or foreign zip
-        raise ModelFileError(f"{model_path}: cannot load as a {algo.upper()} model: {exc}") from None
-    shape = tuple(model.observation_space.shape)
-    if shape != (iface.size,):
-        raise ModelFileError(
-            f"{model_path}: the policy takes {shape[0] if shape else shape} inputs, but the observation layout "
-            f"of its run ({desc['observation']!r}, {desc['preview_points']} preview points over "
-            f"{desc['preview_horizon']} s, stride {desc['preview_stride']}) gives {iface.size}"
-        )
-    normalizer = None
-    norm_file = model_path.parent / NORM_FILE
-    if record.normalize_obs:
-        try:
-            normalizer = Normalizer.from_dict(json.loads(norm_file.read_text()), iface.size, str(norm_file))
-        except OSError:
-            raise ModelFileError(
-                f"{model_path}: its run normalises observations but {norm_file} is missing"
-            ) from None
-        except (ValueError, LayoutError) as exc:
-            raise ModelFileError(f"{norm_file}: {exc}") from None
-    base = None
-    if record.residual:
-        base = make_base_agent(record.residual, EnvConfig.from_kwargs(**env_kwargs))
-    name = record.name or f"{algo}:{Path(path)}"
-    agent: Agent = LearnedAgent(model, algo, iface, normalizer, base, env_kwargs, name=name, meta=meta)
+    policy, found = _policy(target, safe, record, asked, trusted, device)
+    normalizer = _normalizer(target if safe else target.parent, record)
+    env_kwargs = record.env_kwargs
+    base = make_base_agent(record.residual, EnvConfig.from_kwargs(**env_kwargs)) if record.residual else None
+    name = record.name or f"{found}:{Path(path)}"
+    agent: Agent = LearnedAgent(
+        policy, found, record.interface, normalizer, base, env_kwargs, name=name, meta=record.data
+    )
     if safety:
         from agents.safety import SafetyFilter
 

@@ -56,6 +56,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--eval-episodes", type=int, default=None, help="validation runs per evaluation")
     p.add_argument("--resume", action="store_true", help="continue the interrupted run in --out")
     p.add_argument("--force", action="store_true", help="overwrite a different run in --out")
+    p.add_argument(
+        "--trust-model",
+        action="store_true",
+        help="resume a checkpoint saved as stable-baselines3 pickles (model.zip, vecnormalize.pkl): "
+        "unpickling runs any code the files hold, so only for checkpoints you made or trust",
+    )
     p.add_argument("--threads", type=int, default=1, help="torch threads of the learner")
     p.add_argument("--device", default="cpu", help="torch device")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -85,6 +91,7 @@ def main(argv: list[str] | None = None) -> int:
         progress=not args.no_progress,
         threads=args.threads,
         device=args.device,
+        trust_model=args.trust_model,
         argv=list(argv) if argv is not None else sys.argv[1:],
     )
     try:

@@ -5,17 +5,23 @@ A run folder holds::
     run.json             algorithm, seed, command line, versions, git commit, policy interface,
                          env settings, status, timesteps done, best validation score, wall time
     config.yaml          the resolved config (every default written out)
-    model.zip            the final policy (normalization.json beside it: observation statistics)
-    best/                the best policy on the validation runs (model.zip, normalization.json, score.json)
-    checkpoint/          the last checkpoint, for --resume (model, VecNormalize, replay buffer, state)
+    model.json, model.pt the final policy (agents.model_file; normalization.json beside it)
+    best/                the best policy on the validation runs (model files, normalization.json, score.json)
+    checkpoint/          the last checkpoint, for --resume (ballbeam_train.checkpoint)
     evaluations.csv      one row per periodic course evaluation
     tb/                  TensorBoard logs
+
+:func:`train` reads as three steps: :func:`plan_run` checks every input and the folder and
+writes nothing; :func:`start_run` builds the envs and the model (restoring a checkpoint) and
+only then marks the folder ``running``; :func:`run_training` learns and :func:`report` says how
+it ended. Nothing in a run folder is unpickled (``--trust-model`` resumes an old SB3 checkpoint).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import platform
 import shlex
@@ -23,15 +29,17 @@ import shutil
 import subprocess
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import yaml
 
 import ballbeam_env
-from agents.features import Normalizer
-from agents.learned import MODEL_FILE, NORM_FILE, RUN_FILE, LearnedAgent, make_base_agent
+from agents.features import Normalizer, PolicyInterface
+from agents.learned import LearnedAgent, make_base_agent
+from agents.model_file import MODEL_JSON, MODEL_PT, save_model
+from agents.run_record import NORM_FILE, RUN_FILE, ModelFileError, read_json
 from ballbeam_env.params import ConfigError
 from ballbeam_train.callbacks import (
     CheckpointCallback,
@@ -41,14 +49,35 @@ from ballbeam_train.callbacks import (
     TrainingDiverged,
     params_finite,
 )
-from ballbeam_train.config import ResidualSettings, TrainConfig, linear_schedule, load_config
+from ballbeam_train.checkpoint import (
+    CKPT,
+    LEGACY_MODEL,
+    LEGACY_REPLAY,
+    LEGACY_VECNORM,
+    CheckpointState,
+    inspect_checkpoint,
+    restore_checkpoint_model,
+    restore_replay_buffer,
+    restore_vecnormalize,
+    write_checkpoint,
+)
+from ballbeam_train.config import EvalSettings, ResidualSettings, TrainConfig, linear_schedule, load_config
 from ballbeam_train.envs import agent_env_kwargs, make_interface, make_vec_env
 
-__all__ = ["RunOptions", "train", "RunFolderError", "EXIT_OK", "EXIT_INTERRUPTED", "EXIT_DIVERGED"]
+__all__ = [
+    "RunOptions",
+    "RunPlan",
+    "plan_run",
+    "train",
+    "RunFolderError",
+    "EXIT_OK",
+    "EXIT_INTERRUPTED",
+    "EXIT_DIVERGED",
+]
 
 EXIT_OK, EXIT_DIVERGED, EXIT_INTERRUPTED = 0, 3, 130
 CONFIG_FILE = "config.yaml"
-CKPT = "checkpoint"
+MAX_SEED = 2**32 - 1  # numpy's and SB3's seeds
 
 
 class RunFolderError(ConfigError):
@@ -75,6 +104,7 @@ class RunOptions:
     progress: bool = True
     threads: int = 1
     device: str = "cpu"
+    trust_model: bool = False
     argv: list[str] | None = None
 
 
@@ -99,12 +129,18 @@ def resolve_config(opts: RunOptions) -> TrainConfig:
         if scale is not None:
             data["scale"] = scale
         cfg = cfg.with_ballbeam(residual=ResidualSettings.from_mapping(data))
-    ev = cfg.ballbeam.eval
-    if opts.eval_freq is not None:
-        ev = dataclasses.replace(ev, freq=max(1, opts.eval_freq))
-    if opts.eval_episodes is not None:
-        ev = dataclasses.replace(ev, episodes=max(1, opts.eval_episodes))
-    cfg = cfg.with_ballbeam(eval=ev)
+    ev = dataclasses.asdict(cfg.ballbeam.eval)
+    for flag, key, value in (
+        ("--eval-freq", "freq", opts.eval_freq),
+        ("--eval-episodes", "episodes", opts.eval_episodes),
+    ):
+        if value is not None:
+            try:  # the same check as the config file's ballbeam.eval (no clamping)
+                EvalSettings.from_mapping({**ev, key: value})
+            except ConfigError as exc:
+                raise ConfigError(f"{flag} {value}: {exc}") from None
+            ev[key] = value
+    cfg = cfg.with_ballbeam(eval=EvalSettings.from_mapping(ev))
     if cfg.algo == "ppo":
         n_steps = cfg.hyperparams.get("n_steps", 2048)
         batch = cfg.hyperparams.get("batch_size", 64)
@@ -167,18 +203,21 @@ def check_out_folder(out: Path, identity: dict[str, Any], resume: bool, force: b
         if resume:
             raise RunFolderError(f"--resume: {out} is empty; there is no run to resume")
         return None
-    old = None
-    if run_file.is_file():
-        try:
-            old = json.loads(run_file.read_text())
-        except ValueError:
-            old = None
     if force and not resume:
         return None
-    if old is None:
+    if not run_file.is_file():
         raise RunFolderError(
             f"--out {out} is not empty and holds no train.py run; choose another folder "
             "or pass --force to overwrite it"
+        )
+    try:
+        old = read_json(run_file, "run record")
+    except ModelFileError as exc:
+        raise RunFolderError(f"--out {out}: {exc}; nothing was changed (--force starts over)") from None
+    if not isinstance(old, dict):
+        raise RunFolderError(
+            f"--out {out}: {run_file} is not a run record (a JSON {type(old).__name__}, not an object); "
+            "nothing was changed (--force starts over)"
         )
     old_id = {k: old.get(k) for k in identity}
     if old_id != identity:
@@ -196,14 +235,12 @@ def check_out_folder(out: Path, identity: dict[str, Any], resume: bool, force: b
             f"{old.get('n_timesteps')} timesteps); pass --resume to continue it or --force "
             "to start over"
         )
-    if not (out / CKPT / MODEL_FILE).is_file():
-        raise RunFolderError(f"--resume: {out} has no checkpoint ({CKPT}/{MODEL_FILE}) to resume from")
     return old
 
 
 def _clear_run(out: Path) -> None:
     """Remove a previous run's files from ``out`` (``--force``)."""
-    for name in (RUN_FILE, CONFIG_FILE, MODEL_FILE, NORM_FILE, "evaluations.csv"):
+    for name in (RUN_FILE, CONFIG_FILE, MODEL_JSON, MODEL_PT, LEGACY_MODEL, NORM_FILE, "evaluations.csv"):
         p = out / name
         if p.is_file():
             p.unlink()
@@ -214,19 +251,11 @@ def _clear_run(out: Path) -> None:
 
 
 def _policy_kwargs(cfg: TrainConfig) -> dict[str, Any]:
-    import torch.nn as nn
+    from agents.model_file import _torch_activations
 
-    acts = {
-        "tanh": nn.Tanh,
-        "relu": nn.ReLU,
-        "elu": nn.ELU,
-        "leaky_relu": nn.LeakyReLU,
-        "gelu": nn.GELU,
-        "silu": nn.SiLU,
-    }
     pk = {k: (dict(v) if isinstance(v, dict) else v) for k, v in cfg.policy_kwargs.items()}
     if "activation_fn" in pk:
-        pk["activation_fn"] = acts[pk["activation_fn"]]
+        pk["activation_fn"] = _torch_activations()[pk["activation_fn"]]
     return pk
 
 
@@ -246,224 +275,338 @@ def _hyperparams(cfg: TrainConfig) -> dict[str, Any]:
     return hp
 
 
-def train(opts: RunOptions) -> int:
-    """Run (or resume) one training; returns the exit code (0, 3 diverged, 130 interrupted)."""
+# ---------------------------------------------------------------------------- 1. plan
+def _check_device(device: str) -> None:
+    """A torch device this machine has (``auto`` lets SB3 choose); :class:`ConfigError` otherwise."""
+    if device == "auto":
+        return
     import torch
-    from stable_baselines3 import PPO, SAC, TD3
-    from stable_baselines3.common.utils import set_random_seed
-    from stable_baselines3.common.vec_env import VecNormalize
 
-    algo_cls = {"ppo": PPO, "sac": SAC, "td3": TD3}[opts.algo]
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError, ValueError):
+        raise ConfigError(
+            f"--device {device!r} is not a torch device; allowed: cpu, cuda, cuda:N, mps, auto"
+        ) from None
+    available = {
+        "cpu": True,
+        "cuda": torch.cuda.is_available(),
+        "mps": bool(getattr(torch.backends, "mps", None)) and torch.backends.mps.is_available(),
+    }
+    if not available.get(dev.type, False):
+        raise ConfigError(f"--device {device!r}: this machine has no such device; use cpu")
+
+
+def _check_options(opts: RunOptions) -> None:
+    """The command-line values the config does not check."""
+    seed = opts.seed
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= MAX_SEED:
+        raise ConfigError(f"--seed {seed}; allowed an integer in [0, {MAX_SEED}]")
+    if isinstance(opts.threads, bool) or not isinstance(opts.threads, int) or opts.threads < 1:
+        raise ConfigError(f"--threads {opts.threads}; allowed an integer >= 1")
+    _check_device(opts.device)
+
+
+@dataclass
+class RunPlan:
+    """A checked run, before anything is written: the config, the folder, what is resumed."""
+
+    opts: RunOptions
+    cfg: TrainConfig
+    out: Path
+    identity: dict[str, Any]
+    old: dict[str, Any] | None  # the record of the run being resumed
+    checkpoint: CheckpointState | None
+    iface: PolicyInterface
+    env_kwargs: dict[str, Any]  # the env the trained agent expects
+    residual: str | None
+    argv: list[str] = field(default_factory=list)
+
+    @property
+    def command(self) -> str:
+        return "python train.py " + " ".join(shlex.quote(a) for a in self.argv)
+
+
+def plan_run(opts: RunOptions) -> RunPlan:
+    """Check the options, the config and ``--out`` (and its checkpoint on ``--resume``); write nothing."""
+    _check_options(opts)
     cfg = resolve_config(opts)
     out = Path(opts.out)
     identity = _identity(cfg, opts.seed)
     old = check_out_folder(out, identity, opts.resume, opts.force)
-    if old is None and opts.force:
-        _clear_run(out)
-    out.mkdir(parents=True, exist_ok=True)
-    torch.set_num_threads(max(1, opts.threads))
-    set_random_seed(opts.seed)
+    ckpt = inspect_checkpoint(out, opts.trust_model) if old is not None else None
+    return RunPlan(
+        opts=opts,
+        cfg=cfg,
+        out=out,
+        identity=identity,
+        old=old,
+        checkpoint=ckpt,
+        iface=make_interface(cfg),
+        env_kwargs=agent_env_kwargs(dict(cfg.env_kwargs)),
+        residual=cfg.ballbeam.residual.agent if cfg.ballbeam.residual else None,
+        argv=list(opts.argv) if opts.argv is not None else sys.argv[1:],
+    )
 
-    iface = make_interface(cfg)
-    env_kwargs = agent_env_kwargs(dict(cfg.env_kwargs))
-    residual = cfg.ballbeam.residual.agent if cfg.ballbeam.residual else None
-    norm = dict(cfg.normalize)
-    argv = list(opts.argv) if opts.argv is not None else sys.argv[1:]
-    meta: dict[str, Any] = old or {
-        **identity,
-        "name": f"{opts.algo}:{out.name}",
-        "command": "python train.py " + " ".join(shlex.quote(a) for a in argv),
-        "argv": argv,
+
+def _now() -> str:
+    return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+
+
+def _new_record(plan: RunPlan) -> dict[str, Any]:
+    """The ``run.json`` of a new run."""
+    cfg, opts = plan.cfg, plan.opts
+    return {
+        **plan.identity,
+        "name": f"{opts.algo}:{plan.out.name}",
+        "command": plan.command,
+        "argv": plan.argv,
         "config_file": str(opts.config),
         "n_timesteps": cfg.n_timesteps,
         "n_envs": cfg.n_envs,
         "vec": opts.vec,
         "threads": opts.threads,
-        "interface": iface.describe(),
-        "env_kwargs": env_kwargs,
+        "interface": plan.iface.describe(),
+        "env_kwargs": plan.env_kwargs,
         "train_env_kwargs": dict(cfg.env_kwargs),
-        "residual": residual,
-        "normalize_obs": bool(norm.get("norm_obs", True)),
+        "residual": plan.residual,
+        "normalize_obs": bool(cfg.normalize.get("norm_obs", True)),
         "versions": _versions(),
         "git_commit": _git_commit(),
         "machine": {"platform": platform.platform(), "cpus": os.cpu_count()},
-        "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "started": _now(),
         "status": "running",
         "timesteps": 0,
         "wall_seconds": 0.0,
         "best": None,
         "resumed": [],
     }
-    if old is not None:
-        meta["resumed"] = list(old.get("resumed", [])) + [
-            {
-                "at": old.get("timesteps"),
-                "time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-                "command": "python train.py " + " ".join(shlex.quote(a) for a in argv),
-            }
-        ]
+
+
+def _run_record(plan: RunPlan) -> dict[str, Any]:
+    """The ``run.json`` this run writes: a new one, or the resumed one with this resume appended."""
+    if plan.old is None:
+        meta = _new_record(plan)
     else:
-        (out / CONFIG_FILE).write_text(
-            f"# resolved config of this run ({opts.algo}, seed {opts.seed}); the command is in {RUN_FILE}\n"
-            + yaml.safe_dump(cfg.to_yaml_dict(), sort_keys=False)
-        )
+        meta = dict(plan.old)
+        resumed = meta.get("resumed") if isinstance(meta.get("resumed"), list) else []
+        meta["resumed"] = [*resumed, {"at": meta.get("timesteps"), "time": _now(), "command": plan.command}]
     meta["status"] = "running"
-    meta["n_timesteps"] = cfg.n_timesteps
-    _write_json(out / RUN_FILE, meta)
+    meta["n_timesteps"] = plan.cfg.n_timesteps
+    return meta
 
-    venv = make_vec_env(cfg, opts.seed, opts.vec, residual)
-    ckpt = out / CKPT
-    vecnorm: VecNormalize | None = None
-    try:
-        gamma = cfg.hyperparams.get("gamma", 0.99)
-        if norm.get("norm_obs", True) or norm.get("norm_reward", False):
-            if old is not None and (ckpt / "vecnormalize.pkl").is_file():
-                vecnorm = VecNormalize.load(str(ckpt / "vecnormalize.pkl"), venv)
-                vecnorm.training = True
-            else:
-                vecnorm = VecNormalize(venv, gamma=gamma, **norm)
-            env = vecnorm
-        else:
-            env = venv
-        tb = str(out / "tb")
-        if old is not None:
-            model = algo_cls.load(str(ckpt / MODEL_FILE), env=env, device=opts.device, tensorboard_log=tb)
-            if opts.algo != "ppo" and (ckpt / "replay_buffer.pkl").is_file():
-                model.load_replay_buffer(str(ckpt / "replay_buffer.pkl"))
-            done = int(model.num_timesteps)
-        else:
-            model = algo_cls(
-                cfg.policy,
-                env,
-                policy_kwargs=_policy_kwargs(cfg),
-                tensorboard_log=tb,
-                seed=opts.seed,
-                device=opts.device,
-                verbose=0,
-                **_hyperparams(cfg),
-            )
-            done = 0
-        wall0 = time.perf_counter() - float(meta.get("wall_seconds", 0.0))
 
-        def normalizer() -> Normalizer | None:
-            return Normalizer.from_vecnormalize(vecnorm)
+# ---------------------------------------------------------------------------- 2. start
+class RunFiles:
+    """The run folder while training: the record, the policies, the checkpoint."""
 
-        def make_agent(m: Any, nz: Normalizer | None) -> LearnedAgent:
-            base = (
-                make_base_agent(residual, ballbeam_env.EnvConfig.from_kwargs(**env_kwargs))
-                if residual
-                else None
-            )
-            return LearnedAgent(m, opts.algo, iface, nz, base, env_kwargs, name=meta["name"])
+    def __init__(self, plan: RunPlan, model: Any, vecnorm: Any, meta: dict[str, Any]):
+        self.plan, self.model, self.vecnorm, self.meta = plan, model, vecnorm, meta
+        self.out = plan.out
+        self.wall0 = time.perf_counter() - float(meta.get("wall_seconds", 0.0))
+        self.evaluator: CourseEvalCallback | None = None
 
-        def save_policy(folder: Path) -> None:
-            folder.mkdir(parents=True, exist_ok=True)
-            model.save(str(folder / MODEL_FILE))
-            nz = normalizer()
-            if nz is not None:
-                _write_json(folder / NORM_FILE, nz.to_dict())
+    def normalizer(self) -> Normalizer | None:
+        return Normalizer.from_vecnormalize(self.vecnorm)
 
-        def save_best(folder: Path, best: dict[str, Any]) -> None:
-            save_policy(folder)
-            _write_json(folder / "score.json", best)
-            meta["best"] = best
-            _update_meta()
-
-        def _update_meta(**extra: Any) -> None:
-            meta["timesteps"] = int(model.num_timesteps)
-            meta["wall_seconds"] = round(time.perf_counter() - wall0, 1)
-            meta.update(extra)
-            _write_json(out / RUN_FILE, meta)
-
-        def save_checkpoint() -> None:
-            tmp = out / (CKPT + ".tmp")
-            if tmp.exists():
-                shutil.rmtree(tmp)
-            tmp.mkdir()
-            model.save(str(tmp / MODEL_FILE))
-            if vecnorm is not None:
-                vecnorm.save(str(tmp / "vecnormalize.pkl"))
-            if opts.algo != "ppo":
-                model.save_replay_buffer(str(tmp / "replay_buffer.pkl"))
-            _write_json(
-                tmp / "state.json",
-                {
-                    "timesteps": int(model.num_timesteps),
-                    "last_eval": evaluator.last_eval,
-                    "best": evaluator.best,
-                },
-            )
-            if ckpt.exists():
-                shutil.rmtree(ckpt)
-            os.replace(tmp, ckpt)
-            _update_meta(checkpoint_timesteps=int(model.num_timesteps))
-
-        state = {}
-        if old is not None and (ckpt / "state.json").is_file():
-            state = json.loads((ckpt / "state.json").read_text())
-        evaluator = CourseEvalCallback(
-            make_agent,
-            normalizer,
-            env_kwargs,
-            cfg.ballbeam.eval,
-            out,
-            save_best,
-            best=state.get("best", meta.get("best")),
-            last_eval=state.get("last_eval", 0),
+    def make_agent(self, model: Any, nz: Normalizer | None) -> LearnedAgent:
+        plan = self.plan
+        base = None
+        if plan.residual:
+            base = make_base_agent(plan.residual, ballbeam_env.EnvConfig.from_kwargs(**plan.env_kwargs))
+        return LearnedAgent(
+            model, plan.opts.algo, plan.iface, nz, base, plan.env_kwargs, name=self.meta["name"]
         )
-        callbacks = [
-            DivergenceGuard(),
-            CheckpointCallback(cfg.ballbeam.checkpoint_freq, save_checkpoint, last=done),
-            evaluator,
-        ]
-        if opts.progress:
-            callbacks.append(ProgressCallback(cfg.n_timesteps, done, evaluator))
-        remaining = cfg.n_timesteps - done
-        if remaining <= 0:
-            print(f"{out}: the run is already complete ({done} of {cfg.n_timesteps} timesteps)")
-            _update_meta(status="finished")
-            return EXIT_OK
-        if old is None:
-            save_checkpoint()  # a good checkpoint exists from the start
-        try:
-            model.learn(
-                total_timesteps=remaining,
-                callback=callbacks,
-                reset_num_timesteps=old is None,
-                tb_log_name="run",
-                progress_bar=False,
-            )
-        except KeyboardInterrupt:
-            if params_finite(model):
-                save_checkpoint()
-            _update_meta(status="interrupted")
-            for cb in callbacks:
-                if isinstance(cb, ProgressCallback) and cb.bar is not None:
-                    cb.bar.close()
-            print(
-                f"\ninterrupted at timestep {model.num_timesteps}: checkpoint saved in {ckpt}; "
-                f"continue with --resume",
-                file=sys.stderr,
-            )
-            return EXIT_INTERRUPTED
-        except TrainingDiverged as exc:
-            _update_meta(status="diverged", diverged=str(exc))
-            kept = meta.get("checkpoint_timesteps")
-            print(
-                f"training diverged: {exc}. Stopped; the last good checkpoint ({kept} timesteps) is kept "
-                f"in {ckpt}, the best model in {out / 'best'}",
-                file=sys.stderr,
-            )
-            return EXIT_DIVERGED
-        save_policy(out)
-        save_checkpoint()
-        _update_meta(status="finished", finished=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
-        best = evaluator.best or {}
-        print(
-            f"{out}: {model.num_timesteps} timesteps in {meta['wall_seconds']:.0f} s; best validation "
-            f"score {best.get('finite_mean', float('nan')):.4g} ({best.get('failed')} of "
-            f"{cfg.ballbeam.eval.episodes} runs stopped) at {best.get('timesteps')} timesteps"
+
+    def update(self, **extra: Any) -> None:
+        self.meta["timesteps"] = int(self.model.num_timesteps)
+        self.meta["wall_seconds"] = round(time.perf_counter() - self.wall0, 1)
+        self.meta.update(extra)
+        _write_json(self.out / RUN_FILE, self.meta)
+
+    def save_policy(self, folder: Path) -> None:
+        save_model(self.model, folder)
+        nz = self.normalizer()
+        if nz is not None:
+            _write_json(folder / NORM_FILE, nz.to_dict())
+
+    def save_best(self, folder: Path, best: dict[str, Any]) -> None:
+        self.save_policy(folder)
+        _write_json(folder / "score.json", best)
+        self.meta["best"] = best
+        self.update()
+
+    def save_checkpoint(self) -> None:
+        ev = self.evaluator
+        state = {"timesteps": int(self.model.num_timesteps), "last_eval": ev.last_eval, "best": ev.best}
+        write_checkpoint(self.out, self.model, self.vecnorm, state, replay=self.plan.opts.algo != "ppo")
+        self.update(checkpoint_timesteps=int(self.model.num_timesteps))
+
+
+def _normalized(plan: RunPlan, venv: Any) -> tuple[Any, Any]:
+    """The training env (VecNormalize-wrapped if the config normalises) and the VecNormalize."""
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    norm = dict(plan.cfg.normalize)
+    if not (norm.get("norm_obs", True) or norm.get("norm_reward", False)):
+        return venv, None
+    ckpt = plan.checkpoint
+    if ckpt is not None and ckpt.legacy and (ckpt.folder / LEGACY_VECNORM).is_file():
+        vecnorm = VecNormalize.load(str(ckpt.folder / LEGACY_VECNORM), venv)  # --trust-model: a pickle
+        vecnorm.training = True
+        return vecnorm, vecnorm
+    vecnorm = VecNormalize(venv, gamma=plan.cfg.hyperparams.get("gamma", 0.99), **norm)
+    if ckpt is not None:
+        restore_vecnormalize(vecnorm, ckpt.folder)
+    return vecnorm, vecnorm
+
+
+def _model(plan: RunPlan, env: Any) -> Any:
+    """The model of a new run, or the resumed run's model with its checkpoint restored."""
+    from stable_baselines3 import PPO, SAC, TD3
+
+    algo_cls = {"ppo": PPO, "sac": SAC, "td3": TD3}[plan.opts.algo]
+    ckpt, opts, tb = plan.checkpoint, plan.opts, str(plan.out / "tb")
+    if ckpt is not None and ckpt.legacy:  # --trust-model: SB3's pickles
+        model = algo_cls.load(
+            str(ckpt.folder / LEGACY_MODEL), env=env, device=opts.device, tensorboard_log=tb
         )
+        if opts.algo != "ppo" and (ckpt.folder / LEGACY_REPLAY).is_file():
+            model.load_replay_buffer(str(ckpt.folder / LEGACY_REPLAY))
+        return model
+    model = algo_cls(
+        plan.cfg.policy,
+        env,
+        policy_kwargs=_policy_kwargs(plan.cfg),
+        tensorboard_log=tb,
+        seed=opts.seed,
+        device=opts.device,
+        verbose=0,
+        **_hyperparams(plan.cfg),
+    )
+    if ckpt is not None:
+        restore_checkpoint_model(model, ckpt.folder, opts.device)
+        if opts.algo != "ppo":
+            restore_replay_buffer(model, ckpt.folder)
+    return model
+
+
+def start_run(plan: RunPlan, venv: Any) -> RunFiles:
+    """Build the model on ``venv`` (restoring the checkpoint), then mark the folder ``running``.
+
+    A checkpoint that does not load raises before ``run.json`` is touched.
+    """
+    env, vecnorm = _normalized(plan, venv)
+    model = _model(plan, env)
+    if plan.old is None:
+        plan.out.mkdir(parents=True, exist_ok=True)
+        (plan.out / CONFIG_FILE).write_text(
+            f"# resolved config of this run ({plan.opts.algo}, seed {plan.opts.seed}); the command is in {RUN_FILE}\n"
+            + yaml.safe_dump(plan.cfg.to_yaml_dict(), sort_keys=False)
+        )
+    files = RunFiles(plan, model, vecnorm, _run_record(plan))
+    _write_json(plan.out / RUN_FILE, files.meta)
+    return files
+
+
+# ---------------------------------------------------------------------------- 3. run and report
+def _callbacks(files: RunFiles) -> list[Any]:
+    plan, ckpt = files.plan, files.plan.checkpoint
+    done = int(files.model.num_timesteps)
+    files.evaluator = CourseEvalCallback(
+        files.make_agent,
+        files.normalizer,
+        plan.env_kwargs,
+        plan.cfg.ballbeam.eval,
+        plan.out,
+        files.save_best,
+        best=ckpt.best if ckpt is not None and ckpt.best is not None else files.meta.get("best"),
+        last_eval=ckpt.last_eval if ckpt is not None else 0,
+    )
+    callbacks = [
+        DivergenceGuard(),
+        CheckpointCallback(plan.cfg.ballbeam.checkpoint_freq, files.save_checkpoint, last=done),
+        files.evaluator,
+    ]
+    if plan.opts.progress:
+        callbacks.append(ProgressCallback(plan.cfg.n_timesteps, done, files.evaluator))
+    return callbacks
+
+
+def run_training(files: RunFiles) -> int:
+    """Learn the remaining timesteps; returns the exit code (Ctrl-C and divergence included)."""
+    plan, model = files.plan, files.model
+    done, total = int(model.num_timesteps), plan.cfg.n_timesteps
+    callbacks = _callbacks(files)
+    if total - done <= 0:
+        print(f"{plan.out}: the run is already complete ({done} of {total} timesteps)")
+        files.update(status="finished")
         return EXIT_OK
+    if plan.old is None:
+        files.save_checkpoint()  # a good checkpoint exists from the start
+    try:
+        model.learn(
+            total_timesteps=total - done,
+            callback=callbacks,
+            reset_num_timesteps=plan.old is None,
+            tb_log_name="run",
+            progress_bar=False,
+        )
+    except KeyboardInterrupt:
+        if params_finite(model):
+            files.save_checkpoint()
+        files.update(status="interrupted")
+        for cb in callbacks:
+            if isinstance(cb, ProgressCallback) and cb.bar is not None:
+                cb.bar.close()
+        print(
+            f"\ninterrupted at timestep {model.num_timesteps}: checkpoint saved in {plan.out / CKPT}; "
+            f"continue with --resume",
+            file=sys.stderr,
+        )
+        return EXIT_INTERRUPTED
+    except TrainingDiverged as exc:
+        files.update(status="diverged", diverged=str(exc))
+        print(
+            f"training diverged: {exc}. Stopped; the last good checkpoint "
+            f"({files.meta.get('checkpoint_timesteps')} timesteps) is kept in {plan.out / CKPT}, "
+            f"the best model in {plan.out / 'best'}",
+            file=sys.stderr,
+        )
+        return EXIT_DIVERGED
+    files.save_policy(plan.out)
+    files.save_checkpoint()
+    files.update(status="finished", finished=_now())
+    report(files)
+    return EXIT_OK
+
+
+def report(files: RunFiles) -> None:
+    """One line on a finished run: timesteps, wall time, the best validation score."""
+    best = files.evaluator.best or {}
+    print(
+        f"{files.out}: {files.model.num_timesteps} timesteps in {files.meta['wall_seconds']:.0f} s; best "
+        f"validation score {best.get('finite_mean', math.nan):.4g} ({best.get('failed')} of "
+        f"{files.plan.cfg.ballbeam.eval.episodes} runs stopped) at {best.get('timesteps')} timesteps"
+    )
+
+
+def train(opts: RunOptions) -> int:
+    """Run (or resume) one training; returns the exit code (0, 3 diverged, 130 interrupted).
+
+    Bad options, configs, folders and checkpoints raise :class:`ConfigError` before anything in
+    ``--out`` changes.
+    """
+    import torch
+    from stable_baselines3.common.utils import set_random_seed
+
+    plan = plan_run(opts)
+    if plan.old is None and opts.force:
+        _clear_run(plan.out)
+    torch.set_num_threads(opts.threads)
+    set_random_seed(opts.seed)
+    venv = make_vec_env(plan.cfg, opts.seed, opts.vec, plan.residual)
+    try:
+        return run_training(start_run(plan, venv))
     finally:
         venv.close()

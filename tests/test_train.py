@@ -154,14 +154,19 @@ def test_ppo_train_load_evaluate_resume(tmp_path):
     assert meta["status"] == "finished" and meta["timesteps"] >= 256 and meta["seed"] == 0
     for f in (
         "config.yaml",
-        "model.zip",
+        "model.json",
+        "model.pt",
         "normalization.json",
-        "best/model.zip",
+        "best/model.json",
+        "best/model.pt",
         "evaluations.csv",
-        "checkpoint/model.zip",
-        "checkpoint/vecnormalize.pkl",
+        "checkpoint/model.json",
+        "checkpoint/model.pt",
+        "checkpoint/vecnormalize.json",
+        "checkpoint/state.json",
     ):
         assert (out / f).is_file(), f
+    assert not list(out.rglob("*.zip")) and not list(out.rglob("*.pkl"))  # no pickles anywhere
     assert "--out" in meta["command"] and meta["versions"]["stable_baselines3"]
     assert list((out / "tb").rglob("events.out.tfevents.*"))
 
@@ -260,10 +265,10 @@ def test_evaluate_py_runs_a_trained_agent(tmp_path):
 # ---------------------------------------------------------------------------- bad input
 def test_out_holding_a_different_run_is_refused(tmp_path, capsys):
     assert run(tmp_path, "ppo", "r") == 0
-    before = (tmp_path / "r" / "model.zip").read_bytes()
+    before = (tmp_path / "r" / "model.pt").read_bytes()
     assert run(tmp_path, "ppo", "r", "--seed", "1") == 2
     assert "holds a different run" in capsys.readouterr().err
-    assert (tmp_path / "r" / "model.zip").read_bytes() == before  # nothing lost
+    assert (tmp_path / "r" / "model.pt").read_bytes() == before  # nothing lost
     (tmp_path / "other").mkdir()
     (tmp_path / "other" / "notes.txt").write_text("mine")
     assert run(tmp_path, "ppo", "other") == 2
@@ -289,12 +294,21 @@ def test_foreign_or_corrupt_model_files(tmp_path):
     with pytest.raises(ModelFileError, match=r"takes \d+ inputs.*40 preview points"):
         agents.load(out)
     (out / "run.json").write_text(json.dumps({**meta, "algo": "sac"}))
-    with pytest.raises(ModelFileError, match=r"holds a PPO model but its run .* records SAC"):
+    with pytest.raises(ModelFileError, match=r"holds a PPO model but its run.s run.json records SAC"):
         agents.load(out)
     (out / "run.json").write_text(json.dumps(meta))
-    (out / "best" / "model.zip").write_bytes(b"not a zip")
-    with pytest.raises(ModelFileError, match="not a stable-baselines3 model"):
+    (out / "best" / "model.pt").write_bytes(b"not torch")
+    with pytest.raises(ModelFileError, match="cannot read the weights"):
         agents.load(out)
+    (out / "best" / "model.json").write_bytes(b"\xff\xfe{")
+    with pytest.raises(ModelFileError, match="not UTF-8"):
+        agents.load(out)
+    (out / "best" / "model.json").write_text("[1, 2]")
+    with pytest.raises(ModelFileError, match="must hold a JSON object"):
+        agents.load(out)
+    (out / "run.json").write_text("[]")
+    with pytest.raises(ModelFileError, match="must hold a JSON object"):
+        agents.load(out / "model.json")
     with pytest.raises(ModelFileError, match="no such model"):
         agents.load(tmp_path / "nothing")
 
@@ -321,8 +335,11 @@ def test_nan_loss_stops_with_last_good_checkpoint(tmp_path, monkeypatch, capsys)
     meta = json.loads((out / "run.json").read_text())
     assert meta["status"] == "diverged" and meta["checkpoint_timesteps"] > 0
     assert not (out / "model.zip").exists()  # no final model from a diverged run
-    ckpt = PPO.load(out / "checkpoint" / "model.zip", device="cpu")
-    assert all(torch.isfinite(p).all() for p in ckpt.policy.parameters())
+    from agents.model_file import load_policy
+
+    policy, record = load_policy(out / "checkpoint")
+    assert record.num_timesteps == meta["checkpoint_timesteps"]
+    assert all(torch.isfinite(p).all() for p in policy.parameters())
 
 
 def test_native_vector_env_training(tmp_path):
@@ -361,7 +378,15 @@ def test_export_makes_a_small_loadable_folder(tmp_path):
     dest = tmp_path / "pre"
     assert export_main([str(tmp_path / "r"), str(dest)]) == 0
     assert sorted(p.name for p in dest.iterdir()) == sorted(
-        ["model.zip", "normalization.json", "run.json", "config.yaml", "evaluations.csv", "score.json"]
+        [
+            "model.json",
+            "model.pt",
+            "normalization.json",
+            "run.json",
+            "config.yaml",
+            "evaluations.csv",
+            "score.json",
+        ]
     )
     agent = agents.load(dest)
     assert agent.meta["exported"]["model"] == "best"
@@ -371,7 +396,7 @@ def test_export_makes_a_small_loadable_folder(tmp_path):
 @pytest.mark.parametrize("name", ["ppo", "ppo_residual"])
 def test_pretrained_models_load_and_act(name):
     path = REPO / "pretrained" / name
-    if not (path / "model.zip").is_file():
+    if not (path / "model.json").is_file():
         pytest.skip(f"pretrained/{name} is not there")
     agent = agents.load(path, algo="ppo")
     meta = json.loads((path / "run.json").read_text())
