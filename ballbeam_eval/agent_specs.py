@@ -62,6 +62,7 @@ class AgentSpec:
     kind: str
     target: str
     config: Mapping[str, Any] = field(default_factory=dict)
+    trusted: bool = False  # --trust-model: a plain SB3 zip may be loaded (SB3 unpickles it)
 
     @property
     def config_hash(self) -> str:
@@ -80,8 +81,9 @@ def _model_files(path: Path) -> list[Path]:
         files = [path] + [p for p in folder.glob("*.json")]
     else:
         run = path
-        folder = path / "best" if (path / "best" / "model.zip").is_file() else path
-        files = [p for p in folder.iterdir() if p.is_file() and p.suffix in (".zip", ".json", ".pkl")]
+        best = path / "best"
+        folder = best if (best / "model.json").is_file() or (best / "model.zip").is_file() else path
+        files = [p for p in folder.iterdir() if p.is_file() and p.suffix in (".pt", ".zip", ".json", ".pkl")]
     files.append(run / "run.json")
     return sorted({p for p in files if p.is_file()})
 
@@ -98,8 +100,10 @@ def _file_digest(path: Path) -> str:
     return h.hexdigest()
 
 
-def _load_learned(kind: str, path: str) -> Any:
-    """``agents.load(path)``, with the errors a user can act on turned into :class:`AgentError`."""
+def _load_learned(kind: str, path: str, trusted: bool = False) -> Any:
+    """``agents.load(path)``, with the errors a user can act on turned into :class:`AgentError`.
+
+    ``trusted`` (``--trust-model``) lets it load a plain stable-baselines3 zip, which unpickles."""
     import agents
 
     loader = getattr(agents, "load", None)
@@ -119,6 +123,8 @@ def _load_learned(kind: str, path: str) -> Any:
         params = inspect.signature(loader).parameters
         if "algo" in params:
             kwargs["algo"] = kind
+        if trusted and "trusted" in params:
+            kwargs["trusted"] = True
         return loader(path, **kwargs)
     except (ConfigError, FileNotFoundError) as exc:
         raise AgentError(f"cannot load {kind}:{path}: {exc}") from None
@@ -166,7 +172,7 @@ def _import_callable(target: str) -> Any:
     return fn
 
 
-def parse_agent(spec: str, known: list[str] | None = None) -> AgentSpec:
+def parse_agent(spec: str, known: list[str] | None = None, trusted: bool = False) -> AgentSpec:
     """Validate one ``--agents`` entry (see the module docstring); raise :class:`AgentError`."""
     spec = spec.strip()
     if known is None:
@@ -177,7 +183,7 @@ def parse_agent(spec: str, known: list[str] | None = None) -> AgentSpec:
     if sep and kind in LEARNED:
         if not rest:
             raise AgentError(f"agent {spec!r}: give the model path, e.g. {kind}:runs/{kind}-0")
-        agent = _load_learned(kind, rest)
+        agent = _load_learned(kind, rest, trusted)
         env_kwargs = dict(getattr(agent, "env_kwargs", None) or {})
         config = {
             "kind": kind,
@@ -185,7 +191,7 @@ def parse_agent(spec: str, known: list[str] | None = None) -> AgentSpec:
             "sha256": _file_digest(Path(rest)),
             "env_kwargs": _jsonable(env_kwargs),
         }
-        return AgentSpec(name=spec, kind=kind, target=rest, config=config)
+        return AgentSpec(name=spec, kind=kind, target=rest, config=config, trusted=trusted)
     if sep:
         if not rest:
             raise AgentError(f"agent {spec!r}: expected module:callable")
@@ -213,7 +219,7 @@ def parse_agent(spec: str, known: list[str] | None = None) -> AgentSpec:
     )
 
 
-def parse_agents(specs: list[str] | None) -> list[AgentSpec]:
+def parse_agents(specs: list[str] | None, trusted: bool = False) -> list[AgentSpec]:
     """Validate the ``--agents`` list (default: every preset)."""
     import agents
 
@@ -225,7 +231,7 @@ def parse_agents(specs: list[str] | None) -> list[AgentSpec]:
     out: list[AgentSpec] = []
     for s in specs:
         if s.strip():
-            a = parse_agent(s, known)
+            a = parse_agent(s, known, trusted)
             if a.name not in [o.name for o in out]:
                 out.append(a)
     if not out:
@@ -263,7 +269,7 @@ def env_kwargs_for(spec: AgentSpec, scenario_kwargs: Mapping[str, Any]) -> tuple
     kwargs = dict(scenario_kwargs)
     if spec.kind not in LEARNED:
         return kwargs, None
-    agent = _load_learned(spec.kind, spec.target)
+    agent = _load_learned(spec.kind, spec.target, spec.trusted)
     trained = dict(getattr(agent, "env_kwargs", None) or {})
     for key in LAYOUT_KEYS:
         if key in trained:
@@ -289,7 +295,7 @@ def build_agent(spec: AgentSpec, env_config: Any, safety: bool, loaded: Any = No
         except ImportError as exc:
             raise AgentError(f"agent {spec.name!r} cannot be built: {exc}") from None
     if spec.kind in LEARNED:
-        agent = loaded if loaded is not None else _load_learned(spec.kind, spec.target)
+        agent = loaded if loaded is not None else _load_learned(spec.kind, spec.target, spec.trusted)
     else:
         agent = _import_callable(spec.target)(ctx)
         if not callable(getattr(agent, "predict", None)):

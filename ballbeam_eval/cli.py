@@ -97,6 +97,12 @@ def _run_parser() -> argparse.ArgumentParser:
         default="on",
         help="run the agents behind the CBF safety filter (default: on)",
     )
+    p.add_argument(
+        "--trust-model",
+        action="store_true",
+        help="also load learned agents saved as plain stable-baselines3 zips; SB3 unpickles their data, "
+        "which runs any code the file holds: only for files you made or trust",
+    )
     p.add_argument("--duration", type=_duration, metavar="SECONDS", help="override the scenarios' horizon")
     p.add_argument(
         "--db",
@@ -247,6 +253,7 @@ def main(argv: list[str] | None = None) -> int:
             progress=not a.no_progress,
             trajectories=not a.no_trajectories,
             oracle=not a.no_oracle,
+            trust_model=a.trust_model,
         )
         if a.animate and a.no_plots:
             raise UserError("--animate writes into the plots folder; drop --no-plots")

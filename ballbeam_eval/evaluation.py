@@ -65,6 +65,7 @@ class EvalOptions:
     progress: bool = True
     trajectories: bool = True  # save each run's trajectory beside the database
     oracle: bool = True  # the oracle of every simulated run, cached in the store (ratios)
+    trust_model: bool = False  # load plain SB3 zips of learned agents (SB3 unpickles them)
 
 
 @dataclass
@@ -293,7 +294,7 @@ def _oracle_map(store: Store) -> dict:
 def _plan(opts: EvalOptions, out: TextIO) -> tuple[list[RunTask], int]:
     """The runs ``opts`` asks for, every option checked, and the number of parallel jobs."""
     try:
-        agents = parse_agents(opts.agents)
+        agents = parse_agents(opts.agents, trusted=opts.trust_model)
         scenarios = resolve_scenarios(opts.scenarios)
     except ConfigError as exc:
         raise UserError(str(exc)) from None

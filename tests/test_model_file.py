@@ -1,0 +1,262 @@
+"""agents.model_file: the safe model format, and poisoned stable-baselines3 files that must not run.
+
+A poisoned file holds, in every field SB3 would unpickle, a payload that writes a marker file and
+then returns the real object (so a load that runs it succeeds quietly). Without the opt-in
+(``trusted=True`` / ``--trust-model``) no marker may appear; with it, every one does, which
+shows that the test can fail.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import pickle
+import shutil
+import zipfile
+from collections import deque
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import yaml
+
+pytest.importorskip("stable_baselines3")
+pytest.importorskip("torch")
+
+import agents  # noqa: E402
+from agents.learned import LearnedAgent, ModelFileError  # noqa: E402
+from agents.model_file import ModelRecord, load_policy, save_model  # noqa: E402
+from ballbeam_eval import cli as evaluate  # noqa: E402
+from ballbeam_train import cli as train  # noqa: E402
+
+F32 = {"rtol": 1e-5, "atol": 1e-5}  # float32 inference: see tests/test_train.py
+CFG = {
+    "BallBeam-v0": {
+        "n_timesteps": 128,
+        "n_envs": 2,
+        "n_steps": 64,
+        "batch_size": 64,
+        "n_epochs": 1,
+        "policy_kwargs": {"net_arch": [16]},
+        "env_kwargs": {"duration": 1.0, "termination_penalty": 1.0, "preview_points": 10},
+        "ballbeam": {
+            "reward_scale": 100.0,
+            "eval": {"freq": 10**9, "episodes": 1, "seed": 9000, "duration": 1.0},
+            "checkpoint_freq": 64,
+        },
+    }
+}
+
+
+class _Payload:
+    """Unpickles by writing ``marker`` and returning ``pickle.loads(original)``: a working object."""
+
+    def __init__(self, original: bytes, marker: Path):
+        self.original, self.marker = original, str(marker)
+
+    def __reduce__(self):
+        expr = (
+            f"(__import__('pathlib').Path({self.marker!r}).write_text('ran'), "
+            f"__import__('pickle').loads({self.original!r}))[1]"
+        )
+        return (eval, (expr,))
+
+
+def poison_zip(path: Path, markers: Path) -> list[str]:
+    """Put a payload in every ``:serialized:`` field of an SB3 zip's data; returns the fields."""
+    with zipfile.ZipFile(path) as zf:
+        members = {n: zf.read(n) for n in zf.namelist()}
+    data = json.loads(members["data"])
+    fields = []
+    for key, value in data.items():
+        if isinstance(value, dict) and ":serialized:" in value:
+            original = base64.b64decode(value[":serialized:"])
+            evil = pickle.dumps(_Payload(original, markers / f"zip-{key}"))
+            value[":serialized:"] = base64.b64encode(evil).decode()
+            fields.append(key)
+    members["data"] = json.dumps(data).encode()
+    with zipfile.ZipFile(path, "w") as zf:
+        for name, blob in members.items():
+            zf.writestr(name, blob)
+    return fields
+
+
+def poison_pickle(path: Path, markers: Path) -> str:
+    path.write_bytes(pickle.dumps(_Payload(path.read_bytes(), markers / f"pkl-{path.stem}")))
+    return path.stem
+
+
+def train_argv(cfg: Path, out: Path, *extra: str) -> list[str]:
+    return [
+        "--algo",
+        "ppo",
+        "--config",
+        str(cfg),
+        "--out",
+        str(out),
+        "--vec",
+        "dummy",
+        "--no-progress",
+        *extra,
+    ]
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """A tiny finished run (safe format) and its config file."""
+    root = tmp_path_factory.mktemp("trained")
+    cfg = root / "ppo.yaml"
+    cfg.write_text(yaml.safe_dump(CFG))
+    assert train.main(train_argv(cfg, root / "run")) == 0
+    return root / "run", cfg
+
+
+def sb3_checkpoint(run: Path, cfg: Path) -> None:
+    """Rewrite ``run/checkpoint`` as the SB3 pickles train.py wrote before the safe format."""
+    from ballbeam_train.envs import make_vec_env
+    from ballbeam_train.run import RunOptions, _model, _normalized, plan_run
+
+    plan = plan_run(RunOptions(algo="ppo", config=cfg, out=run, vec="dummy", resume=True, progress=False))
+    venv = make_vec_env(plan.cfg, 0, "dummy")
+    try:
+        env, vecnorm = _normalized(plan, venv)
+        model = _model(plan, env)
+        model.ep_info_buffer = deque([{"r": -1.0, "l": 64, "t": 0.1}], maxlen=100)  # as after learn()
+        model.ep_success_buffer = deque(maxlen=100)
+        ckpt = run / "checkpoint"
+        model.save(ckpt / "model.zip")
+        vecnorm.save(str(ckpt / "vecnormalize.pkl"))
+    finally:
+        venv.close()
+    for name in ("model.json", "model.pt", "vecnormalize.json"):
+        (ckpt / name).unlink()
+
+
+def sb3_folder(run: Path, cfg: Path, dest: Path) -> Path:
+    """A run folder as it was before the safe format: run.json, normalization.json, model.zip."""
+    shutil.copytree(run, dest)
+    sb3_checkpoint(dest, cfg)
+    shutil.rmtree(dest / "best")
+    for name in ("model.json", "model.pt"):
+        (dest / name).unlink()
+    shutil.copy2(dest / "checkpoint" / "model.zip", dest / "model.zip")
+    return dest
+
+
+# ---------------------------------------------------------------------------- the format
+def test_loaded_model_acts_as_the_one_in_memory(trained, tmp_path):
+    from stable_baselines3 import PPO
+
+    run, _ = trained
+    model = PPO(
+        "MlpPolicy", gym.make("Pendulum-v1"), policy_kwargs={"net_arch": [8, 8]}, seed=1, device="cpu"
+    )
+    save_model(model, tmp_path / "m")
+    policy, record = load_policy(tmp_path / "m")
+    assert record.algo == "ppo" and record.observation_size == 3
+    obs = np.random.default_rng(0).normal(size=(64, 3)).astype(np.float32)
+    np.testing.assert_allclose(
+        policy.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0], **F32
+    )
+    # a trained run: the reloaded agent gives the in-memory policy's actions
+    agent = agents.load(run)
+    assert isinstance(agent, LearnedAgent)
+    env = gym.make("BallBeam-v0", **{**agent.env_kwargs, "reference": "random", "duration": 1.0})
+    obs, _ = env.reset(seed=3)
+    batch = np.stack([obs + 0.01 * i for i in range(16)])
+    again = agents.load(run)
+    np.testing.assert_allclose(agent.predict(batch)[0], again.predict(batch)[0], **F32)
+
+
+def test_record_is_validated(trained, tmp_path):
+    run, _ = trained
+    good = json.loads((run / "model.json").read_text())
+    ModelRecord.from_dict(good)
+    for patch, match in (
+        ({"format": "sb3"}, "format"),
+        ({"algo": "dqn"}, "algo"),
+        ({"policy_kwargs": {"activation_fn": "os.system"}}, "activation_fn"),
+        ({"policy_kwargs": {"features_extractor_class": "x"}}, "unknown key"),
+        ({"policy_kwargs": {"net_arch": [16, -1]}}, "layer size"),
+        ({"observation_size": "19"}, "observation_size"),
+        ({"state_dicts": ["actor"]}, "include 'policy'"),
+    ):
+        with pytest.raises(ModelFileError, match=match):
+            ModelRecord.from_dict({**good, **patch})
+
+
+# ---------------------------------------------------------------------------- poisoned files
+def test_agents_load_runs_no_payload(trained, tmp_path):
+    run, cfg = trained
+    markers = tmp_path / "markers"
+    markers.mkdir()
+    old = sb3_folder(run, cfg, tmp_path / "old")
+    fields = poison_zip(old / "model.zip", markers)
+    assert {
+        "policy_class",
+        "observation_space",
+        "action_space",
+        "ep_info_buffer",
+        "ep_success_buffer",
+    } <= set(fields)
+    with pytest.raises(ModelFileError, match="pickled.*trusted=True"):
+        agents.load(old)
+    with pytest.raises(ModelFileError, match="pickled"):
+        agents.load(f"ppo:{old / 'model.zip'}")
+    # a poisoned zip beside a safe model is never opened
+    beside = tmp_path / "beside"
+    shutil.copytree(run, beside)
+    shutil.copy2(old / "model.zip", beside / "model.zip")
+    shutil.copy2(old / "model.zip", beside / "best" / "model.zip")
+    assert isinstance(agents.load(beside), LearnedAgent)
+    assert not list(markers.iterdir())
+    # the opt-in loads it, and every payload runs: the test can fail
+    agent = agents.load(old, trusted=True)
+    assert agent.algo == "ppo"
+    # (the schedules are replaced by constants on load, so SB3 does not unpickle those two)
+    ran = set(fields) - {"clip_range", "lr_schedule"}
+    assert sorted(p.name for p in markers.iterdir()) == sorted(f"zip-{f}" for f in ran)
+
+
+def test_evaluate_with_jobs_runs_no_payload(trained, tmp_path, capsys):
+    run, cfg = trained
+    markers = tmp_path / "markers"
+    markers.mkdir()
+    old = sb3_folder(run, cfg, tmp_path / "old")
+    poison_zip(old / "model.zip", markers)
+    beside = tmp_path / "beside"
+    shutil.copytree(run, beside)
+    shutil.copy2(old / "model.zip", beside / "best" / "model.zip")
+
+    def evaluate_main(path: Path, *extra: str) -> int:
+        argv = ["--agents", f"ppo:{path}", "--scenarios", "sine", "--seeds", "0", "1", "--duration", "1"]
+        argv += ["--db", str(tmp_path / "lb.sqlite"), "--no-plots", "--no-progress", "--jobs", "2", *extra]
+        return evaluate.main(argv)
+
+    assert evaluate_main(old) == 2
+    assert "trust-model" in capsys.readouterr().err
+    assert evaluate_main(beside) == 0
+    assert not list(markers.iterdir())
+    assert evaluate_main(old, "--trust-model") == 0
+    assert list(markers.iterdir())
+
+
+def test_train_resume_runs_no_payload(trained, tmp_path, capsys):
+    run, cfg = trained
+    markers = tmp_path / "markers"
+    markers.mkdir()
+    out = tmp_path / "run"
+    shutil.copytree(run, out)
+    sb3_checkpoint(out, cfg)
+    fields = poison_zip(out / "checkpoint" / "model.zip", markers)
+    fields.append(poison_pickle(out / "checkpoint" / "vecnormalize.pkl", markers))
+    before = (out / "run.json").read_text()
+    assert train.main(train_argv(cfg, out, "--resume", "--timesteps", "256")) == 2
+    assert "--trust-model" in capsys.readouterr().err
+    assert (out / "run.json").read_text() == before  # still "finished", nothing rewritten
+    assert not list(markers.iterdir())
+    assert train.main(train_argv(cfg, out, "--resume", "--timesteps", "256", "--trust-model")) == 0
+    assert len(list(markers.iterdir())) == len(fields)
+    # the resumed run now checkpoints in the safe format
+    assert (out / "checkpoint" / "model.json").is_file() and not (out / "checkpoint" / "model.zip").exists()
