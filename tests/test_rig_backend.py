@@ -322,6 +322,11 @@ def test_config_rejects_bad_values():
         RigConfig(reset_mode="teleport")
     with pytest.raises(ConfigError, match="reset_u_max"):
         RigConfig(u_max=1.0, reset_u_max=2.0)
+    assert RigConfig().lower_stop == pytest.approx(math.radians(-56.0))  # Quanser's THETA_OFF
+    with pytest.raises(ConfigError, match=r"rig.lower_stop = 0.5 is out of range"):
+        RigConfig(lower_stop=0.5)
+    with pytest.raises(ConfigError, match="rig.pinned_time"):
+        RigConfig(pinned_time=-1.0)
 
 
 def test_env_scores_the_measurement_and_omits_the_state(tmp_path):

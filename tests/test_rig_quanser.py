@@ -362,3 +362,31 @@ def test_a_ball_that_loses_contact_stops_the_run(clock, tmp_path):
         assert err.value.reason == "ball lost" and card.out == 0.0
     finally:
         backend.close()
+
+
+@pytest.mark.parametrize("spec_stop, expected", [("", -56.0), (",lower_stop=-0.96", math.degrees(-0.96))])
+def test_make_backend_takes_the_lower_stop_from_the_rig_config(
+    monkeypatch, clock, tmp_path, spec_stop, expected
+):
+    from ballbeam_env.backends import make_backend, rig_realtime
+    from ballbeam_env.config import EnvConfig
+
+    card = FakeCard(clock.now, theta=math.radians(-10.0))
+    monkeypatch.setattr(quanser, "_default_hil", lambda: FakeHIL(card))
+    monkeypatch.setattr(rig_realtime, "SYSTEM_CLOCK", clock)
+    spec = f"quanser:q2_usb,quanser.motor_sign=1,quanser.encoder_sign=-1,realtime_priority=0{spec_stop}"
+    backend = make_backend(
+        "rig",
+        EnvConfig.from_kwargs(limits={"u_max": 5.0}),
+        rig=spec,
+        log_dir=str(tmp_path),
+        reset_mode="none",
+    )
+    try:
+        y = backend.reset(np.zeros(4), np.random.default_rng(0))
+        assert math.degrees(y[1]) == pytest.approx(
+            expected, abs=0.2
+        )  # homed onto the stop, called lower_stop
+        assert backend.clock is clock
+    finally:
+        backend.close()
