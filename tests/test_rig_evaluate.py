@@ -130,3 +130,64 @@ def test_evaluate_on_a_quanser_card_finishes_every_episode_with_zero_volts_at_ev
         run = [r for r in rows if r["phase"] == "run"]
         assert [r["k"] for r in run] == list(range(201)) and run[-1]["u_sent"] == 0.0
         assert any(c.startswith("stop reason=closed") for c in comments)
+
+
+def test_ctrl_c_during_a_rig_run_is_stored_as_interrupted_after_zero_volts(tmp_path, monkeypatch, capsys):
+    import math
+    import os
+    import signal
+
+    from fake_hil import FakeCard, FakeHIL, SimClock
+
+    from ballbeam_env.backends import quanser, rig_realtime
+
+    clock = SimClock()
+    card = FakeCard(clock.now, theta=math.radians(-55.0), z=0.0)
+    sent = []
+
+    def hand(t):  # holds the ball at 3 cm; one second into the session, the operator presses Ctrl-C
+        if not sent and t - t_start > 1.0:
+            sent.append(t)
+            os.kill(os.getpid(), signal.SIGINT)
+        return 0.03
+
+    t_start = clock.t
+    card.hand = hand
+    monkeypatch.setattr(quanser, "_default_hil", lambda: FakeHIL(card))
+    monkeypatch.setattr(rig_realtime, "SYSTEM_CLOCK", clock)
+    quanser.forget_session_zeros()
+    monkeypatch.chdir(tmp_path)
+    db = tmp_path / "lb.sqlite"
+    spec = (
+        "quanser:q2_usb,quanser.motor_sign=1,quanser.encoder_sign=-1,quanser.zero_encoder=false,"
+        "reset_mode=none,realtime_priority=0"
+    )
+    try:
+        code = evaluate.main(
+            [
+                "--backend",
+                "rig",
+                "--rig",
+                spec,
+                "--agents",
+                "pid_lqr_hw",
+                "--scenarios",
+                "sine_hw",
+                "--seeds",
+                "0,1",
+                "--duration",
+                "5",
+                "--db",
+                str(db),
+                "--no-progress",
+                "--no-plots",
+            ]
+        )
+    finally:
+        quanser.forget_session_zeros()
+    capsys.readouterr()
+    assert sent and code == 130
+    assert card.out == 0.0 and not card.started and not card.is_open
+    with Store(db, create=False) as store:
+        runs = store.runs()
+    assert [r["status"] for r in runs] == ["interrupted"]
