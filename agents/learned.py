@@ -285,6 +285,17 @@ def _normalizer(folder: Path, record: RunRecord) -> Normalizer | None:
         raise ModelFileError(f"{norm_file}: {exc}") from None
 
 
+def _require_rl_stack() -> None:
+    try:
+        import stable_baselines3  # noqa: F401
+        import torch  # noqa: F401
+    except ImportError as exc:
+        raise ImportError(
+            f"agents.load needs torch and stable-baselines3 ({exc}); install the RL extra "
+            "(the CPU torch build first): pip install -e '.[rl]'"
+        ) from None
+
+
 def load(
     path: str | Path,
     algo: str | None = None,
@@ -324,6 +335,7 @@ def load(
     """
     path, asked = _parse_spec(path, algo)
     target, run_dir, safe = _resolve(Path(path))
+    _require_rl_stack()
     run_file = run_dir / RUN_FILE
     if not run_file.is_file():
         raise ModelFileError(

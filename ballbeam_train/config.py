@@ -24,7 +24,9 @@ values of the wrong type or out of range raise :class:`~ballbeam_env.ConfigError
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
+import inspect
 import json
 import math
 import re
@@ -33,11 +35,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import yaml
-
+from agents.model_file import ACTIVATIONS, POLICY_KWARGS
 from agents.run_record import ALGOS
 from ballbeam_env.config import EnvConfig
 from ballbeam_env.params import ConfigError
+from ballbeam_env.yaml_io import read_yaml
 
 __all__ = [
     "ALGOS",
@@ -56,7 +58,6 @@ __all__ = [
 ]
 
 ENV_ID = "BallBeam-v0"
-ACTIVATIONS = ("tanh", "relu", "elu", "leaky_relu", "gelu", "silu")
 POLICIES = ("MlpPolicy",)
 # Env options that only shape the training episodes; the agent's ``env_kwargs`` (the env it
 # expects at evaluation) leave them out, so that evaluation runs are the course's.
@@ -198,9 +199,11 @@ def _opt_float(owner, key, v, lo, hi, lo_open=False):
 _COMMON = {
     "learning_rate": lambda o, k, v: _schedule(o, k, v, 0.0, 1.0),
     "gamma": lambda o, k, v: _float(o, k, v, 0.0, 1.0),
+    "stats_window_size": lambda o, k, v: _int(o, k, v, 1, 10**6),
+}
+_SDE = {  # generalised state-dependent exploration: PPO and SAC (TD3 has none)
     "use_sde": _bool,
     "sde_sample_freq": lambda o, k, v: _int(o, k, v, -1, 10**9),
-    "stats_window_size": lambda o, k, v: _int(o, k, v, 1, 10**6),
 }
 _OFF_POLICY = {
     "buffer_size": lambda o, k, v: _int(o, k, v, 1, 10**8),
@@ -214,6 +217,7 @@ _OFF_POLICY = {
 HYPERPARAMS: dict[str, dict[str, Any]] = {
     "ppo": {
         **_COMMON,
+        **_SDE,
         "n_steps": lambda o, k, v: _int(o, k, v, 2, 10**7),
         "batch_size": lambda o, k, v: _int(o, k, v, 2, 10**7),
         "n_epochs": lambda o, k, v: _int(o, k, v, 1, 10**4),
@@ -228,6 +232,7 @@ HYPERPARAMS: dict[str, dict[str, Any]] = {
     },
     "sac": {
         **_COMMON,
+        **_SDE,
         **_OFF_POLICY,
         "ent_coef": lambda o, k, v: _auto_or_float(o, k, v, 0.0, 10.0, True),
         "target_update_interval": lambda o, k, v: _int(o, k, v, 1, 10**9),
@@ -242,27 +247,7 @@ HYPERPARAMS: dict[str, dict[str, Any]] = {
         "target_noise_clip": lambda o, k, v: _float(o, k, v, 0.0, 10.0),
     },
 }
-_POLICY_KWARGS = {
-    "ppo": {
-        "net_arch",
-        "activation_fn",
-        "log_std_init",
-        "ortho_init",
-        "squash_output",
-        "full_std",
-        "use_expln",
-        "share_features_extractor",
-    },
-    "sac": {
-        "net_arch",
-        "activation_fn",
-        "log_std_init",
-        "use_expln",
-        "n_critics",
-        "share_features_extractor",
-    },
-    "td3": {"net_arch", "activation_fn", "n_critics", "share_features_extractor"},
-}
+_POLICY_KWARGS = POLICY_KWARGS  # the one list, shared with the model record (agents.model_file)
 _ZOO_KEYS = {
     "n_timesteps",
     "policy",
@@ -274,6 +259,18 @@ _ZOO_KEYS = {
     "noise_type",
     "noise_std",
 }
+
+
+@functools.cache
+def sb3_keywords(algo: str) -> frozenset[str]:
+    """The keyword arguments SB3's class for ``algo`` takes, read from its signature (so that a
+    hyperparameter name is accepted only if this SB3 version has it)."""
+    try:
+        from stable_baselines3 import PPO, SAC, TD3
+    except ImportError:  # no SB3: the checks' own names (training will need SB3 anyway)
+        return frozenset(HYPERPARAMS[algo])
+    cls = {"ppo": PPO, "sac": SAC, "td3": TD3}[algo]
+    return frozenset(inspect.signature(cls.__init__).parameters)
 
 
 def _net_arch(owner: str, v: Any, algo: str) -> list[int] | dict[str, list[int]]:
@@ -554,7 +551,7 @@ def parse_config(data: Any, algo: str, source: str = "config") -> TrainConfig:
     if unknown or ENV_ID not in data:
         raise ConfigError(f"{source}: the top level must have exactly the key {ENV_ID!r}, got {sorted(data)}")
     body = _mapping("", ENV_ID, data[ENV_ID])
-    hp_checks = HYPERPARAMS[algo]
+    hp_checks = {k: check for k, check in HYPERPARAMS[algo].items() if k in sb3_keywords(algo)}
     allowed = _ZOO_KEYS | set(hp_checks)
     unknown = sorted(set(body) - allowed)
     if unknown:
@@ -604,16 +601,6 @@ def parse_config(data: Any, algo: str, source: str = "config") -> TrainConfig:
 
 
 def load_config(path: str | Path, algo: str) -> TrainConfig:
-    """Read and validate a YAML config file for ``algo`` (``yaml.safe_load``, never ``eval``)."""
-    path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise ConfigError(f"cannot read config {path}: {exc.strerror}") from None
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f" (line {mark.line + 1}, column {mark.column + 1})" if mark is not None else ""
-        raise ConfigError(f"{path}: malformed YAML{where}: {getattr(exc, 'problem', exc)}") from None
-    return parse_config(data, algo, str(path))
+    """Read and validate a YAML config file for ``algo`` (strict ``safe_load``, never ``eval``):
+    a file that is not UTF-8 or gives a key twice is a :class:`ConfigError` naming the key."""
+    return parse_config(read_yaml(path), algo, str(path))

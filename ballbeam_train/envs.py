@@ -30,14 +30,11 @@ __all__ = [
     "make_base_agent",
     "agent_env_kwargs",
     "make_train_env",
-    "make_vec_env",
     "TRAIN_SEED_OFFSET",
-    "VEC_KINDS",
 ]
 
 TRAIN_SEED_OFFSET = 10**6  # training envs draw references from seeds >= 1e6: disjoint from evaluation
 TESTER_X0 = (-0.19, 0.0, 0.0, 0.0)
-VEC_KINDS = ("auto", "subproc", "dummy", "native")
 
 
 def agent_env_kwargs(env_kwargs: dict[str, Any]) -> dict[str, Any]:
@@ -174,28 +171,3 @@ def make_train_env(cfg: TrainConfig, residual: str | None = None) -> Callable[[]
         return Monitor(env)
 
     return thunk
-
-
-def make_vec_env(cfg: TrainConfig, seed: int, vec: str = "auto", residual: str | None = None):
-    """The SB3 VecEnv of ``cfg.n_envs`` training envs, seeded from ``TRAIN_SEED_OFFSET + 1000 seed``."""
-    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
-
-    if vec not in VEC_KINDS:
-        raise ConfigError(f"--vec {vec!r}; allowed: {list(VEC_KINDS)}")
-    n = cfg.n_envs
-    if vec == "native":
-        from ballbeam_train.native import make_native_vec_env
-
-        venv = make_native_vec_env(cfg, residual)
-    else:
-        fns = [make_train_env(cfg, residual) for _ in range(n)]
-        if vec == "dummy" or (vec == "auto" and n == 1):
-            venv = DummyVecEnv(fns)
-        else:
-            venv = SubprocVecEnv(fns, start_method="forkserver" if _has_forkserver() else "spawn")
-    venv.seed(TRAIN_SEED_OFFSET + 1000 * seed)
-    return venv
-
-
-def _has_forkserver() -> bool:
-    return "forkserver" in multiprocessing.get_all_start_methods()

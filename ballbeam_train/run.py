@@ -62,7 +62,8 @@ from ballbeam_train.checkpoint import (
     write_checkpoint,
 )
 from ballbeam_train.config import EvalSettings, ResidualSettings, TrainConfig, linear_schedule, load_config
-from ballbeam_train.envs import agent_env_kwargs, make_interface, make_vec_env
+from ballbeam_train.envs import agent_env_kwargs, make_interface
+from ballbeam_train.vec import make_vec_env
 
 __all__ = [
     "RunOptions",

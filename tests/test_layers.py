@@ -31,17 +31,7 @@ def _lint(config: Path, contract: str) -> bool:
     )
 
 
-@pytest.mark.parametrize(
-    "contract",
-    [
-        pytest.param(
-            c, marks=pytest.mark.xfail(reason="ballbeam_train.native <-> envs, being moved", strict=False)
-        )
-        if c == "acyclic"
-        else c
-        for c in CONTRACTS
-    ],
-)
+@pytest.mark.parametrize("contract", CONTRACTS)
 def test_import_contract_is_kept(contract, capsys):
     kept = _lint(ROOT / "pyproject.toml", contract)
     out = capsys.readouterr().out

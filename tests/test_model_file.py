@@ -114,8 +114,8 @@ def trained(tmp_path_factory):
 
 def sb3_checkpoint(run: Path, cfg: Path) -> None:
     """Rewrite ``run/checkpoint`` as the SB3 pickles train.py wrote before the safe format."""
-    from ballbeam_train.envs import make_vec_env
     from ballbeam_train.run import RunOptions, _model, _normalized, plan_run
+    from ballbeam_train.vec import make_vec_env
 
     plan = plan_run(RunOptions(algo="ppo", config=cfg, out=run, vec="dummy", resume=True, progress=False))
     venv = make_vec_env(plan.cfg, 0, "dummy")

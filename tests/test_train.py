@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import math
+import re
+import shutil
 from pathlib import Path
 
 import gymnasium as gym
@@ -467,3 +469,113 @@ def test_velocity_error_and_action_scale(tmp_path):
     assert agent.interface == new
     u, _ = agent.predict(np.zeros(old.obs.size, np.float32))
     assert abs(float(u[0])) <= 10.0
+
+
+# ---------------------------------------------------------------------------- issue 14 item 8
+def test_yaml_that_is_not_utf8_or_repeats_a_key_is_rejected(tmp_path, capsys):
+    text = yaml.safe_dump(tiny("ppo"))
+    latin = write(tmp_path, "latin.yaml", "x")
+    latin.write_bytes(("# r\xe9glage\n" + text).encode("latin-1"))
+    with pytest.raises(ConfigError, match=r"latin.yaml is not UTF-8 text \(byte 0xe9"):
+        load_config(latin, "ppo")
+    dup = write(tmp_path, "dup.yaml", "BallBeam-v0:\n  n_steps: 64\n  n_envs: 2\n  n_steps: 128\n")
+    with pytest.raises(ConfigError, match=r"duplicate key 'n_steps' \(line 4; first on line 2\)"):
+        load_config(dup, "ppo")
+    nested = write(tmp_path, "nested.yaml", "BallBeam-v0:\n  ballbeam:\n    eval: {freq: 1, freq: 2}\n")
+    with pytest.raises(ConfigError, match=r"duplicate key 'freq'"):
+        load_config(nested, "ppo")
+    for path in (latin, dup):  # through train.py: exit 2, a message, nothing written
+        argv = ["--config", str(path), "--out", str(tmp_path / "r"), "--no-progress"]
+        assert train.main(argv) == 2
+        assert "error:" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()
+
+
+@pytest.mark.parametrize(
+    "flags, match",
+    [
+        (["--seed", "-1"], r"--seed -1; allowed an integer in \[0, 4294967295\]"),
+        (["--seed", str(2**32)], r"--seed 4294967296"),
+        (["--device", "junk"], r"--device 'junk' is not a torch device"),
+        (["--eval-freq", "0"], r"--eval-freq 0: ballbeam.eval.freq = 0 is out of range"),
+        (["--eval-episodes", "-3"], r"--eval-episodes -3: ballbeam.eval.episodes = -3 is out of range"),
+        (["--threads", "0"], r"--threads 0"),
+    ],
+)
+def test_bad_flags_are_rejected_before_anything_is_written(tmp_path, capsys, flags, match):
+    assert run(tmp_path, "ppo", "r", *flags) == 2
+    assert re.search(match, capsys.readouterr().err)
+    assert not (tmp_path / "r").exists()
+
+
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory):
+    root = tmp_path_factory.mktemp("finished")
+    assert run(root, "ppo", "r") == 0
+    return root
+
+
+def _copy_run(finished_run, tmp_path) -> Path:
+    shutil.copy2(finished_run / "ppo.yaml", tmp_path / "ppo.yaml")
+    shutil.copytree(finished_run / "r", tmp_path / "r")
+    return tmp_path / "r"
+
+
+def _resume(tmp_path, *extra) -> int:
+    argv = ["--algo", "ppo", "--config", str(tmp_path / "ppo.yaml"), "--out", str(tmp_path / "r")]
+    return train.main([*argv, "--vec", "dummy", "--no-progress", "--resume", "--timesteps", "384", *extra])
+
+
+@pytest.mark.parametrize(
+    "damage, match",
+    [
+        (
+            lambda r: (r / "checkpoint" / "model.pt").write_bytes(b"\x00garbage"),
+            r"model.pt: cannot read the weights",
+        ),
+        (lambda r: (r / "checkpoint" / "model.json").write_text("{"), r"model.json is corrupt \(not JSON"),
+        (lambda r: (r / "checkpoint" / "model.json").unlink(), r"no checkpoint \(checkpoint/model.json\)"),
+        (lambda r: (r / "checkpoint" / "state.json").write_text("[1, 2"), r"state.json is corrupt"),
+        (lambda r: (r / "checkpoint" / "state.json").write_text('{"timesteps": -5}'), r"timesteps must be"),
+        (
+            lambda r: (r / "checkpoint" / "vecnormalize.json").write_text('{"obs_rms": 1}'),
+            r"vecnormalize.json",
+        ),
+        (lambda r: (r / "run.json").write_text("[1, 2, 3]"), r"run.json is not a run record \(a JSON list"),
+        (lambda r: (r / "run.json").write_bytes(b"\xff{}"), r"run.json is not UTF-8"),
+    ],
+)
+def test_corrupt_resume_is_a_clear_error_and_keeps_the_record(finished_run, tmp_path, capsys, damage, match):
+    out = _copy_run(finished_run, tmp_path)
+    damage(out)
+    before = (out / "run.json").read_bytes()
+    assert _resume(tmp_path) == 2
+    err = capsys.readouterr().err
+    assert re.search(match, err), err
+    assert "Traceback" not in err
+    assert (out / "run.json").read_bytes() == before  # a failed resume leaves "finished" as it was
+
+
+def test_failed_resume_with_a_bad_device_keeps_finished(finished_run, tmp_path, capsys):
+    out = _copy_run(finished_run, tmp_path)
+    assert _resume(tmp_path, "--device", "junk") == 2
+    assert json.loads((out / "run.json").read_text())["status"] == "finished"
+    assert _resume(tmp_path) == 0  # the same folder, resumed properly
+    meta = json.loads((out / "run.json").read_text())
+    assert meta["status"] == "finished" and meta["timesteps"] >= 384 and len(meta["resumed"]) == 1
+
+
+def test_hyperparameter_names_are_sb3s_own():
+    """Every hyperparameter and policy keyword the config accepts is one SB3's constructors take."""
+    import inspect
+
+    from stable_baselines3 import PPO, SAC, TD3
+
+    from agents.model_file import POLICY_KWARGS
+    from ballbeam_train.config import HYPERPARAMS
+
+    for algo, cls in (("ppo", PPO), ("sac", SAC), ("td3", TD3)):
+        algo_params = set(inspect.signature(cls.__init__).parameters)
+        assert set(HYPERPARAMS[algo]) <= algo_params, set(HYPERPARAMS[algo]) - algo_params
+        policy_params = set(inspect.signature(cls.policy_aliases["MlpPolicy"].__init__).parameters)
+        assert POLICY_KWARGS[algo] <= policy_params, POLICY_KWARGS[algo] - policy_params
