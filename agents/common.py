@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import Any
 
 import control
 import numpy as np
@@ -16,7 +15,8 @@ import scipy.linalg
 from numpy.typing import NDArray
 
 from ballbeam_env import dynamics
-from ballbeam_env.params import ConfigError, PlantParams
+from ballbeam_env.params import PlantParams
+from ballbeam_env.validation import check_number, check_vector
 
 __all__ = [
     "check_number",
@@ -30,34 +30,6 @@ __all__ = [
     "ServoAngleLimit",
     "VoltageRamp",
 ]
-
-
-def check_number(
-    owner: str, name: str, value: Any, lo: float, hi: float, *, lo_open: bool = False, hi_open: bool = False
-) -> float:
-    """Return ``value`` as a float, or raise :class:`ConfigError` naming ``owner.name`` and the range."""
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ConfigError(f"{owner}.{name} must be a number, got {type(value).__name__} {value!r}")
-    v = float(value)
-    if math.isnan(v):
-        raise ConfigError(f"{owner}.{name} must be a number, got NaN")
-    bad_lo = v <= lo if lo_open else v < lo
-    bad_hi = v >= hi if hi_open else v > hi
-    if bad_lo or bad_hi:
-        lb, rb = "(" if lo_open else "[", ")" if hi_open else "]"
-        raise ConfigError(f"{owner}.{name} = {value!r} is out of range; allowed {lb}{lo}, {hi}{rb}")
-    return v
-
-
-def check_vector(
-    owner: str, name: str, value: Any, n: int, lo: float, hi: float, **kw: bool
-) -> tuple[float, ...]:
-    """A tuple of ``n`` numbers each in the range (see :func:`check_number`)."""
-    if isinstance(value, (str, bytes)) or not isinstance(value, Sequence):
-        raise ConfigError(f"{owner}.{name} must be a list of {n} numbers, got {value!r}")
-    if len(value) != n:
-        raise ConfigError(f"{owner}.{name} must have {n} entries, got {len(value)}")
-    return tuple(check_number(owner, f"{name}[{i}]", v, lo, hi, **kw) for i, v in enumerate(value))
 
 
 def discrete_model(

@@ -29,6 +29,8 @@ description; they load with the defaults (off, ``u_max``), which is what they we
 
 from __future__ import annotations
 
+import math
+import sys
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -37,6 +39,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ballbeam_env.config import ObservationSpec
+from ballbeam_env.validation import check_bool, check_int, check_number
 
 __all__ = ["PolicyInterface", "Normalizer", "LayoutError"]
 
@@ -46,21 +49,15 @@ class LayoutError(ValueError):
 
 
 def _number(key: str, v: Any) -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
-        raise ValueError(f"{key} must be a finite number, got {v!r}")
-    return float(v)
+    return check_number("", key, v, -math.inf, math.inf, lo_open=True, hi_open=True)  # finite
 
 
 def _integer(key: str, v: Any) -> int:
-    if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-        raise ValueError(f"{key} must be an integer >= 1, got {v!r}")
-    return v
+    return check_int("", key, v, 1, sys.maxsize)
 
 
 def _boolean(key: str, v: Any) -> bool:
-    if not isinstance(v, bool):
-        raise ValueError(f"{key} must be true or false, got {v!r}")
-    return v
+    return check_bool("", key, v)
 
 
 @dataclass(frozen=True)

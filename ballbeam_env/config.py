@@ -27,6 +27,7 @@ from ballbeam_env.params import (
 )
 from ballbeam_env.references import Reference, validate_reference_spec
 from ballbeam_env.scoring import StepScore
+from ballbeam_env.validation import check_number
 
 __all__ = ["EnvConfig", "ObservationSpec", "OBSERVATIONS", "DEFAULT_X0"]
 
@@ -135,11 +136,7 @@ class ObservationSpec:
 
 
 def _num(name: str, value: Any, lo: float, hi: float, lo_open: bool = False) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or math.isnan(value):
-        raise ConfigError(f"{name} must be a number, got {value!r}")
-    if (value <= lo if lo_open else value < lo) or value > hi:
-        raise ConfigError(f"{name} = {value!r} is out of range; allowed {'(' if lo_open else '['}{lo}, {hi}]")
-    return float(value)
+    return check_number("", name, value, lo, hi, lo_open=lo_open)
 
 
 _PARAM_FIELDS = (

@@ -12,6 +12,10 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
+from ballbeam_env.validation import ConfigError
+from ballbeam_env.validation import check_int as _check_int
+from ballbeam_env.validation import check_number as _check_range
+
 __all__ = [
     "PlantParams",
     "EKFParams",
@@ -22,26 +26,6 @@ __all__ = [
     "ConfigError",
     "from_mapping",
 ]
-
-
-class ConfigError(ValueError):
-    """A configuration key is unknown, of the wrong type or out of its allowed range."""
-
-
-def _check_range(
-    owner: str, name: str, value: float, lo: float, hi: float, *, lo_open: bool = False, hi_open: bool = False
-) -> None:
-    """Raise :class:`ConfigError` naming ``owner.name`` unless ``lo <= value <= hi``."""
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ConfigError(f"{owner}.{name} must be a number, got {type(value).__name__} {value!r}")
-    if not math.isfinite(value):
-        raise ConfigError(f"{owner}.{name} must be finite, got {value!r}")
-    bad_lo = value <= lo if lo_open else value < lo
-    bad_hi = value >= hi if hi_open else value > hi
-    if bad_lo or bad_hi:
-        lb = "(" if lo_open else "["
-        rb = ")" if hi_open else "]"
-        raise ConfigError(f"{owner}.{name} = {value!r} is out of range; allowed {lb}{lo}, {hi}{rb}")
 
 
 @dataclass(frozen=True)
@@ -219,13 +203,6 @@ class RandomizationParams:
     def active(self) -> bool:
         rel = any((self.K_rel, self.tau_rel, self.mu_s_rel, self.mu_r_rel))
         return rel or self.K_scale != 1.0 or self.tau_scale != 1.0
-
-
-def _check_int(owner: str, name: str, value: Any, lo: int, hi: int) -> None:
-    if isinstance(value, bool) or not isinstance(value, int):
-        raise ConfigError(f"{owner}.{name} must be an integer, got {value!r}")
-    if not lo <= value <= hi:
-        raise ConfigError(f"{owner}.{name} = {value!r} is out of range; allowed [{lo}, {hi}]")
 
 
 def _tuple_of(owner: str, name: str, value: Any, n: int) -> tuple[float, ...]:

@@ -39,6 +39,8 @@ from agents.model_file import ACTIVATIONS, POLICY_KWARGS
 from agents.run_record import ALGOS
 from ballbeam_env.config import EnvConfig
 from ballbeam_env.params import ConfigError
+from ballbeam_env.validation import check_bool, check_int, check_number
+from ballbeam_env.validation import key_name as _where
 from ballbeam_env.yaml_io import read_yaml
 
 __all__ = [
@@ -74,10 +76,6 @@ TRAINING_ONLY_ENV_KEYS = (
 
 
 # ---------------------------------------------------------------------------- value checks
-def _where(owner: str, key: str) -> str:
-    return f"{owner}.{key}" if owner else key
-
-
 # PyYAML (YAML 1.1) reads 1e6 and 1.0e6 as strings; YAML 1.2 and the zoo's files mean numbers.
 _SCI = re.compile(r"^[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+$")
 
@@ -95,34 +93,18 @@ def _float(
     lo_open: bool = False,
     hi_open: bool = False,
 ) -> float:
-    v = _sci(v)
-    if isinstance(v, bool) or not isinstance(v, (int, float)):
-        raise ConfigError(f"{_where(owner, key)} must be a number, got {type(v).__name__} {v!r}")
-    v = float(v)
-    if math.isnan(v):
-        raise ConfigError(f"{_where(owner, key)} must be a number, got nan")
-    bad = (v <= lo if lo_open else v < lo) or (v >= hi if hi_open else v > hi)
-    if bad:
-        lb, rb = "(" if lo_open else "[", ")" if hi_open else "]"
-        raise ConfigError(f"{_where(owner, key)} = {v!r} is out of range; allowed {lb}{lo}, {hi}{rb}")
-    return v
+    return check_number(owner, key, _sci(v), lo, hi, lo_open=lo_open, hi_open=hi_open)
 
 
 def _int(owner: str, key: str, v: Any, lo: int, hi: int) -> int:
     v = _sci(v)
     if isinstance(v, float) and v.is_integer():  # YAML reads 2e6 as a float
         v = int(v)
-    if isinstance(v, bool) or not isinstance(v, int):
-        raise ConfigError(f"{_where(owner, key)} must be an integer, got {type(v).__name__} {v!r}")
-    if not lo <= v <= hi:
-        raise ConfigError(f"{_where(owner, key)} = {v!r} is out of range; allowed integers in [{lo}, {hi}]")
-    return v
+    return check_int(owner, key, v, lo, hi)
 
 
 def _bool(owner: str, key: str, v: Any) -> bool:
-    if not isinstance(v, bool):
-        raise ConfigError(f"{_where(owner, key)} must be true or false, got {type(v).__name__} {v!r}")
-    return v
+    return check_bool(owner, key, v)
 
 
 def _mapping(owner: str, key: str, v: Any, allowed: set[str] | None = None) -> dict[str, Any]:

@@ -48,7 +48,9 @@ import numpy as np
 from ballbeam_env.backends import rig_realtime
 from ballbeam_env.backends.rig_driver import RigDriver
 from ballbeam_env.backends.rig_errors import DriverError, LinkLost
-from ballbeam_env.params import ConfigError, _check_range, from_mapping
+from ballbeam_env.params import ConfigError, from_mapping
+from ballbeam_env.validation import check_int
+from ballbeam_env.validation import check_number as _check_range
 
 __all__ = ["QuanserConfig", "QuanserDriver", "Q8_SERIES", "forget_session_zeros"]
 
@@ -68,8 +70,7 @@ def forget_session_zeros() -> None:
 
 
 def _check_int(name: str, value: Any, lo: int, hi: int) -> None:
-    if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
-        raise ConfigError(f"quanser.{name} = {value!r}; allowed an integer in [{lo}, {hi}]")
+    check_int("quanser", name, value, lo, hi)
 
 
 @dataclass(frozen=True)

@@ -68,7 +68,7 @@ from ballbeam_env.backends.rig_log import LOG_COLUMNS, RunLog, read_log
 from ballbeam_env.backends.rig_realtime import Clock, RealtimePriority, TickStats, wait_until
 from ballbeam_env.backends.rig_signals import SignalGuard, register_for_exit, unregister_for_exit
 from ballbeam_env.backends.rig_start_pose import PoseIO, StartPoseMove
-from ballbeam_env.params import _check_range
+from ballbeam_env.validation import check_number as _check_range
 
 _RUN_NUMBERS = itertools.count(1)  # run logs of this process
 

@@ -8,7 +8,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from ballbeam_env.params import ConfigError, _check_range, from_mapping
+from ballbeam_env.params import ConfigError, from_mapping
+from ballbeam_env.validation import check_number as _check_range
 
 __all__ = ["RigConfig", "RESET_MODES"]
 
