@@ -110,3 +110,22 @@ def test_a_servo_that_does_not_move_gives_no_signs(monkeypatch, capsys):
     assert "moved less than 2 deg" in capsys.readouterr().err
     assert card.out == 0.0
     assert main(["--rig", "emulator", "--signs"]) == 2
+
+
+def test_ball_calibration_on_a_quanser_card_uses_the_spec_wiring_and_never_moves(monkeypatch, capsys):
+    card = _quanser_card(monkeypatch)
+    card.hand = lambda t: held["z"]
+    held = {"z": 0.0}
+    points = iter([-0.1, 0.0, 0.1])
+
+    def operator(message):
+        held["z"] = next(points)
+
+    monkeypatch.setattr("builtins.input", operator)
+    assert (
+        main(["--rig", "quanser:q2_usb,quanser.ball_channel=1", "--points=-0.1,0,0.1", "--seconds", "0.05"])
+        == 0
+    )
+    out = capsys.readouterr().out
+    assert "rig options: quanser.ball_gain=-0.04255,quanser.ball_offset=" in out  # -L/10, volts in
+    assert {v for _, v in card.writes} == {0.0}

@@ -74,11 +74,12 @@ def fit_ball_sensor(
 def collect(
     driver: RigDriver,
     positions: Sequence[float],
-    prompt: Callable[[str], object] = input,
+    prompt: Callable[[str], object] | None = None,
     seconds: float = 1.0,
     dt: float = 0.01,
 ) -> tuple[list[float], list[float]]:
     """Mean and standard deviation of the raw ball reading with the ball held at each position."""
+    prompt = prompt if prompt is not None else input
     means, stds = [], []
     n = max(1, int(round(seconds / dt)))
     for z in positions:
@@ -97,16 +98,25 @@ def collect(
 
 
 def _raw_driver(spec: str) -> tuple[RigDriver, str, Callable[[], None]]:
-    kind, _, arg = spec.partition(":")
+    from ballbeam_env.backends import parse_rig_spec
+
+    try:
+        rig, options = parse_rig_spec(spec)
+    except ValueError as exc:
+        raise SystemExit(f"calibrate: --rig {spec!r}: {exc}") from None
+    kind, _, arg = rig.partition(":")
     if kind == "quanser" and arg:
         from ballbeam_env.backends.quanser import QuanserConfig, QuanserDriver
 
         board, _, ident = arg.partition(":")
-        drv = QuanserDriver(
-            board,
-            ident or "0",
-            QuanserConfig(ball_gain=1.0, ball_offset=0.0, watchdog=0.0, zero_encoder=False),
-        )
+        raw = {
+            **dict(options.get("quanser") or {}),
+            "ball_gain": 1.0,
+            "ball_offset": 0.0,
+            "watchdog": 0.0,
+            "zero_encoder": False,
+        }  # the wiring from the spec; raw volts; nothing moves
+        drv = QuanserDriver(board, ident or "0", QuanserConfig.from_options(raw))
         return drv, "V", lambda: None
     if kind == "serial" and arg:
         from ballbeam_env.backends.serial_driver import SerialDriver
