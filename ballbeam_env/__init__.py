@@ -17,9 +17,8 @@ from ballbeam_env.params import (
     RandomizationParams,
     ScoreParams,
 )
+from ballbeam_env.provenance import __version__
 from ballbeam_env.scoring import episode_cost
-
-__version__ = "0.1.0"
 
 __all__ = [
     "BallBeamEnv",

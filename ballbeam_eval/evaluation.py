@@ -11,7 +11,6 @@ import datetime as _dt
 import json
 import math
 import os
-import subprocess
 import sys
 import time
 import uuid
@@ -21,6 +20,7 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from ballbeam_env.params import ConfigError
+from ballbeam_env.provenance import code_version
 from ballbeam_eval import leaderboard as lb
 from ballbeam_eval.agent_specs import parse_agents
 from ballbeam_eval.runner import RunResult, RunTask, error_result, result_view, run_episode
@@ -89,39 +89,6 @@ class EvalSummary:
         if self.interrupted:
             return 130
         return 1 if self.errors or self.stopped else 0
-
-
-def code_version() -> tuple[str, str | None, bool | None]:
-    """(package version, git commit or None, working tree dirty or None)."""
-    try:
-        from importlib.metadata import version
-
-        pkg = version("ballbeam-env")
-    except Exception:  # noqa: BLE001 - not installed: fall back to the module's version
-        import ballbeam_env
-
-        pkg = ballbeam_env.__version__
-    root = Path(__file__).resolve().parent.parent
-    try:
-        commit = (
-            subprocess.run(
-                ["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=10, check=True
-            ).stdout.strip()
-            or None
-        )
-        dirty = bool(
-            subprocess.run(
-                ["git", "status", "--porcelain", "--untracked-files=no"],
-                cwd=root,
-                capture_output=True,
-                text=True,
-                timeout=10,
-                check=True,
-            ).stdout.strip()
-        )
-    except (OSError, subprocess.SubprocessError):
-        commit, dirty = None, None
-    return pkg, commit, dirty
 
 
 def _check_backend(opts: EvalOptions) -> dict[str, Any]:

@@ -26,7 +26,6 @@ import os
 import platform
 import shlex
 import shutil
-import subprocess
 import sys
 import time
 from dataclasses import dataclass, field
@@ -41,6 +40,7 @@ from agents.learned import LearnedAgent, make_base_agent
 from agents.model_file import MODEL_JSON, MODEL_PT, save_model
 from agents.run_record import NORM_FILE, RUN_FILE, ModelFileError, read_json
 from ballbeam_env.params import ConfigError
+from ballbeam_env.provenance import git_state
 from ballbeam_train.callbacks import (
     CheckpointCallback,
     CourseEvalCallback,
@@ -155,20 +155,6 @@ def resolve_config(opts: RunOptions) -> TrainConfig:
 def _identity(cfg: TrainConfig, seed: int) -> dict[str, Any]:
     """What makes two runs the same run (the budget may grow on --resume)."""
     return {"algo": cfg.algo, "seed": seed, "config_digest": cfg.replace(n_timesteps=1).digest()}
-
-
-def _git_commit() -> str | None:
-    try:
-        out = subprocess.run(
-            ["git", "rev-parse", "HEAD"],
-            cwd=Path(__file__).resolve().parent,
-            capture_output=True,
-            text=True,
-            timeout=5,
-        )
-        return out.stdout.strip() or None if out.returncode == 0 else None
-    except (OSError, subprocess.SubprocessError):
-        return None
 
 
 def _versions() -> dict[str, str]:
@@ -373,7 +359,7 @@ def _new_record(plan: RunPlan) -> dict[str, Any]:
         "residual": plan.residual,
         "normalize_obs": bool(cfg.normalize.get("norm_obs", True)),
         "versions": _versions(),
-        "git_commit": _git_commit(),
+        "git_commit": git_state()[0],
         "machine": {"platform": platform.platform(), "cpus": os.cpu_count()},
         "started": _now(),
         "status": "running",
