@@ -349,8 +349,8 @@ def _score(prob: OracleProblem, z: NDArray, u: NDArray) -> tuple[float, float]:
     n = prob.n_steps
     w = prob.weights
     e = z - prob.r
-    tracking = w.get("tracking", 1800.0) * float(e @ e) / n
-    energy = w.get("energy", 5.0) * (float(u @ u) + float(u[-1] ** 2)) / n
+    tracking = w["tracking"] * float(e @ e) / n
+    energy = w["energy"] * (float(u @ u) + float(u[-1] ** 2)) / n
     return tracking, energy
 
 
@@ -408,9 +408,7 @@ def _ipopt(
     g = F.map(n, "serial")(X[:, :n], applied.T) - X[:, 1:]
     w = prob.weights
     e = X[0, :].T - prob.r
-    obj = w.get("tracking", 1800.0) / n * ca.sumsqr(e) + w.get("energy", 5.0) / n * (
-        ca.sumsqr(U) + U[n - 1] ** 2
-    )
+    obj = w["tracking"] / n * ca.sumsqr(e) + w["energy"] / n * (ca.sumsqr(U) + U[n - 1] ** 2)
     V = ca.vertcat(ca.vec(X), U)
     lbx, ubx = _bounds(prob, settings)
     if guess is not None:
@@ -443,11 +441,9 @@ def _bounds(prob: OracleProblem, settings: OracleSettings) -> tuple[NDArray, NDA
     n = prob.n_steps
     w, lim = prob.weights, prob.limits
     t = np.arange(n + 1) * prob.dt
-    late = t > w.get("safety_after", 1.0)
-    z_max = np.where(late, w.get("z_unsafe", 0.19) - settings.safety_margin, lim.get("z_stop", 0.25))
-    th_max = np.where(
-        late, w.get("theta_unsafe", math.radians(60.0)) - settings.safety_margin, lim.get("theta_stop", 1.56)
-    )
+    late = t > w["safety_after"]  # prob.weights and prob.limits hold every field (problem_for)
+    z_max = np.where(late, w["z_unsafe"] - settings.safety_margin, lim["z_stop"])
+    th_max = np.where(late, w["theta_unsafe"] - settings.safety_margin, lim["theta_stop"])
     ub = np.full((n + 1, 4), np.inf)
     ub[:, 0] = z_max
     ub[:, 2] = th_max

@@ -21,10 +21,13 @@ from typing import Any
 
 import numpy as np
 
+from ballbeam_env.params import ScoreParams
+
 __all__ = ["plot_run", "plot_comparison", "animate_run", "run_stem"]
 
-Z_UNSAFE_CM = 19.0
-THETA_UNSAFE_DEG = 60.0
+_WEIGHTS = ScoreParams()  # the course's safe region, drawn on every figure
+Z_UNSAFE_CM = 100.0 * _WEIGHTS.z_unsafe
+THETA_UNSAFE_DEG = math.degrees(_WEIGHTS.theta_unsafe)
 
 
 def _plt():
@@ -97,7 +100,7 @@ def plot_run(
     ax.plot(t, zr, color="k", ls="--", lw=1.2, label="reference $z_{ref}$")
     ax.plot(t, z, color="C0", lw=1.4, label="ball position $z$" + ("" if has_state else " (measured)"))
     ax.plot(t, est[:, 0] * 100, color="C1", lw=1.0, ls="--", zorder=3, label=r"EKF estimate $\hat z$")
-    _bounds(ax, Z_UNSAFE_CM, "unsafe beyond ±19 cm")
+    _bounds(ax, Z_UNSAFE_CM, f"unsafe beyond ±{Z_UNSAFE_CM:.3g} cm")
     ax.set_ylabel("ball position (cm)")
     ax.legend(loc="upper right", fontsize=8, ncol=2)
     ax = axes[1]
@@ -107,7 +110,7 @@ def plot_run(
     ax.plot(
         t, np.degrees(est[:, 2]), color="C1", lw=1.0, ls="--", zorder=3, label=r"EKF estimate $\hat\theta$"
     )
-    _bounds(ax, THETA_UNSAFE_DEG, "unsafe beyond ±60°")
+    _bounds(ax, THETA_UNSAFE_DEG, f"unsafe beyond ±{THETA_UNSAFE_DEG:.3g}°")
     ax.set_ylabel("servo angle (deg)")
     ax.legend(loc="upper right", fontsize=8, ncol=3)
     ax = axes[2]
@@ -188,7 +191,7 @@ def plot_comparison(
         if not done:
             for ax in axes:
                 ax.axvline(t[-1], color=color, ls=":", lw=1.0)
-    _bounds(axes[0], Z_UNSAFE_CM, "unsafe beyond ±19 cm")
+    _bounds(axes[0], Z_UNSAFE_CM, f"unsafe beyond ±{Z_UNSAFE_CM:.3g} cm")
     axes[0].set_ylim(-26, 26)
     axes[0].set_ylabel("ball position (cm)")
     axes[0].legend(

@@ -40,7 +40,7 @@ TRAJECTORY_KEYS = {
     "estimate": "EKF estimate [z, dz, theta, dtheta] at t_k",
     "measurement": "measured [z, theta] at t_k (m, rad)",
     "state": "true state [z, dz, theta, dtheta] at t_k (simulator only)",
-    "safe": "sample inside |z| < 0.19 m and |theta| < 60 deg",
+    "safe": "sample inside the safe region: |z| < weights.z_unsafe and |theta| < weights.theta_unsafe",
 }
 
 
