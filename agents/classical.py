@@ -6,7 +6,8 @@ kind       class                        presets (``configs/agents``)
 pid_lqr    :class:`PIDLQRAgent`         ``pid_lqr`` (Table II), ``pid_lqr_hw`` (Table IV)
 fl         :class:`FLAgent`             ``fl``, ``fl_worse``, ``fl_hw``
 lqr        :class:`LQRAgent`            ``lqr``
-preview_lqr :class:`PreviewLQRAgent`    ``preview_lqr``
+preview_lqr :class:`PreviewLQRAgent`    ``preview_lqr``, ``preview_lqr_hw``
+preview_hw :class:`PreviewHWAgent`      ``preview_hw`` (delay, friction, integral action)
 zero       :class:`ZeroAgent`           ``zero``
 ========== ============================ ==============================================
 """
@@ -15,6 +16,7 @@ from agents.feedback_linearization import FLAgent, FLConfig
 from agents.lqr import LQRAgent, LQRConfig
 from agents.pid_lqr import PIDLQRAgent, PIDLQRConfig
 from agents.preview import PreviewLQRAgent, PreviewLQRConfig
+from agents.preview_hw import PreviewHWAgent, PreviewHWConfig
 from agents.zero import ZeroAgent, ZeroConfig
 
 __all__ = [
@@ -26,6 +28,8 @@ __all__ = [
     "PIDLQRConfig",
     "PreviewLQRAgent",
     "PreviewLQRConfig",
+    "PreviewHWAgent",
+    "PreviewHWConfig",
     "ZeroAgent",
     "ZeroConfig",
 ]

@@ -211,6 +211,17 @@ def _smooth_ops(eps: float, ca) -> type:
     return SmoothOps
 
 
+_MODELLED = {"g", "r_g", "L", "K", "tau", "mu_s", "mu_r", "u_deadzone", "theta_offset"}
+
+
+def _check_plant_options(p: PlantParams) -> None:
+    """Refuse a plant option the oracle's model does not have (rather than a wrong optimum)."""
+    default = PlantParams()
+    for f in dataclasses.fields(p):
+        if f.name not in _MODELLED and getattr(p, f.name) != getattr(default, f.name):
+            raise ValueError(f"the oracle does not model the plant option {f.name} = {getattr(p, f.name)!r}")
+
+
 def casadi_step(
     p: PlantParams,
     dt: float,
@@ -222,6 +233,7 @@ def casadi_step(
     (SX), built from the same pure functions (``_servo_nodes``, ``_servo_at``, ``accel_terms``);
     friction is the smooth approximation of the module docstring."""
     ca = _casadi()
+    _check_plant_options(p)
     x = ca.SX.sym("x", 4)
     u_sym = u = ca.SX.sym("u")
     z, dz, th, dth = x[0], x[1], x[2], x[3]
@@ -237,9 +249,10 @@ def casadi_step(
     half_L = 0.5 * p.L
     G, C, Nf = [], [], []
     fs = 5.0 / 7.0 * p.g * (p.r_g / p.L)
+    offset = getattr(p, "theta_offset", 0.0)  # the beam is level at theta = -offset
     for s, e in zip(nodes, decay, strict=True):
         th_end, dth_end = dynamics._servo_at(th, w, d, dtau, s, e)
-        sn = ca.sin(th_end)
+        sn = ca.sin(th_end + offset) if offset else ca.sin(th_end)
         c2 = 1.0 - sn * sn
         g_j, c_j = dynamics.accel_terms(sn, c2, dth_end, p)
         G.append(g_j)

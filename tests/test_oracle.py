@@ -42,6 +42,8 @@ def test_casadi_step_equals_the_env_step():
     # A servo deadzone, away from its corners.
     keep = np.abs(np.abs(u) - 0.4) > 0.05
     assert _max_step_error(PlantParams(u_deadzone=0.4), "ideal", x[keep], u[keep]) < 1e-12
+    if "theta_offset" in {f.name for f in dataclasses.fields(PlantParams)}:  # a beam-level offset
+        assert _max_step_error(PlantParams(theta_offset=0.02), "ideal", x, u) < 1e-12
 
 
 def test_smoothed_friction_differs_only_near_rest():

@@ -1,0 +1,189 @@
+"""LQ preview tracking for the hardware-like plant: input delay, friction and model error.
+
+:class:`~agents.preview.PreviewLQRAgent` designed on a model that holds what the rig adds to
+eq. (1), given only the nominal parameters (never the plant drawn for a run):
+
+- **Input delay.** The voltage commanded at step k acts from step k + d (``delay_steps``, the
+  rig's known latency, 1 step). The LQ design runs on the zero-order-hold model augmented by
+  the d inputs already sent and not yet applied, ``s = [x, u_{k-d}, ..., u_{k-1}, xi]``; the
+  latest of them is the observation's last voltage (after the safety filter), older ones the
+  agent's memory. The preview feedforward of that model accounts for the delay exactly.
+- **Rolling and static friction.** Eqs. (17)-(18) slow a rolling ball by ``mu_r n sign(dz)``,
+  ``n ~ (5 g / 7)(r_g / L)``: to the ball this is a servo angle off by ``mu_r sign(dz)`` rad
+  (``mu_s`` to start a ball at rest). The tracker regulates the *effective* angle
+  ``theta - c tanh(v / v_s)`` (``friction_comp`` = c), with ``v`` a blend of the reference's
+  velocity and the EKF's estimate (``velocity_blend``). Because the other state feedback
+  partly undoes the offset, the best ``c`` is above the nominal mu_r: 0.25 rad, with
+  ``v_s = 0.05`` m/s and a blend of 0.25, chosen on ``sine_hw``, ``square_hw`` (seed 0) and
+  checked on ``eval_random_hw``; the randomised ``robust_hw`` group was not used to choose.
+- **Parameter error.** The LQ design is robust to the +-20 % servo errors of ``robust_hw``
+  without further help; integral action on the position error (weight ``integral``, clipped at
+  ``integral_limit``) is available but off: on these plants it cost more than it gained
+  (sine_hw 1.29x against 1.22x of the oracle with a weight of 30).
+
+The step cost is two dot products, as for the plain preview tracker.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from agents.base import ClassicalAgent, register_agent
+from agents.common import ServoAngleLimit, check_number, discrete_model, dlqr
+from agents.preview import preview_gains
+from ballbeam_env.params import ConfigError
+
+__all__ = ["PreviewHWAgent", "PreviewHWConfig", "delay_integral_model"]
+
+
+def delay_integral_model(
+    Ad: NDArray, Bd: NDArray, dt: float, delay: int, integral: bool = True
+) -> tuple[NDArray, NDArray, NDArray | None]:
+    """The model ``x+ = Ad x + Bd u_{k-d}`` with the state ``s = [x, u_{k-d}, ..., u_{k-1}, xi]``
+    (``xi+ = xi + dt (z - r)``, left out unless ``integral``): ``(A, B, E)`` of size
+    ``4 + d (+ 1)``, ``s+ = A s + B u_k + E r_k`` (``E`` None without the integral)."""
+    n = 4 + delay + int(integral)
+    A = np.zeros((n, n))
+    B = np.zeros((n, 1))
+    A[:4, :4] = Ad
+    b = Bd.reshape(4)
+    if delay:
+        A[:4, 4] = b  # the oldest input still in the line acts now
+        for i in range(delay - 1):  # the line shifts by one
+            A[4 + i, 5 + i] = 1.0
+        B[4 + delay - 1, 0] = 1.0  # the new input enters at its end
+    else:
+        B[:4, 0] = b
+    if not integral:
+        return A, B, None
+    A[n - 1, 0] = dt
+    A[n - 1, n - 1] = 1.0
+    E = np.zeros(n)
+    E[n - 1] = -dt
+    return A, B, E
+
+
+@dataclass(frozen=True)
+class PreviewHWConfig:
+    """Preview tracker for the hardware-like plant (module docstring); ``None`` weights take the
+    score's, ``None`` horizon the observation's whole preview."""
+
+    q_tracking: float | None = None  # weight on (z - z_ref)^2, 1/m^2
+    r_energy: float | None = None  # weight on u^2, 1/V^2
+    horizon: float | None = None  # preview used, s
+    delay_steps: int = 1  # input delay of the plant, control steps (the rig's: 1)
+    integral: float = 0.0  # weight on the squared integral of the position error, 1/(m s)^2 (0: none)
+    integral_limit: float = 0.05  # anti-windup clip of that integral, m s
+    friction_comp: float = 0.25  # angle offset against friction, rad (module docstring)
+    v_smooth: float = 0.05  # velocity scale of the tanh replacing sign(v), m/s
+    velocity_blend: float = 0.25  # v = blend * dz_ref + (1 - blend) * dz_hat
+    theta_limit: float = math.radians(56.0)  # never drive the servo past +-this, rad
+
+    def __post_init__(self) -> None:
+        o = "preview_hw"
+        if self.q_tracking is not None:
+            check_number(o, "q_tracking", self.q_tracking, 0.0, 1e9, lo_open=True)
+        if self.r_energy is not None:
+            check_number(o, "r_energy", self.r_energy, 0.0, 1e9, lo_open=True)
+        if self.horizon is not None:
+            check_number(o, "horizon", self.horizon, 0.0, 100.0)
+        d = self.delay_steps
+        if isinstance(d, bool) or not isinstance(d, int) or not 0 <= d <= 20:
+            raise ConfigError(f"{o}.delay_steps = {d!r} is out of range; allowed an integer in [0, 20]")
+        check_number(o, "integral", self.integral, 0.0, 1e9)
+        check_number(o, "integral_limit", self.integral_limit, 0.0, 10.0, lo_open=True)
+        check_number(o, "friction_comp", self.friction_comp, 0.0, 0.7)
+        check_number(o, "v_smooth", self.v_smooth, 0.0, 10.0, lo_open=True)
+        check_number(o, "velocity_blend", self.velocity_blend, 0.0, 1.0)
+        check_number(o, "theta_limit", self.theta_limit, 0.0, math.pi / 2, lo_open=True, hi_open=True)
+
+
+@register_agent("preview_hw")
+class PreviewHWAgent(ClassicalAgent):
+    """LQ preview tracker with delay, friction compensation and integral action (module docstring)."""
+
+    Config = PreviewHWConfig
+
+    def __init__(self, config=None, context=None):
+        super().__init__(config, context)
+        c, ctx, spec = self.config, self.context, self.obs_spec
+        q = ctx.weights.tracking if c.q_tracking is None else c.q_tracking
+        rho = ctx.weights.energy if c.r_energy is None else c.r_energy
+        horizon = spec.preview_horizon if c.horizon is None else c.horizon
+        if horizon > spec.preview_horizon + 1e-9:
+            raise ConfigError(
+                f"preview_hw.horizon = {horizon} s is out of range; allowed [0, {spec.preview_horizon}] "
+                "(the observation's preview_horizon)"
+            )
+        if spec.n_state != 4:
+            raise ConfigError("preview_hw needs a state estimate in the observation ('estimate' or 'state')")
+        d = c.delay_steps
+        self._integral = c.integral > 0.0
+        A, B, E = delay_integral_model(*discrete_model(ctx.plant, ctx.dt), ctx.dt, d, self._integral)
+        Q = np.zeros((A.shape[0],) * 2)
+        Q[0, 0] = q
+        if self._integral:
+            Q[-1, -1] = c.integral
+        K, P = dlqr(A, B, Q, np.array([[rho]]))
+        self.K = K.reshape(-1)
+        n = int(round(horizon / ctx.dt)) if spec.preview_points else 0
+        f, tail, now = preview_gains(A, B, self.K, P, q, rho, n, E)
+        self.ff_weights = _preview_weights(f, tail, now, n, ctx.dt, spec.preview_offsets)
+        s = spec.ref.start
+        self._idx = np.concatenate(([s], np.arange(spec.preview.start, spec.preview.stop)))
+        self._s = np.zeros(self.K.size)
+        self._angle_limit = ServoAngleLimit(ctx.plant, c.theta_limit)
+
+    def reset_state(self) -> None:
+        self._xi = 0.0
+        self._past: deque[float] = deque([0.0] * self.config.delay_steps)
+
+    def act(self, obs: NDArray) -> float:
+        c, spec = self.config, self.obs_spec
+        z, dz, th, w = obs[0:4].tolist()
+        z_ref, dz_ref = obs.item(spec.ref.start), obs.item(spec.ref.start + 1)
+        d = c.delay_steps
+        if d:
+            self._past[-1] = obs.item(spec.u_prev)  # the input the filter let through, in the line now
+        v = c.velocity_blend * dz_ref + (1.0 - c.velocity_blend) * dz
+        s = self._s
+        s[0], s[1], s[2], s[3] = z, dz, th - c.friction_comp * math.tanh(v / c.v_smooth), w
+        for i, u_old in enumerate(self._past):
+            s[4 + i] = u_old
+        if self._integral:
+            s[-1] = self._xi
+        lim = c.integral_limit
+        xi = self._xi + self.context.dt * (z - z_ref)
+        self._xi = -lim if xi < -lim else (lim if xi > lim else xi)
+        u = float(self.ff_weights.dot(obs[self._idx]) - self.K.dot(s))
+        lo, hi = self._angle_limit(th, w)
+        u = min(max(u, lo), hi)
+        if d:
+            self._past.popleft()
+            self._past.append(u)
+        return u
+
+
+def _preview_weights(f: NDArray, tail: float, now: float, n: int, dt: float, offsets: NDArray) -> NDArray:
+    """Weights on ``[z_ref(t), preview points...]`` of the feedforward ``f`` on r_{k+1..k+n}
+    (linear interpolation between the points), its tail and its weight on r_k."""
+    knots = np.concatenate(([0.0], offsets))
+    W = np.zeros((n, knots.size))
+    for j in range(n):
+        t = (j + 1) * dt
+        i = min(int(np.searchsorted(knots, t, side="right")) - 1, knots.size - 2)
+        lam = min(max((t - knots[i]) / (knots[i + 1] - knots[i]), 0.0), 1.0)
+        W[j, i] += 1.0 - lam
+        W[j, i + 1] += lam
+    w = f @ W if n else np.zeros(knots.size)
+    if n:
+        w = w + tail * W[-1]
+    else:
+        w[0] += tail
+    w[0] += now
+    return w
