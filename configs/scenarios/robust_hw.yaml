@@ -4,7 +4,7 @@ description: >-
   coefficients within +-50 % (mu_s = 0.15, mu_r = 0.1 nominal), with 2-6 mm ball-sensor noise,
   the 4096-count encoder and one step of input delay. The agents get the nominal parameters only.
   Seeds 5000-5002 serve nothing else (no tuning, training or validation).
-tags: [hardware, robust]
+tags: [robust]
 order: 160
 seeds: [5000, 5001, 5002]
 reference: random
