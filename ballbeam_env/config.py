@@ -37,24 +37,12 @@ DEFAULT_X0 = (0.0, 0.0, math.radians(-55.0), 0.0)  # the servo starts at its low
 
 @dataclass(frozen=True)
 class ObservationSpec:
-    """Layout of the observation vector (see :class:`~ballbeam_env.env.BallBeamEnv`).
+    """Layout of the observation vector: which entries, how many preview points, and their slices.
 
-    ==================== ============ =======================================================
-    index                unit         entry
-    ==================== ============ =======================================================
-    0..3 (estimate)      m, m/s, rad, EKF estimate ``[z, dz, theta, dtheta]``
-                         rad/s
-    0..1 (measurement)   m, rad       measured ``[z, theta]``
-    0..3 (state)         as estimate  true state (oracles, debugging)
-    s, s+1, s+2          m, m/s,      ``z_ref(t)``, ``dz_ref(t)``, ``ddz_ref(t)``
-                         m/s^2
-    s+3 .. s+2+n         m            ``z_ref(t + i h / n)``, i = 1..n (the preview)
-    s+3+n                V            voltage applied over the last interval (0 at reset)
-    s+4+n                s            time since the start of the episode
-    ==================== ============ =======================================================
-
-    with ``s`` = 4 (2 for ``"measurement"``), ``h`` = ``preview_horizon``, ``n`` =
-    ``preview_points``.
+    The table of entries (index, unit, meaning) is in :class:`~ballbeam_env.env.BallBeamEnv`'s
+    docstring, "Observation Space", the one copy. ``kind`` chooses the first entries (the EKF
+    estimate, the measurement ``[z, theta]`` or the true state); ``preview_horizon`` and
+    ``preview_points`` the reference preview.
     """
 
     kind: str = "estimate"
