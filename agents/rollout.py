@@ -10,14 +10,15 @@ Samples ``k = 0..N`` (``N`` steps) follow the score (:mod:`ballbeam_env.scoring`
 input computed at ``t_k`` and applied over ``[t_k, t_k+1]``; no input is computed at ``t_N``, so
 ``u[N] = u[N-1]`` (the zero-order hold).
 
-An action must be a finite real voltage: a number, or an array of shape ``(1,)`` (``(n, 1)`` or
-``(n,)`` for a batch of ``n`` envs). Anything else (NaN, inf, ``None``, a string, a bool, another
-shape) raises :class:`BadAction` naming the step and the value; nothing is coerced.
+Every action goes through :func:`agents.actions.check_action` (the check the safety filter makes
+of the action it wraps): a finite real voltage of shape ``(1,)`` (``(n, 1)`` or ``(n,)`` for a
+batch of ``n`` envs). Anything else (NaN, inf, ``None``, a string, a bool, another shape), here
+or inside a safety filter, raises :class:`BadAction` naming the step and the value; nothing is
+coerced: a valid action reaches the env as the same voltage, of shape ``(1,)``.
 """
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -25,12 +26,12 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from agents.actions import ActionError, check_action
+
 __all__ = [
     "BadAction",
     "Episode",
     "EpisodeRecorder",
-    "check_action",
-    "check_actions",
     "inputs_at_samples",
     "run_episode",
     "run_episodes",
@@ -39,61 +40,31 @@ __all__ = [
 SampleHook = Callable[[dict[str, Any]], None]
 
 
-class BadAction(ValueError):
-    """An agent returned something that is not a finite voltage of shape ``(1,)``.
+class BadAction(ActionError):
+    """An :class:`~agents.actions.ActionError` with the step where it happened.
 
     Attributes
     ----------
     step : int
         The step ``k`` (0-based: the input for ``[t_k, t_k+1]``) whose action was bad.
-    value : str
-        ``repr`` of the action (shortened).
+    value : Any
+        The action as the agent returned it.
     """
 
-    def __init__(self, step: int, action: Any, problem: str):
+    def __init__(self, step: int, error: ActionError):
         self.step = int(step)
-        self.value = _short_repr(action)
-        super().__init__(f"bad action at step {self.step}: {problem}, got {self.value}")
+        super().__init__(f"step {self.step}: {error}", error.value, error.expected)
 
 
-def _short_repr(value: Any, limit: int = 120) -> str:
-    text = repr(value)
-    return text if len(text) <= limit else text[: limit - 3] + "..."
-
-
-def _real_array(action: Any, step: int) -> NDArray:
-    """``action`` as an array of real numbers, without converting strings, bools or objects."""
-    if action is None or isinstance(action, (str, bytes, bool, np.bool_)):
-        raise BadAction(step, action, "expected a voltage (a real number)")
+def _predict(agent: Any, obs: NDArray, state: Any, episode_start: NDArray, step: int) -> tuple[NDArray, Any]:
+    """The agent's deterministic action for ``obs``, checked (:func:`agents.actions.check_action`:
+    floats of shape ``(n,)``), and its state. An :class:`ActionError`, from the check or from a
+    safety filter inside ``predict``, becomes :class:`BadAction` at ``step``."""
     try:
-        a = np.asarray(action)
-    except (TypeError, ValueError):  # ragged nesting and the like
-        raise BadAction(step, action, "expected a voltage (a real number)") from None
-    if a.dtype.kind not in "fiu":
-        raise BadAction(step, action, f"expected a real voltage, got dtype {a.dtype}")
-    return a
-
-
-def check_action(action: Any, step: int) -> None:
-    """Raise :class:`BadAction` unless ``action`` is one finite real voltage (shape ``()`` or ``(1,)``)."""
-    a = _real_array(action, step)
-    if a.shape not in ((), (1,)):
-        raise BadAction(step, action, f"expected one voltage of shape (1,), got shape {a.shape}")
-    if not math.isfinite(float(a.reshape(()))):
-        raise BadAction(step, action, "the voltage is not finite")
-
-
-def check_actions(actions: Any, n: int, step: int) -> NDArray[np.float32]:
-    """The actions of a batch of ``n`` envs as float32 of shape ``(n, 1)``; :class:`BadAction` if
-    the batch is not ``n`` finite real voltages (shape ``(n,)`` or ``(n, 1)``)."""
-    a = _real_array(actions, step)
-    if a.shape not in ((n,), (n, 1)):
-        raise BadAction(step, actions, f"expected {n} voltages of shape ({n}, 1), got shape {a.shape}")
-    bad = ~np.isfinite(a.astype(float).reshape(n))
-    if bad.any():
-        i = int(np.flatnonzero(bad)[0])
-        raise BadAction(step, actions, f"the voltage of env {i} is not finite")
-    return a.astype(np.float32).reshape(n, 1)
+        action, state = agent.predict(obs, state=state, episode_start=episode_start, deterministic=True)
+        return check_action(action, None if obs.ndim == 1 else obs.shape[0]), state
+    except ActionError as exc:
+        raise BadAction(step, exc) from None
 
 
 def inputs_at_samples(applied: Sequence[float]) -> NDArray[np.float64]:
@@ -173,10 +144,9 @@ class EpisodeRecorder:
             self.on_sample(info)
 
     def step(self, action: Any) -> None:
-        """Check ``action`` (:class:`BadAction`) and step the env with it, unchanged."""
+        """Step the env with ``action`` (checked by the caller)."""
         if self.done:
             raise RuntimeError("the episode has ended")
-        check_action(action, self.steps)
         self.obs, _, terminated, truncated, self.info = self.env.step(action)
         self.steps += 1
         self._record(self.info)
@@ -223,7 +193,7 @@ def run_episode(
     state = None
     episode_start = np.ones((1,), dtype=bool)
     while not rec.done:
-        action, state = agent.predict(rec.obs, state=state, episode_start=episode_start, deterministic=True)
+        action, state = _predict(agent, rec.obs, state, episode_start, rec.steps)
         episode_start = np.zeros((1,), dtype=bool)
         rec.step(action)
     return rec.episode()
@@ -251,10 +221,9 @@ def run_episodes(
     step = 0
     while not all(r.done for r in recs):
         obs = np.stack([r.obs for r in recs])
-        actions, _ = agent.predict(obs, episode_start=episode_start, deterministic=True)
+        volts, _ = _predict(agent, obs, None, episode_start, step)
         episode_start[:] = False
-        actions = check_actions(actions, n, step)
-        for rec, action in zip(recs, actions, strict=True):
+        for rec, action in zip(recs, volts.astype(np.float32).reshape(n, 1), strict=True):
             if not rec.done:
                 rec.step(action)
         step += 1

@@ -158,6 +158,8 @@ def _import_callable(target: str) -> Any:
         raise
     except ModuleNotFoundError as exc:
         raise AgentError(f"agent {target!r}: cannot import module {module!r} ({exc})") from None
+    except SystemExit as exc:  # the user's module called sys.exit while importing
+        raise AgentError(f"agent {target!r}: importing {module!r} called sys.exit({exc.code!r})") from None
     except Exception as exc:  # noqa: BLE001 - the user's module failed while importing
         raise AgentError(
             f"agent {target!r}: importing {module!r} failed: {type(exc).__name__}: {exc}"

@@ -15,8 +15,11 @@ from __future__ import annotations
 
 import argparse
 import os
+import signal
 import sys
+import threading
 from pathlib import Path
+from typing import Any
 
 COMMANDS = ("run", "leaderboard", "plot", "list")
 
@@ -69,6 +72,7 @@ def _run_parser() -> argparse.ArgumentParser:
         prog="evaluate.py",
         description="Run agents on scenarios, store the runs, print the leaderboard, write plots. "
         "Subcommands: leaderboard, plot, list (see `evaluate.py COMMAND --help`).",
+        epilog="exit codes: " + "; ".join(f"{k} {v}" for k, v in EXIT_CODES.items()) + ".",
     )
     p.add_argument(
         "--agents",
@@ -192,81 +196,143 @@ def _list() -> None:
     print("groups: course (the default leaderboard), hardware, all")
 
 
+EXIT_CODES = {
+    0: "every run completed (or stopped early: a scored failure); the command did what was asked",
+    1: "some runs ended in an error (stored with status 'error'), or the evaluation stopped early "
+    "(a rig that stopped answering, the JSON file not written)",
+    2: "a usage or input error (bad option, agent, scenario, file or database): nothing was run",
+    130: "interrupted by Ctrl-C (SIGINT) or SIGTERM: the finished runs are stored, the run in progress "
+    "as 'interrupted'",
+}
+
+
+class _ArgparseExit(Exception):
+    """argparse's own exit (``--help``: 0, a usage error: 2), already printed."""
+
+    def __init__(self, code: int):
+        super().__init__(code)
+        self.code = code
+
+
+def _parse(parser: argparse.ArgumentParser, argv: list[str]) -> argparse.Namespace:
+    """``parser.parse_args`` with its ``SystemExit`` told apart from any other."""
+    try:
+        return parser.parse_args(argv)
+    except SystemExit as exc:
+        raise _ArgparseExit(exc.code if isinstance(exc.code, int) else 2) from None
+
+
+def _on_sigterm(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt("SIGTERM")
+
+
+def _leaderboard(argv: list[str]) -> int:
+    from ballbeam_eval.evaluation import DEFAULT_DB, show_leaderboard
+
+    a = _parse(_leaderboard_parser(), argv)
+    show_leaderboard(
+        a.db or DEFAULT_DB, a.format, _names(a.agents), _names(a.scenarios), a.backend, plot=a.plot
+    )
+    return 0
+
+
+def _plot(argv: list[str]) -> int:
+    from ballbeam_eval.evaluation import DEFAULT_DB, replot
+
+    a = _parse(_plot_parser(), argv)
+    db = a.db or DEFAULT_DB
+    replot(
+        db,
+        a.out or db.parent / "plots",
+        _names(a.agents),
+        _names(a.scenarios),
+        _seeds(a.seeds),
+        a.backend,
+        a.animate,
+        tuple(a.window) if a.window else None,
+        a.compare_only,
+    )
+    return 0
+
+
+def _evaluate(argv: list[str]) -> int:
+    from ballbeam_eval.evaluation import DEFAULT_DB, EvalOptions, UserError, evaluate
+
+    a = _parse(_run_parser(), argv)
+    if a.animate and a.no_plots:
+        raise UserError("--animate writes into the plots folder; drop --no-plots")
+    db = a.db or DEFAULT_DB
+    opts = EvalOptions(
+        agents=_names(a.agents),
+        scenarios=_names(a.scenarios),
+        seeds=_seeds(a.seeds),
+        backend=a.backend,
+        rig=a.rig,
+        safety=a.safety_filter == "on",
+        duration=a.duration,
+        db=db,
+        json_path=a.json,
+        plots=None if a.no_plots else (a.plots or db.parent / "plots"),
+        run_plots=a.plots is not None,
+        animate=a.animate,
+        jobs=a.jobs,
+        progress=not a.no_progress,
+        trajectories=not a.no_trajectories,
+        oracle=not a.no_oracle,
+        trust_model=a.trust_model,
+    )
+    return evaluate(opts).exit_code
+
+
+def _list_command(argv: list[str]) -> int:
+    _list()
+    return 0
+
+
+_COMMANDS = {"run": _evaluate, "leaderboard": _leaderboard, "plot": _plot, "list": _list_command}
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Command-line entry point; returns the exit code (0 ok, 1 some runs errored, 2 bad input,
-    130 interrupted)."""
+    """Command-line entry point; returns the exit code (:data:`EXIT_CODES`: 0 ok, 1 some runs
+    errored, 2 bad input, 130 interrupted by SIGINT or SIGTERM).
+
+    SIGTERM is handled as Ctrl-C while the command runs (finished runs stored, temporary files
+    removed). A ``SystemExit`` that is not argparse's (an agent's or a user module's
+    ``sys.exit``) is reported, never taken for a usage error.
+    """
     argv = list(sys.argv[1:] if argv is None else argv)
     command = argv.pop(0) if argv and argv[0] in COMMANDS else "run"
+    old_term = None
+    if threading.current_thread() is threading.main_thread():
+        old_term = signal.signal(signal.SIGTERM, _on_sigterm)
+    try:
+        return _main(command, argv)
+    finally:
+        if old_term is not None:
+            signal.signal(signal.SIGTERM, old_term)
+
+
+def _main(command: str, argv: list[str]) -> int:
     try:
         from ballbeam_env.params import ConfigError
-        from ballbeam_eval.evaluation import (
-            DEFAULT_DB,
-            EvalOptions,
-            UserError,
-            evaluate,
-            replot,
-            show_leaderboard,
-        )
+        from ballbeam_eval.evaluation import UserError
     except KeyboardInterrupt:
         return 130
     try:
-        if command == "leaderboard":
-            a = _leaderboard_parser().parse_args(argv)
-            show_leaderboard(
-                a.db or DEFAULT_DB, a.format, _names(a.agents), _names(a.scenarios), a.backend, plot=a.plot
-            )
-            return 0
-        if command == "plot":
-            a = _plot_parser().parse_args(argv)
-            db = a.db or DEFAULT_DB
-            replot(
-                db,
-                a.out or db.parent / "plots",
-                _names(a.agents),
-                _names(a.scenarios),
-                _seeds(a.seeds),
-                a.backend,
-                a.animate,
-                tuple(a.window) if a.window else None,
-                a.compare_only,
-            )
-            return 0
-        if command == "list":
-            _list()
-            return 0
-        a = _run_parser().parse_args(argv)
-        db = a.db or DEFAULT_DB
-        opts = EvalOptions(
-            agents=_names(a.agents),
-            scenarios=_names(a.scenarios),
-            seeds=_seeds(a.seeds),
-            backend=a.backend,
-            rig=a.rig,
-            safety=a.safety_filter == "on",
-            duration=a.duration,
-            db=db,
-            json_path=a.json,
-            plots=None if a.no_plots else (a.plots or db.parent / "plots"),
-            run_plots=a.plots is not None,
-            animate=a.animate,
-            jobs=a.jobs,
-            progress=not a.no_progress,
-            trajectories=not a.no_trajectories,
-            oracle=not a.no_oracle,
-            trust_model=a.trust_model,
-        )
-        if a.animate and a.no_plots:
-            raise UserError("--animate writes into the plots folder; drop --no-plots")
-        summary = evaluate(opts)
-        return summary.exit_code
-    except SystemExit as exc:  # argparse: --help (0) or a usage error (2), already printed
-        return exc.code if isinstance(exc.code, int) else 2
+        return _COMMANDS[command](argv)
+    except _ArgparseExit as exc:  # --help (0) or a usage error (2), already printed
+        return exc.code
     except (UserError, ConfigError) as exc:
         print(f"evaluate.py: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
+    except SystemExit as exc:  # not argparse's: some code called sys.exit outside a run
+        print(
+            f"evaluate.py: error: sys.exit({exc.code!r}) was called outside a run; stopped", file=sys.stderr
+        )
+        return 1
     except BrokenPipeError:  # the output went to `head` or the like, which stopped reading
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0

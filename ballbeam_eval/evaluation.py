@@ -111,7 +111,38 @@ def _check_backend(opts: EvalOptions) -> dict[str, Any]:
                 f"--backend rig needs --rig SPEC, one of {list(RIG_SPECS)} (options may follow: "
                 f"emulator,u_max=3); got {opts.rig!r}"
             )
+        _check_rig_options(opts.rig)
     return {"rig": opts.rig} if opts.rig is not None else {}
+
+
+def _check_rig_options(spec: str) -> None:
+    """The options riding on ``--rig`` (``emulator,u_max=3``) are known and valid: a usage error
+    now, not an error row for every run."""
+    from ballbeam_env.backends import _EMULATOR_KEYS, parse_rig_spec
+    from ballbeam_env.backends.rig import RigConfig
+
+    kind, options = parse_rig_spec(spec)
+    kind = kind.split(":")[0]
+    try:
+        emulator = options.pop("emulator", None)
+        quanser = options.pop("quanser", None)
+        baudrate = options.pop("baudrate", 115200)
+        if emulator is not None and kind != "emulator":
+            raise ValueError("emulator. options are only for --rig emulator")
+        if quanser is not None and kind != "quanser":
+            raise ValueError("quanser. options are only for --rig quanser:CARD")
+        unknown = sorted(set(emulator or {}) - set(_EMULATOR_KEYS))
+        if unknown:
+            raise ValueError(f"unknown emulator option(s) {unknown}; allowed: {sorted(_EMULATOR_KEYS)}")
+        if isinstance(baudrate, bool) or not isinstance(baudrate, int) or baudrate <= 0:
+            raise ValueError(f"baudrate must be a positive integer, got {baudrate!r}")
+        RigConfig.from_options(options)
+        if quanser is not None:
+            from ballbeam_env.backends.quanser import QuanserConfig
+
+            QuanserConfig.from_options(quanser)
+    except (ValueError, TypeError) as exc:  # ConfigError is a ValueError
+        raise UserError(f"--rig {spec!r}: {exc}") from None
 
 
 def _check_durations(scenarios: Sequence[Scenario], duration: float | None) -> None:

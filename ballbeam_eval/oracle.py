@@ -42,6 +42,7 @@ import dataclasses
 import hashlib
 import json
 import math
+import os
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -702,10 +703,13 @@ def _copy_rows(store: Any, key_hash: str, runs: list[tuple[str, str, int, float]
 
 
 # ---------------------------------------------------------------------------- in an evaluation
-def _ignore_sigint() -> None:
+def _ignore_sigint(parent_pid: int | None = None) -> None:
     import signal
 
+    from ballbeam_eval.workers import die_with_parent
+
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides (it stops the solver on Ctrl-C)
+    die_with_parent(parent_pid=parent_pid)  # and never outlives it (issue 14 item 4)
 
 
 def available() -> bool:
@@ -752,7 +756,10 @@ class OracleJobs:
             from concurrent.futures import ProcessPoolExecutor
 
             self._executor = ProcessPoolExecutor(
-                max_workers=1, mp_context=mp.get_context("spawn"), initializer=_ignore_sigint
+                max_workers=1,
+                mp_context=mp.get_context("spawn"),
+                initializer=_ignore_sigint,
+                initargs=(os.getpid(),),
             )
             self._futures = [self._executor.submit(solve_task, t) for t, _ in self.tasks]
 

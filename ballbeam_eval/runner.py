@@ -159,9 +159,9 @@ def run_episode(task: RunTask) -> RunResult:
     interrupted = False
     try:
         _play(run)
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:  # Ctrl-C, SIGTERM (the CLI's handler), a rig's RigInterrupted
         interrupted = True
-        run.status, run.reason = "interrupted", f"interrupted (Ctrl-C or SIGTERM) after {run.steps} steps"
+        run.status, run.reason = "interrupted", f"interrupted after {run.steps} steps ({exc or 'Ctrl-C'})"
     except BaseException as exc:  # noqa: BLE001 - the run's failure is recorded, the evaluation goes on
         interrupted = _failed(run, exc)
     finally:
@@ -215,7 +215,11 @@ def _failed(run: _Recording, exc: BaseException) -> bool:
         return True
     if isinstance(exc, BadAction):
         run.reason = f"the agent returned a bad action: {exc}"
-        run.extra["bad_action"] = {"step": exc.step, "value": exc.value}
+        value = repr(exc.value)
+        run.extra["bad_action"] = {
+            "step": exc.step,
+            "value": value if len(value) <= 200 else value[:197] + "...",
+        }
     elif isinstance(exc, BackendError):
         run.reason, run.fatal = f"backend error: {exc}", True
     elif isinstance(exc, AgentError):

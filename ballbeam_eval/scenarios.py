@@ -19,8 +19,9 @@ A scenario file (``configs/scenarios/NAME.yaml``) holds::
     dt: 0.01
     substeps: 2
 
-Only ``reference`` is required. Files are read with ``yaml.safe_load``; an unknown key, a wrong
-type or an out-of-range value is a :class:`ScenarioError` naming the file, the line and the key.
+Only ``reference`` is required. Files are read with :mod:`ballbeam_env.yaml_io` (``yaml.safe_load``
+made strict: UTF-8 only, no key given twice); an unknown key, a wrong type or an out-of-range
+value is a :class:`ScenarioError` naming the file, the line and the key.
 The observation layout is not part of a scenario: it belongs to the agent (a learned agent
 brings the layout it was trained with), so that every agent is scored on the same plant,
 reference, noise and horizon.
@@ -53,6 +54,7 @@ from ballbeam_env.params import (
     from_mapping,
 )
 from ballbeam_env.references import validate_reference_spec
+from ballbeam_env.yaml_io import load_yaml
 
 __all__ = [
     "Scenario",
@@ -168,12 +170,12 @@ def load_scenario(path: str | os.PathLike[str], name: str | None = None) -> Scen
     """Read and validate one scenario file."""
     path = Path(path)
     try:
-        text = path.read_text()
+        raw = path.read_bytes()
     except FileNotFoundError:
         raise ScenarioError(f"scenario file {path} does not exist") from None
     except OSError as exc:
         raise ScenarioError(f"cannot read scenario file {path}: {exc.strerror or exc}") from None
-    return parse_scenario(text, name or path.stem, str(path))
+    return parse_scenario(raw, name or path.stem, str(path))
 
 
 def _yaml_error(where: str, exc: yaml.YAMLError) -> ScenarioError:
@@ -225,13 +227,24 @@ def _dotted(path: tuple) -> str:
     return out
 
 
-def parse_scenario(text: str, name: str, where: str = "<scenario>") -> Scenario:
-    """Validate a scenario from YAML text (``where`` names the file in messages)."""
+def parse_scenario(text: str | bytes, name: str, where: str = "<scenario>") -> Scenario:
+    """Validate a scenario from YAML text or a file's bytes (``where`` names the file in messages)."""
     try:
-        data = yaml.safe_load(text)
-        root = yaml.compose(text, Loader=yaml.SafeLoader)
-    except yaml.YAMLError as exc:
-        raise _yaml_error(where, exc) from None
+        if isinstance(text, bytes):
+            try:
+                text = text.decode("utf-8-sig")
+            except UnicodeDecodeError:
+                load_yaml(text, where)  # raises the project's message naming the byte
+                raise
+        try:
+            root = yaml.compose(text, Loader=yaml.SafeLoader)  # the line of every key, for messages
+        except yaml.YAMLError as exc:
+            raise _yaml_error(where, exc) from None
+        data = load_yaml(text, where)  # strict: no key given twice
+    except ScenarioError:
+        raise
+    except ConfigError as exc:
+        raise ScenarioError(str(exc)) from None
     if not isinstance(data, Mapping):
         raise ScenarioError(
             f"{where}:1: a scenario must be a mapping of keys "

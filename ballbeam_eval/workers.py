@@ -24,12 +24,13 @@ import os
 import signal
 import sys
 import threading
+import time
 from collections import deque
 from collections.abc import Callable, Iterator, Sequence
 from multiprocessing.connection import Connection, wait
 from typing import Any
 
-__all__ = ["WorkerDied", "Workers"]
+__all__ = ["WorkerDied", "Workers", "die_with_parent"]
 
 # Imported once by the fork server (a missing one is skipped); torch is left out on purpose.
 PRELOAD = [
@@ -62,14 +63,30 @@ def _pool_context():
     return ctx
 
 
-def die_with_parent(lifeline: Connection | None) -> None:
-    """End this process when its parent is gone (see the module docstring)."""
+def die_with_parent(lifeline: Connection | None = None, parent_pid: int | None = None) -> None:
+    """End this process when its parent is gone (see the module docstring).
+
+    ``lifeline``: the read end of a pipe whose write end only the parent holds (EOF: the parent
+    is gone). ``parent_pid``: for a process the parent started itself (``spawn``), a watchdog
+    polls ``os.getppid()``, which changes when the parent dies. On Linux ``PR_SET_PDEATHSIG``
+    is set as well.
+    """
     if sys.platform.startswith("linux"):
         try:
             libc = ctypes.CDLL(None, use_errno=True)
             libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
-        except (OSError, AttributeError):  # no prctl: the lifeline alone
+        except (OSError, AttributeError):  # no prctl: the watchdogs alone
             pass
+    if parent_pid is not None:
+        if os.getppid() != parent_pid:  # the parent died before the signal was set
+            os._exit(70)
+
+        def poll() -> None:
+            while os.getppid() == parent_pid:
+                time.sleep(0.5)
+            os._exit(70)
+
+        threading.Thread(target=poll, name="ballbeam-parent-watch", daemon=True).start()
     if lifeline is None:
         return
 

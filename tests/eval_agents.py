@@ -7,6 +7,9 @@ and read only the observation and the :class:`agents.AgentContext`, like a user'
 from __future__ import annotations
 
 import os
+import signal
+import sys
+import time
 
 import numpy as np
 from scipy.linalg import solve_continuous_are
@@ -74,6 +77,84 @@ class Die(LQR):
         if self.steps >= 10:
             os._exit(3)
         return super().predict(observation, state, episode_start, deterministic)
+
+
+class Bad(LQR):
+    """Returns ``value`` from its 20th step on (the steps before are LQR's)."""
+
+    value: object = None
+
+    def predict(self, observation, state=None, episode_start=None, deterministic=True):
+        action, state = super().predict(observation, state, episode_start, deterministic)
+        return (self.value if self.steps > 20 else action), state
+
+
+class Exits(LQR):
+    """Calls ``sys.exit(0)`` on its 10th step."""
+
+    def predict(self, observation, state=None, episode_start=None, deterministic=True):
+        if self.steps >= 10:
+            sys.exit(0)
+        return super().predict(observation, state, episode_start, deterministic)
+
+
+class Signals(LQR):
+    """Sends ``sig`` to its own process on its 20th step (Ctrl-C or SIGTERM in the middle of a run)."""
+
+    sig = signal.SIGINT
+
+    def predict(self, observation, state=None, episode_start=None, deterministic=True):
+        if self.steps == 20:
+            os.kill(os.getpid(), self.sig)
+        return super().predict(observation, state, episode_start, deterministic)
+
+
+class Slow(LQR):
+    """LQR taking 5 ms a step (a run of 1 s takes about half a second)."""
+
+    def predict(self, observation, state=None, episode_start=None, deterministic=True):
+        time.sleep(0.005)
+        return super().predict(observation, state, episode_start, deterministic)
+
+
+def _bad(value):
+    def make(ctx):
+        agent = Bad(ctx)
+        agent.value = value
+        return agent
+
+    return make
+
+
+nan_action = _bad(np.array([np.nan], dtype=np.float32))
+inf_action = _bad(np.inf)
+none_action = _bad(None)
+string_action = _bad("1")
+wide_action = _bad(np.zeros(3, dtype=np.float32))
+
+
+def exits(ctx):
+    return Exits(ctx)
+
+
+def sigint(ctx):
+    return Signals(ctx)
+
+
+def sigterm(ctx):
+    agent = Signals(ctx)
+    agent.sig = signal.SIGTERM
+    return agent
+
+
+def sigkill(ctx):
+    agent = Signals(ctx)
+    agent.sig = signal.SIGKILL
+    return agent
+
+
+def slow(ctx):
+    return Slow(ctx)
 
 
 def lqr(ctx):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 
 import gymnasium as gym
 import pytest
@@ -10,6 +11,7 @@ import pytest
 import ballbeam_env  # noqa: F401
 from ballbeam_eval.leaderboard import aggregate, cell_text, format_table, pivot_markdown
 from ballbeam_eval.scenarios import (
+    MAX_SEEDS,
     ScenarioError,
     available_scenarios,
     parse_scenario,
@@ -72,6 +74,74 @@ def test_parse_seeds():
     for bad in ("", "a", "5-2", [-1], [True], []):
         with pytest.raises(ValueError):
             parse_seeds(bad)
+
+
+def test_huge_seed_ranges_are_refused_before_any_list_is_built():
+    with pytest.raises(ValueError, match=f"more than {MAX_SEEDS} seeds"):
+        parse_seeds("0-4294967295")  # would be a 4e9-element list
+    with pytest.raises(ValueError, match=f"more than {MAX_SEEDS} seeds"):
+        parse_seeds(f"0-{MAX_SEEDS // 2},{MAX_SEEDS}-{2 * MAX_SEEDS}")  # the count adds up over parts
+    with pytest.raises(ValueError, match=r"\[0, 2\*\*32\)"):
+        parse_seeds("4294967290-4294967296")
+    many = parse_seeds(f"0-{MAX_SEEDS - 1}")  # the most allowed; duplicates dropped in one pass
+    assert len(many) == MAX_SEEDS and many[:3] == (0, 1, 2)
+    assert parse_seeds([5, 3, 5, 1, 3]) == (5, 3, 1)
+
+
+def test_huge_seed_ranges_are_a_usage_error(tmp_path, capsys):
+    from ballbeam_eval import cli
+
+    code = cli.main(["--db", str(tmp_path / "lb.sqlite"), "--agents", "lqr", "--seeds", "0-4294967295"])
+    err = capsys.readouterr().err
+    assert code == 2 and "more than" in err and not (tmp_path / "lb.sqlite").exists()
+
+
+@pytest.mark.parametrize(
+    "raw, message",
+    [
+        (b"reference: sine\ndescription: caf\xe9\n", "bad.yaml is not UTF-8 text (byte 0xe9 at position 32)"),
+        (
+            b"reference: sine\nduration: 5\nduration: 9\n",
+            "duplicate key 'duration' (line 3; first on line 2)",
+        ),
+        (b"reference: {kind: sine, amplitude: 0.1, amplitude: 0.2}\n", "duplicate key 'amplitude'"),
+        (b"reference: sine\nlimits: {u_max: 3}\nlimits: {u_max: 4}\n", "duplicate key 'limits' (line 3"),
+    ],
+)
+def test_non_utf8_and_duplicate_keys_are_rejected(tmp_path, capsys, raw, message):
+    path = tmp_path / "bad.yaml"
+    path.write_bytes(raw)
+    with pytest.raises(ScenarioError, match=re.escape(message)):
+        resolve_scenarios([str(path)])
+    from ballbeam_eval import cli
+
+    code = cli.main(["--db", str(tmp_path / "lb.sqlite"), "--agents", "lqr", "--scenarios", str(path)])
+    err = capsys.readouterr().err
+    assert code == 2 and message in err and "Traceback" not in err
+
+
+def test_bad_rig_options_are_a_usage_error_before_any_run(tmp_path, capsys):
+    from ballbeam_eval import cli
+
+    for spec, message in (
+        ("emulator,u_maxx=3", "u_maxx"),
+        ("emulator,u_max=abc", "u_max"),
+        ("emulator,emulator.speed=2", "unknown emulator option"),
+        ("serial:/dev/null,emulator.latency=0.01", "only for --rig emulator"),
+        ("serial:/dev/null,baudrate=-5", "baudrate"),
+    ):
+        code = cli.main(["--db", str(tmp_path / "lb.sqlite"), "--no-progress", "--backend", "rig", "--rig", spec,
+                         "--agents", "pid_lqr_hw", "--scenarios", "sine_hw"])  # fmt: skip
+        err = capsys.readouterr().err
+        assert code == 2 and message in err and "Traceback" not in err, (spec, err)
+    assert not (tmp_path / "lb.sqlite").exists() or not cli_rows(tmp_path / "lb.sqlite")
+
+
+def cli_rows(db):
+    from ballbeam_eval.store import Store
+
+    with Store(db, create=False) as s:
+        return s.runs()
 
 
 def row(i, agent, scenario, seed, total, status="completed", hash_="a1", duration=90.0, created="2026-01-01"):

@@ -233,8 +233,10 @@ def test_ctrl_c_keeps_finished_runs_and_exits_130(tmp_path, capsys):
     assert code == 0 and INTERRUPT not in out  # an interrupted run is not a result
 
 
-def test_sigint_to_a_parallel_evaluation(tmp_path):
-    """A real Ctrl-C to the process group: the pool stops, finished runs stay, exit code 130."""
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_a_signal_to_a_parallel_evaluation(tmp_path, sig):
+    """A real Ctrl-C to the process group, or SIGTERM to the parent: the pool stops, finished runs
+    stay, no temporary file is left, exit code 130."""
     db = tmp_path / "lb.sqlite"
     cmd = [
         sys.executable,
@@ -271,7 +273,10 @@ def test_sigint_to_a_parallel_evaluation(tmp_path):
                 except sqlite3.Error:
                     n = 0
         assert n >= 2, "no run finished in time"
-        os.killpg(proc.pid, signal.SIGINT)
+        if sig == signal.SIGINT:
+            os.killpg(proc.pid, sig)
+        else:
+            os.kill(proc.pid, sig)
         out, err = proc.communicate(timeout=30)
     finally:
         if proc.poll() is None:
@@ -283,6 +288,7 @@ def test_sigint_to_a_parallel_evaluation(tmp_path):
     assert 2 <= len(stored) < 40
     assert all(r["status"] == "completed" and r["steps"] == 500 for r in stored)
     assert "interrupted" in out
+    assert not list(tmp_path.rglob("*.tmp"))
 
 
 def test_animate_writes_a_gif(tmp_path, capsys):
