@@ -12,13 +12,12 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-import yaml
-
 import agents.classical  # noqa: F401  (importing it registers the built-in agent classes)
 from agents.base import Agent, AgentContext, ClassicalAgent, registered
 from agents.safety import SafetyFilter
 from ballbeam_configs import config_path
 from ballbeam_env.params import ConfigError
+from ballbeam_env.yaml_io import read_yaml
 
 __all__ = ["agent_classes", "available", "config_dir", "load_preset", "make"]
 
@@ -45,10 +44,7 @@ def load_preset(name: str) -> dict[str, Any]:
     if name not in names:
         raise ConfigError(f"unknown agent {name!r}; available: {names}")
     path = config_dir() / f"{name}.yaml"
-    try:
-        data = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"{path}: malformed YAML: {exc}") from None
+    data = read_yaml(path)  # ConfigError naming the file on malformed YAML or a key given twice
     if not isinstance(data, Mapping) or "agent" not in data:
         raise ConfigError(f"{path}: a preset must be a mapping with an 'agent' key")
     allowed = {"agent", "description", "params", "safety"}
