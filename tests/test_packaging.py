@@ -63,3 +63,14 @@ def test_console_scripts_resolve_to_main_functions():
     for target in scripts.values():
         module, _, name = target.partition(":")
         assert getattr(importlib.import_module(module), name).__name__ == "main"
+
+
+def test_ci_runs_the_readme_test_command():
+    """`.ci/run` runs the README's test command verbatim (after making and activating its venv)."""
+    readme = (ROOT / "README.md").read_text()
+    block = readme.split("Install and run the tests", 1)[1]
+    command = next(line.strip() for line in block.splitlines() if line.startswith("    python3 -m venv"))
+    prefix = "python3 -m venv .venv && . .venv/bin/activate && "
+    assert command.startswith(prefix)
+    ci_lines = [line.strip() for line in (ROOT / ".ci" / "run").read_text().splitlines()]
+    assert command[len(prefix) :] in ci_lines
