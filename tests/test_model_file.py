@@ -26,7 +26,7 @@ pytest.importorskip("torch")
 
 import agents  # noqa: E402
 from agents.learned import LearnedAgent, ModelFileError  # noqa: E402
-from agents.model_file import ModelRecord, load_policy, save_model  # noqa: E402
+from agents.model_file import ModelRecord, load_policy, read_model_record, save_model  # noqa: E402
 from ballbeam_eval import cli as evaluate  # noqa: E402
 from ballbeam_train import cli as train  # noqa: E402
 
@@ -145,28 +145,20 @@ def sb3_folder(run: Path, cfg: Path, dest: Path) -> Path:
 
 
 # ---------------------------------------------------------------------------- the format
-def test_loaded_model_acts_as_the_one_in_memory(trained, tmp_path):
+def test_save_and_load_policy(tmp_path):
     from stable_baselines3 import PPO
 
-    run, _ = trained
     model = PPO(
         "MlpPolicy", gym.make("Pendulum-v1"), policy_kwargs={"net_arch": [8, 8]}, seed=1, device="cpu"
     )
     save_model(model, tmp_path / "m")
     policy, record = load_policy(tmp_path / "m")
-    assert record.algo == "ppo" and record.observation_size == 3
+    assert record.algo == "ppo" and record.observation_size == 3 and record.state_dicts == ("policy",)
     obs = np.random.default_rng(0).normal(size=(64, 3)).astype(np.float32)
-    np.testing.assert_allclose(
-        policy.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0], **F32
-    )
-    # a trained run: the reloaded agent gives the in-memory policy's actions
-    agent = agents.load(run)
-    assert isinstance(agent, LearnedAgent)
-    env = gym.make("BallBeam-v0", **{**agent.env_kwargs, "reference": "random", "duration": 1.0})
-    obs, _ = env.reset(seed=3)
-    batch = np.stack([obs + 0.01 * i for i in range(16)])
-    again = agents.load(run)
-    np.testing.assert_allclose(agent.predict(batch)[0], again.predict(batch)[0], **F32)
+    want = model.predict(obs, deterministic=True)[0]
+    np.testing.assert_allclose(policy.predict(obs, deterministic=True)[0], want, **F32)
+    save_model(model, tmp_path / "ckpt", optimizers=True)
+    assert read_model_record(tmp_path / "ckpt").state_dicts == ("policy", "policy.optimizer")
 
 
 def test_record_is_validated(trained, tmp_path):
@@ -231,7 +223,16 @@ def test_evaluate_with_jobs_runs_no_payload(trained, tmp_path, capsys):
 
     def evaluate_main(path: Path, *extra: str) -> int:
         argv = ["--agents", f"ppo:{path}", "--scenarios", "sine", "--seeds", "0", "1", "--duration", "1"]
-        argv += ["--db", str(tmp_path / "lb.sqlite"), "--no-plots", "--no-progress", "--jobs", "2", *extra]
+        argv += [
+            "--db",
+            str(tmp_path / "lb.sqlite"),
+            "--no-plots",
+            "--no-progress",
+            "--no-oracle",
+            "--jobs",
+            "2",
+            *extra,
+        ]
         return evaluate.main(argv)
 
     assert evaluate_main(old) == 2
@@ -260,3 +261,53 @@ def test_train_resume_runs_no_payload(trained, tmp_path, capsys):
     assert len(list(markers.iterdir())) == len(fields)
     # the resumed run now checkpoints in the safe format
     assert (out / "checkpoint" / "model.json").is_file() and not (out / "checkpoint" / "model.zip").exists()
+
+
+@pytest.mark.parametrize(
+    "algo, residual",
+    [("ppo", None), ("ppo", "lqr"), ("sac", None), ("td3", None)],
+)
+def test_saved_run_acts_as_the_model_in_memory(tmp_path, algo, residual):
+    """A policy saved by the run and reloaded by agents.load gives the in-memory policy's volts."""
+    from ballbeam_train.run import RunOptions, plan_run, start_run
+    from ballbeam_train.vec import make_vec_env
+
+    cfg = json.loads(json.dumps(CFG))
+    body = cfg["BallBeam-v0"]
+    if algo != "ppo":
+        for key in ("n_steps", "n_epochs"):
+            del body[key]
+        body.update(learning_starts=16, batch_size=16, buffer_size=500, train_freq=8)
+        body["policy_kwargs"] = {"net_arch": {"pi": [16], "qf": [16]}}
+    if residual:
+        body["ballbeam"]["residual"] = {"agent": residual, "scale": 1.0}
+    path = tmp_path / "cfg.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    opts = RunOptions(algo=algo, config=path, out=tmp_path / "r", vec="dummy", progress=False)
+    plan = plan_run(opts)
+    venv = make_vec_env(plan.cfg, 0, "dummy", plan.residual)
+    try:
+        files = start_run(plan, venv)
+        files.model.learn(64)  # moved off its initial weights, the normalisation statistics too
+        files.save_policy(plan.out)
+        in_memory = files.make_agent(files.model, files.normalizer())
+    finally:
+        venv.close()
+    loaded = agents.load(plan.out)
+    assert loaded.algo == algo and (loaded.base_agent is not None) == bool(residual)
+    env = gym.make("BallBeam-v0", **{**loaded.env_kwargs, "reference": "random", "duration": 1.0})
+    obs, _ = env.reset(seed=7)
+    for a in (in_memory, loaded):
+        a.reset()
+    for step in range(60):  # one episode step by step (the residual's base agent has state)
+        start = np.array([step == 0])
+        u_mem, _ = in_memory.predict(obs, episode_start=start)
+        u_load, _ = loaded.predict(obs, episode_start=start)
+        np.testing.assert_allclose(u_load, u_mem, **F32)
+        obs, *_ = env.step(u_mem)
+    batch = np.stack([obs * (1 + 0.05 * i) for i in range(8)])
+    np.testing.assert_allclose(
+        loaded.predict(batch, episode_start=np.ones(8, bool))[0],
+        in_memory.predict(batch, episode_start=np.ones(8, bool))[0],
+        **F32,
+    )

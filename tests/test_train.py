@@ -336,7 +336,7 @@ def test_nan_loss_stops_with_last_good_checkpoint(tmp_path, monkeypatch, capsys)
     out = tmp_path / "r"
     meta = json.loads((out / "run.json").read_text())
     assert meta["status"] == "diverged" and meta["checkpoint_timesteps"] > 0
-    assert not (out / "model.zip").exists()  # no final model from a diverged run
+    assert not (out / "model.json").exists()  # no final model from a diverged run
     from agents.model_file import load_policy
 
     policy, record = load_policy(out / "checkpoint")
