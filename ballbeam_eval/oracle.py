@@ -761,7 +761,10 @@ class OracleJobs:
                 initializer=_ignore_sigint,
                 initargs=(os.getpid(),),
             )
-            self._futures = [self._executor.submit(solve_task, t) for t, _ in self.tasks]
+            from ballbeam_eval.workers import sigint_ignored
+
+            with sigint_ignored():  # the solver process starts with Ctrl-C ignored (the parent decides)
+                self._futures = [self._executor.submit(solve_task, t) for t, _ in self.tasks]
 
     def collect(self, store: Any) -> dict[tuple[str, int, float], float]:
         """Wait for (or compute) the missing oracles, store them, return every oracle of the runs."""

@@ -19,6 +19,7 @@ pending item):
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import os
 import signal
@@ -30,7 +31,7 @@ from collections.abc import Callable, Iterator, Sequence
 from multiprocessing.connection import Connection, wait
 from typing import Any
 
-__all__ = ["WorkerDied", "Workers", "die_with_parent"]
+__all__ = ["WorkerDied", "Workers", "die_with_parent", "sigint_ignored"]
 
 # Imported once by the fork server (a missing one is skipped); torch is left out on purpose.
 PRELOAD = [
@@ -45,6 +46,22 @@ PRELOAD = [
     "matplotlib.pyplot",
 ]
 _PR_SET_PDEATHSIG = 1  # linux/prctl.h
+
+
+@contextlib.contextmanager
+def sigint_ignored() -> Iterator[None]:
+    """Ignore SIGINT in this process while child processes are started, so that they start
+    with it ignored (an ignored signal stays ignored across ``exec``): a Ctrl-C to the process
+    group while a child is still importing must not print its traceback. The parent's own
+    handler is back as soon as the children exist."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, old)
 
 
 class WorkerDied(RuntimeError):
@@ -195,7 +212,8 @@ class Workers:
             self._ctx = _pool_context()
             self._lifeline = self._ctx.Pipe(duplex=False)  # (read end for workers, our write end)
         assert self._lifeline is not None
-        return _Worker(self._ctx, self._lifeline[0])
+        with sigint_ignored():  # the fork server too, started by the first worker
+            return _Worker(self._ctx, self._lifeline[0])
 
     def imap_unordered(
         self,
