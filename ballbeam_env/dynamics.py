@@ -14,7 +14,11 @@ The plant is the report's eq. (1)::
 
 A plant option of both plants, the servo motor's deadzone ``PlantParams.u_deadzone`` (0 by
 default), replaces ``u`` by :func:`deadzone` ``(u)`` in the servo equation; memoryless, so the
-held input stays constant over an interval.
+held input stays constant over an interval. A second one, the beam-level offset
+``PlantParams.theta_offset`` (0 by default), shifts the angle the ball feels: eq. (1)'s and eqs.
+(17)-(18)'s ``theta`` become ``theta + theta_offset`` in the ball's acceleration. Both act in
+:func:`step` and :func:`continuous_dynamics` (the plant); the model functions (:func:`ball_acceleration`,
+the Euler model and the Jacobian of the report's EKF) keep eq. (1) without them.
 
 The servo subsystem is linear, so :func:`step` integrates it exactly under the zero-order-held
 input and integrates the ball with classical Runge-Kutta 4 driven by the exact servo trajectory.
@@ -174,13 +178,15 @@ def friction_acceleration(a, n, direction, p: PlantParams, ops: type = _ArrayOps
 
 
 def continuous_dynamics(x: ArrayLike, u: ArrayLike, p: PlantParams, plant: str = "ideal") -> NDArray:
-    """The right-hand side dx/dt = F(x, u) of eq. (1) (``plant="friction"``: eqs. 17-18)."""
+    """The right-hand side dx/dt = F(x, u) of eq. (1) (``plant="friction"``: eqs. 17-18), with the
+    plant options ``u_deadzone`` and ``theta_offset`` of ``p``."""
     x = np.asarray(x, dtype=float)
     z, dz, th, dth = x[..., 0], x[..., 1], x[..., 2], x[..., 3]
+    beam = th + p.theta_offset if p.theta_offset else th  # the angle the ball feels
     if plant == "ideal":
-        a = ball_acceleration(z, th, dth, p)
+        a = ball_acceleration(z, beam, dth, p)
     elif plant == "friction":
-        a = ball_acceleration_friction(z, dz, th, dth, p)
+        a = ball_acceleration_friction(z, dz, beam, dth, p)
     else:
         raise ValueError(f"unknown plant {plant!r}; known: {PLANTS}")
     u = np.asarray(u, dtype=float)
@@ -236,9 +242,13 @@ def euler_step(x: ArrayLike, u: ArrayLike, dt: float, p: PlantParams) -> NDArray
     """One explicit Euler step of eq. (1): the report's eq. (2), the EKF's prediction model.
 
     (Eq. (2) as printed has the sign of the input term flipped; this is the Euler step of eq. (1).)
+    The plant options (deadzone, beam offset) are not part of this model.
     """
     x = np.asarray(x, dtype=float)
-    return x + dt * continuous_dynamics(x, u, p)
+    th = x[..., 2]
+    u = np.asarray(u, dtype=float)
+    out = euler_step_components(x[..., 0], x[..., 1], th, x[..., 3], u, dt, p, np.sin(th), np.cos(th))
+    return np.stack(np.broadcast_arrays(*out), axis=-1)
 
 
 def euler_step_components(z, dz, th, dth, u, dt: float, p: PlantParams, s, c):
@@ -283,7 +293,8 @@ def step(
     """Advance the state by ``dt`` seconds with the input ``u`` held (zero-order hold).
 
     The servo is integrated exactly; the ball by RK4 with ``substeps`` steps driven by the exact
-    servo trajectory (driven by :func:`deadzone` ``(u)`` when ``p.u_deadzone`` > 0). With
+    servo trajectory (driven by :func:`deadzone` ``(u)`` when ``p.u_deadzone`` > 0; the ball feels
+    ``theta + p.theta_offset``). With
     ``plant="friction"`` the friction branch of eqs. (17)-(18) is fixed
     over each substep (from the velocity at its start), and a rolling ball whose velocity crosses
     zero stops there (its velocity is set to 0; static friction decides whether it starts again).
@@ -353,6 +364,7 @@ def step_components(z, dz, th, dth, u, dt: float, p: PlantParams, plant: str = "
     if isinstance(width, np.ndarray) or width > 0.0:
         u = deadzone(u, width, ops)
     w = p.K * u  # steady-state servo rate, rad/s
+    offset = p.theta_offset  # the beam is level at theta = -offset
     d = dth - w
     dtau = d * p.tau
     half_L = 0.5 * p.L
@@ -362,7 +374,7 @@ def step_components(z, dz, th, dth, u, dt: float, p: PlantParams, plant: str = "
         s_col = np.asarray(nodes)[:, None]
         e_col = np.asarray(decay)[:, None] if np.ndim(decay[0]) == 0 else np.stack(decay)
         th_n, dth_n = _servo_at(th, w, d, dtau, s_col, e_col)
-        sn = np.sin(th_n)
+        sn = np.sin(th_n + offset) if offset else np.sin(th_n)
         c2 = 1.0 - sn * sn
         G, C = accel_terms(sn, c2, dth_n, p)
         th_end, dth_end = th_n[-1], dth_n[-1]
@@ -370,7 +382,7 @@ def step_components(z, dz, th, dth, u, dt: float, p: PlantParams, plant: str = "
         G, C, c2 = [], [], []
         for s, e in zip(nodes, decay, strict=True):
             th_end, dth_end = _servo_at(th, w, d, dtau, s, e)
-            sn = math.sin(th_end)
+            sn = math.sin(th_end + offset)
             c2_j = 1.0 - sn * sn
             g_j, c_j = accel_terms(sn, c2_j, dth_end, p)
             G.append(g_j)

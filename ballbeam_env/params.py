@@ -34,9 +34,14 @@ class PlantParams:
 
     The friction coefficients are used only by the ``"friction"`` plant (eqs. 17-18).
 
-    ``u_deadzone`` is a plant option of both plants (off by default): the servo motor's deadzone
-    (static friction of the SRV02's motor and gears), ``u_eff = sign(u) max(|u| - u_deadzone, 0)``
-    is the voltage that drives eq. (1)'s servo subsystem (:func:`ballbeam_env.dynamics.deadzone`).
+    Two plant options of both plants (off by default), acting in the plant's integration and
+    right-hand side (the Euler model and Jacobian of the report's EKF stay eq. 2):
+
+    - ``u_deadzone``: the servo motor's deadzone (static friction of the SRV02's motor and gears);
+      ``u_eff = sign(u) max(|u| - u_deadzone, 0)`` drives the servo (:func:`ballbeam_env.dynamics.deadzone`).
+    - ``theta_offset``: the beam is level at the servo angle ``-theta_offset``, not at the encoder's
+      zero (the zero is set at a stop or by eye); the ball's acceleration and friction use
+      ``theta + theta_offset``.
     """
 
     g: float = 9.81  # gravitational acceleration, m/s^2
@@ -47,6 +52,7 @@ class PlantParams:
     mu_s: float = 0.15  # static friction coefficient, dimensionless (eq. 17)
     mu_r: float = 0.10  # rolling friction coefficient, dimensionless (eq. 18)
     u_deadzone: float = 0.0  # servo motor deadzone: |u| up to it moves nothing, V (0: none)
+    theta_offset: float = 0.0  # beam level at servo angle -theta_offset (encoder zero error), rad
 
     def __post_init__(self) -> None:
         _check_range("plant", "g", self.g, 0.0, 100.0, lo_open=True)
@@ -58,6 +64,7 @@ class PlantParams:
         _check_range("plant", "mu_s", self.mu_s, 0.0, 1 / math.sqrt(2), hi_open=True)
         _check_range("plant", "mu_r", self.mu_r, 0.0, 1 / math.sqrt(2), hi_open=True)
         _check_range("plant", "u_deadzone", self.u_deadzone, 0.0, 5.0)
+        _check_range("plant", "theta_offset", self.theta_offset, -0.2, 0.2)
 
     @property
     def gain(self) -> float:

@@ -103,6 +103,7 @@ def test_servo_mismatch_in_vector_env_matches_single():
     [
         (lambda: PlantParams(u_deadzone=-0.1), "plant.u_deadzone"),
         (lambda: PlantParams(u_deadzone=7.0), "plant.u_deadzone"),
+        (lambda: PlantParams(theta_offset=0.5), "plant.theta_offset"),
         (lambda: RandomizationParams(K_scale=0.1), "randomize.K_scale"),
         (lambda: RandomizationParams(tau_scale=9.0), "randomize.tau_scale"),
     ],
@@ -110,3 +111,33 @@ def test_servo_mismatch_in_vector_env_matches_single():
 def test_plant_options_out_of_range_name_the_key(make, key):
     with pytest.raises(ConfigError, match=rf"{key}.*allowed"):
         make()
+
+
+def test_beam_offset_shifts_the_angle_the_ball_feels():
+    """theta_offset: the ball at rest on a servo at -offset does not move; the integration
+    equals the offset-free plant with the servo angle shifted (hand-computed equivalence)."""
+    off = math.radians(2.0)
+    p = PlantParams(theta_offset=off)
+    x = D.step(np.array([0.03, 0.0, -off, 0.0]), 0.0, DT, p)
+    assert abs(x[0] - 0.03) < 1e-15 and x[1] == 0.0
+    rng = np.random.default_rng(1)
+    x = y = np.array([0.02, 0.05, -0.3, 0.4])
+    for u in rng.uniform(-2, 2, 50):
+        x = D.step(x, u, DT, p, "friction")
+        y = D.step(y + [0, 0, off, 0], u, DT, PlantParams(), "friction") - [0, 0, off, 0]
+    np.testing.assert_allclose(x, y, atol=1e-12)
+    F = D.continuous_dynamics(np.array([0.0, 0.0, -off, 0.0]), 0.0, p, "ideal")
+    assert abs(F[1]) < 1e-15
+    # the model functions (EKF, agents' design) keep eq. (1) without the option
+    assert D.ball_acceleration(0.0, -off, 0.0, p) == pytest.approx(-PlantParams().gain * math.sin(off))
+    np.testing.assert_allclose(
+        D.euler_step(np.zeros(4), 1.0, DT, p), D.euler_step(np.zeros(4), 1.0, DT, PlantParams())
+    )
+
+
+def test_euler_step_is_the_components_form():
+    rng = np.random.default_rng(2)
+    X = rng.normal(0.0, [0.05, 0.1, 0.3, 1.0], size=(5, 4))
+    P = PlantParams()
+    ref = X + DT * D.continuous_dynamics(X, 0.7, P)
+    np.testing.assert_allclose(D.euler_step(X, 0.7, DT, P), ref, atol=1e-14)
