@@ -39,9 +39,10 @@ def test_shipped_scenarios_and_groups():
             and course.env.get("plant", "ideal") == "ideal"
             and "hardware" not in course.env
         )
-        assert hw.duration == 20 and hw.env["plant"] == "friction"
+        assert hw.duration == 90 and hw.env["plant"] == "friction"  # the rig runs of Table V
         assert hw.env["hardware"]["z_std"] > 0 and hw.env["hardware"]["encoder_counts"] == 4096
-        assert hw.env["reference"] == course.env["reference"] and hw.env["x0"] == course.env["x0"]
+        # the same start but the ball released 5 cm uphill as on the rig (report, V-3), but the tester's
+        assert hw.env["reference"] == course.env["reference"] and hw.env["x0"][1:] == course.env["x0"][1:]
         env = gym.make("BallBeam-v0", **hw.env_kwargs(duration=1.0))
         cfg = env.unwrapped.config
         assert cfg.plant == "friction" and cfg.hardware.active and cfg.n_steps == 100
