@@ -39,7 +39,7 @@ __all__ = [
 if "BallBeam-v0" not in registry:
     register(
         id="BallBeam-v0",
-        entry_point="ballbeam_env.env:BallBeamEnv",
+        entry_point="ballbeam_env.env:make_env",
         vector_entry_point="ballbeam_env.vector_env:BallBeamVectorEnv",
         max_episode_steps=9000,
     )

@@ -25,14 +25,25 @@ from ballbeam_env.params import (
     ScoreParams,
     from_mapping,
 )
-from ballbeam_env.references import Reference, validate_reference_spec
+from ballbeam_env.references import Reference, random_segment_bound, validate_reference_spec
 from ballbeam_env.scoring import StepScore
-from ballbeam_env.validation import check_number
+from ballbeam_env.validation import check_int, check_number
 
-__all__ = ["EnvConfig", "ObservationSpec", "OBSERVATIONS", "DEFAULT_X0"]
+__all__ = [
+    "EnvConfig",
+    "ObservationSpec",
+    "OBSERVATIONS",
+    "DEFAULT_X0",
+    "MAX_STEPS",
+    "MAX_SEGMENTS",
+    "check_x0",
+    "check_start_states",
+]
 
 OBSERVATIONS = ("estimate", "measurement", "state")
 DEFAULT_X0 = (0.0, 0.0, math.radians(-55.0), 0.0)  # the servo starts at its lower stop
+MAX_STEPS = 100_000_000  # steps per episode (duration / dt)
+MAX_SEGMENTS = 1 << 20  # segments of the random references held by one env (or a vector env)
 
 
 @dataclass(frozen=True)
@@ -52,15 +63,9 @@ class ObservationSpec:
     def __post_init__(self) -> None:
         if self.kind not in OBSERVATIONS:
             raise ConfigError(f"observation = {self.kind!r}; allowed: {list(OBSERVATIONS)}")
-        if (
-            isinstance(self.preview_points, bool)
-            or not isinstance(self.preview_points, int)
-            or not (0 <= self.preview_points <= 10_000)
-        ):
-            raise ConfigError(f"preview_points = {self.preview_points!r}; allowed an integer in [0, 10000]")
-        h = self.preview_horizon
-        if isinstance(h, bool) or not isinstance(h, (int, float)) or not (0.0 <= h <= 100.0):
-            raise ConfigError(f"preview_horizon = {h!r}; allowed [0, 100] s")
+        object.__setattr__(self, "preview_points", _int("preview_points", self.preview_points, 0, 10_000))
+        h = check_number("", "preview_horizon", self.preview_horizon, 0.0, 100.0)
+        object.__setattr__(self, "preview_horizon", h)
         if self.preview_points and h <= 0:
             raise ConfigError("preview_horizon must be > 0 when preview_points > 0")
 
@@ -127,6 +132,10 @@ def _num(name: str, value: Any, lo: float, hi: float, lo_open: bool = False) -> 
     return check_number("", name, value, lo, hi, lo_open=lo_open)
 
 
+def _int(name: str, value: Any, lo: int, hi: int) -> int:
+    return check_int("", name, value, lo, hi)
+
+
 _PARAM_FIELDS = (
     ("plant_params", PlantParams),
     ("ekf", EKFParams),
@@ -186,57 +195,28 @@ class EnvConfig:
 
         Besides the fields, ``amplitude``, ``period`` and ``level`` go into ``reference_params``,
         and ``preview_horizon`` / ``preview_points`` into ``observation`` (which may be given as
-        its kind, a string).
+        its kind, a string). Numbers may be Python or NumPy scalars.
+
+        Sizes are bounded so that an env fits in memory: an episode has at most
+        :data:`MAX_STEPS` steps (``duration / dt``), and a random reference at most
+        :data:`MAX_SEGMENTS` segments (``(duration + preview_horizon) / period_min``).
         """
         kw = dict(kw)
-        known = {f.name for f in dataclasses.fields(cls)} | {
-            "amplitude",
-            "period",
-            "level",
-            "preview_horizon",
-            "preview_points",
-        }
-        unknown = sorted(set(kw) - known)
+        unknown = sorted(set(kw) - _KNOWN_KEYS)
         if unknown:
-            raise ConfigError(f"unknown BallBeam-v0 option(s) {unknown}; allowed: {sorted(known)}")
-        rparams = dict(kw.pop("reference_params", None) or {})
-        for key in ("amplitude", "period", "level"):
-            if kw.get(key) is not None:
-                rparams[key] = kw.pop(key)
-            else:
-                kw.pop(key, None)
-        obs = kw.pop("observation", "estimate")
-        ph = kw.pop("preview_horizon", None)
-        pp = kw.pop("preview_points", None)
-        if isinstance(obs, str):
-            obs = ObservationSpec(obs)
-        elif isinstance(obs, Mapping):
-            obs = from_mapping(ObservationSpec, obs, "observation")
-        elif not isinstance(obs, ObservationSpec):
-            raise ConfigError(f"observation must be one of {list(OBSERVATIONS)}, got {obs!r}")
-        if ph is not None or pp is not None:
-            obs = dataclasses.replace(
-                obs,
-                preview_horizon=obs.preview_horizon if ph is None else ph,
-                preview_points=obs.preview_points if pp is None else pp,
-            )
-        out: dict[str, Any] = {"reference_params": rparams, "observation": obs}
+            raise ConfigError(f"unknown BallBeam-v0 option(s) {unknown}; allowed: {sorted(_KNOWN_KEYS)}")
+        out: dict[str, Any] = {
+            "reference_params": _reference_params(kw),
+            "observation": _observation(kw),
+        }
         for name, typ in _PARAM_FIELDS:
             if name in kw:
                 out[name] = from_mapping(typ, kw.pop(name), name)
-        if "duration" in kw:
-            out["duration"] = _num("duration", kw.pop("duration"), 0.0, 1e6, lo_open=True)
-        if "dt" in kw:
-            out["dt"] = _num("dt", kw.pop("dt"), 1e-5, 1.0)
-        if "termination_penalty" in kw:
-            out["termination_penalty"] = _num("termination_penalty", kw.pop("termination_penalty"), 0.0, 1e9)
+        for name, lo, hi, lo_open in _NUMBERS:
+            if name in kw:
+                out[name] = _num(name, kw.pop(name), lo, hi, lo_open)
         if "substeps" in kw:
-            s = kw.pop("substeps")
-            if isinstance(s, bool) or not isinstance(s, int) or not 1 <= s <= 1000:
-                raise ConfigError(f"substeps = {s!r}; allowed an integer in [1, 1000]")
-            out["substeps"] = s
-        if "x0" in kw:
-            out["x0"] = check_x0(kw.pop("x0"))
+            out["substeps"] = _int("substeps", kw.pop("substeps"), 1, 1000)
         if "plant" in kw:
             plant = kw.pop("plant")
             if plant not in ("ideal", "friction"):
@@ -244,24 +224,129 @@ class EnvConfig:
             out["plant"] = plant
         if "reference" in kw:
             out["reference"] = kw.pop("reference")
+        x0 = kw.pop("x0", None)
         cfg = cls(**out)
+        if x0 is not None:
+            cfg = dataclasses.replace(cfg, x0=check_x0(x0, "x0", cfg.limits))
+        cfg._check_sizes()
         ref = cfg.reference
         if not (isinstance(ref, Reference) or isinstance(ref, Callable) and not isinstance(ref, str)):
             validate_reference_spec(ref, cfg.reference_params)
-        n = cfg.duration / cfg.dt
-        if abs(n - round(n)) > 1e-6 * max(1.0, n):
-            raise ConfigError(f"duration ({cfg.duration} s) must be a whole number of dt ({cfg.dt} s)")
         return cfg
 
+    def _check_sizes(self) -> None:
+        n = self.duration / self.dt
+        if abs(n - round(n)) > 1e-6 * max(1.0, n):
+            raise ConfigError(f"duration ({self.duration} s) must be a whole number of dt ({self.dt} s)")
+        if self.n_steps > MAX_STEPS:
+            raise ConfigError(
+                f"duration / dt = {self.duration:g} s / {self.dt:g} s = {self.n_steps:.3g} steps; allowed at "
+                f"most {MAX_STEPS:.0e} steps per episode (shorten duration or lengthen dt)"
+            )
+        self.check_reference_size(1)
 
-def check_x0(x0: Any, where: str = "x0") -> tuple[float, float, float, float]:
-    """Validate an initial state: four finite numbers."""
+    def check_reference_size(self, n_envs: int) -> None:
+        """Raise :class:`ConfigError` if the random references of ``n_envs`` envs would hold more
+        than :data:`MAX_SEGMENTS` segments (they are drawn and kept for a whole episode)."""
+        segments = random_segment_bound(
+            self.reference, self.reference_params, self.duration + self.observation.preview_horizon
+        )
+        if segments is not None and n_envs * segments > MAX_SEGMENTS:
+            who = "" if n_envs == 1 else f"num_envs ({n_envs}) x "
+            raise ConfigError(
+                f"reference 'random': {who}about {segments} segments per episode (duration "
+                f"{self.duration:g} s / period_min) is over the limit of {MAX_SEGMENTS} segments held in "
+                "memory; shorten duration, raise period_min or use fewer envs"
+            )
+
+
+_KNOWN_KEYS = {f.name for f in dataclasses.fields(EnvConfig)} | {
+    "amplitude",
+    "period",
+    "level",
+    "preview_horizon",
+    "preview_points",
+}
+
+# name, low, high, low bound open
+_NUMBERS = (
+    ("duration", 0.0, 1e6, True),
+    ("dt", 1e-5, 1.0, False),
+    ("termination_penalty", 0.0, 1e9, False),
+)
+
+
+def _reference_params(kw: dict[str, Any]) -> dict[str, Any]:
+    """``reference_params`` with ``amplitude``, ``period`` and ``level`` folded in (popped from ``kw``)."""
+    rparams = kw.pop("reference_params", None) or {}
+    if not isinstance(rparams, Mapping):
+        raise ConfigError(f"reference_params must be a mapping, got {rparams!r}")
+    rparams = dict(rparams)
+    for key in ("amplitude", "period", "level"):
+        value = kw.pop(key, None)
+        if value is not None:
+            rparams[key] = value
+    return rparams
+
+
+def _observation(kw: dict[str, Any]) -> ObservationSpec:
+    """The :class:`ObservationSpec` of ``observation``, ``preview_horizon``, ``preview_points``."""
+    obs = kw.pop("observation", "estimate")
+    ph = kw.pop("preview_horizon", None)
+    pp = kw.pop("preview_points", None)
+    if isinstance(obs, str):
+        obs = ObservationSpec(obs)
+    elif isinstance(obs, Mapping):
+        obs = from_mapping(ObservationSpec, obs, "observation")
+    elif not isinstance(obs, ObservationSpec):
+        raise ConfigError(f"observation must be one of {list(OBSERVATIONS)}, got {obs!r}")
+    if ph is not None or pp is not None:
+        obs = dataclasses.replace(
+            obs,
+            preview_horizon=obs.preview_horizon if ph is None else ph,
+            preview_points=obs.preview_points if pp is None else pp,
+        )
+    return obs
+
+
+def check_x0(
+    x0: Any, where: str = "x0", limits: LimitParams | None = None
+) -> tuple[float, float, float, float]:
+    """Validate an initial state: four finite numbers, with the ball on the beam and the servo in
+    its range (``|z| <= limits.z_stop``, ``|theta| <= limits.theta_stop``; the defaults if None)."""
+    return tuple(check_start_states(x0, None, where, limits).tolist())  # type: ignore[return-value]
+
+
+def check_start_states(
+    x0: Any, n: int | None, where: str = "x0", limits: LimitParams | None = None
+) -> np.ndarray:
+    """Validate initial states: shape ``(4,)`` (``n`` None), or ``(4,)`` for every env or
+    ``(n, 4)`` one per env (returned as ``(n, 4)``); finite, the ball on the beam and the servo in
+    its range."""
+    limits = LimitParams() if limits is None else limits
+    per_env = "" if n is None else f" or ({n}, 4), one per env"
     try:
-        arr = np.asarray(x0, dtype=float)
+        arr = np.asarray(x0)
+        if arr.dtype.kind not in "iuf":
+            raise TypeError
+        arr = arr.astype(float)
     except (TypeError, ValueError):
-        raise ConfigError(f"{where} must be four numbers [z, dz, theta, dtheta], got {x0!r}") from None
-    if arr.shape != (4,):
-        raise ConfigError(f"{where} must have shape (4,) [z, dz, theta, dtheta], got shape {arr.shape}")
+        raise ConfigError(
+            f"{where} must be four numbers [z, dz, theta, dtheta]{per_env}, got {x0!r}"
+        ) from None
+    if arr.shape != (4,) and (n is None or arr.shape != (n, 4)):
+        raise ConfigError(
+            f"{where} must have shape (4,) [z, dz, theta, dtheta]{per_env}, got shape {arr.shape}"
+        )
     if not np.all(np.isfinite(arr)):
         raise ConfigError(f"{where} must be finite, got {arr.tolist()}")
-    return tuple(float(v) for v in arr)  # type: ignore[return-value]
+    z, th = arr[..., 0], arr[..., 2]
+    if np.any(np.abs(z) > limits.z_stop):
+        raise ConfigError(
+            f"{where}: the ball is off the beam (z = {z.tolist()}); allowed |z| <= {limits.z_stop} m"
+        )
+    if np.any(np.abs(th) > limits.theta_stop):
+        raise ConfigError(
+            f"{where}: the servo is past its range (theta = {th.tolist()}); allowed |theta| <= {limits.theta_stop:.4f} rad"
+        )
+    return arr if n is None else np.broadcast_to(arr, (n, 4)).copy()

@@ -13,11 +13,13 @@ from numpy.typing import NDArray
 from ballbeam_env.backends.base import Backend
 from ballbeam_env.backends.sim import SimBackend
 from ballbeam_env.config import EnvConfig, check_x0
+from ballbeam_env.core import fill_observation, reference_plan, reference_rows, reset_options, voltages
 from ballbeam_env.observer import EKF
-from ballbeam_env.reference_grid import ReferenceGrid, grid_stride
+from ballbeam_env.params import ConfigError
+from ballbeam_env.reference_grid import ReferenceGrid
 from ballbeam_env.references import Reference, make_reference, reference_is_random
 
-__all__ = ["BallBeamEnv"]
+__all__ = ["BallBeamEnv", "make_env"]
 
 
 class BallBeamEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
@@ -121,42 +123,51 @@ class BallBeamEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
     def __init__(
         self,
         render_mode: str | None = None,
-        backend: Backend | None = None,
+        backend: Backend | str | None = None,
         ekf_impl: str = "fast",
         **kwargs: Any,
     ):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode = {render_mode!r}; allowed: {self.metadata['render_modes']}")
+            raise ConfigError(
+                f"render_mode = {render_mode!r}; allowed: None or {self.metadata['render_modes']}"
+            )
+        if not (
+            backend is None
+            or isinstance(backend, (str, Backend))
+            and (backend == "sim" or isinstance(backend, Backend))
+        ):
+            raise ConfigError(
+                f"backend = {backend!r}; allowed: None or 'sim' (the simulator) or a Backend instance "
+                "(a rig: ballbeam_env.backends.make_backend('rig', config, rig=SPEC))"
+            )
         self.config = cfg = EnvConfig.from_kwargs(**kwargs)
         self.render_mode = render_mode
-        self.obs_spec = cfg.observation
+        self.obs_spec = spec = cfg.observation
         self.dt = cfg.dt
         self.n_steps = cfg.n_steps
         self.backend = (
             backend
-            if backend is not None
+            if isinstance(backend, Backend)
             else SimBackend(cfg.plant_params, cfg.plant, cfg.dt, cfg.hardware, cfg.randomize, cfg.substeps)
         )
         self.ekf = EKF(cfg.plant_params, cfg.ekf, cfg.dt, impl=ekf_impl)
-        u_max = cfg.limits.u_max
+        u_max = self._u_max = cfg.limits.u_max
         self.action_space = spaces.Box(-u_max, u_max, shape=(1,), dtype=np.float32)
-        low, high = cfg.observation.bounds(u_max, cfg.duration)
+        low, high = spec.bounds(u_max, cfg.duration)
         self.observation_space = spaces.Box(low, high, dtype=np.float64)
         self.score = cfg.step_score()
-        spec = cfg.observation
-        self._layout = (spec.kind, spec.n_state, spec.preview, spec.u_prev, spec.time)
-        self._times = np.concatenate(([0.0], cfg.observation.preview_offsets))
-        # The reference on the sample grid, one evaluation per episode (None: preview points
-        # between samples, evaluated at their exact times every step).
-        spec = cfg.observation
-        n = spec.preview_points
-        stride = grid_stride(cfg.dt, spec.preview_horizon / n if n else 0.0, n)
+        self._kind = spec.kind
+        self._layout = (spec.n_state, spec.preview, spec.u_prev, spec.time)
+        self._times = np.concatenate(([0.0], spec.preview_offsets))
+        # The reference on the sample grid (None: preview points between samples, evaluated at
+        # their exact times every step). A fixed reference of a not too long episode is
+        # evaluated once and kept; any other (a random one, drawn at every reset) is evaluated
+        # in windows from each reset (many episodes end early).
+        stride, self._windowed = reference_plan(cfg)
         self._random_ref = reference_is_random(cfg.reference)
-        # A fixed reference is evaluated once for the whole episode and kept; a random one is
-        # drawn at every reset and evaluated in windows (many episodes end early).
-        window = min(self.n_steps + 1, 1024) if self._random_ref else self.n_steps + 1
-        self._grid = None if stride is None else ReferenceGrid(1, cfg.dt, stride, n, window)
-        self._obs = np.zeros(cfg.observation.size)
+        window = min(self.n_steps + 1, 1024) if self._windowed else self.n_steps + 1
+        self._grid = None if stride is None else ReferenceGrid(1, cfg.dt, stride, spec.preview_points, window)
+        self._obs = np.zeros(spec.size)
         self._k = -1  # -1: reset() not called yet
         self._done = False
         self.reference: Reference | None = None
@@ -164,19 +175,17 @@ class BallBeamEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
 
     # ------------------------------------------------------------------ gymnasium API
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        """Start an episode; ``options={"x0": [z, dz, theta, dtheta]}`` sets its initial state."""
+        options = reset_options(options, ("x0",))
         super().reset(seed=seed)
         cfg = self.config
-        options = dict(options or {})
-        x0 = cfg.x0
-        if "x0" in options:
-            x0 = check_x0(options.pop("x0"), "options['x0']")
-        if options:
-            raise ValueError(f"unknown reset option(s) {sorted(options)}; allowed: ['x0']")
-        horizon = cfg.duration + cfg.observation.preview_horizon
-        if self.reference is None or self._random_ref:
+        x0 = check_x0(options["x0"], "options['x0']", cfg.limits) if "x0" in options else cfg.x0
+        new_reference = self.reference is None or self._random_ref
+        if new_reference:
+            horizon = cfg.duration + cfg.observation.preview_horizon
             self.reference = make_reference(cfg.reference, self.np_random, horizon, cfg.reference_params)
-            if self._grid is not None:
-                self._grid.assign([0], [self.reference], first=128 if self._random_ref else None)
+        if self._grid is not None and (new_reference or self._windowed):
+            self._grid.assign([0], [self.reference], first=128 if self._windowed else None)
         y = np.asarray(self.backend.reset(np.asarray(x0, dtype=float), self.np_random), dtype=float)
         self._check_measurement(y)
         x_hat = self.ekf.reset(y)
@@ -189,16 +198,15 @@ class BallBeamEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
         x = self.backend.state if self.backend.provides_state else None
         z_ref = self._fill_obs(x_hat, y, 0.0, x)
         z, th = self._scored(y, x)
-        e = z - z_ref
-        self._e0 = e * e
-        return self._obs.copy(), self._info(x_hat, y, z_ref, z, th, x)
+        self._e0, safe = self.score.start(z, th, z_ref)
+        return self._obs.copy(), self._info(x_hat, y, z_ref, x, safe)
 
     def step(self, action: Any) -> tuple[NDArray[np.float64], SupportsFloat, bool, bool, dict[str, Any]]:
         if self._k < 0:
             raise RuntimeError("call reset() before step()")
         if self._done:
             raise RuntimeError("the episode has ended; call reset() before step()")
-        u = self._voltage(action)
+        u = voltages(action, None, self._u_max)
         y = np.asarray(self.backend.apply(u), dtype=float)
         self._check_measurement(y)
         self._k = k = self._k + 1
@@ -213,7 +221,7 @@ class BallBeamEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
                 k, t, z, th, z_ref, u, self._e0, self._tracking_sum, self._energy_sum, self._unsafe
             )
         )
-        info = self._info(x_hat, y, z_ref, z, th, x, safe)
+        info = self._info(x_hat, y, z_ref, x, safe)
         if terminated:
             info["stop_reason"] = self.score.stop_reason(z)
         if terminated or truncated:
@@ -251,26 +259,6 @@ class BallBeamEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
         self.backend.close()
 
     # ------------------------------------------------------------------ helpers
-    def _voltage(self, action: Any) -> float:
-        if type(action) is np.ndarray and action.shape == (1,) and action.dtype.kind == "f":
-            u = float(action[0])  # the common case, without the conversions below
-        else:
-            u = self._parse_voltage(action)
-        if not math.isfinite(u):
-            raise ValueError(f"action must be a finite voltage, got {action!r}")
-        u_max = self.config.limits.u_max
-        return min(max(u, -u_max), u_max)
-
-    @staticmethod
-    def _parse_voltage(action: Any) -> float:
-        try:
-            a = np.asarray(action, dtype=float)
-        except (TypeError, ValueError):
-            raise ValueError(f"action must be a voltage of shape (1,), got {action!r}") from None
-        if a.size != 1 or a.ndim > 1:
-            raise ValueError(f"action must be a voltage of shape (1,), got shape {a.shape}: {action!r}")
-        return float(a.reshape(()))
-
     def _check_measurement(self, y: NDArray) -> None:
         if y.shape != (2,) or not (math.isfinite(y[0]) and math.isfinite(y[1])):
             raise RuntimeError(
@@ -285,36 +273,23 @@ class BallBeamEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
         return float(y[0]), float(y[1])
 
     def _fill_obs(self, x_hat: NDArray, y: NDArray, t: float, x: NDArray | None) -> float:
-        kind, s, preview, i_u, i_t = self._layout
-        obs = self._obs
-        if kind == "estimate":
-            obs[0:4] = x_hat
-        elif kind == "measurement":
-            obs[0:2] = y
-        else:
-            obs[0:4] = x
+        kind = self._kind
+        first = x_hat if kind == "estimate" else y if kind == "measurement" else x
         if self._grid is not None:
-            z_ref, obs[s + 1], obs[s + 2], obs[preview] = self._grid.lookup_one(self._k)
-            obs[s] = z_ref
+            ref = self._grid.lookup_one(self._k)
         else:
-            zr, dzr, ddzr = self.reference(t + self._times)
-            z_ref = float(zr[0])
-            obs[s] = z_ref
-            obs[s + 1] = dzr[0]
-            obs[s + 2] = ddzr[0]
-            obs[preview] = zr[1:]
-        obs[i_u] = self._u
-        obs[i_t] = t
-        return z_ref
+            ref = tuple(v[0] for v in reference_rows([self.reference], np.array([t]), self._times))
+        fill_observation(self._obs, self._layout, first, ref, self._u, t)
+        return ref[0]
 
-    def _info(self, x_hat, y, z_ref, z, th, x, safe=None) -> dict[str, Any]:
+    def _info(self, x_hat, y, z_ref, x, safe) -> dict[str, Any]:
         info = {
             "time": self._k * self.dt,
             "reference": z_ref,
             "voltage": self._u if self._k > 0 else 0.0,
-            "estimate": x_hat.copy(),
+            "estimate": x_hat,  # (a fresh array from the EKF at every step)
             "measurement": y.copy(),
-            "safe": bool(self.score.safe(z, th) if safe is None else safe),
+            "safe": bool(safe),
         }
         if x is not None:
             info["state"] = x
@@ -322,3 +297,23 @@ class BallBeamEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
         if extra:
             info.update(extra)
         return info
+
+
+def make_env(render_mode: Any = None, **kwargs: Any) -> gym.Env:
+    """``gym.make("BallBeam-v0", ...)``'s entry point: ``BallBeamEnv(render_mode, **kwargs)``,
+    in :class:`gymnasium.wrappers.RenderCollection` for ``"rgb_array_list"``.
+
+    (A function rather than the class, so that Gymnasium leaves the check of ``render_mode`` to
+    the env, which raises :class:`~ballbeam_env.ConfigError` for any other value; Gymnasium's own
+    check fails with an ``AttributeError`` on a value that is not a string.)
+    """
+    modes = BallBeamEnv.metadata["render_modes"]
+    if (
+        isinstance(render_mode, str)
+        and render_mode.endswith("_list")
+        and render_mode[: -len("_list")] in modes
+    ):
+        from gymnasium.wrappers import RenderCollection
+
+        return RenderCollection(BallBeamEnv(render_mode=render_mode[: -len("_list")], **kwargs))
+    return BallBeamEnv(render_mode=render_mode, **kwargs)

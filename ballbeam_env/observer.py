@@ -25,7 +25,7 @@ from filterpy.kalman import ExtendedKalmanFilter
 from numpy.typing import ArrayLike, NDArray
 
 from ballbeam_env import dynamics
-from ballbeam_env.params import EKFParams, PlantParams
+from ballbeam_env.params import ConfigError, EKFParams, PlantParams
 
 __all__ = [
     "H",
@@ -37,6 +37,8 @@ __all__ = [
     "ekf_update",
     "ekf_predict_components",
     "ekf_update_components",
+    "ekf_start_components",
+    "ekf_step_components",
     "split_covariance",
     "join_covariance",
     "EKF",
@@ -74,10 +76,9 @@ def measurement_covariance(x_prev: ArrayLike, tuning: EKFParams) -> NDArray:
 def ekf_init(y0: ArrayLike, tuning: EKFParams) -> tuple[NDArray, NDArray]:
     """Initial estimate ``[y_z, 0, y_theta, 0]`` and covariance ``P0 I`` from the first measurement."""
     y0 = np.asarray(y0, dtype=float)
-    x = np.zeros(y0.shape[:-1] + (4,))
-    x[..., 0] = y0[..., 0]
-    x[..., 2] = y0[..., 1]
-    P = np.broadcast_to(tuning.P0 * np.eye(4), y0.shape[:-1] + (4, 4)).copy()
+    xs, Ps = ekf_start_components(y0[..., 0], y0[..., 1], float(tuning.P0))
+    x = np.stack(np.broadcast_arrays(*xs), axis=-1)
+    P = np.broadcast_to(join_covariance(Ps), y0.shape[:-1] + (4, 4)).copy()
     return x, P
 
 
@@ -199,6 +200,22 @@ def ekf_update_components(x_p, P_p, y_z, y_theta, R_z, R_theta, R_zt=None):
     return x, P
 
 
+def ekf_start_components(y_z, y_theta, P0: float):
+    """The filter's start in component form: ``x = (y_z, 0, y_theta, 0)`` (the first measurement,
+    zero rates) and ``P = P0 I`` (order :data:`P_UPPER`). Floats for one env, arrays for a batch
+    (the zero entries are then scalars, to broadcast)."""
+    return (y_z, 0.0, y_theta, 0.0), (P0, 0.0, 0.0, 0.0, P0, 0.0, 0.0, P0, 0.0, P0)
+
+
+def ekf_step_components(x, P, u, y_z, y_theta, dt: float, plant: PlantParams, tuning: EKFParams):
+    """One EKF step in component form: the measurement variances at the previous estimate
+    (eq. 16), the prediction with the input ``u`` applied over the interval (eq. 10) and the
+    update with the measurement ``(y_z, y_theta)`` (eq. 11). Floats or arrays."""
+    R_z, R_theta = measurement_variances(x[0], tuning)
+    x_p, P_p = ekf_predict_components(x, P, u, dt, plant, tuning)
+    return ekf_update_components(x_p, P_p, y_z, y_theta, R_z, R_theta)
+
+
 def split_covariance(P: ArrayLike) -> tuple:
     """The 10 components (order :data:`P_UPPER`) of covariances of shape (..., 4, 4)."""
     P = np.asarray(P, dtype=float)
@@ -281,7 +298,7 @@ class EKF:
 
     def __init__(self, plant: PlantParams, tuning: EKFParams, dt: float, impl: str = "fast"):
         if impl not in EKF_IMPLS:
-            raise ValueError(f"EKF implementation (ekf_impl) = {impl!r}; allowed: {list(EKF_IMPLS)}")
+            raise ConfigError(f"EKF implementation (ekf_impl) = {impl!r}; allowed: {list(EKF_IMPLS)}")
         self.plant = plant
         self.tuning = tuning
         self.dt = dt
@@ -314,9 +331,7 @@ class EKF:
             self._kf.x = x[:, None]
             self._kf.P = P
         else:
-            self._xc = tuple(x.tolist())
-            p0 = float(self.tuning.P0)
-            self._Pc = (p0, 0.0, 0.0, 0.0, p0, 0.0, 0.0, p0, 0.0, p0)  # P0 I
+            self._xc, self._Pc = ekf_start_components(float(x[0]), float(x[2]), float(self.tuning.P0))
         return self.x
 
     def step(self, u_prev: float, y: ArrayLike) -> NDArray:
@@ -329,8 +344,7 @@ class EKF:
             kf.predict(u=float(u_prev))
             kf.update(np.asarray(y, dtype=float)[:, None], _hjac, _hx, R=R)
             return self.x
-        tuning = self.tuning
-        R_z, R_theta = measurement_variances(self._xc[0], tuning)
-        x_p, P_p = ekf_predict_components(self._xc, self._Pc, float(u_prev), self.dt, self.plant, tuning)
-        self._xc, self._Pc = ekf_update_components(x_p, P_p, float(y[0]), float(y[1]), R_z, R_theta)
+        self._xc, self._Pc = ekf_step_components(
+            self._xc, self._Pc, float(u_prev), float(y[0]), float(y[1]), self.dt, self.plant, self.tuning
+        )
         return np.array(self._xc)

@@ -23,6 +23,7 @@ random      the course's evaluation generator: one-period segments, sine or squa
 from __future__ import annotations
 
 import math
+import numbers
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from functools import cached_property
@@ -41,6 +42,7 @@ __all__ = [
     "evaluate_references",
     "segment_coefficients",
     "reference_is_random",
+    "random_segment_bound",
     "CallableReference",
     "sine",
     "square",
@@ -265,7 +267,7 @@ class CallableReference(Reference):
 
 
 def _num(value: Any, where: str, lo: float, hi: float) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
         raise ConfigError(f"{where} must be a number, got {value!r}")
     v = float(value)
     if not (lo <= v <= hi) or math.isnan(v):
@@ -425,6 +427,18 @@ def reference_is_random(spec: Any) -> bool:
     if isinstance(spec, Mapping) or hasattr(spec, "keys"):
         return spec.get("kind") == "random"
     return False
+
+
+def random_segment_bound(spec: Any, params: Mapping[str, Any] | None, duration: float) -> int | None:
+    """At most how many segments a ``"random"`` reference ``spec`` draws to cover ``duration``
+    s (``duration / period_min + 2``); None for any other reference (nothing drawn)."""
+    if not reference_is_random(spec):
+        return None
+    named = {**(dict(spec) if isinstance(spec, Mapping) else {}), **dict(params or {})}
+    period_min = named.get("period_min", 6.0)
+    if isinstance(period_min, bool) or not isinstance(period_min, (int, float, np.integer, np.floating)):
+        return None  # (rejected with its own message when the reference is built)
+    return int(duration / max(float(period_min), 1e-2)) + 2
 
 
 def validate_reference_spec(spec: Any, params: Mapping[str, Any] | None = None) -> None:

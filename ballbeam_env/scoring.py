@@ -103,6 +103,12 @@ class StepScore:
         w = self.weights
         return (abs(z) < w.z_unsafe) & (abs(th) < w.theta_unsafe)
 
+    def start(self, z, th, z_ref):
+        """Sample 0 of an episode: its squared tracking error (charged with sample 1) and whether
+        it is safe."""
+        e = z - z_ref
+        return e * e, self.safe(z, th)
+
     def step(self, k, t, z, th, z_ref, u, e0, tracking_sum, energy_sum, unsafe):
         """Score sample ``k`` (time ``t``): ball ``z``, servo ``th``, reference ``z_ref`` and the
         input ``u`` applied over the interval that ended there; ``e0`` is sample 0's squared

@@ -112,6 +112,6 @@ def delay_push(line: NDArray, head: int, u: Any) -> tuple[Any, int]:
     """Push the commanded ``u`` (a float, or one per env) into the ring ``line`` at ``head``;
     return the input applied now (the one pushed ``len(line)`` steps ago) and the next head.
     ``line`` must have at least one slot."""
-    applied = line[head].copy()
+    applied = line[head].copy() if line.ndim > 1 else float(line[head])
     line[head] = u
     return applied, (head + 1) % line.shape[0]

@@ -13,8 +13,11 @@ NaN is never a number here; infinities pass only where the range includes them.
 from __future__ import annotations
 
 import math
+import numbers
 from collections.abc import Sequence
 from typing import Any
+
+import numpy as np
 
 __all__ = ["ConfigError", "check_bool", "check_int", "check_number", "check_vector", "key_name"]
 
@@ -54,7 +57,7 @@ def check_number(
         The allowed interval, closed unless ``lo_open`` / ``hi_open``.
     """
     key = key_name(owner, name)
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):  # (NumPy scalars too)
         raise ConfigError(f"{key} must be a number, got {type(value).__name__} {value!r}")
     v = float(value)
     if math.isnan(v):
@@ -67,11 +70,11 @@ def check_number(
 def check_int(owner: str, name: str, value: Any, lo: int, hi: int) -> int:
     """``value`` as an int in ``[lo, hi]``, or :class:`ConfigError` naming the key and the range."""
     key = key_name(owner, name)
-    if isinstance(value, bool) or not isinstance(value, int):
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):  # (NumPy's too)
         raise ConfigError(f"{key} must be an integer, got {type(value).__name__} {value!r}")
     if not lo <= value <= hi:
         raise ConfigError(f"{key} = {value!r} is out of range; allowed integers in [{lo}, {hi}]")
-    return value
+    return int(value)
 
 
 def check_bool(owner: str, name: str, value: Any) -> bool:

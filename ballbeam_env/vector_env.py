@@ -1,10 +1,13 @@
 """``gym.make_vec("BallBeam-v0", num_envs=N)``: N ball-and-beam envs stepped as NumPy batch operations.
 
-The vector env runs the single env's functions on arrays of shape ``(N,)``: the same integrator
-(:func:`ballbeam_env.dynamics.step_components`), the same EKF equations
-(:func:`ballbeam_env.observer.ekf_predict_components` / ``ekf_update_components``), the same
-reference evaluation (:class:`ballbeam_env.reference_grid.ReferenceGrid`, with the envs' random
-segment tables stacked into padded arrays) and the same reward (:class:`ballbeam_env.scoring.StepScore`).
+The vector env runs the single env's functions on arrays of shape ``(N,)`` (one simulation path,
+:mod:`ballbeam_env.core`): the same voltage parsing, integrator
+(:func:`ballbeam_env.dynamics.step_components`), sensors and input delay
+(:mod:`ballbeam_env.sensors`), EKF start and step (:func:`ballbeam_env.observer.ekf_start_components`,
+:func:`~ballbeam_env.observer.ekf_step_components`), reference evaluation
+(:class:`ballbeam_env.reference_grid.ReferenceGrid`, with the envs' random segment tables
+stacked into padded arrays), observation assembly and reward and episode cost
+(:class:`ballbeam_env.scoring.StepScore`).
 Env ``i`` of ``reset(seed=s)`` is therefore the single env after ``reset(seed=s + i)``, to
 rounding: ``tests/test_vector_env.py`` checks 1e-12, and where ``math.sin`` and ``np.sin`` agree
 (they do on the machine of ``docs/benchmark.md``) the two agree bit for bit.
@@ -13,7 +16,6 @@ rounding: ``tests/test_vector_env.py`` checks 1e-12, and where ``math.sin`` and 
 from __future__ import annotations
 
 import dataclasses
-import math
 import types
 from typing import Any
 
@@ -25,11 +27,14 @@ from gymnasium.vector.utils import batch_space
 from numpy.typing import NDArray
 
 from ballbeam_env import dynamics
-from ballbeam_env.config import EnvConfig, check_x0
-from ballbeam_env.observer import ekf_predict_components, ekf_update_components, measurement_variances
-from ballbeam_env.reference_grid import ReferenceGrid, grid_stride
-from ballbeam_env.references import evaluate_references, make_reference, make_references, reference_is_random
-from ballbeam_env.sensors import measure, randomized_params
+from ballbeam_env.config import EnvConfig, check_start_states
+from ballbeam_env.core import fill_observation, reference_plan, reference_rows, reset_options, voltages
+from ballbeam_env.observer import ekf_start_components, ekf_step_components
+from ballbeam_env.params import ConfigError
+from ballbeam_env.reference_grid import ReferenceGrid
+from ballbeam_env.references import make_reference, make_references, reference_is_random
+from ballbeam_env.sensors import RANDOMIZED_FIELDS, delay_line, delay_push, measure_rows, randomize_rows
+from ballbeam_env.start_states import StartStateSampler, start_state_rng
 
 __all__ = ["BallBeamVectorEnv"]
 
@@ -74,6 +79,14 @@ class BallBeamVectorEnv(VectorEnv):
     ``s + i`` (a list seeds each env); the random references, plant randomisation and sensor
     noise of env ``i`` are drawn from it, so the batch reproduces N single envs.
 
+    Start states: ``reset(options={"x0": x0})`` sets the initial state of every env reset, shape
+    ``(4,)`` for all or ``(N, 4)`` one per env (rows of envs not reset are ignored); autoresets
+    use the config's ``x0``. ``start_states=`` (a
+    :class:`~ballbeam_env.start_states.StartStateSampler`) draws every reset's and autoreset's
+    initial state instead, env ``i`` from its own stream
+    (:func:`~ballbeam_env.start_states.start_state_rng` of its seed), as a single env reset with
+    ``options={"x0": sampler.draw(rng)}`` would.
+
     Info (dict of arrays, each key with its boolean mask ``"_" + key``, as Gymnasium's vector
     envs): ``time``, ``reference``, ``voltage``, ``estimate`` ``(N, 4)``, ``measurement``
     ``(N, 2)``, ``state`` ``(N, 4)``, ``safe``; at the end of an episode ``episode_cost`` (a dict
@@ -90,29 +103,36 @@ class BallBeamVectorEnv(VectorEnv):
         render_mode: str | None = None,
         autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
         ekf_impl: str = "fast",
+        start_states: StartStateSampler | None = None,
         **kwargs: Any,
     ):
         if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
-            raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
+            raise ConfigError(f"num_envs must be a positive integer, got {num_envs!r}")
         if "backend" in kwargs:
-            raise ValueError("the vector env simulates its plants; a backend (a rig) needs BallBeamEnv")
+            raise ConfigError("the vector env simulates its plants; a backend (a rig) needs BallBeamEnv")
+        if start_states is not None and not isinstance(start_states, StartStateSampler):
+            raise ConfigError(f"start_states must be a StartStateSampler or None, got {start_states!r}")
         if ekf_impl != "fast":
-            raise ValueError(
+            raise ConfigError(
                 f"ekf_impl = {ekf_impl!r}: the vector env runs the batch EKF equations ('fast'); "
                 "filterpy's EKF, the reference, is available in BallBeamEnv(ekf_impl='filterpy')"
             )
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode = {render_mode!r}; allowed: {self.metadata['render_modes']}")
+            raise ConfigError(
+                f"render_mode = {render_mode!r}; allowed: None or {self.metadata['render_modes']}"
+            )
         try:
             autoreset_mode = AutoresetMode(autoreset_mode)
         except ValueError:
-            raise ValueError(
+            raise ConfigError(
                 f"autoreset_mode = {autoreset_mode!r}; allowed: 'NextStep', 'SameStep'"
             ) from None
         if autoreset_mode not in (AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP):
-            raise ValueError(f"autoreset_mode = {autoreset_mode!r}; allowed: NEXT_STEP or SAME_STEP")
+            raise ConfigError(f"autoreset_mode = {autoreset_mode!r}; allowed: NEXT_STEP or SAME_STEP")
         self.config = cfg = EnvConfig.from_kwargs(**kwargs)
         self.num_envs = n = int(num_envs)
+        cfg.check_reference_size(n)
+        self.start_states = start_states
         self.render_mode = render_mode
         self.autoreset_mode = autoreset_mode
         self.metadata = {**self.metadata, "autoreset_mode": autoreset_mode}
@@ -122,47 +142,33 @@ class BallBeamVectorEnv(VectorEnv):
         if max_episode_steps is not None and (
             isinstance(max_episode_steps, bool) or not isinstance(max_episode_steps, (int, np.integer))
         ):
-            raise ValueError(f"max_episode_steps must be an integer or None, got {max_episode_steps!r}")
+            raise ConfigError(f"max_episode_steps must be an integer or None, got {max_episode_steps!r}")
         self.max_episode_steps = max_episode_steps
         self.score = cfg.step_score()
 
-        u_max = cfg.limits.u_max
+        u_max = self._u_max = cfg.limits.u_max
         self.single_action_space = spaces.Box(-u_max, u_max, shape=(1,), dtype=np.float32)
         self.action_space = batch_space(self.single_action_space, n)
         low, high = spec.bounds(u_max, cfg.duration)
         self.single_observation_space = spaces.Box(low, high, dtype=np.float64)
         self.observation_space = batch_space(self.single_observation_space, n)
 
-        # References: a random one per env in windows, any other shared by all for the episode.
-        points = spec.preview_points
-        self._stride = grid_stride(cfg.dt, spec.preview_horizon / points if points else 0.0, points)
-        self._random_ref = reference_is_random(cfg.reference)
-        self._horizon = cfg.duration + spec.preview_horizon
-        self._refs: list = [None] * n
-        self._grid: ReferenceGrid | None = None
-        self._grid_rows = np.arange(n) if self._random_ref else np.zeros(n, dtype=np.intp)
-        if self._stride is not None:
-            rows, window = (n, min(self.n_steps + 2, _WINDOW)) if self._random_ref else (1, self.n_steps + 1)
-            self._grid = ReferenceGrid(rows, cfg.dt, self._stride, points, window, aligned=self._random_ref)
-        self._times = np.concatenate(([0.0], spec.preview_offsets))
-        if not self._random_ref:
-            ref = make_reference(cfg.reference, np.random.default_rng(0), self._horizon, cfg.reference_params)
-            self._refs = [ref] * n
-            if self._grid is not None:
-                self._grid.assign([0], [ref])
+        self._init_references()
 
+        self._layout = (spec.n_state, spec.preview, spec.u_prev, spec.time)
         self._nominal = cfg.plant_params
         self._plant: Any = cfg.plant_params
         if cfg.randomize.active:  # per-env K, tau, mu_s, mu_r: arrays in a PlantParams-like record
             fields = dataclasses.asdict(cfg.plant_params)
             self._plant = types.SimpleNamespace(
-                **{**fields, **{f: np.full(n, fields[f]) for f in ("K", "tau", "mu_s", "mu_r")}}
+                **{**fields, **{f: np.full(n, fields[f]) for f in RANDOMIZED_FIELDS}}
             )
         hw = cfg.hardware
         self._noisy = bool(hw.z_std or hw.z_std_servo_end or hw.theta_std)
-        self._delay = np.zeros((n, hw.input_delay_steps))
+        self._delay = delay_line(hw.input_delay_steps, n)
         self._delay_head = 0
         self._rngs: list[np.random.Generator] | None = None
+        self._start_rngs: list[np.random.Generator] | None = None
         self._rows = np.arange(n)
         self._all_true = np.ones(n, dtype=bool)
         self._all_true.setflags(write=False)
@@ -171,51 +177,64 @@ class BallBeamVectorEnv(VectorEnv):
 
     # ------------------------------------------------------------------ gymnasium API
     def reset(self, *, seed: int | list[int | None] | None = None, options: dict[str, Any] | None = None):
-        """Reset all envs (or those of ``options["reset_mask"]``); ``options["x0"]`` sets the
-        initial state of every env reset."""
+        """Reset all envs (or those of ``options["reset_mask"]``, a bool array of shape (N,));
+        ``options["x0"]`` sets the initial state of the envs reset (shape (4,) or (N, 4))."""
         n = self.num_envs
-        options = dict(options or {})
-        mask = options.pop("reset_mask", None)
-        x0 = check_x0(options.pop("x0"), "options['x0']") if "x0" in options else self.config.x0
-        if options:
-            raise ValueError(f"unknown reset option(s) {sorted(options)}; allowed: ['x0', 'reset_mask']")
-        if seed is None or isinstance(seed, (int, np.integer)):
-            if seed is not None:
-                self._np_random, self._np_random_seed = seeding.np_random(int(seed))
-            seeds = [None if seed is None else int(seed) + i for i in range(n)]
-        else:
-            seeds = list(seed)
-            if len(seeds) != n:
-                raise ValueError(f"reset(seed=...) got {len(seeds)} seeds for {n} envs")
+        options = reset_options(options, ("x0", "reset_mask"))
+        mask = options.get("reset_mask")
+        x0 = (
+            check_start_states(options["x0"], n, "options['x0']", self.config.limits)
+            if "x0" in options
+            else None
+        )
+        seeds = self._seeds(seed)
         if mask is None:
             rows = self._rows
         else:
             mask = np.asarray(mask)
             if mask.shape != (n,) or mask.dtype != np.bool_:
-                raise ValueError(f"options['reset_mask'] must be a bool array of shape ({n},), got {mask!r}")
+                raise ConfigError(f"options['reset_mask'] must be a bool array of shape ({n},), got {mask!r}")
             if self._k is None and not mask.all():
-                raise ValueError("the first reset must reset every env")
+                raise ConfigError("the first reset must reset every env")
             rows = np.flatnonzero(mask)
         if self._rngs is None:
             self._rngs = [seeding.np_random(s)[0] for s in seeds]
+            self._start_rngs = [start_state_rng(s) for s in seeds]
             self._allocate()
         else:
             for i in rows:
                 if seeds[i] is not None:
                     self._rngs[i] = seeding.np_random(seeds[i])[0]
-        self._reset_rows(rows, x0)
+                    self._start_rngs[i] = start_state_rng(seeds[i])
+        self._reset_rows(rows, None if x0 is None else x0[rows])
         self._done[rows] = False
         return self._observation(), self._info()
+
+    def _seeds(self, seed: Any) -> list[int | None]:
+        """Each env's seed: ``seed + i`` (also seeding ``np_random``), a list's entries, or None."""
+        n = self.num_envs
+        if seed is None or isinstance(seed, (int, np.integer)) and not isinstance(seed, bool):
+            if seed is not None:
+                self._np_random, self._np_random_seed = seeding.np_random(int(seed))
+            return [None if seed is None else int(seed) + i for i in range(n)]
+        if not isinstance(seed, (list, tuple, np.ndarray)):
+            raise ConfigError(f"reset(seed=...) must be an integer, a list of {n} or None, got {seed!r}")
+        seeds = list(seed)
+        if len(seeds) != n:
+            raise ConfigError(f"reset(seed=...) got {len(seeds)} seeds for {n} envs")
+        return seeds
 
     def step(self, actions: Any):
         if self._k is None:
             raise RuntimeError("call reset() before step()")
         cfg = self.config
-        u = self._voltages(actions)
+        u = voltages(actions, self.num_envs, self._u_max)
         resetting = self._done.copy() if self.autoreset_mode == AutoresetMode.NEXT_STEP else None
 
         # One control interval for every env: plant, measurement, EKF, reference, score.
-        u_applied = self._delayed(u)
+        u_applied = u
+        if self._delay.shape[0]:  # the voltage applied is the one commanded input_delay_steps ago
+            u_applied, self._delay_head = delay_push(self._delay, self._delay_head, u)
         self._x = dynamics.step_components(*self._x, u_applied, self.dt, self._plant, cfg.plant, cfg.substeps)
         if self._noisy and resetting is not None and resetting.any():
             # An env about to be reset draws no sensor noise in its discarded step.
@@ -226,14 +245,14 @@ class BallBeamVectorEnv(VectorEnv):
             self._y = y
         else:
             self._y = self._measure(self._rows)
-        R_z, R_theta = measurement_variances(self._xh[0], cfg.ekf)
-        x_p, P_p = ekf_predict_components(self._xh, self._Ph, u, self.dt, self._nominal, cfg.ekf)
-        self._xh, self._Ph = ekf_update_components(x_p, P_p, self._y[0], self._y[1], R_z, R_theta)
+        self._xh, self._Ph = ekf_step_components(
+            self._xh, self._Ph, u, self._y[0], self._y[1], self.dt, self._nominal, cfg.ekf
+        )
         self._k = k = self._k + 1
         t = k * self.dt
         self._u = u
         # (An env that ended at the last step takes one more, discarded, step before its reset.)
-        self._ref = self._lookup(k if self._random_ref else np.minimum(k, self.n_steps), None)
+        self._ref = self._lookup(k if self._per_env_ref else np.minimum(k, self.n_steps), None)
         z, th = self._x[0], self._x[2]
         reward, self._safe, terminated, truncated_env, self._tsum, self._esum, self._unsafe = self.score.step(
             k, t, z, th, self._ref[0], u, self._e0, self._tsum, self._esum, self._unsafe
@@ -254,7 +273,7 @@ class BallBeamVectorEnv(VectorEnv):
 
         if resetting is not None and resetting.any():
             rows = np.flatnonzero(resetting)
-            self._reset_rows(rows, self.config.x0)
+            self._reset_rows(rows, None)
             self._observation(rows, obs)
             self._info(rows, info)
         elif self.autoreset_mode == AutoresetMode.SAME_STEP and done.any():
@@ -265,7 +284,7 @@ class BallBeamVectorEnv(VectorEnv):
             final_info = {
                 key: (value.copy() if isinstance(value, np.ndarray) else value) for key, value in info.items()
             }
-            self._reset_rows(rows, self.config.x0)
+            self._reset_rows(rows, None)
             self._observation(rows, obs)
             self._info(rows, info)
             for key in ("episode_cost", "stop_reason"):
@@ -304,11 +323,7 @@ class BallBeamVectorEnv(VectorEnv):
         """The score so far of the envs ``rows`` (default all): arrays ``tracking``, ``energy``,
         ``safety`` and ``total`` (inf where not ``completed``)."""
         rows = self._rows if rows is None else rows
-        tracking = self.score.wt * self._tsum[rows]
-        energy = self.score.we * self._esum[rows]
-        safety = np.where(self._unsafe[rows], self.config.weights.safety, 0.0)
-        total = np.where(completed, tracking + energy + safety, math.inf)
-        return {"tracking": tracking, "energy": energy, "safety": safety, "total": total}
+        return self.score.episode_cost(self._tsum[rows], self._esum[rows], self._unsafe[rows], completed)
 
     # ------------------------------------------------------------------ internals
     def _allocate(self) -> None:
@@ -326,47 +341,73 @@ class BallBeamVectorEnv(VectorEnv):
         self._done = zeros(n, dtype=bool)
         self._ref = (zeros(n), zeros(n), zeros(n), zeros((n, self.obs_spec.preview_points)))
 
-    def _reset_rows(self, rows: NDArray, x0: tuple[float, float, float, float]) -> None:
-        """Start new episodes in ``rows``, drawing from each env's generator in the single env's
-        order: the reference, the plant randomisation, then the first measurement's noise."""
+    def _init_references(self) -> None:
+        """The envs' references: a random one per env, drawn at each reset, or one shared by all;
+        on the sample grid one row per env in aligned windows (random, or a long episode), or
+        one row for the whole episode."""
+        cfg = self.config
+        spec = cfg.observation
+        n = self.num_envs
+        stride, self._per_env_ref = reference_plan(cfg)
+        self._random_ref = reference_is_random(cfg.reference)
+        self._horizon = cfg.duration + spec.preview_horizon
+        self._times = np.concatenate(([0.0], spec.preview_offsets))
+        self._refs: list = [None] * n
+        self._grid: ReferenceGrid | None = None
+        self._grid_rows = np.arange(n) if self._per_env_ref else np.zeros(n, dtype=np.intp)
+        if stride is not None:
+            rows, window = (n, min(self.n_steps + 2, _WINDOW)) if self._per_env_ref else (1, self.n_steps + 1)
+            self._grid = ReferenceGrid(
+                rows, cfg.dt, stride, spec.preview_points, window, aligned=self._per_env_ref
+            )
+        if not self._random_ref:
+            ref = make_reference(cfg.reference, np.random.default_rng(0), self._horizon, cfg.reference_params)
+            self._refs = [ref] * n
+            if self._grid is not None and not self._per_env_ref:
+                self._grid.assign([0], [ref])
+
+    def _start(self, rows: NDArray, x0: NDArray | None) -> NDArray:
+        """The initial states ``(len(rows), 4)`` of new episodes in ``rows``: ``x0``, else drawn
+        by the start-state sampler from each env's stream, else the config's ``x0``."""
+        if x0 is not None:
+            return x0
+        if self.start_states is not None:
+            draw = self.start_states.draw
+            return np.array([draw(self._start_rngs[i]) for i in rows], dtype=float).reshape(len(rows), 4)
+        return np.broadcast_to(np.asarray(self.config.x0, dtype=float), (len(rows), 4))
+
+    def _reset_rows(self, rows: NDArray, x0: NDArray | None) -> None:
+        """Start new episodes in ``rows`` from ``x0`` (shape ``(len(rows), 4)``, None: see
+        :meth:`_start`), drawing from each env's generator in the single env's order: the
+        reference, the plant randomisation, then the first measurement's noise."""
         cfg = self.config
         rows = np.asarray(rows, dtype=np.intp)
+        x0 = self._start(rows, x0)
         if self._random_ref:
             refs = make_references(
                 cfg.reference, [self._rngs[i] for i in rows], self._horizon, cfg.reference_params
             )
             for i, ref in zip(rows, refs, strict=True):
                 self._refs[i] = ref
-            if self._grid is not None:
-                self._grid.assign(rows, [self._refs[i] for i in rows])
+        if self._per_env_ref and self._grid is not None:
+            self._grid.assign(rows, [self._refs[i] for i in rows])
         if cfg.randomize.active:
-            for i in rows:
-                p = randomized_params(self._nominal, cfg.randomize, self._rngs[i])
-                for f in ("K", "tau", "mu_s", "mu_r"):
-                    getattr(self._plant, f)[i] = getattr(p, f)
-        for comp, v in zip(self._x, x0, strict=True):
-            comp[rows] = v
-        self._delay[rows] = 0.0
+            randomize_rows(self._plant, self._nominal, cfg.randomize, self._rngs, rows)
+        for j, comp in enumerate(self._x):
+            comp[rows] = x0[:, j]
+        self._delay[:, rows] = 0.0
         y = self._measure(rows)
         for comp, v in zip(self._y, y, strict=True):
             comp[rows] = v
-        # The EKF starts at the first measurement with zero rates, P = P0 I.
-        self._xh[0][rows] = y[0]
-        self._xh[1][rows] = 0.0
-        self._xh[2][rows] = y[1]
-        self._xh[3][rows] = 0.0
-        for c, (i, j) in zip(
-            self._Ph,
-            ((0, 0), (0, 1), (0, 2), (0, 3), (1, 1), (1, 2), (1, 3), (2, 2), (2, 3), (3, 3)),
-            strict=True,
-        ):
-            c[rows] = cfg.ekf.P0 if i == j else 0.0
+        xs, Ps = ekf_start_components(y[0], y[1], cfg.ekf.P0)
+        for comp, v in zip(self._xh + self._Ph, xs + Ps, strict=True):
+            comp[rows] = v
         self._k[rows] = 0
         self._u[rows] = 0.0
         self._tsum[rows] = 0.0
         self._esum[rows] = 0.0
         self._unsafe[rows] = False
-        if self._random_ref and self._grid is not None:
+        if self._per_env_ref and self._grid is not None:
             # Aligned windows: the new episodes start at the column every env reads now, so a
             # lookup of every env gives the references of all of them (views of the tables).
             self._ref = self._lookup(self._k, None)
@@ -377,86 +418,37 @@ class BallBeamVectorEnv(VectorEnv):
             for comp, v in zip(self._ref, ref, strict=True):
                 comp[rows] = v
         z, th = self._x[0][rows], self._x[2][rows]
-        e = z - ref[0]
-        self._e0[rows] = e * e
-        self._safe[rows] = self.score.safe(z, th)
+        self._e0[rows], self._safe[rows] = self.score.start(z, th, ref[0])
 
     def _lookup(self, k: NDArray, rows: NDArray | None) -> tuple[NDArray, NDArray, NDArray, NDArray]:
         """The reference now and the preview at samples ``k`` of ``rows`` (None: every env)."""
         if self._grid is not None:
-            if rows is None and self._random_ref:
+            if rows is None and self._per_env_ref:
                 return self._grid.lookup(k)  # one row per env, all in step: views of the tables
             return self._grid.lookup(k, self._grid_rows[self._rows if rows is None else rows])
         rows = self._rows if rows is None else rows
-        t = (k * self.dt)[:, None] + self._times
-        zr, dzr, ddzr = evaluate_references([self._refs[i] for i in rows], t)
-        return zr[:, 0], dzr[:, 0], ddzr[:, 0], zr[:, 1:]
+        return reference_rows([self._refs[i] for i in rows], k * self.dt, self._times)
 
     def _measure(self, rows: NDArray) -> tuple[NDArray, NDArray]:
         """The measurements ``(z, theta)`` of ``rows``, with each env's own noise draws."""
-        hw = self.config.hardware
-        z, th = self._x[0][rows], self._x[2][rows]
-        if not hw.active:
-            return z, th
-        if not self._noisy:  # encoder quantisation only: no draws
-            y = measure(np.stack((z, np.zeros_like(z), th, np.zeros_like(th)), axis=-1), hw, None)
-            return y[:, 0], y[:, 1]
-        y = np.array(
-            [measure(np.array([z[a], 0.0, th[a], 0.0]), hw, self._rngs[i]) for a, i in enumerate(rows)]
-        )
-        return y[:, 0], y[:, 1]
-
-    def _delayed(self, u: NDArray) -> NDArray:
-        """The voltage the plants receive: the one commanded ``input_delay_steps`` steps ago."""
-        d = self._delay.shape[1]
-        if d == 0:
-            return u
-        h = self._delay_head
-        applied = self._delay[:, h].copy()
-        self._delay[:, h] = u
-        self._delay_head = (h + 1) % d
-        return applied
-
-    def _voltages(self, actions: Any) -> NDArray:
-        n = self.num_envs
-        try:
-            a = np.asarray(actions, dtype=float)
-        except (TypeError, ValueError):
-            raise ValueError(f"actions must be voltages of shape ({n}, 1), got {actions!r}") from None
-        if a.shape not in ((n, 1), (n,)):
-            raise ValueError(f"actions must be voltages of shape ({n}, 1), got shape {a.shape}")
-        a = a.reshape(n)
-        if not np.isfinite(a).all():
-            bad = ~np.isfinite(a)
-            raise ValueError(
-                f"actions must be finite voltages; env(s) {np.flatnonzero(bad).tolist()} got "
-                f"{a[bad].tolist()}"
-            )
-        u_max = self.config.limits.u_max
-        return np.minimum(np.maximum(a, -u_max), u_max)
+        rngs = [self._rngs[i] for i in rows] if self._noisy else [None] * len(rows)
+        return measure_rows(self._x[0][rows], self._x[2][rows], self.config.hardware, rngs)
 
     def _observation(self, rows: NDArray | None = None, out: NDArray | None = None) -> NDArray:
         """The observations from the current state (of ``rows`` into ``out``, or all, new)."""
-        spec = self.obs_spec
-        sel = slice(None) if rows is None else rows
-        if out is None:
-            out = np.empty((self.num_envs, spec.size))
-        if spec.kind == "estimate":
-            first = self._xh
-        elif spec.kind == "measurement":
-            first = self._y
-        else:
-            first = self._x
-        for j, comp in enumerate(first):
-            out[sel, j] = comp[sel]
-        s = spec.n_state
+        kind = self.obs_spec.kind
+        first = self._xh if kind == "estimate" else self._y if kind == "measurement" else self._x
         zr, dzr, ddzr, preview = self._ref
-        out[sel, s] = zr[sel]
-        out[sel, s + 1] = dzr[sel]
-        out[sel, s + 2] = ddzr[sel]
-        out[sel, spec.preview] = preview[sel]
-        out[sel, spec.u_prev] = self._u[sel]
-        out[sel, spec.time] = self._k[sel] * self.dt
+        if rows is None:
+            out = np.empty((self.num_envs, self.obs_spec.size))
+            ref = (zr, dzr, ddzr, preview.T)
+            fill_observation(out.T, self._layout, first, ref, self._u, self._k * self.dt)
+            return out
+        block = np.empty((len(rows), self.obs_spec.size))
+        ref = (zr[rows], dzr[rows], ddzr[rows], preview[rows].T)
+        first = [c[rows] for c in first]
+        fill_observation(block.T, self._layout, first, ref, self._u[rows], self._k[rows] * self.dt)
+        out[rows] = block
         return out
 
     def _info(self, rows: NDArray | None = None, into: dict[str, Any] | None = None) -> dict[str, Any]:

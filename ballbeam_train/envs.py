@@ -22,19 +22,28 @@ import ballbeam_env  # noqa: F401  (registers BallBeam-v0)
 from agents.features import PolicyInterface
 from agents.learned import make_base_agent
 from ballbeam_env.params import ConfigError
+from ballbeam_env.start_states import TESTER_X0, StartStateSampler, start_state_rng
 from ballbeam_train.config import ENV_ID, TRAINING_ONLY_ENV_KEYS, StartStates, TrainConfig
 
 __all__ = [
+    "TESTER_X0",
     "TrainingWrapper",
     "make_interface",
     "make_base_agent",
+    "start_sampler",
     "agent_env_kwargs",
     "make_train_env",
     "TRAIN_SEED_OFFSET",
 ]
 
 TRAIN_SEED_OFFSET = 10**6  # training envs draw references from seeds >= 1e6: disjoint from evaluation
-TESTER_X0 = (-0.19, 0.0, 0.0, 0.0)
+
+
+def start_sampler(start: StartStates | None) -> StartStateSampler | None:
+    """The env layer's start-state sampler of a training config's ``ballbeam.start`` (None: none)."""
+    if start is None:
+        return None
+    return StartStateSampler(start.course, start.tester, (start.z, start.dz, start.theta, start.dtheta))
 
 
 def agent_env_kwargs(env_kwargs: dict[str, Any]) -> dict[str, Any]:
@@ -93,6 +102,7 @@ class TrainingWrapper(gym.Wrapper):
             raise ValueError("a residual interface needs a base agent")
         self.iface = iface
         self.start = start
+        self._sampler = start_sampler(start)  # the env layer's, shared with the native vector env
         self.reward_scale = float(reward_scale)
         self.base_agent = base_agent
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(iface.size,), dtype=np.float32)
@@ -100,16 +110,8 @@ class TrainingWrapper(gym.Wrapper):
         self._start_rng: np.random.Generator | None = None
         self._u_agent = np.zeros(1)
 
-    def _draw_x0(self) -> tuple[float, float, float, float] | None:
-        s = self.start
-        rng = self._start_rng
-        p = rng.random()
-        if p < s.course:
-            return tuple(ballbeam_env.DEFAULT_X0)
-        if p < s.course + s.tester:
-            return TESTER_X0
-        hi = np.array([s.z, s.dz, s.theta, s.dtheta])
-        return tuple(float(v) for v in rng.uniform(-hi, hi))
+    def _draw_x0(self) -> tuple[float, float, float, float]:
+        return self._sampler.draw(self._start_rng)
 
     def _features(self, obs: np.ndarray, start: bool) -> np.ndarray:
         batch = obs[None, :]
@@ -124,7 +126,7 @@ class TrainingWrapper(gym.Wrapper):
         options = dict(options or {})
         if seed is not None or self._start_rng is None:
             # the start states follow the env's seed (a stream of their own)
-            self._start_rng = np.random.default_rng(None if seed is None else [seed, 0x5EED])
+            self._start_rng = start_state_rng(seed)
         if "x0" not in options and self.start is not None:
             options["x0"] = self._draw_x0()
         obs, info = self.env.reset(seed=seed, options=options or None)

@@ -25,38 +25,19 @@ from agents.features import PolicyInterface
 from agents.learned import make_base_agent
 from ballbeam_env.vector_env import BallBeamVectorEnv
 from ballbeam_train.config import StartStates, TrainConfig
-from ballbeam_train.envs import TESTER_X0, make_interface
+from ballbeam_train.envs import make_interface, start_sampler
 
 __all__ = ["StartStateVectorEnv", "PolicyVecWrapper", "make_native_vec_env"]
 
 
 class StartStateVectorEnv(BallBeamVectorEnv):
-    """The native vector env drawing each new episode's initial state from ``start``."""
+    """The native vector env drawing each new episode's initial state from ``start`` (the
+    env's public ``start_states`` sampler, env ``i`` from the stream of its seed, the same as
+    the subprocess envs' :class:`~ballbeam_train.envs.TrainingWrapper`)."""
 
     def __init__(self, *args: Any, start: StartStates | None = None, **kwargs: Any):
-        super().__init__(*args, **kwargs)
+        super().__init__(*args, start_states=start_sampler(start), **kwargs)
         self.start = start
-        self._start_rng = np.random.default_rng()
-
-    def reset(self, *, seed: int | list[int | None] | None = None, options: dict[str, Any] | None = None):
-        if seed is not None:
-            first = seed[0] if isinstance(seed, (list, tuple)) else seed
-            self._start_rng = np.random.default_rng(None if first is None else [int(first), 0x5EED])
-        return super().reset(seed=seed, options=options)
-
-    def _reset_rows(self, rows: NDArray, x0: tuple[float, float, float, float]) -> None:
-        s = self.start
-        rows = np.asarray(rows, dtype=np.intp)
-        if s is None or rows.size == 0:
-            return super()._reset_rows(rows, x0)
-        rng = self._start_rng
-        m = rows.size
-        p = rng.random(m)
-        hi = np.array([s.z, s.dz, s.theta, s.dtheta])
-        draws = rng.uniform(-hi, hi, size=(m, 4))
-        draws[p < s.course] = ballbeam_env.DEFAULT_X0
-        draws[(p >= s.course) & (p < s.course + s.tester)] = TESTER_X0
-        return super()._reset_rows(rows, tuple(draws[:, j].copy() for j in range(4)))
 
 
 class PolicyVecWrapper(VecEnvWrapper):

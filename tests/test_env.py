@@ -249,7 +249,8 @@ def test_per_episode_randomisation():
         (np.array([np.nan]), "finite voltage"),
         (np.array([np.inf]), "finite voltage"),
         (np.array([1.0, 2.0]), "shape"),
-        ("abc", "voltage"),
+        (np.array([1.0, 2.0, 3.0]), r"shape \(1,\), got shape \(3,\)"),
+        ([[0.5]], "shape"),
     ],
 )
 def test_bad_actions_raise_value_error(action, match):
@@ -257,6 +258,98 @@ def test_bad_actions_raise_value_error(action, match):
     env.reset(seed=0)
     with pytest.raises(ValueError, match=match):
         env.unwrapped.step(action)
+
+
+@pytest.mark.parametrize("action", ["abc", "1", ["2"], True, np.array([True]), None, [1.0, None], b"1", 1j])
+def test_non_numeric_actions_are_not_voltages(action):
+    env = gym.make("BallBeam-v0")
+    env.reset(seed=0)
+    with pytest.raises(TypeError, match="must be numbers"):
+        env.unwrapped.step(action)
+    # nothing was applied: the episode is still at its first sample
+    assert env.unwrapped._k == 0
+
+
+@pytest.mark.parametrize("action", [np.int64(3), 3, 3.0, np.float32(3.0), [3], np.array([3], dtype=np.int32)])
+def test_numeric_actions_of_any_kind_are_the_same_voltage(action):
+    ref = gym.make("BallBeam-v0").unwrapped
+    ref.reset(seed=0)
+    obs_ref = ref.step(np.array([3.0], dtype=np.float32))[0]
+    env = gym.make("BallBeam-v0").unwrapped
+    env.reset(seed=0)
+    np.testing.assert_array_equal(env.step(action)[0], obs_ref)
+
+
+def test_env_leniency_is_refused_with_config_errors():
+    with pytest.raises(ConfigError, match="backend = 'junk'"):
+        gym.make("BallBeam-v0", backend="junk")
+    with pytest.raises(ConfigError, match="render_mode = 3"):
+        gym.make("BallBeam-v0", render_mode=3)
+    with pytest.raises(ConfigError, match="render_mode = 3"):
+        gym.make_vec("BallBeam-v0", num_envs=2, render_mode=3)
+    with pytest.raises(ConfigError, match="off the beam"):
+        gym.make("BallBeam-v0", x0=[0.3, 0.0, 0.0, 0.0])
+    with pytest.raises(ConfigError, match="servo is past its range"):
+        gym.make("BallBeam-v0", x0=[0.0, 0.0, 2.0, 0.0])
+    env = BallBeamEnv()
+    with pytest.raises(ConfigError, match="reset options must be a mapping"):
+        env.reset(options=[1, 2])
+    with pytest.raises(ConfigError, match=r"options\['x0'\]: the ball is off the beam"):
+        env.reset(options={"x0": [-0.26, 0.0, 0.0, 0.0]})
+    # a callable reference outside the beam is refused when it is evaluated
+    env = BallBeamEnv(reference=lambda t: (100.0, 0.0, 0.0))
+    with pytest.raises(ConfigError, match="outside the beam"):
+        env.reset(seed=0)
+    # the rendering modes of Gymnasium still work
+    assert gym.make("BallBeam-v0", render_mode="rgb_array_list").render_mode == "rgb_array_list"
+
+
+def test_numpy_scalars_are_numbers_in_the_config():
+    a = BallBeamEnv(
+        duration=np.int64(5), dt=np.float64(0.01), substeps=np.int32(2), preview_points=np.int64(4)
+    )
+    b = BallBeamEnv(duration=5, dt=0.01, substeps=2, preview_points=4)
+    assert a.config == b.config and a.n_steps == 500
+    assert type(a.config.duration) is float and type(a.config.substeps) is int
+    with pytest.raises(ConfigError, match="duration must be a number"):
+        BallBeamEnv(duration=np.bool_(True))
+
+
+def test_sizes_that_exhaust_memory_are_refused_or_bounded():
+    # 1e9 steps: refused at configuration, naming the keys and the limit
+    with pytest.raises(ConfigError, match=r"duration / dt .* 1e\+09 steps; allowed at most 1e\+08"):
+        gym.make("BallBeam-v0", dt=1e-5, duration=1e4)
+    # a long fixed reference is evaluated in windows, not for the whole episode
+    env = BallBeamEnv(reference="sine", duration=1e6)
+    env.reset(seed=0)
+    grid = env._grid
+    assert grid.zp.nbytes + grid.dz.nbytes + grid.ddz.nbytes < 1 << 20
+    # random references: the segments held are bounded (a vector env holds one per env)
+    BallBeamEnv(duration=1e5)  # 16669 segments
+    with pytest.raises(ConfigError, match=r"num_envs \(1024\) x about 16669 segments .* limit of 1048576"):
+        gym.make_vec("BallBeam-v0", num_envs=1024, duration=1e5)
+    with pytest.raises(ConfigError, match="period_min"):
+        BallBeamEnv(duration=1e5, reference={"kind": "random", "period_min": 0.01})
+
+
+def test_a_windowed_fixed_reference_gives_the_same_observations():
+    """An episode too long to precompute its reference sees the same numbers as a short one."""
+    from ballbeam_env.core import MAX_GRID_SAMPLES
+
+    kw = {"reference": "sine", "x0": [0.0, 0.0, 0.0, 0.0]}  # (at rest: no episode ends early)
+    long = BallBeamEnv(duration=2 * MAX_GRID_SAMPLES * 0.01, **kw)
+    short = BallBeamEnv(duration=90.0, **kw)
+    assert long._windowed and not short._windowed
+    a = np.array([0.0])
+    for episode in range(2):  # the window is evaluated anew at each reset
+        o_long, _ = long.reset(seed=episode)
+        o_short, _ = short.reset(seed=episode)
+        np.testing.assert_array_equal(o_long, o_short)
+        for _ in range(300):  # past the first window (128 samples) and its doubling
+            o_long, _, term, _, _ = long.step(a)
+            o_short = short.step(a)[0]
+            np.testing.assert_array_equal(o_long, o_short)
+            assert not term
 
 
 @pytest.mark.parametrize(

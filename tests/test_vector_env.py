@@ -116,6 +116,7 @@ def test_vector_env_equals_single_envs(kwargs):
         },
         {"randomize": {"K_rel": 0.2, "tau_rel": 0.2, "mu_s_rel": 0.1, "mu_r_rel": 0.1}, "plant": "friction"},
         {"reference": lambda t: (0.05 * math.sin(t), 0.05 * math.cos(t), -0.05 * math.sin(t))},
+        {"reference": "sine", "duration": 1400.0},  # too long to precompute: per-env windows
     ],
     ids=[
         "friction",
@@ -126,6 +127,7 @@ def test_vector_env_equals_single_envs(kwargs):
         "hardware",
         "randomize",
         "callable",
+        "sine-windowed",
     ],
 )
 def test_vector_env_equals_single_envs_with_options(kwargs):
@@ -225,6 +227,55 @@ def test_bad_input_is_rejected_clearly():
         BallBeamVectorEnv(num_envs=2, reference="sine", amplitude=5.0)
     with pytest.raises(ValueError, match="reset option"):
         venv.reset(options={"x1": 0})
+    with pytest.raises(ballbeam_env.ConfigError, match="reset options must be a mapping"):
+        venv.reset(options=[1, 2])
+    with pytest.raises(ballbeam_env.ConfigError, match="seed"):
+        venv.reset(seed="0")
+    for bad in ([["1"], ["2"]], np.array([[True], [False]]), [None, None], "12"):
+        with pytest.raises(TypeError, match="must be numbers"):
+            venv.step(bad)
+    with pytest.raises(ballbeam_env.ConfigError, match=r"\(2, 4\), one per env"):
+        venv.reset(options={"x0": np.zeros((3, 4))})
+    with pytest.raises(ballbeam_env.ConfigError, match="off the beam"):
+        venv.reset(options={"x0": [[0.0, 0.0, 0.0, 0.0], [0.3, 0.0, 0.0, 0.0]]})
+
+
+def test_per_env_start_states():
+    x0 = np.array([[0.01, 0.0, 0.0, 0.0], [0.02, 0.0, 0.1, 0.0], [-0.05, 0.1, 0.0, 0.0]])
+    venv = BallBeamVectorEnv(num_envs=3, reference="sine")
+    _, info = venv.reset(seed=0, options={"x0": x0})
+    np.testing.assert_array_equal(info["state"], x0)
+    # with a mask only the envs reset take their row
+    _, info = venv.reset(options={"x0": x0[::-1], "reset_mask": np.array([True, False, False])})
+    np.testing.assert_array_equal(info["state"], [x0[2], x0[1], x0[2]])
+    # (4,) is every env's start
+    _, info = venv.reset(options={"x0": x0[1]})
+    np.testing.assert_array_equal(info["state"], [x0[1]] * 3)
+
+
+def test_start_state_sampler_draws_each_envs_own_stream():
+    """Every reset and autoreset of env i draws from start_state_rng(seed + i), as a single env
+    (a training wrapper) reset with seed + i draws its start states."""
+    from ballbeam_env.start_states import StartStateSampler, start_state_rng
+
+    sampler = StartStateSampler(course=0.3, tester=0.2)
+    venv = BallBeamVectorEnv(num_envs=4, start_states=sampler, duration=0.05, reference="sine")
+    rngs = [start_state_rng(10 + i) for i in range(4)]
+    _, info = venv.reset(seed=10)
+    np.testing.assert_array_equal(info["state"], [sampler.draw(r) for r in rngs])
+    zeros = np.zeros((4, 1))
+    kinds = set()
+    for _ in range(6):
+        for _ in range(5):
+            _, _, term, trunc, info = venv.step(zeros)
+        assert trunc.all() and not term.any()
+        _, _, _, _, info = venv.step(zeros)  # the next-step autoreset
+        expected = np.array([sampler.draw(r) for r in rngs])
+        np.testing.assert_array_equal(info["state"], expected)
+        kinds |= {("course" if x[2] < -0.5 else "tester" if x[0] == -0.19 else "box") for x in expected}
+    assert kinds == {"course", "tester", "box"}
+    with pytest.raises(ballbeam_env.ConfigError, match="course"):
+        StartStateSampler(course=0.8, tester=0.5)
 
 
 def test_fast_ekf_equals_filterpy_over_a_full_episode():

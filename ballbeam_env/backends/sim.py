@@ -56,6 +56,7 @@ class SimBackend(Backend):
         self._x: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)  # the state, as floats
         self._rng: np.random.Generator | None = None
         self._delay = delay_line(hardware.input_delay_steps)
+        self._delayed = hardware.input_delay_steps > 0
         self._head = 0
 
     @property
@@ -72,7 +73,7 @@ class SimBackend(Backend):
         return self._measure()
 
     def apply(self, u: float) -> NDArray:
-        if self._delay.size:
+        if self._delayed:  # the voltage applied is the one commanded input_delay_steps ago
             u, self._head = delay_push(self._delay, self._head, u)
         self._x = dynamics.step_components(
             *self._x, float(u), self.dt, self.params, self.plant, self.substeps
