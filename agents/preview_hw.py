@@ -37,6 +37,7 @@ from agents.base import ClassicalAgent, register_agent
 from agents.common import ServoAngleLimit, check_number, discrete_model, dlqr
 from agents.preview import preview_gains
 from ballbeam_env.params import ConfigError
+from ballbeam_env.validation import check_int
 
 __all__ = ["PreviewHWAgent", "PreviewHWConfig", "delay_integral_model"]
 
@@ -92,9 +93,7 @@ class PreviewHWConfig:
             check_number(o, "r_energy", self.r_energy, 0.0, 1e9, lo_open=True)
         if self.horizon is not None:
             check_number(o, "horizon", self.horizon, 0.0, 100.0)
-        d = self.delay_steps
-        if isinstance(d, bool) or not isinstance(d, int) or not 0 <= d <= 20:
-            raise ConfigError(f"{o}.delay_steps = {d!r} is out of range; allowed an integer in [0, 20]")
+        check_int(o, "delay_steps", self.delay_steps, 0, 20)
         check_number(o, "integral", self.integral, 0.0, 1e9)
         check_number(o, "integral_limit", self.integral_limit, 0.0, 10.0, lo_open=True)
         check_number(o, "friction_comp", self.friction_comp, 0.0, 0.7)

@@ -9,6 +9,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from ballbeam_env.params import ConfigError, from_mapping
+from ballbeam_env.validation import check_int
 from ballbeam_env.validation import check_number as _check_range
 
 __all__ = ["RigConfig", "RESET_MODES"]
@@ -85,9 +86,7 @@ class RigConfig:
         _check_range("rig", "ball_wait", self.ball_wait, 0.0, 600.0)
         _check_range("rig", "ball_tolerance", self.ball_tolerance, 0.0, 1.0, lo_open=True)
         _check_range("rig", "ball_settle", self.ball_settle, 0.0, 10.0)
-        p = self.realtime_priority
-        if isinstance(p, bool) or not isinstance(p, int) or not 0 <= p <= 99:
-            raise ConfigError(f"rig.realtime_priority = {p!r}; allowed an integer in [0, 99]")
+        check_int("rig", "realtime_priority", self.realtime_priority, 0, 99)
         for name in ("handle_signals", "freeze_gc"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"rig.{name} must be true or false, got {getattr(self, name)!r}")
