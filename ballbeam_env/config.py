@@ -43,7 +43,7 @@ __all__ = [
 OBSERVATIONS = ("estimate", "measurement", "state")
 DEFAULT_X0 = (0.0, 0.0, math.radians(-55.0), 0.0)  # the servo starts at its lower stop
 MAX_STEPS = 100_000_000  # steps per episode (duration / dt)
-MAX_SEGMENTS = 1 << 20  # segments of the random references held by one env (or a vector env)
+MAX_SEGMENTS = 1 << 22  # segments of the random references held by one env (or a vector env)
 
 
 @dataclass(frozen=True)

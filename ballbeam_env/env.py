@@ -113,6 +113,15 @@ class BallBeamEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
     ``ekf_impl`` (``"fast"``, the default: the batch EKF equations on floats; ``"filterpy"``: the
     same filter through filterpy's ``ExtendedKalmanFilter``, the reference, about 10x slower).
 
+    Errors: a bad option (an unknown key, a value out of range, ``x0`` with the ball off the
+    beam, an unknown ``backend`` or ``render_mode``, ``reset(options=...)`` that is not a
+    mapping) raises :class:`~ballbeam_env.ConfigError` (a ``ValueError``) naming it. An action
+    that is not numeric (a string, a bool, None) raises ``TypeError``; one of the wrong shape, NaN
+    or infinite ``ValueError``. Sizes are bounded so that an env fits in memory: at most
+    ``1e8`` steps per episode (``duration / dt``) and ``2**22`` segments of a random reference
+    (``(duration + preview_horizon) / period_min``); a fixed reference of more than ``2**17``
+    samples is evaluated in windows rather than for the whole episode.
+
     ## Version History
 
     - v0: initial release.

@@ -326,7 +326,7 @@ def test_sizes_that_exhaust_memory_are_refused_or_bounded():
     assert grid.zp.nbytes + grid.dz.nbytes + grid.ddz.nbytes < 1 << 20
     # random references: the segments held are bounded (a vector env holds one per env)
     BallBeamEnv(duration=1e5)  # 16669 segments
-    with pytest.raises(ConfigError, match=r"num_envs \(1024\) x about 16669 segments .* limit of 1048576"):
+    with pytest.raises(ConfigError, match=r"num_envs \(1024\) x about 16669 segments .* limit of 4194304"):
         gym.make_vec("BallBeam-v0", num_envs=1024, duration=1e5)
     with pytest.raises(ConfigError, match="period_min"):
         BallBeamEnv(duration=1e5, reference={"kind": "random", "period_min": 0.01})

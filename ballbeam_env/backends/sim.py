@@ -57,6 +57,9 @@ class SimBackend(Backend):
         self._rng: np.random.Generator | None = None
         self._delay = delay_line(hardware.input_delay_steps)
         self._delayed = hardware.input_delay_steps > 0
+        self._sensed = bool(
+            hardware.z_std or hardware.z_std_servo_end or hardware.theta_std or hardware.encoder_counts
+        )
         self._head = 0
 
     @property
@@ -82,7 +85,7 @@ class SimBackend(Backend):
 
     def _measure(self) -> NDArray:
         x = self._x
-        if not self.hardware.active:
+        if not self._sensed:  # exact measurements
             return np.array((x[0], x[2]))
         z, th = measure_rows(np.array(x[:1]), np.array(x[2:3]), self.hardware, [self._rng])
         return np.array((z[0], th[0]))
