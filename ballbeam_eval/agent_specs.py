@@ -72,13 +72,16 @@ class AgentSpec:
 
 # ---------------------------------------------------------------------------- parsing
 def _model_files(path: Path) -> list[Path]:
-    """The files that make a trained agent: the model zip ``agents.load`` picks (a run folder's
-    ``best/`` model if there is one, else its ``model.zip``), the files beside it (normalisation
-    statistics) and the run's record (``run.json``). Logs and checkpoints are left out."""
+    """The files that make a trained agent: the model ``agents.load`` picks (a run folder's
+    ``best/`` model if there is one, else its final ``model.json`` + ``model.pt`` or SB3
+    ``model.zip``), the files beside it (normalisation statistics) and the run's record
+    (``run.json``). Logs and checkpoints are left out."""
     if path.is_file():
         folder = path.parent
         run = folder if (folder / "run.json").is_file() else folder.parent
         files = [path] + [p for p in folder.glob("*.json")]
+        if path.suffix in (".json", ".pt"):  # a safe model: its record and its weights
+            files.append(folder / "model.pt")
     else:
         run = path
         best = path / "best"

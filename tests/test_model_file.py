@@ -311,3 +311,17 @@ def test_saved_run_acts_as_the_model_in_memory(tmp_path, algo, residual):
         in_memory.predict(batch, episode_start=np.ones(8, bool))[0],
         **F32,
     )
+
+
+def test_the_evaluation_digest_covers_the_weights(trained, tmp_path):
+    """An evaluation's stored config hash changes with the weights of a safe model."""
+    from ballbeam_eval.agent_specs import _file_digest
+
+    run = tmp_path / "run"
+    shutil.copytree(trained[0], run)
+    before = (_file_digest(run), _file_digest(run / "best" / "model.json"))
+    blob = bytearray((run / "best" / "model.pt").read_bytes())
+    blob[-100] ^= 0xFF
+    (run / "best" / "model.pt").write_bytes(bytes(blob))
+    after = (_file_digest(run), _file_digest(run / "best" / "model.json"))
+    assert before[0] != after[0] and before[1] != after[1]
