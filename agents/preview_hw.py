@@ -11,11 +11,14 @@ eq. (1), given only the nominal parameters (never the plant drawn for a run):
 - **Rolling and static friction.** Eqs. (17)-(18) slow a rolling ball by ``mu_r n sign(dz)``,
   ``n ~ (5 g / 7)(r_g / L)``: to the ball this is a servo angle off by ``mu_r sign(dz)`` rad
   (``mu_s`` to start a ball at rest). The tracker regulates the *effective* angle
-  ``theta - c tanh(v / v_s)`` (``friction_comp`` = c), with ``v`` a blend of the reference's
-  velocity and the EKF's estimate (``velocity_blend``). Because the other state feedback
-  partly undoes the offset, the best ``c`` is above the nominal mu_r: 0.25 rad, with
+  ``theta - c tanh(v / v_s)`` (``c = friction_gain * mu_r``, mu_r the nominal one), with ``v``
+  a blend of the reference's velocity and the EKF's estimate (``velocity_blend``). Because the
+  other state feedback partly undoes the offset, the best ``c`` is above mu_r: 2.5 mu_r, with
   ``v_s = 0.05`` m/s and a blend of 0.25, chosen on ``sine_hw``, ``square_hw`` (seed 0) and
   checked on ``eval_random_hw``; the randomised ``robust_hw`` group was not used to choose.
+- **Nominal plant options.** A beam-level offset (``PlantParams.theta_offset``: the ball feels
+  ``theta + offset``) is added to the effective angle; a servo deadzone (``u_deadzone``) is
+  inverted, ``u + w tanh(u / deadzone_smooth)``.
 - **Parameter error.** The LQ design is robust to the +-20 % servo errors of ``robust_hw``
   without further help; integral action on the position error (weight ``integral``, clipped at
   ``integral_limit``) is available but off: on these plants it cost more than it gained
@@ -36,6 +39,7 @@ from numpy.typing import NDArray
 from agents.base import ClassicalAgent, register_agent
 from agents.common import ServoAngleLimit, check_number, discrete_model, dlqr
 from agents.preview import preview_gains
+from ballbeam_env.dynamics import deadzone, ops_for
 from ballbeam_env.params import ConfigError
 from ballbeam_env.validation import check_int
 
@@ -80,8 +84,9 @@ class PreviewHWConfig:
     delay_steps: int = 1  # input delay of the plant, control steps (the rig's: 1)
     integral: float = 0.0  # weight on the squared integral of the position error, 1/(m s)^2 (0: none)
     integral_limit: float = 0.05  # anti-windup clip of that integral, m s
-    friction_comp: float = 0.25  # angle offset against friction, rad (module docstring)
+    friction_gain: float = 2.5  # angle offset against friction, in units of the nominal mu_r
     v_smooth: float = 0.05  # velocity scale of the tanh replacing sign(v), m/s
+    deadzone_smooth: float = 0.05  # voltage scale of the inverted deadzone's tanh, V
     velocity_blend: float = 0.25  # v = blend * dz_ref + (1 - blend) * dz_hat
     theta_limit: float = math.radians(56.0)  # never drive the servo past +-this, rad
 
@@ -96,7 +101,8 @@ class PreviewHWConfig:
         check_int(o, "delay_steps", self.delay_steps, 0, 20)
         check_number(o, "integral", self.integral, 0.0, 1e9)
         check_number(o, "integral_limit", self.integral_limit, 0.0, 10.0, lo_open=True)
-        check_number(o, "friction_comp", self.friction_comp, 0.0, 0.7)
+        check_number(o, "friction_gain", self.friction_gain, 0.0, 10.0)
+        check_number(o, "deadzone_smooth", self.deadzone_smooth, 0.0, 10.0, lo_open=True)
         check_number(o, "v_smooth", self.v_smooth, 0.0, 10.0, lo_open=True)
         check_number(o, "velocity_blend", self.velocity_blend, 0.0, 1.0)
         check_number(o, "theta_limit", self.theta_limit, 0.0, math.pi / 2, lo_open=True, hi_open=True)
@@ -137,6 +143,9 @@ class PreviewHWAgent(ClassicalAgent):
         self._idx = np.concatenate(([s], np.arange(spec.preview.start, spec.preview.stop)))
         self._s = np.zeros(self.K.size)
         self._angle_limit = ServoAngleLimit(ctx.plant, c.theta_limit)
+        self._friction = min(c.friction_gain * ctx.plant.mu_r, 0.7)  # rad
+        self._offset = float(getattr(ctx.plant, "theta_offset", 0.0))  # the ball feels theta + this
+        self._deadzone = float(getattr(ctx.plant, "u_deadzone", 0.0))  # V
 
     def reset_state(self) -> None:
         self._xi = 0.0
@@ -147,11 +156,14 @@ class PreviewHWAgent(ClassicalAgent):
         z, dz, th, w = obs[0:4].tolist()
         z_ref, dz_ref = obs.item(spec.ref.start), obs.item(spec.ref.start + 1)
         d = c.delay_steps
-        if d:
-            self._past[-1] = obs.item(spec.u_prev)  # the input the filter let through, in the line now
+        if d:  # the input the filter let through, in the line now (as the motor sees it)
+            u_last = obs.item(spec.u_prev)
+            if self._deadzone:
+                u_last = deadzone(u_last, self._deadzone, ops_for(u_last))
+            self._past[-1] = u_last
         v = c.velocity_blend * dz_ref + (1.0 - c.velocity_blend) * dz
         s = self._s
-        s[0], s[1], s[2], s[3] = z, dz, th - c.friction_comp * math.tanh(v / c.v_smooth), w
+        s[0], s[1], s[2], s[3] = z, dz, th + self._offset - self._friction * math.tanh(v / c.v_smooth), w
         for i, u_old in enumerate(self._past):
             s[4 + i] = u_old
         if self._integral:
@@ -165,6 +177,8 @@ class PreviewHWAgent(ClassicalAgent):
         if d:
             self._past.popleft()
             self._past.append(u)
+        if self._deadzone:  # the voltage whose output through the deadzone is u
+            u += self._deadzone * math.tanh(u / c.deadzone_smooth)
         return u
 
 

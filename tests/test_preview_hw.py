@@ -40,7 +40,7 @@ def test_delay_model_is_the_plant_with_delayed_inputs():
 def test_without_delay_friction_and_integral_it_is_the_plain_preview_tracker():
     env = gym.make("BallBeam-v0", reference="sine", duration=2.0)
     ctx = AgentContext.from_env_config(env.unwrapped.config)
-    hw = PreviewHWAgent(PreviewHWConfig(delay_steps=0, friction_comp=0.0, integral=0.0), ctx)
+    hw = PreviewHWAgent(PreviewHWConfig(delay_steps=0, friction_gain=0.0, integral=0.0), ctx)
     plain = PreviewLQRAgent(PreviewLQRConfig(), ctx)
     obs, _ = env.reset(seed=0)
     for _ in range(100):
@@ -51,7 +51,7 @@ def test_without_delay_friction_and_integral_it_is_the_plain_preview_tracker():
 
 
 @pytest.mark.parametrize(
-    "key, value", [("delay_steps", -1), ("delay_steps", 1.5), ("friction_comp", 0.9), ("v_smooth", 0.0)]
+    "key, value", [("delay_steps", -1), ("delay_steps", 1.5), ("friction_gain", 11.0), ("v_smooth", 0.0)]
 )
 def test_bad_config_names_the_key(key, value):
     with pytest.raises(ConfigError, match=key):

@@ -1,7 +1,8 @@
 agent: preview_hw
 description: >-
   LQ preview tracker for the hardware-like plant: designed with the rig's one-step input delay,
-  an angle offset of the nominal rolling friction against the ball's intended direction, and
-  integral action against static friction and parameter error. Nominal parameters only.
+  the servo angle offset by 2.5 times the nominal rolling friction against the ball's intended
+  direction, the nominal beam offset and servo deadzone inverted, no integral action (on the
+  hardware-like scenarios it cost more than it gained). Nominal parameters only.
 params: {}
 safety: {}
