@@ -86,7 +86,7 @@ class PreviewHWConfig:
     integral_limit: float = 0.05  # anti-windup clip of that integral, m s
     friction_gain: float = 2.5  # angle offset against friction, in units of the nominal mu_r
     v_smooth: float = 0.05  # velocity scale of the tanh replacing sign(v), m/s
-    deadzone_smooth: float = 0.05  # voltage scale of the inverted deadzone's tanh, V
+    deadzone_smooth: float = 0.2  # voltage scale of the inverted deadzone's tanh, V
     velocity_blend: float = 0.25  # v = blend * dz_ref + (1 - blend) * dz_hat
     theta_limit: float = math.radians(56.0)  # never drive the servo past +-this, rad
 
