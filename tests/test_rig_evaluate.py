@@ -63,12 +63,18 @@ def test_evaluate_on_a_quanser_card_finishes_every_episode_with_zero_volts_at_ev
     clock = SimClock()
     card = FakeCard(clock.now, theta=math.radians(-20.0), z=0.0)  # powered on mid-travel, counts 0 there
 
-    def hand(t):  # the operator: at each arming, roll the ball in from 6 cm to the centre, hold it, let go
+    from ballbeam_eval.scenarios import resolve_scenarios
+
+    z_start = resolve_scenarios(["sine_hw"])[0].env_kwargs()["x0"][0]  # where the scenario releases the ball
+
+    def hand(t):  # the operator: at each arming, roll the ball in from 6 cm to the start, hold it, let go
         t_arm = max((c[0] for c in card.log if c[1] == "watchdog_start"), default=t)
         s = t - t_arm
         if s < 0.5:
             return 0.06
-        return 0.06 * (1 - (s - 0.5) / 0.3) if s < 0.8 else (0.0 if s < 1.6 else None)
+        if s < 0.8:
+            return 0.06 + (z_start - 0.06) * (s - 0.5) / 0.3
+        return z_start if s < 1.6 else None
 
     card.hand = hand
     monkeypatch.setattr(quanser, "_default_hil", lambda: FakeHIL(card))
