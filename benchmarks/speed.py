@@ -342,11 +342,14 @@ def bench_ppo(n_envs: int, total: int, n_steps: int) -> list[dict[str, Any]]:
 
 # ---------------------------------------------------------------------------- 5. profile
 _CATEGORIES = (
-    ("integration (dynamics.step_components, SimBackend)", ("dynamics.py", "sim.py")),
+    ("integration (dynamics.step_components, SimBackend, sensors)", ("dynamics.py", "sim.py", "sensors.py")),
     ("EKF (observer.py)", ("observer.py",)),
-    ("reference and preview (references.py)", ("references.py",)),
+    ("reference and preview (references.py, reference_grid.py)", ("references.py", "reference_grid.py")),
     ("Gymnasium wrappers", ("gymnasium",)),
-    ("env: score, observation, info, checks (env.py, vector_env.py)", ("env.py", "vector_env.py")),
+    (
+        "env: score, observation, info, checks (env.py, vector_env.py, core.py, scoring.py)",
+        ("env.py", "vector_env.py", "core.py", "scoring.py"),
+    ),
 )
 
 
