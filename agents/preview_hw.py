@@ -17,8 +17,11 @@ eq. (1), given only the nominal parameters (never the plant drawn for a run):
   ``v_s = 0.05`` m/s and a blend of 0.25, chosen on ``sine_hw``, ``square_hw`` (seed 0) and
   checked on ``eval_random_hw``; the randomised ``robust_hw`` group was not used to choose.
 - **Nominal plant options.** A beam-level offset (``PlantParams.theta_offset``: the ball feels
-  ``theta + offset``) is added to the effective angle; a servo deadzone (``u_deadzone``) is
-  inverted, ``u + w tanh(u / deadzone_smooth)``.
+  ``theta + offset``) is added to the effective angle; a servo deadzone (``u_deadzone`` = w) is
+  inverted, ``u + w tanh(u / deadzone_smooth)``, but only where the tracker asks for more than
+  ``deadzone_band``: every volt costs energy, and crossing the deadzone for each small
+  correction costs more than the correction is worth (on a plant with the fitted 0.45 V
+  deadzone, a 30 s sine: 1.412 always inverted, 1.062 with a band of 0.25 V).
 - **Parameter error.** The LQ design is robust to the +-20 % servo errors of ``robust_hw``
   without further help; integral action on the position error (weight ``integral``, clipped at
   ``integral_limit``) is available but off: on these plants it cost more than it gained
@@ -87,6 +90,7 @@ class PreviewHWConfig:
     friction_gain: float = 2.5  # angle offset against friction, in units of the nominal mu_r
     v_smooth: float = 0.05  # velocity scale of the tanh replacing sign(v), m/s
     deadzone_smooth: float = 0.2  # voltage scale of the inverted deadzone's tanh, V
+    deadzone_band: float = 0.25  # the deadzone is inverted only for |u| above this, V
     velocity_blend: float = 0.25  # v = blend * dz_ref + (1 - blend) * dz_hat
     theta_limit: float = math.radians(56.0)  # never drive the servo past +-this, rad
 
@@ -103,6 +107,7 @@ class PreviewHWConfig:
         check_number(o, "integral_limit", self.integral_limit, 0.0, 10.0, lo_open=True)
         check_number(o, "friction_gain", self.friction_gain, 0.0, 10.0)
         check_number(o, "deadzone_smooth", self.deadzone_smooth, 0.0, 10.0, lo_open=True)
+        check_number(o, "deadzone_band", self.deadzone_band, 0.0, 10.0)
         check_number(o, "v_smooth", self.v_smooth, 0.0, 10.0, lo_open=True)
         check_number(o, "velocity_blend", self.velocity_blend, 0.0, 1.0)
         check_number(o, "theta_limit", self.theta_limit, 0.0, math.pi / 2, lo_open=True, hi_open=True)
@@ -177,7 +182,7 @@ class PreviewHWAgent(ClassicalAgent):
         if d:
             self._past.popleft()
             self._past.append(u)
-        if self._deadzone:  # the voltage whose output through the deadzone is u
+        if self._deadzone and abs(u) > c.deadzone_band:  # the voltage whose output through the deadzone is u
             u += self._deadzone * math.tanh(u / c.deadzone_smooth)
         return u
 

@@ -83,3 +83,20 @@ def test_behind_the_filter_on_a_friction_plant_with_delay_it_beats_the_integral_
     ours, safe = _score("preview_hw", kw)
     theirs, _ = _score("preview_lqr_hw", kw)
     assert safe and ours < theirs
+
+
+def test_deadzone_inverted_only_above_the_band():
+    ctx = AgentContext(plant=PlantParams(u_deadzone=0.4))
+    plain = PreviewHWAgent(PreviewHWConfig(delay_steps=0, deadzone_band=0.0), AgentContext())
+    agent = PreviewHWAgent(PreviewHWConfig(delay_steps=0, deadzone_band=0.25), ctx)
+    obs = np.zeros(ctx.obs.size)
+    for z in (0.0005, 0.05):  # a small and a large correction
+        obs[0] = z
+        plain.reset()
+        agent.reset()
+        u0 = plain.predict(obs)[0][0]
+        u = agent.predict(obs)[0][0]
+        if abs(u0) > 0.25:
+            assert abs(u) == pytest.approx(abs(u0) + 0.4 * np.tanh(abs(u0) / 0.2), rel=1e-6)
+        else:
+            assert u == pytest.approx(u0)
