@@ -579,3 +579,31 @@ def test_hyperparameter_names_are_sb3s_own():
         assert set(HYPERPARAMS[algo]) <= algo_params, set(HYPERPARAMS[algo]) - algo_params
         policy_params = set(inspect.signature(cls.policy_aliases["MlpPolicy"].__init__).parameters)
         assert POLICY_KWARGS[algo] <= policy_params, POLICY_KWARGS[algo] - policy_params
+
+
+@pytest.mark.parametrize("vec", ["dummy", "native"])
+def test_randomised_run_trains_reloads_and_evaluates(tmp_path, vec):
+    """Issue 10 item 5: a tiny run on randomised hardware-like plants, reloaded and evaluated."""
+    cfg = tiny("ppo")
+    cfg["BallBeam-v0"]["env_kwargs"].update(
+        plant="friction",
+        hardware={"z_std": 0.002, "encoder_counts": 4096, "input_delay_steps": 1},
+        randomize={"K_rel": 0.2, "tau_rel": 0.2, "mu_s_rel": 0.5, "mu_r_rel": 0.5},
+    )
+    path = write(tmp_path, "ppo.yaml", cfg)
+    argv = [
+        "--algo",
+        "ppo",
+        "--config",
+        str(path),
+        "--out",
+        str(tmp_path / "r"),
+        "--vec",
+        vec,
+        "--no-progress",
+    ]
+    assert train.main(argv) == 0
+    agent = agents.load(tmp_path / "r")
+    assert agent.env_kwargs["randomize"]["K_rel"] == 0.2 and agent.env_kwargs["plant"] == "friction"
+    res = course_scores(agent, agent.env_kwargs, [5, 6], duration=1.0)
+    assert len(res) == 2 and all(set(r) >= {"tracking", "energy", "total"} for r in res)
