@@ -463,6 +463,9 @@ def _parser() -> argparse.ArgumentParser:
         "--rig", default=None, help="run pid_lqr_hw and fl_hw on sine_hw and square_hw on this rig first"
     )
     cal.add_argument("--log-dir", default="runs/rig", help="where the rig backend writes its logs")
+    cal.add_argument(
+        "--duration", type=float, default=None, help="--rig runs' horizon, s (default: the scenarios')"
+    )
     cal.add_argument("--name", default="station", help="prefix of the scenario files written")
     ship = sub.add_parser("ship", help="write a fitted model.json into the shipped _hw scenarios")
     ship.add_argument("model", help="model.json of fit-report")
@@ -489,7 +492,7 @@ def main(argv: list[str] | None = None) -> int:
             return _fit_and_write(report_runs(), args, _parse_held_out(args.hold_out))
         entries = [tuple(r) for r in args.run]
         if args.rig is not None:
-            entries += _rig_runs(args.rig, args.log_dir)
+            entries += _rig_runs(args.rig, args.log_dir, args.duration)
         if not entries:
             raise ConfigError("calibrate needs --run AGENT SCENARIO LOG (repeatable) or --rig SPEC")
         return _fit_and_write(targets_from_logs(entries), args, ())
@@ -545,15 +548,22 @@ def _fit_and_write(runs: Sequence[Run], args: argparse.Namespace, held_out) -> i
     return 0
 
 
-def _rig_runs(rig: str, log_dir: str) -> list[tuple[str, str, str]]:
+def _rig_runs(rig: str, log_dir: str, duration: float | None = None) -> list[tuple[str, str, str]]:
     """Run the report's controllers on the rig, one evaluation per run, and pair each with its new log."""
     entries = []
     for agent, name in TABLE_V:
         before = set(Path(log_dir).glob("*.csv")) if Path(log_dir).is_dir() else set()
-        cmd = [sys.executable, "-m", "evaluate", "--backend", "rig", "--rig", rig, "--agents", agent,
-               "--scenarios", name, "--seeds", "0", "--no-plots", "--no-progress"]  # fmt: skip
+        cmd = [sys.executable, "-c", "import sys; from ballbeam_eval.cli import main; sys.exit(main(sys.argv[1:]))",
+               "--backend", "rig", "--rig", rig, "--agents", agent, "--scenarios", name, "--seeds", "0",
+               "--no-plots", "--no-progress", "--no-oracle"]  # fmt: skip
+        if duration is not None:
+            cmd += ["--duration", repr(duration)]
         print("running:", " ".join(cmd), flush=True)
-        subprocess.run(cmd, check=True)
+        done = subprocess.run(cmd, check=False)
+        if done.returncode != 0:
+            raise ConfigError(
+                f"the rig run of {agent} on {name} failed (exit code {done.returncode}); see above"
+            )
         new = sorted(set(Path(log_dir).glob("*.csv")) - before)
         if len(new) != 1:
             raise ConfigError(

@@ -119,3 +119,15 @@ def test_shipped_hw_scenarios_carry_one_fitted_plant():
         assert hw["z_std_servo_end"] == pytest.approx(hw["z_std"] * (math.sqrt(5) - 1), rel=0.01)
         plants.add(model)
     assert len(plants) == 1
+
+
+@pytest.mark.slow
+def test_calibrate_on_the_rig_emulator(tmp_path, monkeypatch):
+    """The whole calibration on the rig emulator: four short rig runs through the evaluate
+    command, their logs paired and fitted, a station scenario written."""
+    monkeypatch.chdir(tmp_path)
+    code = identify.main(["calibrate", "--rig", "emulator", "--duration", "2", "--trials", "2",
+                          "--free", "u_deadzone", "--out", "fit", "--name", "emu"])  # fmt: skip
+    assert code == 0
+    assert load_scenario(tmp_path / "fit" / "emu_square_hw.yaml").env["plant"] == "friction"
+    assert len(list((tmp_path / "runs" / "rig").glob("*.csv"))) == 4
