@@ -110,10 +110,19 @@ def _run_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=_duration, metavar="SECONDS", help="override the scenarios' horizon")
     p.add_argument(
         "--db",
+        default=None,
+        metavar="PATH|URL",
+        help="leaderboard database: an SQLite file (default: results/leaderboard.sqlite; also "
+        "sqlite:///PATH) or a PostgreSQL URL postgresql://USER:PASS@HOST:PORT/NAME shared by many "
+        "evaluations",
+    )
+    p.add_argument(
+        "--trajectory-dir",
         type=Path,
         default=None,
-        metavar="PATH",
-        help="leaderboard database (default: results/leaderboard.sqlite)",
+        metavar="DIR",
+        help="folder of the runs' trajectories (default: NAME_runs/ beside an SQLite file; "
+        "results/NAME_runs/ for a PostgreSQL URL)",
     )
     p.add_argument("--json", type=Path, metavar="PATH", help="also write this evaluation's runs as JSON")
     p.add_argument(
@@ -151,7 +160,7 @@ def _leaderboard_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="evaluate.py leaderboard", description="Print the leaderboard from the store and write <db>.md."
     )
-    p.add_argument("--db", type=Path, default=None, metavar="PATH")
+    p.add_argument("--db", default=None, metavar="PATH|URL", help="an SQLite file or a PostgreSQL URL")
     p.add_argument("--format", choices=("md", "csv", "json"), default="md")
     p.add_argument("--agents", nargs="+", metavar="AGENT", help="only these agents")
     p.add_argument("--scenarios", nargs="+", metavar="SCENARIO", help="only these scenarios")
@@ -164,7 +173,10 @@ def _plot_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="evaluate.py plot", description="Plot stored runs again from their saved trajectories."
     )
-    p.add_argument("--db", type=Path, default=None, metavar="PATH")
+    p.add_argument("--db", default=None, metavar="PATH|URL", help="an SQLite file or a PostgreSQL URL")
+    p.add_argument(
+        "--trajectory-dir", type=Path, default=None, metavar="DIR", help="where the trajectories are"
+    )
     p.add_argument(
         "--out", type=Path, default=None, metavar="DIR", help="default: plots/ beside the database"
     )
@@ -237,13 +249,13 @@ def _leaderboard(argv: list[str]) -> int:
 
 
 def _plot(argv: list[str]) -> int:
-    from ballbeam_eval.evaluation import DEFAULT_DB, replot
+    from ballbeam_eval.evaluation import DEFAULT_DB, replot, store_home
 
     a = _parse(_plot_parser(), argv)
     db = a.db or DEFAULT_DB
     replot(
         db,
-        a.out or db.parent / "plots",
+        a.out or store_home(db) / "plots",
         _names(a.agents),
         _names(a.scenarios),
         _seeds(a.seeds),
@@ -251,12 +263,13 @@ def _plot(argv: list[str]) -> int:
         a.animate,
         tuple(a.window) if a.window else None,
         a.compare_only,
+        trajectory_dir=a.trajectory_dir,
     )
     return 0
 
 
 def _evaluate(argv: list[str]) -> int:
-    from ballbeam_eval.evaluation import DEFAULT_DB, EvalOptions, UserError, evaluate
+    from ballbeam_eval.evaluation import DEFAULT_DB, EvalOptions, UserError, evaluate, store_home
 
     a = _parse(_run_parser(), argv)
     if a.animate and a.no_plots:
@@ -272,12 +285,13 @@ def _evaluate(argv: list[str]) -> int:
         duration=a.duration,
         db=db,
         json_path=a.json,
-        plots=None if a.no_plots else (a.plots or db.parent / "plots"),
+        plots=None if a.no_plots else (a.plots or store_home(db) / "plots"),
         run_plots=a.plots is not None,
         animate=a.animate,
         jobs=a.jobs,
         progress=not a.no_progress,
         trajectories=not a.no_trajectories,
+        trajectory_dir=a.trajectory_dir,
         oracle=not a.no_oracle,
         trust_model=a.trust_model,
     )

@@ -25,7 +25,7 @@ from ballbeam_eval import leaderboard as lb
 from ballbeam_eval.agent_specs import parse_agents
 from ballbeam_eval.runner import RunResult, RunTask, error_result, result_view, run_episode
 from ballbeam_eval.scenarios import Scenario, resolve_scenarios
-from ballbeam_eval.store import Store, StoreError, json_record
+from ballbeam_eval.store import Location, Store, StoreError, json_record
 from ballbeam_eval.workers import WorkerDied, Workers
 
 __all__ = [
@@ -56,7 +56,8 @@ class EvalOptions:
     rig: str | None = None
     safety: bool = True
     duration: float | None = None
-    db: Path = DEFAULT_DB
+    db: str | Path = DEFAULT_DB  # an SQLite path, sqlite:///PATH or postgresql://USER@HOST/NAME
+    trajectory_dir: Path | None = None  # None: beside an SQLite file; results/NAME_runs for a server
     json_path: Path | None = None
     plots: Path | None = None  # figures folder (comparisons of agents); None: no figures
     run_plots: bool = False  # also one figure per run (in ``plots``)
@@ -344,7 +345,7 @@ def _check_outputs(opts: EvalOptions) -> None:
 def _open_store(opts: EvalOptions) -> Store:
     """The database, checked writable (and its trajectories' folder) before any run."""
     try:
-        store = Store(opts.db)
+        store = Store(opts.db, trajectories=opts.trajectory_dir)
     except StoreError as exc:
         raise UserError(str(exc)) from None
     try:
@@ -449,7 +450,7 @@ class _Session:
             except OSError as exc:
                 summary.stopped = summary.stopped or (
                     f"--json {self.opts.json_path}: cannot write it ({exc.strerror or exc}); "
-                    f"the runs are in {self.opts.db}"
+                    f"the runs are in {store_label(self.opts.db)}"
                 )
 
 
@@ -457,7 +458,7 @@ def _report_interrupt(session: _Session, out: TextIO) -> None:
     summary, opts = session.summary, session.opts
     finished = len(session.index_of) - summary.kept_partial
     print(
-        f"interrupted: {finished} of {summary.planned} runs finished and are stored in {opts.db}"
+        f"interrupted: {finished} of {summary.planned} runs finished and are stored in {store_label(opts.db)}"
         + (
             "; the run in progress is stored as 'interrupted' (not on the leaderboard)"
             if summary.kept_partial
@@ -482,13 +483,13 @@ def _report(
         from ballbeam_eval.plots import plot_leaderboard
 
         summary.plots.append(str(plot_leaderboard(entries, Path(opts.plots) / "leaderboard.png")))
-    note = _try_write_store_table(Path(opts.db))
+    note = _try_write_store_table(opts.db)
     n_plots = len(summary.plots)
     cpu = sum(float(r["extra"].get("cpu_time", 0.0)) for r in summary.rows)
     print(
         f"\n{len(session.index_of)} runs ({summary.failed} stopped early, {summary.errors} errors) in "
         f"{summary.wall_time:.1f} s with {jobs} job{'s' if jobs > 1 else ''} (the runs took {cpu:.1f} CPU s); "
-        f"stored in {opts.db}" + (f"; {n_plots} figures in {opts.plots}" if n_plots else ""),
+        f"stored in {store_label(opts.db)}" + (f"; {n_plots} figures in {opts.plots}" if n_plots else ""),
         file=out,
     )
     if note:
@@ -497,17 +498,35 @@ def _report(
         print(f"stopped early: {summary.stopped}", file=out)
 
 
-def _write_store_table(db: Path) -> Path:
-    """Rewrite ``<db>.md`` (``results/leaderboard.md``) from every run in the store.
+def store_label(db: str | Path) -> str:
+    """The store as messages name it (a URL without its password)."""
+    try:
+        return Location.parse(db).label
+    except StoreError:
+        return str(db)
+
+
+def store_home(db: str | Path) -> Path:
+    """The folder of the store's default plots and ``<db>.md`` (a server's: ``results/``)."""
+    try:
+        return Location.parse(db).home
+    except StoreError as exc:
+        raise UserError(str(exc)) from None
+
+
+def _write_store_table(db: str | Path) -> Path:
+    """Rewrite ``<db>.md`` (``results/leaderboard.md``; for a server ``results/NAME.md``) from
+    every run in the store.
 
     Raises ``OSError`` if the file cannot be written (nothing half-written is left).
     """
     with Store(db, create=False, readonly=True) as store:
         entries = lb.aggregate(store.runs(), _oracle_map(store))
-    path = db.with_suffix(".md")
+    where = Location.parse(db)
+    path = where.table
     text = (
         "# BallBeam-v0 leaderboard\n\nProduced by `python evaluate.py leaderboard` from "
-        f"`{db.name}`: the total score J_total (lower is better), mean ± std over seeds.\n\n"
+        f"`{where.path.name if where.path is not None else where.label}`: the total score J_total (lower is better), mean ± std over seeds.\n\n"
         + lb.format_table(entries, "md")
     )
     tmp = path.with_name(path.name + ".tmp")
@@ -523,16 +542,14 @@ def _write_store_table(db: Path) -> Path:
     return path
 
 
-def _try_write_store_table(db: Path) -> str | None:
+def _try_write_store_table(db: str | Path) -> str | None:
     """:func:`_write_store_table`, or a note saying why ``<db>.md`` was not written."""
     try:
         _write_store_table(db)
     except OSError as exc:
-        return (
-            f"note: {db.with_suffix('.md')} not written ({exc.strerror or exc}); the table above is complete"
-        )
+        return f"note: {Location.parse(db).table} not written ({exc.strerror or exc}); the table above is complete"
     except StoreError as exc:
-        return f"note: {db.with_suffix('.md')} not written ({exc})"
+        return f"note: {Location.parse(db).table} not written ({exc})"
     return None
 
 
@@ -552,7 +569,7 @@ def _select(
 
 
 def show_leaderboard(
-    db: Path,
+    db: str | Path,
     fmt: str = "md",
     agents: Sequence[str] | None = None,
     scenarios: Sequence[str] | None = None,
@@ -574,7 +591,7 @@ def show_leaderboard(
         raise UserError(str(exc)) from None
     entries = lb.aggregate(rows, oracle_map)
     print(lb.format_table(entries, fmt), file=out, end="")
-    path = db.with_suffix(".md")
+    path = Location.parse(db).table
     note = _try_write_store_table(db)
     if note:  # a read-only database or folder: the table is printed, not saved
         print(note, file=sys.stderr)
@@ -591,7 +608,7 @@ def show_leaderboard(
 
 
 def replot(
-    db: Path,
+    db: str | Path,
     out_dir: Path,
     agents: Sequence[str] | None = None,
     scenarios: Sequence[str] | None = None,
@@ -601,6 +618,7 @@ def replot(
     window: tuple[float, float] | None = None,
     compare_only: bool = False,
     out: TextIO | None = None,
+    trajectory_dir: Path | None = None,
 ) -> list[str]:
     """Plot stored runs again from their trajectories (the latest run of each agent, scenario, seed).
 
@@ -613,7 +631,7 @@ def replot(
     if window is not None and not window[1] > window[0]:
         raise UserError(f"--window {window[0]:g} {window[1]:g}: the end must come after the start")
     try:
-        with Store(db, create=False, readonly=True) as store:
+        with Store(db, create=False, readonly=True, trajectories=trajectory_dir) as store:
             rows = _select(store.runs(), agents, scenarios, backend)
             if seeds:
                 rows = [r for r in rows if r["seed"] in seeds]
@@ -631,7 +649,7 @@ def replot(
     except StoreError as exc:
         raise UserError(str(exc)) from None
     if not runs:
-        raise UserError(f"no stored run with a trajectory matches in {db}")
+        raise UserError(f"no stored run with a trajectory matches in {store_label(db)}")
     if agents:  # in the order asked
         runs.sort(key=lambda r: list(agents).index(r["agent"]))
     written = []

@@ -70,7 +70,6 @@ __all__ = [
     "plan",
     "store_result",
     "stored_oracles",
-    "ORACLE_TABLE",
     "OracleJobs",
     "available",
     "latest_by_run",
@@ -538,36 +537,11 @@ def solve_task(task: OracleTask) -> OracleResult:
 
 
 # ---------------------------------------------------------------------------- the cache (in the store)
-ORACLE_TABLE = """CREATE TABLE IF NOT EXISTS oracles (
-    key_hash TEXT NOT NULL,
-    key TEXT NOT NULL,
-    scenario TEXT NOT NULL,
-    scenario_hash TEXT NOT NULL,
-    seed INTEGER NOT NULL,
-    duration REAL NOT NULL,
-    version INTEGER NOT NULL,
-    status TEXT NOT NULL,
-    total REAL,
-    tracking REAL,
-    energy REAL,
-    replay_total REAL,
-    replay_status TEXT,
-    reference_total REAL,
-    iterations INTEGER,
-    solve_time REAL,
-    message TEXT,
-    created TEXT NOT NULL,
-    PRIMARY KEY (key_hash, scenario_hash, seed, duration)
-)"""
-"""The oracle cache, beside the ``runs`` table of the leaderboard database: one row per problem
-(:meth:`OracleProblem.key_hash`) and run it belongs to (scenario settings, seed, horizon; the
-seeds of a fixed reference on a fixed plant share one problem, solved once). Created when first
-written; a store without it has no oracles. Errors are not cached (they are tried again)."""
-
-
-def _table_exists(conn) -> bool:
-    row = conn.execute("SELECT 1 FROM sqlite_master WHERE type = 'table' AND name = 'oracles'").fetchone()
-    return row is not None
+# The oracle cache is the table ``oracles`` of the leaderboard database (see
+# ballbeam_eval.store.ORACLE_COLUMNS; part of the store's schema since its version 2): one row per
+# problem (:meth:`OracleProblem.key_hash`) and run it belongs to (scenario settings, seed, horizon;
+# the seeds of a fixed reference on a fixed plant share one problem, solved once). Errors are not
+# cached (they are tried again).
 
 
 def store_result(
@@ -579,14 +553,7 @@ def store_result(
     if res.status == "error" or not res.key_hash:
         return
     runs = runs or [(res.scenario, res.scenario_hash, res.seed, res.duration)]
-    rows = [_row(res, run) for run in runs]
-    names = list(rows[0])
-    sql = f"INSERT OR REPLACE INTO oracles ({', '.join(names)}) VALUES ({', '.join('?' * len(names))})"
-    conn = store.conn
-    with conn:
-        conn.execute("BEGIN IMMEDIATE")
-        conn.execute(ORACLE_TABLE)
-        conn.executemany(sql, [[r[n] for n in names] for r in rows])
+    store.put_oracles([_row(res, run) for run in runs])
 
 
 def _row(res: OracleResult, run: tuple[str, str, int, float]) -> dict[str, Any]:
@@ -621,16 +588,7 @@ def _finite(v: float | None) -> float | None:
 
 def stored_oracles(store: Any, key_hashes: list[str] | None = None) -> list[dict[str, Any]]:
     """Rows of the ``oracles`` table (all, or those of ``key_hashes``), oldest first."""
-    conn = store.conn
-    if not _table_exists(conn):
-        return []
-    sql, args = "SELECT * FROM oracles", []
-    if key_hashes is not None:
-        if not key_hashes:
-            return []
-        sql += f" WHERE key_hash IN ({', '.join('?' * len(key_hashes))})"
-        args = list(key_hashes)
-    return [dict(r) for r in conn.execute(sql + " ORDER BY created, rowid", args).fetchall()]
+    return store.oracle_rows(key_hashes)
 
 
 def latest_by_run(oracle_rows: list[dict[str, Any]]) -> dict[RunKey, float]:
@@ -688,18 +646,13 @@ def plan(
 
 def _copy_rows(store: Any, key_hash: str, runs: list[tuple[str, str, int, float]]) -> None:
     """Record a cached oracle for more runs (the same problem)."""
-    conn = store.conn
-    src = dict(conn.execute("SELECT * FROM oracles WHERE key_hash = ? LIMIT 1", [key_hash]).fetchone())
+    src = store.oracle_rows([key_hash])[0]
     rows = []
     for scenario, scenario_hash, seed, duration in runs:
         rows.append(
             {**src, "scenario": scenario, "scenario_hash": scenario_hash, "seed": seed, "duration": duration}
         )
-    names = list(rows[0])
-    sql = f"INSERT OR REPLACE INTO oracles ({', '.join(names)}) VALUES ({', '.join('?' * len(names))})"
-    with conn:
-        conn.execute("BEGIN IMMEDIATE")
-        conn.executemany(sql, [[r[n] for n in names] for r in rows])
+    store.put_oracles(rows)
 
 
 # ---------------------------------------------------------------------------- in an evaluation

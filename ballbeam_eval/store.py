@@ -1,18 +1,33 @@
-"""The leaderboard store: one SQLite row per run, its trajectory in an ``.npz`` beside the database.
+"""The leaderboard store: one row per run in SQLite or PostgreSQL, each trajectory in an ``.npz`` file.
 
-Layout for ``results/leaderboard.sqlite``::
+Where it is (``evaluate.py --db``)::
 
-    results/leaderboard.sqlite          table ``runs`` (see :data:`COLUMNS`), schema version in
-                                        ``PRAGMA user_version``
-    results/leaderboard_runs/UID.npz    the trajectory of run UID (see runner.TRAJECTORY_KEYS)
+    results/leaderboard.sqlite            an SQLite file (also ``sqlite:///results/leaderboard.sqlite``)
+    postgresql://USER:PASS@HOST:5432/NAME  a PostgreSQL database (driver: psycopg 3)
 
-Each run is written in its own transaction (the trajectory first, then the row), so an
-interrupted evaluation keeps every finished run and never leaves a half-written row. A run that
-stopped early has ``total = inf`` and ``status = 'failed'``.
+and what it holds::
 
-Schema versions: the first schema is created by :data:`BASE_SCHEMA` and brought to
-:data:`SCHEMA_VERSION` by :data:`MIGRATIONS` (version ``v`` -> ``v + 1``), so a database from an
-older release is migrated in place (after a copy ``NAME.sqlite.bak-vN``) when it is opened.
+    table runs      one row per run (see :data:`COLUMNS`)
+    table oracles   the oracle cache of :mod:`ballbeam_eval.oracle` (see :data:`ORACLE_COLUMNS`)
+    schema version  ``PRAGMA user_version`` in SQLite, table ``ballbeam_schema`` in PostgreSQL
+    UID.npz         the trajectory of run UID (see runner.TRAJECTORY_KEYS): beside an SQLite file in
+                    ``results/leaderboard_runs/``; for a URL in ``results/NAME_runs/`` of the machine
+                    that ran it, or in the folder given as ``--trajectory-dir``
+
+Both back ends go through SQLAlchemy Core (one schema, one set of statements). Many evaluations may
+write one store at once, on one machine or many: a run's id is a UUID (``uid`` is unique), each run
+is written in its own transaction (the trajectory first, then the row), so an interrupted
+evaluation keeps every finished run and never leaves a half-written row, and an insert retried
+after a lost connection whose first attempt had committed is not stored twice. SQLite serialises
+the writers (``BEGIN IMMEDIATE``; a writer waits for the lock), PostgreSQL takes an advisory lock
+while it creates or migrates the schema. A run that stopped early has ``total = inf`` and
+``status = 'failed'``.
+
+Schema versions: the first schema (:data:`BASE_COLUMNS`) is brought to :data:`SCHEMA_VERSION` by
+:data:`MIGRATIONS` (version ``v`` -> ``v + 1``; each step an SQL statement or a function of the
+connection), so a database from an older release is migrated in place when it is opened for
+writing (an SQLite file after a copy ``NAME.sqlite.bak-vN``; on PostgreSQL in one transaction).
+Opened read-only, an older database is read as it is.
 """
 
 from __future__ import annotations
@@ -21,26 +36,59 @@ import json
 import math
 import os
 import shutil
+import socket
 import sqlite3
 import sys
 import tempfile
 import time
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from sqlalchemy import (
+    Column,
+    Float,
+    Index,
+    Integer,
+    MetaData,
+    PrimaryKeyConstraint,
+    Table,
+    Text,
+    bindparam,
+    create_engine,
+    delete,
+    event,
+    insert,
+    inspect,
+    text,
+)
+from sqlalchemy import exc as sa_exc
+from sqlalchemy.engine import URL, Connection, Engine, make_url
+from sqlalchemy.pool import NullPool
 
-__all__ = ["Store", "StoreError", "SCHEMA_VERSION", "COLUMNS", "MIGRATIONS", "LOCK_TIMEOUT", "LOCK_GIVE_UP"]
+__all__ = [
+    "Store",
+    "StoreError",
+    "Location",
+    "SCHEMA_VERSION",
+    "COLUMNS",
+    "ORACLE_COLUMNS",
+    "MIGRATIONS",
+    "LOCK_TIMEOUT",
+    "LOCK_GIVE_UP",
+]
 
-SCHEMA_VERSION = 1
-LOCK_TIMEOUT = 10.0  # s to wait for another writer before saying the database is locked
-LOCK_GIVE_UP = 600.0  # s a finished run waits (retrying) for a lock before its row is given up
+SCHEMA_VERSION = 2
+LOCK_TIMEOUT = 10.0  # s to wait for another writer (or a server) before saying the database is locked
+LOCK_GIVE_UP = 600.0  # s a finished run waits (retrying) for a lock or the server before its row is given up
+PG_LOCK_KEY = 0x0BA11BEA  # PostgreSQL advisory lock held while the schema is created or migrated
 
-# (name, SQL type, meaning)
-COLUMNS: tuple[tuple[str, str, str], ...] = (
+# (name, SQL type, meaning): the columns of table runs
+BASE_COLUMNS: tuple[tuple[str, str, str], ...] = (
     ("id", "INTEGER PRIMARY KEY AUTOINCREMENT", "row number"),
-    ("uid", "TEXT UNIQUE NOT NULL", "run id (also the trajectory's file name)"),
+    ("uid", "TEXT UNIQUE NOT NULL", "run id, a UUID (also the trajectory's file name)"),
     ("evaluation", "TEXT NOT NULL", "id of the evaluate.py invocation"),
     ("created", "TEXT NOT NULL", "UTC time the run finished, ISO 8601"),
     ("agent", "TEXT NOT NULL", "agent name (preset, ppo:PATH, module:callable)"),
@@ -66,22 +114,141 @@ COLUMNS: tuple[tuple[str, str, str], ...] = (
     ("wall_time", "REAL NOT NULL", "wall-clock time of the run, s"),
     ("package_version", "TEXT NOT NULL", "ballbeam-env version"),
     ("git_commit", "TEXT", "git commit of the code (NULL outside a git checkout)"),
-    ("trajectory", "TEXT", "trajectory file, relative to the database's folder"),
+    ("trajectory", "TEXT", "trajectory file, relative to the database's folder (SQLite) or --trajectory-dir"),
     ("extra", "TEXT NOT NULL", "JSON: anything else (rig timing, git dirty flag, ...)"),
 )
+COLUMNS = (*BASE_COLUMNS, ("host", "TEXT", "name of the machine that ran it (schema version 2)"))
 JSON_COLUMNS = ("agent_config", "scenario_config", "backend_options", "extra")
 
-BASE_SCHEMA = (
-    "CREATE TABLE runs (\n    " + ",\n    ".join(f"{n} {t}" for n, t, _ in COLUMNS) + "\n)",
-    "CREATE INDEX runs_agent_scenario ON runs (agent, scenario)",
-    "CREATE INDEX runs_evaluation ON runs (evaluation)",
+# the oracle cache (ballbeam_eval.oracle): one row per problem and run it belongs to
+ORACLE_COLUMNS: tuple[tuple[str, str, str], ...] = (
+    ("key_hash", "TEXT NOT NULL", "the problem (OracleProblem.key_hash)"),
+    ("key", "TEXT NOT NULL", "JSON: what the problem is"),
+    ("scenario", "TEXT NOT NULL", "scenario name"),
+    ("scenario_hash", "TEXT NOT NULL", "the run's scenario settings"),
+    ("seed", "INTEGER NOT NULL", "the run's seed"),
+    ("duration", "REAL NOT NULL", "the run's horizon, s"),
+    ("version", "INTEGER NOT NULL", "oracle version"),
+    ("status", "TEXT NOT NULL", "solved or not converged"),
+    ("total", "REAL", "J_total of the solution"),
+    ("tracking", "REAL", "its J_tracking"),
+    ("energy", "REAL", "its J_energy"),
+    ("replay_total", "REAL", "J_total of the solution replayed in the env"),
+    ("replay_status", "TEXT", "how the replay ended"),
+    ("reference_total", "REAL", "the total the ratios divide by"),
+    ("iterations", "INTEGER", "solver iterations"),
+    ("solve_time", "REAL", "s"),
+    ("message", "TEXT", "the solver's message"),
+    ("created", "TEXT NOT NULL", "UTC time, ISO 8601"),
 )
-# MIGRATIONS[v]: SQL statements that bring a version-v database to version v + 1.
-MIGRATIONS: dict[int, tuple[str, ...]] = {}
+ORACLE_KEY = ("key_hash", "scenario_hash", "seed", "duration")
+
+_TYPES = {"INTEGER": Integer, "TEXT": Text, "REAL": Float}
+
+
+def _column(name: str, sql: str) -> Column:
+    words = sql.split()
+    primary = "PRIMARY" in words
+    return Column(
+        name,
+        _TYPES[words[0]](),
+        primary_key=primary,
+        autoincrement=True if "AUTOINCREMENT" in words else "auto",
+        unique=True if "UNIQUE" in words else None,
+        nullable=not (primary or "NOT" in words),
+    )
+
+
+def _runs_table(metadata: MetaData, columns: tuple[tuple[str, str, str], ...]) -> Table:
+    return Table(
+        "runs",
+        metadata,
+        *(_column(n, t) for n, t, _ in columns),
+        Index("runs_agent_scenario", "agent", "scenario"),
+        Index("runs_evaluation", "evaluation"),
+        sqlite_autoincrement=True,
+    )
+
+
+BASE_METADATA = MetaData()  # schema version 1
+_runs_table(BASE_METADATA, BASE_COLUMNS)
+METADATA = MetaData()  # schema version SCHEMA_VERSION
+RUNS = _runs_table(METADATA, COLUMNS)
+ORACLES = Table(
+    "oracles", METADATA, *(_column(n, t) for n, t, _ in ORACLE_COLUMNS), PrimaryKeyConstraint(*ORACLE_KEY)
+)
+SCHEMA_TABLE = Table("ballbeam_schema", METADATA, Column("version", Integer, nullable=False))
+
+
+def _create_oracles(conn: Connection) -> None:
+    ORACLES.create(conn, checkfirst=True)  # older stores may have it (ballbeam_eval.oracle made it)
+
+
+Step = str | Callable[[Connection], None]
+# MIGRATIONS[v]: the steps that bring a version-v database to version v + 1
+MIGRATIONS: dict[int, tuple[Step, ...]] = {
+    1: ("ALTER TABLE runs ADD COLUMN host TEXT", _create_oracles),
+}
 
 
 class StoreError(RuntimeError):
-    """The database cannot be used (locked, corrupt, not a leaderboard, of another schema)."""
+    """The database cannot be used (locked, unreachable, corrupt, not a leaderboard, of another schema)."""
+
+
+@dataclass(frozen=True)
+class Location:
+    """Where a store is, from what ``--db`` says (a path, ``sqlite:///PATH`` or ``postgresql://...``).
+
+    ``path`` is the SQLite file (None for a server), ``url`` the server's URL (None for a file),
+    ``label`` what messages show (no password), ``home`` the folder of its default trajectories,
+    plots and ``<db>.md`` (the file's folder; ``results/`` for a server), ``name`` its base name.
+    """
+
+    path: Path | None
+    url: URL | None
+    label: str
+    home: Path
+    name: str
+
+    @classmethod
+    def parse(cls, db: str | os.PathLike[str] | Location) -> Location:
+        if isinstance(db, Location):
+            return db
+        spec = os.fspath(db)
+        if "://" not in spec:
+            path = Path(spec)
+            return cls(path, None, str(path), path.parent, path.stem)
+        try:
+            url = make_url(spec)
+        except sa_exc.ArgumentError:
+            raise StoreError(f"--db {spec!r} is not a database URL") from None
+        backend = url.get_backend_name()
+        if backend == "sqlite":
+            if not url.database or url.database == ":memory:":
+                raise StoreError(
+                    f"--db {spec}: give the SQLite file, e.g. sqlite:///results/leaderboard.sqlite"
+                )
+            path = Path(url.database)
+            return cls(path, None, str(path), path.parent, path.stem)
+        if backend in ("postgresql", "postgres"):
+            if url.drivername in ("postgresql", "postgres"):
+                url = url.set(drivername="postgresql+psycopg")  # psycopg 3 (SQLAlchemy's default is psycopg2)
+            if not url.database:
+                raise StoreError(f"--db {spec}: name the database, e.g. postgresql://HOST/ballbeam")
+            return cls(None, url, url.render_as_string(hide_password=True), Path("results"), url.database)
+        raise StoreError(
+            f"--db {url.render_as_string(hide_password=True)}: unsupported database {backend!r}; "
+            "give an SQLite path, sqlite:///PATH or postgresql://USER@HOST/NAME"
+        )
+
+    @property
+    def table(self) -> Path:
+        """``<db>.md``: the Markdown leaderboard written beside the store."""
+        return self.home / f"{self.name}.md"
+
+    def runs_dir(self) -> Path:
+        """The default trajectories' folder."""
+        return self.home / f"{self.name}_runs"
 
 
 def _probe_folder(folder: Path) -> None:
@@ -96,188 +263,295 @@ def _is_sqlite(path: Path) -> bool:
         return fh.read(16) == b"SQLite format 3\x00"
 
 
+def _reason(exc: BaseException) -> str:
+    """The database's own message (without SQLAlchemy's statement dump)."""
+    orig = getattr(exc, "orig", None)
+    return " ".join(str(orig if orig is not None else exc).split())
+
+
+def _locked(exc: BaseException) -> bool:
+    return isinstance(exc, sa_exc.OperationalError) and any(w in _reason(exc) for w in ("locked", "busy"))
+
+
 class Store:
     """The leaderboard database.
 
     Parameters
     ----------
-    path : str or Path
-        The SQLite file; created (with its folder) if it does not exist and ``create`` is True.
+    db : str or Path or Location
+        An SQLite file (a path or ``sqlite:///PATH``; created with its folder if it does not exist
+        and ``create`` is True) or a PostgreSQL URL ``postgresql://USER:PASS@HOST:PORT/NAME`` (the
+        database must exist; its tables are created on first use).
     create : bool
-        False to refuse a missing database (``evaluate.py leaderboard``).
+        False to refuse a missing SQLite file (``evaluate.py leaderboard``).
     readonly : bool
         Open for reading only (the leaderboard and plot commands): works on a read-only file or
-        folder; :meth:`add_run` then fails.
+        folder, or a read-only database user; :meth:`add_run` then fails.
+    trajectories : str or Path, optional
+        The trajectories' folder (default: see :class:`Location`).
     """
 
-    def __init__(self, path: str | os.PathLike[str], create: bool = True, readonly: bool = False):
-        self.path = Path(path)
+    def __init__(
+        self,
+        db: str | os.PathLike[str] | Location,
+        create: bool = True,
+        readonly: bool = False,
+        trajectories: str | os.PathLike[str] | None = None,
+    ):
+        self.where = Location.parse(db)
+        self.path = self.where.path
+        self.label = self.where.label
         self.readonly = readonly
-        self.runs_dir = self.path.with_name(self.path.stem + "_runs")
-        if self.path.exists():
-            if self.path.is_dir():
-                raise StoreError(f"{self.path} is a folder, not a database file")
-            if self.path.stat().st_size and not _is_sqlite(self.path):
+        self.runs_dir = Path(trajectories) if trajectories is not None else self.where.runs_dir()
+        # the folder a row's trajectory path is relative to
+        self.trajectory_base = self.path.parent if self.path is not None else self.runs_dir
+        self.tables: set[str] = set()
+        if self.path is not None:
+            self._check_file(create)
+        try:
+            self.engine = self._engine()
+        except ImportError as exc:
+            raise StoreError(
+                f"cannot use {self.label}: {exc}; install the PostgreSQL driver: pip install 'psycopg[binary]'"
+            ) from None
+        try:
+            self._prepare()
+        except BaseException:
+            self.engine.dispose()
+            raise
+
+    @property
+    def is_sqlite(self) -> bool:
+        return self.path is not None
+
+    def _check_file(self, create: bool) -> None:
+        path = self.path
+        assert path is not None
+        if path.exists():
+            if path.is_dir():
+                raise StoreError(f"{path} is a folder, not a database file")
+            if path.stat().st_size and not _is_sqlite(path):
                 raise StoreError(
-                    f"{self.path} is not an SQLite database (corrupt, or another file); "
+                    f"{path} is not an SQLite database (corrupt, or another file); "
                     "move it aside or pass --db with another path"
                 )
-        elif not create or readonly:
+        elif not create or self.readonly:
             raise StoreError(
-                f"no leaderboard database at {self.path}; run `python evaluate.py` first or pass --db PATH"
+                f"no leaderboard database at {path}; run `python evaluate.py` first or pass --db PATH"
             )
         else:
             try:
-                self.path.parent.mkdir(parents=True, exist_ok=True)
+                path.parent.mkdir(parents=True, exist_ok=True)
             except OSError as exc:
-                raise StoreError(f"cannot create the folder of {self.path}: {exc.strerror or exc}") from None
-        try:
+                raise StoreError(f"cannot create the folder of {path}: {exc.strerror or exc}") from None
+
+    def _engine(self) -> Engine:
+        """One connection per operation (NullPool): nothing stays open while the runs go, and a
+        forked process inherits no connection."""
+        if self.path is None:
+            engine = create_engine(
+                self.where.url,
+                poolclass=NullPool,
+                connect_args={"connect_timeout": max(1, int(LOCK_TIMEOUT))},
+            )
+            return engine.execution_options(postgresql_readonly=True) if self.readonly else engine
+        path, readonly = self.path, self.readonly
+
+        def connect() -> sqlite3.Connection:
             if readonly:  # never writes, so a read-only file or folder is fine
-                uri = f"{self.path.resolve().as_uri()}?mode=ro"
-                self.conn = sqlite3.connect(uri, timeout=LOCK_TIMEOUT, isolation_level=None, uri=True)
-            else:
-                self.conn = sqlite3.connect(self.path, timeout=LOCK_TIMEOUT, isolation_level=None)
-        except sqlite3.Error as exc:
-            raise StoreError(f"cannot open {self.path}: {exc}") from None
-        self.conn.row_factory = sqlite3.Row
-        try:
-            self._prepare()
-        except sqlite3.OperationalError as exc:
-            self.conn.close()
-            if "locked" in str(exc) or "busy" in str(exc):
-                raise StoreError(
-                    f"{self.path} is locked by another process (another evaluate.py still writing?); "
-                    "wait for it to finish, or pass --db with another path"
-                ) from None
-            raise StoreError(f"cannot use {self.path}: {exc}") from None
-        except sqlite3.DatabaseError as exc:
-            self.conn.close()
-            raise StoreError(
-                f"{self.path} is not a usable SQLite database ({exc}); move it aside or "
-                "pass --db with another path"
-            ) from None
-        except StoreError:
-            self.conn.close()
-            raise
+                uri = f"{path.resolve().as_uri()}?mode=ro"
+                return sqlite3.connect(
+                    uri, timeout=LOCK_TIMEOUT, isolation_level=None, uri=True, check_same_thread=False
+                )
+            return sqlite3.connect(path, timeout=LOCK_TIMEOUT, isolation_level=None, check_same_thread=False)
+
+        engine = create_engine("sqlite://", creator=connect, poolclass=NullPool)
+        # SQLAlchemy's documented recipe: the driver does not begin, we do; IMMEDIATE takes the
+        # write lock at the start (after LOCK_TIMEOUT: "database is locked")
+        begin = "BEGIN" if readonly else "BEGIN IMMEDIATE"
+        event.listen(engine, "begin", lambda conn: conn.exec_driver_sql(begin))
+        return engine
 
     # ------------------------------------------------------------------ schema
+    def _version(self, conn: Connection) -> tuple[int, set[str]]:
+        tables = set(inspect(conn).get_table_names())
+        if self.is_sqlite:
+            return int(conn.exec_driver_sql("PRAGMA user_version").scalar_one()), tables
+        if "ballbeam_schema" in tables:
+            return int(conn.execute(SCHEMA_TABLE.select()).scalar_one()), tables
+        return 0, tables
+
+    def _set_version(self, conn: Connection, version: int) -> None:
+        if self.is_sqlite:
+            conn.exec_driver_sql(f"PRAGMA user_version = {int(version)}")
+            return
+        SCHEMA_TABLE.create(conn, checkfirst=True)
+        conn.execute(delete(SCHEMA_TABLE))
+        conn.execute(insert(SCHEMA_TABLE).values(version=int(version)))
+
+    def _lock_schema(self, conn: Connection) -> None:
+        if not self.is_sqlite:  # SQLite: BEGIN IMMEDIATE already serialises
+            conn.execute(text("SELECT pg_advisory_xact_lock(:key)"), {"key": PG_LOCK_KEY})
+
+    def _fail(self, exc: BaseException, doing: str) -> StoreError:
+        """A database error as a :class:`StoreError` saying what to do."""
+        if _locked(exc):
+            return StoreError(
+                f"{self.label} is locked by another process (another evaluate.py still writing?); "
+                "wait for it to finish, or pass --db with another path"
+            )
+        if isinstance(exc, sa_exc.OperationalError) and not self.is_sqlite:
+            return StoreError(
+                f"cannot {doing} {self.label}: {_reason(exc)}; is the server running and reachable?"
+            )
+        if isinstance(exc, sa_exc.DatabaseError) and self.is_sqlite and "not a database" in _reason(exc):
+            return StoreError(
+                f"{self.label} is not a usable SQLite database ({_reason(exc)}); move it aside or "
+                "pass --db with another path"
+            )
+        return StoreError(f"cannot {doing} {self.label}: {_reason(exc)}")
+
     def _prepare(self) -> None:
-        conn = self.conn
-        # BEGIN IMMEDIATE fails (after LOCK_TIMEOUT) if another writer holds the file
-        conn.execute("BEGIN" if self.readonly else "BEGIN IMMEDIATE")
         try:
-            version = conn.execute("PRAGMA user_version").fetchone()[0]
-            tables = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
-            if version == 0 and not tables:
-                for stmt in BASE_SCHEMA:
-                    conn.execute(stmt)
-                for v in range(1, SCHEMA_VERSION):
-                    for stmt in MIGRATIONS[v]:
-                        conn.execute(stmt)
-                conn.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
-                conn.execute("COMMIT")
-                return
-            if version == 0 or "runs" not in tables:
-                raise StoreError(
-                    f"{self.path} is an SQLite database but not a BallBeam leaderboard "
-                    f"(tables {sorted(tables)}, no schema version); pass --db with another path"
-                )
-            if version > SCHEMA_VERSION:
-                raise StoreError(
-                    f"{self.path} has schema version {version}, written by a newer ballbeam-env; this one "
-                    f"reads version {SCHEMA_VERSION}. Upgrade ballbeam-env, or pass --db with another path"
-                )
-            conn.execute("ROLLBACK")
-        except BaseException:
-            if conn.in_transaction:
-                conn.execute("ROLLBACK")
-            raise
-        if version < SCHEMA_VERSION:
-            if self.readonly:
-                raise StoreError(
-                    f"{self.path} has schema version {version} and must be migrated to version "
-                    f"{SCHEMA_VERSION} first: run evaluate.py on it once with write access"
-                )
+            with self.engine.begin() as conn:
+                if not self.readonly:
+                    self._lock_schema(conn)
+                version, tables = self._version(conn)
+                empty = not tables if self.is_sqlite else not {"runs", "ballbeam_schema"} & tables
+                if version == 0 and empty:
+                    if self.readonly:
+                        raise StoreError(
+                            f"{self.label} holds no leaderboard yet; run `python evaluate.py` first"
+                        )
+                    self._create(conn)
+                    self.tables = {"runs", "oracles"}
+                    return
+                self._check_version(version, tables)
+                self.tables = tables
+        except sa_exc.SQLAlchemyError as exc:
+            raise self._fail(exc, "use") from None
+        if version < SCHEMA_VERSION and not self.readonly:
             self._migrate(version)
 
-    def check_writable(self, trajectories: bool = True) -> None:
-        """Raise :class:`StoreError` unless a run can be stored: the database file, its folder
-        (SQLite's journal) and, if ``trajectories``, the trajectories' folder are writable.
-        Called before the first run, so that no computed run is lost to a read-only store."""
-        what = "the database"
+    def _check_version(self, version: int, tables: set[str]) -> None:
+        if version == 0 or "runs" not in tables:
+            raise StoreError(
+                f"{self.label} is a database but not a BallBeam leaderboard "
+                f"(tables {sorted(tables)}, no schema version); pass --db with another path"
+            )
+        if version > SCHEMA_VERSION:
+            raise StoreError(
+                f"{self.label} has schema version {version}, written by a newer ballbeam-env; this one "
+                f"reads version {SCHEMA_VERSION}. Upgrade ballbeam-env, or pass --db with another path"
+            )
+
+    def _create(self, conn: Connection) -> None:
+        BASE_METADATA.create_all(conn)
+        self._steps(conn, 1)
+        self._set_version(conn, SCHEMA_VERSION)
+
+    def _steps(self, conn: Connection, version: int) -> None:
+        self._steps_exist(version)
+        for v in range(version, SCHEMA_VERSION):
+            for step in MIGRATIONS[v]:
+                if callable(step):
+                    step(conn)
+                else:
+                    conn.exec_driver_sql(step)
+
+    def _migrate(self, version: int) -> None:
+        """Bring a version-``version`` database to :data:`SCHEMA_VERSION` (in one transaction; an
+        SQLite file is first copied to ``NAME.sqlite.bak-vN``). Another process that migrated it
+        meanwhile is noticed (the version is read again under the lock)."""
+        self._steps_exist(version)
+        backup = None
+        if self.is_sqlite:
+            assert self.path is not None
+            backup = self.path.with_name(f"{self.path.name}.bak-v{version}")
+            shutil.copy2(self.path, backup)
         try:
-            if self.readonly:
-                raise StoreError(f"{self.path} was opened read-only")
-            self.conn.execute("BEGIN IMMEDIATE")
-            try:
-                self.conn.execute(f"PRAGMA user_version = {self.version}")  # a write, rolled back
-            finally:
-                self.conn.execute("ROLLBACK")
-            what = "its folder"
-            _probe_folder(self.path.parent)
+            with self.engine.begin() as conn:
+                self._lock_schema(conn)
+                now, _ = self._version(conn)
+                if now < SCHEMA_VERSION:
+                    self._steps(conn, now)
+                    self._set_version(conn, SCHEMA_VERSION)
+                self.tables = set(inspect(conn).get_table_names())
+        except sa_exc.SQLAlchemyError as exc:
+            raise self._fail(exc, "migrate") from None
+        self.migrated_from = version
+        self.backup = backup
+
+    def _steps_exist(self, version: int) -> None:
+        missing = [v for v in range(version, SCHEMA_VERSION) if v not in MIGRATIONS]
+        if missing:
+            raise StoreError(
+                f"{self.label} has schema version {version} and no migration from version "
+                f"{missing[0]} exists; pass --db with another path"
+            )
+
+    @property
+    def version(self) -> int:
+        with self.engine.connect() as conn:
+            return self._version(conn)[0]
+
+    def check_writable(self, trajectories: bool = True) -> None:
+        """Raise :class:`StoreError` unless a run can be stored: the database (for SQLite also the
+        file's folder, for its journal) and, if ``trajectories``, the trajectories' folder are
+        writable. Called before the first run, so that no computed run is lost to a read-only store."""
+        if self.readonly:
+            raise StoreError(f"{self.label} was opened read-only")
+        try:
+            with self.engine.connect() as conn:
+                trans = conn.begin()  # SQLite: BEGIN IMMEDIATE, a write lock
+                try:
+                    self._probe_write(conn)
+                finally:
+                    trans.rollback()
+        except sa_exc.SQLAlchemyError as exc:
+            raise StoreError(
+                f"cannot write to {self.label} ({_reason(exc)}); make it writable or pass --db with another path"
+            ) from None
+        what = "its folder"
+        try:
+            if self.path is not None:
+                _probe_folder(self.path.parent)
             if trajectories:
                 what = "the trajectories' folder"
                 self.runs_dir.mkdir(parents=True, exist_ok=True)
                 _probe_folder(self.runs_dir)
-        except sqlite3.OperationalError as exc:
-            raise StoreError(
-                f"cannot write to {self.path} ({exc}); make it writable or pass --db with another path"
-            ) from None
         except OSError as exc:
             raise StoreError(
-                f"cannot store runs in {self.path}: {what} is not writable ({exc.strerror or exc}); "
-                "pass --db with another path"
+                f"cannot store runs in {self.label}: {what} is not writable ({exc.strerror or exc}); "
+                "pass --db with another path" + ("" if self.is_sqlite else " or --trajectory-dir DIR")
             ) from None
 
-    def _migrate(self, version: int) -> None:
-        missing = [v for v in range(version, SCHEMA_VERSION) if v not in MIGRATIONS]
-        if missing:
+    def _probe_write(self, conn: Connection) -> None:
+        if self.is_sqlite:
+            conn.exec_driver_sql(f"PRAGMA user_version = {self._version(conn)[0]}")  # a write, rolled back
+            return
+        query = text(
+            "SELECT has_table_privilege('runs', 'INSERT') AND has_table_privilege('oracles', 'INSERT') "
+            "AND has_table_privilege('oracles', 'UPDATE') AND NOT pg_is_in_recovery()"
+        )
+        if not conn.execute(query).scalar_one():
             raise StoreError(
-                f"{self.path} has schema version {version} and no migration from version "
-                f"{missing[0]} exists; pass --db with another path"
+                f"cannot write to {self.label}: its user may not insert into the tables runs and oracles "
+                "(or the server is a read-only standby); GRANT INSERT, UPDATE or pass --db with another database"
             )
-        backup = self.path.with_name(f"{self.path.name}.bak-v{version}")
-        shutil.copy2(self.path, backup)
-        conn = self.conn
-        conn.execute("BEGIN IMMEDIATE")
-        try:
-            for v in range(version, SCHEMA_VERSION):
-                for stmt in MIGRATIONS[v]:
-                    conn.execute(stmt)
-            conn.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
-            conn.execute("COMMIT")
-        except BaseException:
-            conn.execute("ROLLBACK")
-            raise
-        self.migrated_from = version
-        self.backup = backup
-
-    @property
-    def version(self) -> int:
-        return int(self.conn.execute("PRAGMA user_version").fetchone()[0])
 
     # ------------------------------------------------------------------ writing
     def add_run(self, record: Mapping[str, Any], trajectory: Mapping[str, np.ndarray] | None = None) -> int:
         """Store one run: its trajectory (if any) then its row, in one transaction. Returns the row id.
 
         ``record`` maps column names (all but ``id`` and ``trajectory``) to values; the JSON
-        columns may be given as Python objects.
+        columns may be given as Python objects; ``host`` defaults to this machine's name.
         """
         row = dict(record)
         row.pop("id", None)
+        row.setdefault("host", socket.gethostname())
         if trajectory:
-            self.runs_dir.mkdir(parents=True, exist_ok=True)
-            target = self.runs_dir / f"{row['uid']}.npz"
-            fd, tmp = tempfile.mkstemp(dir=self.runs_dir, suffix=".npz.tmp")
-            try:
-                with os.fdopen(fd, "wb") as fh:
-                    np.savez_compressed(fh, **trajectory)
-                os.replace(tmp, target)
-            except BaseException:
-                if os.path.exists(tmp):
-                    os.unlink(tmp)
-                raise
-            row["trajectory"] = str(target.relative_to(self.path.parent))
+            row["trajectory"] = self._save_trajectory(str(row["uid"]), trajectory)
         else:
             row.setdefault("trajectory", None)
         for key in JSON_COLUMNS:
@@ -287,71 +561,137 @@ class Store:
         unknown = sorted(set(row) - set(names))
         if unknown:
             raise ValueError(f"unknown run field(s) {unknown}")
-        values = [row.get(n) for n in names]
-        sql = f"INSERT INTO runs ({', '.join(names)}) VALUES ({', '.join('?' * len(names))})"
-        return self._insert(sql, values, row.get("trajectory"))
+        values = {n: row.get(n) for n in names}
+        attempts = []
 
-    def _insert(self, sql: str, values: list[Any], trajectory: str | None) -> int:
-        """Insert one row in its own transaction; while another process holds the lock, wait
-        and retry (saying so on stderr) for up to :data:`LOCK_GIVE_UP` seconds."""
+        def write(conn: Connection) -> int:
+            attempts.append(1)
+            try:
+                with conn.begin_nested():  # a savepoint: the look-up below still works after it
+                    return int(conn.execute(insert(RUNS).values(**values)).inserted_primary_key[0])
+            except sa_exc.IntegrityError:
+                if len(attempts) == 1:
+                    raise
+                # an earlier attempt committed but its answer was lost: the row is there already
+                found = conn.execute(text("SELECT id FROM runs WHERE uid = :uid"), {"uid": values["uid"]})
+                return int(found.scalar_one())
+
+        return self._write(write, f"the run (its trajectory is kept in {row.get('trajectory')})")
+
+    def _save_trajectory(self, uid: str, trajectory: Mapping[str, np.ndarray]) -> str:
+        self.runs_dir.mkdir(parents=True, exist_ok=True)
+        target = self.runs_dir / f"{uid}.npz"
+        fd, tmp = tempfile.mkstemp(dir=self.runs_dir, suffix=".npz.tmp")
+        try:
+            with os.fdopen(fd, "wb") as fh:
+                np.savez_compressed(fh, **trajectory)
+            os.replace(tmp, target)
+        except BaseException:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+            raise
+        return os.path.relpath(target, self.trajectory_base)
+
+    def _write(self, fn: Callable[[Connection], Any], what: str) -> Any:
+        """Run ``fn`` in its own transaction; while another process holds the lock (SQLite) or the
+        server cannot be reached (PostgreSQL), wait and retry (saying so on stderr) for up to
+        :data:`LOCK_GIVE_UP` seconds."""
         give_up = time.monotonic() + LOCK_GIVE_UP
         told = False
         while True:
             try:
-                with self.conn:  # one transaction: committed, or rolled back on any error
-                    self.conn.execute("BEGIN IMMEDIATE")
-                    cur = self.conn.execute(sql, values)
-                return int(cur.lastrowid)
-            except sqlite3.OperationalError as exc:
-                locked = "locked" in str(exc) or "busy" in str(exc)
-                if not locked or time.monotonic() > give_up:
-                    raise StoreError(
-                        f"cannot write the run to {self.path}: {exc} (its trajectory is kept in {trajectory})"
-                    ) from None
+                with self.engine.begin() as conn:  # committed, or rolled back on any error
+                    return fn(conn)
+            except sa_exc.OperationalError as exc:
+                passing = _locked(exc) or not self.is_sqlite
+                if not passing or time.monotonic() > give_up:
+                    raise StoreError(f"cannot write {what} to {self.label}: {_reason(exc)}") from None
                 if not told:
+                    why = (
+                        "is locked by another process"
+                        if self.is_sqlite
+                        else f"cannot be reached ({_reason(exc)})"
+                    )
                     print(
-                        f"store: {self.path} is locked by another process; waiting to store the run "
+                        f"store: {self.label} {why}; waiting to store {what.split(' (')[0]} "
                         f"(up to {LOCK_GIVE_UP:g} s)",
                         file=sys.stderr,
                     )
                     told = True
                 time.sleep(min(1.0, LOCK_TIMEOUT))
+            except sa_exc.SQLAlchemyError as exc:
+                raise StoreError(f"cannot write {what} to {self.label}: {_reason(exc)}") from None
+
+    def put_oracles(self, rows: list[dict[str, Any]]) -> None:
+        """Insert or replace rows of the ``oracles`` table (keyed by :data:`ORACLE_KEY`), in one transaction."""
+        if not rows:
+            return
+        if self.is_sqlite:
+            from sqlalchemy.dialects.sqlite import insert as upsert
+        else:
+            from sqlalchemy.dialects.postgresql import insert as upsert
+        stmt = upsert(ORACLES)
+        names = [n for n, _, _ in ORACLE_COLUMNS]
+        stmt = stmt.on_conflict_do_update(
+            index_elements=list(ORACLE_KEY), set_={n: stmt.excluded[n] for n in names if n not in ORACLE_KEY}
+        )
+        clean = [{n: r.get(n) for n in names} for r in rows]
+        self._write(lambda conn: conn.execute(stmt, clean), "the oracles")
+        self.tables.add("oracles")
 
     # ------------------------------------------------------------------ reading
+    def _read(self, sql: str, params: Mapping[str, Any] | None = None, expanding: str = "") -> list[dict]:
+        query = text(sql)
+        if expanding:
+            query = query.bindparams(bindparam(expanding, expanding=True))
+        try:
+            with self.engine.connect() as conn:
+                return [dict(r) for r in conn.execute(query, dict(params or {})).mappings()]
+        except sa_exc.SQLAlchemyError as exc:
+            raise self._fail(exc, "read") from None
+
     def runs(self, evaluation: str | None = None, ids: Iterable[int] | None = None) -> list[dict[str, Any]]:
         """Rows as dicts (JSON columns parsed), oldest first; optionally one evaluation's or some ids."""
-        sql, args = "SELECT * FROM runs", []
         if evaluation is not None:
-            sql, args = sql + " WHERE evaluation = ?", [evaluation]
+            rows = self._read("SELECT * FROM runs WHERE evaluation = :e ORDER BY id", {"e": evaluation})
         elif ids is not None:
-            ids = list(ids)
-            sql, args = sql + f" WHERE id IN ({', '.join('?' * len(ids))})", ids
-        try:
-            rows = self.conn.execute(sql + " ORDER BY id", args).fetchall()
-        except sqlite3.OperationalError as exc:
-            raise StoreError(f"cannot read {self.path}: {exc}") from None
-        out = []
-        for r in rows:
-            d = dict(r)
+            rows = self._read("SELECT * FROM runs WHERE id IN :ids ORDER BY id", {"ids": list(ids)}, "ids")
+        else:
+            rows = self._read("SELECT * FROM runs ORDER BY id")
+        for d in rows:
             for key in JSON_COLUMNS:
                 d[key] = json.loads(d[key]) if d.get(key) else {}
-            out.append(d)
-        return out
+        return rows
+
+    def oracle_rows(self, key_hashes: Iterable[str] | None = None) -> list[dict[str, Any]]:
+        """Rows of the ``oracles`` table (all, or those of ``key_hashes``), oldest first."""
+        if "oracles" not in self.tables:
+            return []
+        order = " ORDER BY created, " + ", ".join(ORACLE_KEY)
+        if key_hashes is None:
+            return self._read("SELECT * FROM oracles" + order)
+        keys = list(key_hashes)
+        if not keys:
+            return []
+        return self._read("SELECT * FROM oracles WHERE key_hash IN :keys" + order, {"keys": keys}, "keys")
 
     def trajectory(self, run: Mapping[str, Any]) -> dict[str, np.ndarray]:
         """The saved trajectory of a run (a row of :meth:`runs`); empty if it has none."""
         rel = run.get("trajectory")
         if not rel:
             return {}
-        path = self.path.parent / rel
+        path = self.trajectory_base / rel
         try:
             with np.load(path) as data:
                 return {k: data[k] for k in data.files}
         except (OSError, ValueError) as exc:
-            raise StoreError(f"cannot read the trajectory of run {run.get('id')} ({path}): {exc}") from None
+            where = "" if self.is_sqlite else f"; it was written on {run.get('host')} (see --trajectory-dir)"
+            raise StoreError(
+                f"cannot read the trajectory of run {run.get('id')} ({path}): {exc}{where}"
+            ) from None
 
     def close(self) -> None:
-        self.conn.close()
+        self.engine.dispose()
 
     def __enter__(self) -> Store:
         return self

@@ -605,8 +605,11 @@ def test_database_from_an_older_schema_is_migrated(tmp_path, capsys, monkeypatch
         "1",
     )
     assert code == 0, err
-    monkeypatch.setattr(store_mod, "SCHEMA_VERSION", 2)
-    monkeypatch.setattr(store_mod, "MIGRATIONS", {1: ("ALTER TABLE runs ADD COLUMN note TEXT",)})
+    old = store_mod.SCHEMA_VERSION
+    monkeypatch.setattr(store_mod, "SCHEMA_VERSION", old + 1)
+    monkeypatch.setattr(
+        store_mod, "MIGRATIONS", {**store_mod.MIGRATIONS, old: ("ALTER TABLE runs ADD COLUMN note TEXT",)}
+    )
     code, _, err = run(
         capsys,
         *base(tmp_path),
@@ -621,9 +624,9 @@ def test_database_from_an_older_schema_is_migrated(tmp_path, capsys, monkeypatch
         "1",
     )
     assert code == 0, err
-    assert (tmp_path / "lb.sqlite.bak-v1").exists()
+    assert (tmp_path / f"lb.sqlite.bak-v{old}").exists()
     with Store(db, create=False) as s:
-        assert s.version == 2
+        assert s.version == old + 1
         got = s.runs()
     assert [r["scenario"] for r in got] == ["sine", "square"] and got[0]["note"] is None
 
