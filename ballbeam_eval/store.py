@@ -221,12 +221,13 @@ class Location:
         try:
             url = make_url(spec)
         except sa_exc.ArgumentError:
-            raise StoreError(f"--db {spec!r} is not a database URL") from None
+            raise StoreError("--db: not a database URL (give sqlite:///PATH or postgresql://...)") from None
         backend = url.get_backend_name()
+        shown = url.render_as_string(hide_password=True)
         if backend == "sqlite":
             if not url.database or url.database == ":memory:":
                 raise StoreError(
-                    f"--db {spec}: give the SQLite file, e.g. sqlite:///results/leaderboard.sqlite"
+                    f"--db {shown}: give the SQLite file, e.g. sqlite:///results/leaderboard.sqlite"
                 )
             path = Path(url.database)
             return cls(path, None, str(path), path.parent, path.stem)
@@ -234,10 +235,10 @@ class Location:
             if url.drivername in ("postgresql", "postgres"):
                 url = url.set(drivername="postgresql+psycopg")  # psycopg 3 (SQLAlchemy's default is psycopg2)
             if not url.database:
-                raise StoreError(f"--db {spec}: name the database, e.g. postgresql://HOST/ballbeam")
+                raise StoreError(f"--db {shown}: name the database, e.g. postgresql://HOST/ballbeam")
             return cls(None, url, url.render_as_string(hide_password=True), Path("results"), url.database)
         raise StoreError(
-            f"--db {url.render_as_string(hide_password=True)}: unsupported database {backend!r}; "
+            f"--db {shown}: unsupported database {backend!r}; "
             "give an SQLite path, sqlite:///PATH or postgresql://USER@HOST/NAME"
         )
 
