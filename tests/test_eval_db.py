@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pytest
 from sqlalchemy import create_engine, insert, inspect
+from sqlalchemy.exc import OperationalError
 from sqlalchemy.pool import NullPool
 
 from ballbeam_eval import cli as evaluate
@@ -186,3 +187,61 @@ def test_sqlite_urls_are_the_same_file(tmp_path):
     path = tmp_path / "lb.sqlite"
     Store(f"sqlite:///{path}").close()
     assert path.exists() and Store(path, create=False).version == store_mod.SCHEMA_VERSION
+
+
+def test_a_read_only_database_user_reads_the_leaderboard_and_cannot_evaluate(
+    pg_server, tmp_path, capsys, monkeypatch
+):
+    import psycopg
+
+    url = pg_server.database()
+    with Store(url) as s:
+        s.add_run(_record("r1"))
+    role = "viewer_" + url.rsplit("/", 1)[1]  # roles belong to the server: one per test database
+    with psycopg.connect(url, autocommit=True) as conn:
+        conn.execute(f"CREATE ROLE {role} LOGIN PASSWORD 'look'")
+        conn.execute(f"GRANT SELECT ON ALL TABLES IN SCHEMA public TO {role}")
+    viewer = url.replace(f"{pg_server.user}:{pg_server.password}@", f"{role}:look@")
+    monkeypatch.chdir(tmp_path)
+    assert evaluate.main(["leaderboard", "--db", viewer]) == 0
+    assert "| a |" in capsys.readouterr().out
+    code = evaluate.main(["--db", viewer, "--no-progress", "--no-plots", "--no-oracle", "--agents", LQR,
+                          "--scenarios", "sine", "--duration", "1", "--jobs", "1"])  # fmt: skip
+    err = capsys.readouterr().err
+    assert code == 2 and "may not insert" in err and "look" not in err
+
+
+def test_a_retried_insert_whose_first_attempt_committed_is_stored_once(tmp_path, monkeypatch):
+    """The connection drops after the commit (the answer is lost): the retry finds the row."""
+    store = Store(tmp_path / "lb.sqlite")
+    real_begin, calls = store.engine.begin, []
+
+    class LostAnswer:
+        def __init__(self):
+            self.ctx = real_begin()
+
+        def __enter__(self):
+            return self.ctx.__enter__()
+
+        def __exit__(self, *exc):
+            self.ctx.__exit__(*exc)  # commits
+            calls.append(1)
+            if len(calls) == 1:
+                raise OperationalError("COMMIT", {}, sqlite3.OperationalError("database is locked"))
+
+    monkeypatch.setattr(store_mod, "LOCK_TIMEOUT", 0.01)
+    monkeypatch.setattr(store.engine, "begin", LostAnswer)
+    row = store.add_run(_record("u1"))
+    monkeypatch.undo()
+    assert len(calls) == 2 and [r["id"] for r in store.runs()] == [row]
+    store.close()
+
+
+def _record(uid: str) -> dict:
+    return {
+        "uid": uid, "evaluation": "e", "created": "now", "agent": "a", "agent_kind": "preset", "agent_config": {},
+        "agent_hash": "h", "scenario": "s", "scenario_config": {}, "scenario_hash": "h", "seed": 0, "backend": "sim",
+        "backend_options": {}, "safety_filter": 1, "status": "completed", "stop_reason": None, "tracking": 1.0,
+        "energy": 1.0, "safety": 0.0, "total": 2.0, "duration": 1.0, "sim_time": 1.0, "steps": 100,
+        "wall_time": 0.1, "package_version": "0", "git_commit": None, "extra": {},
+    }  # fmt: skip
