@@ -47,6 +47,8 @@ __all__ = [
     "LearnedAgent",
     "load",
     "make_base_agent",
+    "load_sb3_zip",
+    "zip_algo",
     "ModelFileError",
     "ALGOS",
     "RUN_FILE",
@@ -165,7 +167,7 @@ class LearnedAgent(Agent):
 
 
 # ---------------------------------------------------------------------------- loading
-def _zip_algo(path: Path) -> str | None:
+def zip_algo(path: Path) -> str | None:
     """The algorithm that wrote an SB3 model zip, from its policy class's module (read as JSON text,
     never unpickled)."""
     try:
@@ -209,7 +211,7 @@ def _resolve(path: Path) -> tuple[Path, Path, bool]:
     raise ModelFileError(f"no such model file or run folder: {path}")
 
 
-def _load_sb3_zip(path: Path, algo: str, device: str) -> Any:
+def load_sb3_zip(path: Path, algo: str, device: str) -> Any:
     """A stable-baselines3 zip through SB3's own ``load``: this unpickles; trusted files only."""
     from stable_baselines3 import PPO, SAC, TD3
 
@@ -246,7 +248,7 @@ def _policy(target: Path, safe: bool, record: RunRecord, asked: str | None, trus
                 f"gives {record.interface.action_bound}"
             )
     else:
-        found = _zip_algo(target)
+        found = zip_algo(target)
         if not trusted:
             raise ModelFileError(UNSAFE_ZIP.format(path=target))
     if found is not None and found != record.algo:
@@ -259,7 +261,7 @@ def _policy(target: Path, safe: bool, record: RunRecord, asked: str | None, trus
             f"{target} holds a {found.upper()} model, not {asked.upper()} as asked (use {found}:PATH)"
         )
     if not safe:
-        policy = _load_sb3_zip(target, found, device)
+        policy = load_sb3_zip(target, found, device)
         size = policy.observation_space.shape[0]
     if size != record.interface.size:
         d = record.data["interface"]

@@ -52,6 +52,7 @@ __all__ = [
     "load_policy",
     "restore_model",
     "UNSAFE_ZIP",
+    "torch_activations",
 ]
 
 FORMAT = "ballbeam-model"
@@ -87,7 +88,8 @@ UNSAFE_ZIP = (
 )
 
 
-def _torch_activations() -> dict[str, Any]:
+def torch_activations() -> dict[str, Any]:
+    """The torch module of each name in :data:`ACTIVATIONS`."""
     import torch.nn as nn
 
     return {
@@ -224,7 +226,7 @@ def read_model_record(folder: Path) -> ModelRecord:
 
 # ---------------------------------------------------------------------------- saving
 def _plain_policy_kwargs(model: Any) -> dict[str, Any]:
-    names = {cls: name for name, cls in _torch_activations().items()}
+    names = {cls: name for name, cls in torch_activations().items()}
     kwargs = dict(model.policy_kwargs)
     if "activation_fn" in kwargs:
         fn = kwargs["activation_fn"]
@@ -325,7 +327,7 @@ def build_policy(record: ModelRecord, device: str = "cpu") -> Any:
     cls = _algo_class(record.algo).policy_aliases["MlpPolicy"]
     kwargs = dict(record.policy_kwargs)
     if "activation_fn" in kwargs:
-        kwargs["activation_fn"] = _torch_activations()[kwargs["activation_fn"]]
+        kwargs["activation_fn"] = torch_activations()[kwargs["activation_fn"]]
     obs_space = spaces.Box(-np.inf, np.inf, shape=(record.observation_size,), dtype=np.float32)
     b = record.action_bound
     act_space = spaces.Box(-b, b, shape=(1,), dtype=np.float32)

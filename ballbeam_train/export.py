@@ -20,7 +20,7 @@ import shutil
 import sys
 from pathlib import Path
 
-from agents.learned import MODEL_FILE, NORM_FILE, RUN_FILE, _load_sb3_zip, _zip_algo
+from agents.learned import MODEL_FILE, NORM_FILE, RUN_FILE, load_sb3_zip, zip_algo
 from agents.model_file import MODEL_JSON, MODEL_PT, UNSAFE_ZIP, save_model
 from agents.run_record import ModelFileError, read_json
 
@@ -35,10 +35,10 @@ def _copy_model(src: Path, dest: Path, trust: bool) -> None:
     zip_path = src / MODEL_FILE
     if not trust:
         raise ModelFileError(UNSAFE_ZIP.format(path=zip_path))
-    algo = _zip_algo(zip_path)
+    algo = zip_algo(zip_path)
     if algo is None:
         raise ModelFileError(f"{zip_path}: cannot tell which algorithm wrote it")
-    save_model(_load_sb3_zip(zip_path, algo, "cpu"), dest)
+    save_model(load_sb3_zip(zip_path, algo, "cpu"), dest)
 
 
 def export_run(

@@ -238,11 +238,11 @@ def _clear_run(out: Path) -> None:
 
 
 def _policy_kwargs(cfg: TrainConfig) -> dict[str, Any]:
-    from agents.model_file import _torch_activations
+    from agents.model_file import torch_activations
 
     pk = {k: (dict(v) if isinstance(v, dict) else v) for k, v in cfg.policy_kwargs.items()}
     if "activation_fn" in pk:
-        pk["activation_fn"] = _torch_activations()[pk["activation_fn"]]
+        pk["activation_fn"] = torch_activations()[pk["activation_fn"]]
     return pk
 
 
