@@ -83,6 +83,7 @@ __all__ = [
 SCHEMA_VERSION = 2
 LOCK_TIMEOUT = 10.0  # s to wait for another writer (or a server) before saying the database is locked
 LOCK_GIVE_UP = 600.0  # s a finished run waits (retrying) for a lock or the server before its row is given up
+STALE_TMP_AGE = 3600.0  # s after which a trajectory's temporary file is garbage from a killed writer
 PG_LOCK_KEY = 0x0BA11BEA  # PostgreSQL advisory lock held while the schema is created or migrated
 
 # (name, SQL type, meaning): the columns of table runs
@@ -521,6 +522,7 @@ class Store:
                 what = "the trajectories' folder"
                 self.runs_dir.mkdir(parents=True, exist_ok=True)
                 _probe_folder(self.runs_dir)
+                self.remove_stale_tmp()
         except OSError as exc:
             raise StoreError(
                 f"cannot store runs in {self.label}: {what} is not writable ({exc.strerror or exc}); "
@@ -592,6 +594,21 @@ class Store:
                 os.unlink(tmp)
             raise
         return os.path.relpath(target, self.trajectory_base)
+
+    def remove_stale_tmp(self, age: float = STALE_TMP_AGE) -> list[Path]:
+        """Remove ``*.npz.tmp`` files older than ``age`` seconds from the trajectories' folder:
+        left by a process killed while writing one (SIGKILL, out of memory), which could not
+        clean up. A writer holds its file for the time of one ``savez``, far less than ``age``."""
+        removed = []
+        now = time.time()
+        for tmp in self.runs_dir.glob("*.npz.tmp") if self.runs_dir.is_dir() else ():
+            try:
+                if now - tmp.stat().st_mtime > age:
+                    tmp.unlink()
+                    removed.append(tmp)
+            except OSError:  # gone meanwhile, or not ours to remove
+                pass
+        return removed
 
     def _write(self, fn: Callable[[Connection], Any], what: str) -> Any:
         """Run ``fn`` in its own transaction; while another process holds the lock (SQLite) or the

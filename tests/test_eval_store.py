@@ -135,3 +135,15 @@ def test_add_run_removes_its_npz_tmp_on_interrupt(tmp_path, monkeypatch):
         store.add_run(record(), {"t": np.zeros(3)})
     assert not list((tmp_path / "lb_runs").glob("*.tmp")) and store.runs() == []
     store.close()
+
+
+def test_stale_npz_tmp_from_a_killed_writer_is_removed_before_the_runs(tmp_path):
+    store = Store(tmp_path / "lb.sqlite")
+    store.runs_dir.mkdir()
+    old, fresh = store.runs_dir / "a.npz.tmp", store.runs_dir / "b.npz.tmp"
+    old.write_bytes(b"x")
+    fresh.write_bytes(b"x")
+    os.utime(old, (time.time() - 2 * store_mod.STALE_TMP_AGE,) * 2)
+    store.check_writable(trajectories=True)
+    assert not old.exists() and fresh.exists()  # a fresh one may be another writer's
+    store.close()
