@@ -223,6 +223,7 @@ def test_a_signal_during_a_sim_run_stores_it_as_interrupted(tmp_path, capsys, na
     assert signal.getsignal(signal.SIGTERM) is not evaluate._on_sigterm  # restored
 
 
+@pytest.mark.realtime  # the emulator in real time; the default suite's rig case: test_rig_evaluate.py's fake card
 @pytest.mark.parametrize("name", ["sigint", "sigterm"])
 @pytest.mark.filterwarnings("ignore:the env's limits.u_max")
 def test_a_signal_during_a_rig_run_writes_0V_keeps_the_log_and_stores_interrupted(
