@@ -15,6 +15,7 @@ import contextlib
 import io
 import math
 import tempfile
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -64,12 +65,18 @@ def _expected_voltage(action) -> float | None:
     return u if math.isfinite(u) else None
 
 
+def _array(value: float, dtype: str, shape: tuple[int, ...]) -> np.ndarray:
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # NaN cast to an integer dtype
+        return np.full(shape, value).astype(dtype)
+
+
 actions = st.one_of(
     scalars,
     st.lists(st.one_of(st.floats(), st.integers(-5, 5), st.booleans(), st.none()), max_size=3),
     st.lists(st.lists(st.floats(-10, 10), min_size=1, max_size=2), min_size=1, max_size=2),
     st.builds(
-        lambda v, dtype, shape: np.full(shape, v).astype(dtype),
+        lambda v, dtype, shape: _array(v, dtype, shape),
         st.floats(allow_nan=True, allow_infinity=True, width=32),
         st.sampled_from(["float32", "float64", "int64", "bool", "object", "U3"]),
         st.sampled_from([(), (1,), (1, 1), (3,), (0,), (2, 1)]),
