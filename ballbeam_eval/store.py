@@ -237,7 +237,7 @@ class Location:
                 url = url.set(drivername="postgresql+psycopg")  # psycopg 3 (SQLAlchemy's default is psycopg2)
             if not url.database:
                 raise StoreError(f"--db {shown}: name the database, e.g. postgresql://HOST/ballbeam")
-            return cls(None, url, url.render_as_string(hide_password=True), Path("results"), url.database)
+            return cls(None, url, shown, Path("results"), url.database)
         raise StoreError(
             f"--db {shown}: unsupported database {backend!r}; "
             "give an SQLite path, sqlite:///PATH or postgresql://USER@HOST/NAME"

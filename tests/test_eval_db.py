@@ -245,3 +245,20 @@ def _record(uid: str) -> dict:
         "energy": 1.0, "safety": 0.0, "total": 2.0, "duration": 1.0, "sim_time": 1.0, "steps": 100,
         "wall_time": 0.1, "package_version": "0", "git_commit": None, "extra": {},
     }  # fmt: skip
+
+
+def test_the_oracle_cache_works_on_both_back_ends(db, tmp_path, capsys, monkeypatch):
+    """Solved once, stored in the store's oracles table, found again by the next evaluation."""
+    from ballbeam_eval import oracle
+
+    if not oracle.available():
+        pytest.skip("the oracle needs CasADi: pip install 'ballbeam-env[oracle]'")
+    monkeypatch.chdir(tmp_path)
+    argv = ["--db", db, "--no-progress", "--no-plots", "--agents", LQR, "--scenarios", "sine", "--duration", "1",
+            "--jobs", "1"]  # fmt: skip
+    assert evaluate.main(argv) == 0 and evaluate.main(argv) == 0
+    out = capsys.readouterr().out
+    assert out.count("| oracle (limit) |") == 2
+    with Store(db, readonly=True) as s:
+        (row,) = s.oracle_rows()
+        assert row["status"] == "solved" and len(s.runs()) == 2
