@@ -312,6 +312,7 @@ class Store:
             self._check_file(create)
         try:
             self.engine = self._engine()
+            self.reader = self.engine.execution_options(ballbeam_read=True)
         except ImportError as exc:
             raise StoreError(
                 f"cannot use {self.label}: {exc}; install the PostgreSQL driver: pip install 'psycopg[binary]'"
@@ -368,10 +369,15 @@ class Store:
             return sqlite3.connect(path, timeout=LOCK_TIMEOUT, isolation_level=None, check_same_thread=False)
 
         engine = create_engine("sqlite://", creator=connect, poolclass=NullPool)
+
         # SQLAlchemy's documented recipe: the driver does not begin, we do; IMMEDIATE takes the
         # write lock at the start (after LOCK_TIMEOUT: "database is locked")
-        begin = "BEGIN" if readonly else "BEGIN IMMEDIATE"
-        event.listen(engine, "begin", lambda conn: conn.exec_driver_sql(begin))
+        # (reads, through self.reader, begin DEFERRED: they wait for no other writer)
+        def begin(conn: Connection) -> None:
+            reading = readonly or conn.get_execution_options().get("ballbeam_read", False)
+            conn.exec_driver_sql("BEGIN" if reading else "BEGIN IMMEDIATE")
+
+        event.listen(engine, "begin", begin)
         return engine
 
     # ------------------------------------------------------------------ schema
@@ -494,7 +500,7 @@ class Store:
 
     @property
     def version(self) -> int:
-        with self.engine.connect() as conn:
+        with self.reader.connect() as conn:
             return self._version(conn)[0]
 
     def check_writable(self, trajectories: bool = True) -> None:
@@ -663,7 +669,7 @@ class Store:
         if expanding:
             query = query.bindparams(bindparam(expanding, expanding=True))
         try:
-            with self.engine.connect() as conn:
+            with self.reader.connect() as conn:
                 return [dict(r) for r in conn.execute(query, dict(params or {})).mappings()]
         except sa_exc.SQLAlchemyError as exc:
             raise self._fail(exc, "read") from None

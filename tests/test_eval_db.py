@@ -262,3 +262,18 @@ def test_the_oracle_cache_works_on_both_back_ends(db, tmp_path, capsys, monkeypa
     with Store(db, readonly=True) as s:
         (row,) = s.oracle_rows()
         assert row["status"] == "solved" and len(s.runs()) == 2
+
+
+def test_reading_waits_for_no_writer_on_sqlite(tmp_path, monkeypatch):
+    """While another process holds the write lock, reads (the leaderboard, an evaluation's read-back) go on."""
+    monkeypatch.setattr(store_mod, "LOCK_TIMEOUT", 0.2)
+    db = tmp_path / "lb.sqlite"
+    with Store(db) as s:
+        s.add_run(_record("a"))
+        holder = sqlite3.connect(db, isolation_level=None)
+        holder.execute("BEGIN IMMEDIATE")
+        try:
+            assert [r["uid"] for r in s.runs()] == ["a"] and s.version == store_mod.SCHEMA_VERSION
+        finally:
+            holder.execute("ROLLBACK")
+            holder.close()
