@@ -24,7 +24,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ballbeam_env.config import EnvConfig, ObservationSpec
-from ballbeam_env.params import PlantParams, ScoreParams
+from ballbeam_env.params import EKFParams, HardwareParams, PlantParams, ScoreParams
 
 __all__ = [
     "Agent",
@@ -45,11 +45,17 @@ class AgentContext:
     u_max: float = 10.0  # input saturation, V
     weights: ScoreParams = ScoreParams()
     duration: float = 90.0  # episode horizon, s
+    ekf: EKFParams = EKFParams()  # the env's EKF tuning (the safety filter replicates its covariance)
+    plant_model: str = "ideal"  # the env's plant: "ideal" (eq. 1) or "friction" (eqs. 17-18)
+    hardware: HardwareParams = HardwareParams()  # the env's sensor noise, encoder and input delay
 
     @classmethod
     def from_env_config(cls, cfg: EnvConfig) -> AgentContext:
         """The context matching an env's configuration (``env.unwrapped.config``)."""
-        return cls(cfg.plant_params, cfg.observation, cfg.dt, cfg.limits.u_max, cfg.weights, cfg.duration)
+        return cls(
+            cfg.plant_params, cfg.observation, cfg.dt, cfg.limits.u_max, cfg.weights, cfg.duration,
+            cfg.ekf, cfg.plant, cfg.hardware,
+        )  # fmt: skip
 
 
 class Agent:

@@ -61,7 +61,9 @@ __all__ = [
     "barrier_terms",
     "centripetal_bound",
     "position_cascade",
+    "row_margins",
     "safe_interval",
+    "start_set_margin",
     "worse_chain",
     "SCALAR",
     "ARRAY",
@@ -243,3 +245,78 @@ def position_cascade(x: NDArray, p, cfg) -> tuple[NDArray, NDArray, NDArray, NDA
     t = barrier_terms(Constants.build(p, cfg, 1.0), x[..., 0], x[..., 1], x[..., 2], x[..., 3], ARRAY)
     h, p1, p2, p3, a, b = (np.stack(np.broadcast_arrays(t[i], t[i + 6]), axis=-1) for i in range(6))
     return h, p1, p2, p3, np.stack([a, b], axis=-1)
+
+
+def row_margins(k: Constants, x: NDArray, S: NDArray) -> NDArray:
+    """Margins ``m`` such that ``A_u(x') u + B(x') >= A_u(x) u + B(x) - m`` for every ``x'`` in
+    ``x + E(S)`` and ``|u| <= u_max``: shape (n, 6), for the rows upper wall, lower wall, servo
+    rate (``s = +1, -1``), servo angle (``s = +1, -1``) of :func:`barrier_terms`.
+
+    ``x`` has shape (n, 4), ``S`` (n, 4, 4) (the ellipsoid ``{d : d' S^-1 d <= 1}``). The wall
+    rows are affine in ``z`` and ``dz`` and smooth in ``theta, dtheta``: ``B = -/+ (G(theta, dtheta)
+    + g_v dz + g_z z) + const`` with ``G = a sin(theta)(q3 - dtheta^2) + a cos(theta) dtheta (q4 - 1/tau)``,
+    ``q4 = l1 + l2 + l3 + l4``, ``q3 = l1 l2 + l3 (l1 + l2) + l4 (l1 + l2 + l3)``,
+    ``g_v = l3 l1 l2 + l4 (l1 l2 + l3 (l1 + l2))``, ``g_z = l1 l2 l3 l4``. The margin is the exact
+    support of the linear part, ``sqrt(g' S g)``, plus the second-order remainder of ``G`` over the
+    box that holds the ellipsoid (half-widths ``sigma_i = sqrt(S_ii)``), plus
+    ``u_max a K / tau sigma_theta`` for the input gain ``a K cos(theta) / tau``. The servo rows are
+    affine in the state: their margin is the support alone.
+    """
+    (_, l1, c1, c0, l3, l4, _, _, a, K, tau, k_tau, _, rate_gain, _, m_sum, m_prod, u_max, _, _) = k  # fmt: skip
+    q4 = c1 + l3 + l4
+    q3 = c0 + l3 * c1 + l4 * (c1 + l3)
+    g_v = l3 * c0 + l4 * (c0 + l3 * c1)
+    g_z = l3 * l4 * c0
+    th, w = x[:, 2], x[:, 3]
+    sn, cs = np.sin(th), np.cos(th)
+    q = q4 - 1.0 / tau
+    g = np.stack(
+        [
+            np.full_like(th, g_z),
+            np.full_like(th, g_v),
+            a * cs * (q3 - w * w) - a * sn * w * q,
+            -2.0 * a * sn * w + a * cs * q,
+        ],
+        axis=-1,
+    )
+    sig = np.sqrt(np.maximum(np.diagonal(S, axis1=1, axis2=2), 0.0))
+    s_t, s_w = sig[:, 2], sig[:, 3]
+    w_b = np.abs(w) + s_w
+    rem = (
+        0.5
+        * a
+        * (
+            (q3 + w_b * w_b + w_b * abs(q)) * s_t * s_t
+            + 2.0 * (2.0 * w_b + abs(q)) * s_t * s_w
+            + 2.0 * s_w * s_w
+        )
+    )
+    wall = (
+        np.sqrt(np.maximum((g[:, None, :] @ S @ g[:, :, None])[:, 0, 0], 0.0))
+        + rem
+        + u_max * a * K / tau * s_t
+    )
+    rate = abs(1.0 / tau - rate_gain) * s_w
+    ga = np.array([0.0, 0.0, -m_prod, 1.0 / tau - m_sum])
+    angle = np.sqrt(np.maximum(S @ ga @ ga, 0.0))
+    return np.stack([wall, wall, rate, rate, angle, angle], axis=-1)
+
+
+def start_set_margin(k: Constants, x0, speed: float, rate: float) -> float:
+    """How far the true start ``x0 = (z, dz, theta, dtheta)`` is inside the documented start set
+    of the filter with the estimation bound (``>= 0``: inside).
+
+    The set: ``h, psi_1, psi_2, psi_3 >= 0`` on both walls, ``|dtheta| <= W``, a non-negative
+    angle cascade (``h_th' + m h_th >= 0`` with ``m = m1 m2 / (m1 + m2)``, both sides), and
+    ``(dz / speed)^2 + (dtheta / rate)^2 <= 1`` (the speeds the filter's first estimate, which has
+    zero rates, may miss). Returns the smallest of these values (the last as
+    ``1 - (dz / speed)^2 - (dtheta / rate)^2``).
+    """
+    z, dz, th, w = (float(v) for v in x0)
+    t = barrier_terms(k, z, dz, th, w, SCALAR)
+    values = [t[i] for i in (0, 1, 2, 3, 6, 7, 8, 9)]  # h, psi1, psi2, psi3 of both walls
+    values.append(k.rate_max - abs(w))
+    m = k.m_prod / k.m_sum
+    values += [m * (k.theta_max - s * th) - s * w for s in (1.0, -1.0)]
+    values.append(1.0 - (dz / speed) ** 2 - (w / rate) ** 2)
+    return min(values)

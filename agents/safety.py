@@ -51,6 +51,7 @@ from agents.base import Agent, AgentContext, _first_flag
 from agents.cbf import centripetal_bound as _centripetal_bound
 from agents.cbf import position_cascade, worse_chain
 from agents.common import check_number, check_vector
+from agents.estimate_bound import ErrorBound
 from ballbeam_env import dynamics
 from ballbeam_env.params import ConfigError
 
@@ -74,6 +75,10 @@ class SafetyConfig:
     rates: tuple[float, float, float, float] = (3.0, 3.0, 10.0, 40.0)  # l1..l4 of the position cascade, 1/s
     theta_rates: tuple[float, float] = (20.0, 20.0)  # m1, m2 of the angle cascade, 1/s
     rate_gain: float = 40.0  # k of the servo-rate barrier, 1/s
+    estimate_bound: bool = True  # margins from the EKF's guaranteed error bound (estimate observation)
+    start_speed: float = 0.1  # V0 of the start set (dz0/V0)^2 + (dtheta0/W0)^2 <= 1, m/s
+    start_rate: float = 2.0  # W0 of the start set, rad/s
+    noise: tuple[float, float] = (0.0, 0.0)  # bounds on the z (m) and theta (rad) measurement errors
 
     def __post_init__(self) -> None:
         o = "safety"
@@ -85,6 +90,11 @@ class SafetyConfig:
             self, "theta_rates", check_vector(o, "theta_rates", self.theta_rates, 2, 0.0, 1e4, lo_open=True)
         )
         check_number(o, "rate_gain", self.rate_gain, 0.0, 1e4, lo_open=True)
+        if not isinstance(self.estimate_bound, bool):
+            raise ConfigError(f"safety.estimate_bound must be true or false, got {self.estimate_bound!r}")
+        check_number(o, "start_speed", self.start_speed, 0.0, 10.0)
+        check_number(o, "start_rate", self.start_rate, 0.0, 100.0)
+        object.__setattr__(self, "noise", check_vector(o, "noise", self.noise, 2, 0.0, 1.0))
 
     @classmethod
     def from_options(cls, options: Mapping[str, Any]) -> SafetyConfig:
@@ -104,11 +114,25 @@ def centripetal_bound(p, cfg: SafetyConfig) -> float:
     return _centripetal_bound(p, cfg.z_max, cfg.rate_max)
 
 
-def _safe_input(k: cbf.Constants, z, dz, th, w, u_nom, ops):
+def _safe_input(k: cbf.Constants, z, dz, th, w, u_nom, ops, margins=None):
     """The filtered voltage and whether every row was met, for floats (``ops`` =
-    :data:`agents.cbf.SCALAR`) or arrays (:data:`agents.cbf.ARRAY`)."""
+    :data:`agents.cbf.SCALAR`) or arrays (:data:`agents.cbf.ARRAY`); ``margins`` (6 floats or
+    arrays, :func:`agents.cbf.row_margins`) tighten the rows."""
     t = cbf.barrier_terms(k, z, dz, th, w, ops)
-    lo, hi, feasible = cbf.safe_interval(t, k.u_max, ops)
+    if margins is None:
+        lo, hi, feasible = cbf.safe_interval(t, k.u_max, ops)
+        return cbf.clip_to(u_nom, lo, hi, ops), feasible
+    tight = list(t)
+    for j, m in zip((5, 11, 13, 15, 17, 19), margins, strict=True):
+        tight[j] = t[j] - m
+    lo, hi, feasible = cbf.safe_interval(tight, k.u_max, ops)
+    if not ops.logical_not(feasible).any() if ops is cbf.ARRAY else feasible:
+        return cbf.clip_to(u_nom, lo, hi, ops), feasible
+    # Where the tightened rows cannot be met (outside the certified set), the rows at the
+    # corrected estimate without margins, as the filter does with the true state.
+    lo0, hi0, _ = cbf.safe_interval(t, k.u_max, ops)
+    lo = ops.where(feasible, lo, lo0)
+    hi = ops.where(feasible, hi, hi0)
     return cbf.clip_to(u_nom, lo, hi, ops), feasible
 
 
@@ -151,7 +175,19 @@ class SafetyFilter(Agent):
         self.name = getattr(agent, "name", type(agent).__name__)
         self._who = f"{self.name} (nominal action, safety filter)"
         self._plant = ctx.plant
-        self._k = cbf.Constants.build(ctx.plant, self.config, ctx.u_max)
+        # Friction (eqs. 17-18) is a ball acceleration of either sign up to mu a |cos(theta)|.
+        F = max(ctx.plant.mu_s, ctx.plant.mu_r) * ctx.plant.gain if ctx.plant_model == "friction" else 0.0
+        self._k = cbf.Constants.build(ctx.plant, self.config, ctx.u_max, F)
+        self._bound = None
+        if self.config.estimate_bound and ctx.obs.kind == "estimate":
+            hw = ctx.hardware
+            q = math.pi / hw.encoder_counts if hw.encoder_counts else 0.0  # half a count, rad
+            cfg = self.config
+            self._bound = ErrorBound(
+                ctx.plant, ctx.ekf, ctx.dt, (cfg.start_speed, cfg.start_rate),
+                (cfg.noise[0], cfg.noise[1] + q), F, hw.input_delay_steps, ctx.u_max,
+            )  # fmt: skip
+        self._i_u, self._i_t = ctx.obs.u_prev, ctx.obs.time
         self._d = ctx.obs.size
         self._forget(0)
         self.reset_stats()
@@ -178,6 +214,8 @@ class SafetyFilter(Agent):
         self._last_x = np.zeros((n, 4)) if n > 1 else None  # a batch
         self._last_u = np.zeros(n) if n > 1 else None
         self._has_last = np.zeros(n, dtype=bool) if n > 1 else None
+        if self._bound is not None:
+            self._bound.resize(n)
 
     def predict(
         self,
@@ -201,7 +239,8 @@ class SafetyFilter(Agent):
         if self._n != n:
             self._forget(n)
         if n == 1:
-            if episode_start is not None and _first_flag(episode_start):
+            restart = episode_start is not None and _first_flag(episode_start)
+            if restart:
                 self._last1 = None
             action, state = self.agent.predict(observation, state, episode_start, deterministic)
             z, dz, th, w = (obs if obs.ndim == 1 else obs[0])[0:4].tolist()
@@ -212,19 +251,48 @@ class SafetyFilter(Agent):
                     check_action(action, None, self._who)  # raises ActionError
             else:
                 u_nom = float(check_action(action, None, self._who, skip=None if known else True)[0])
-            u = self._filter_one(z, dz, th, w, u_nom)
+            margins = None
+            if self._bound is not None and known:
+                row = obs.reshape(1, d)
+                xc, m = self._bounded(row[:, 0:4], row, np.array([restart]))
+                z, dz, th, w = xc[0].tolist()
+                margins = m[0].tolist()
+            elif self._bound is not None:
+                self._bound.started[:] = False  # restarted at the next finite estimate
+            u = self._filter_one(z, dz, th, w, u_nom, margins)
             return np.array([u] if obs.ndim == 1 else [[u]], dtype=np.float32), state
+        restart = np.zeros(n, dtype=bool)
         if episode_start is not None:
             starts = np.asarray(episode_start, bool).reshape(-1)
             if starts.size == n:
-                self._has_last[starts] = False
+                restart = starts.copy()
             elif starts[0]:
-                self._has_last[:] = False
+                restart[:] = True
+            self._has_last[restart] = False
         action, state = self.agent.predict(observation, state, episode_start, deterministic)
         x = obs[:, 0:4].copy()
         known = np.isfinite(x).all(axis=1)
         u_nom = check_action(action, n, self._who, skip=None if known.all() else ~known).copy()
-        return self._filter_batch(x, u_nom), state
+        margins = None
+        if self._bound is not None:
+            self._bound.started[~known] = False  # restarted at the next finite estimate
+            xs = np.where(known[:, None], x, 0.0)
+            xc, m = self._bounded(xs, obs, restart)
+            x = np.where(known[:, None], xc, x)
+            margins = m.T
+        return self._filter_batch(x, u_nom, margins), state
+
+    def _bounded(self, x: NDArray, obs: NDArray, restart: NDArray) -> tuple[NDArray, NDArray]:
+        """Advance the error bound to the estimates ``x`` (n, 4) of ``obs`` (n, d); rows in
+        ``restart``, never started or at time 0 start again. Returns the corrected estimates
+        ``x + c`` and the rows' margins (n, 6)."""
+        b = self._bound
+        start = restart | ~b.started | (obs[:, self._i_t] <= 0.5 * self.context.dt)
+        b.update(x, obs[:, self._i_u], ~start)
+        if start.any():
+            b.start(start, x)
+        xc = x + b.c
+        return xc, cbf.row_margins(self._k, xc, b.S)
 
     # ------------------------------------------------------------------ the filter
     def safe_input(self, x: NDArray, u_nom: float) -> tuple[float, bool]:
@@ -250,7 +318,7 @@ class SafetyFilter(Agent):
             stacklevel=4,
         )
 
-    def _filter_one(self, z: float, dz: float, th: float, w: float, u_nom: float) -> float:
+    def _filter_one(self, z: float, dz: float, th: float, w: float, u_nom: float, margins=None) -> float:
         st = self.stats
         st["steps"] += 1
         isfinite = math.isfinite
@@ -267,7 +335,7 @@ class SafetyFilter(Agent):
             u_nom = -u_max
         elif u_nom > u_max:
             u_nom = u_max
-        u, feasible = _safe_input(self._k, z, dz, th, w, u_nom, cbf.SCALAR)
+        u, feasible = _safe_input(self._k, z, dz, th, w, u_nom, cbf.SCALAR, margins)
         if abs(u - u_nom) > 1e-6:  # (not float32 rounding at a bound the agent already met)
             st["interventions"] += 1
             st["max_correction"] = max(st["max_correction"], abs(u - u_nom))
@@ -276,7 +344,7 @@ class SafetyFilter(Agent):
         self._last1 = (z, dz, th, w, u)
         return u
 
-    def _filter_batch(self, x: NDArray, u_nom: NDArray) -> NDArray:
+    def _filter_batch(self, x: NDArray, u_nom: NDArray, margins: NDArray | None = None) -> NDArray:
         n = x.shape[0]
         st = self.stats
         st["steps"] += n
@@ -296,7 +364,8 @@ class SafetyFilter(Agent):
         if not use.any():
             return out
         xs, un = x[use], u_nom[use]
-        u, feasible = _safe_input(self._k, xs[:, 0], xs[:, 1], xs[:, 2], xs[:, 3], un, cbf.ARRAY)
+        mg = None if margins is None else margins[:, use]
+        u, feasible = _safe_input(self._k, xs[:, 0], xs[:, 1], xs[:, 2], xs[:, 3], un, cbf.ARRAY, mg)
         corr = np.abs(u - un)
         moved = corr > 1e-6
         if moved.any():

@@ -18,6 +18,7 @@ from ballbeam_env.observer import EKF
 from ballbeam_env.params import ConfigError
 from ballbeam_env.reference_grid import ReferenceGrid
 from ballbeam_env.references import Reference, make_reference, reference_is_random
+from ballbeam_env.viability import start_viability
 
 __all__ = ["BallBeamEnv", "make_env"]
 
@@ -98,7 +99,9 @@ class BallBeamEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
     At every step and at reset: ``state`` (true state, absent on a rig), ``time`` (s),
     ``reference`` (z_ref, m), ``voltage`` (the input applied, after saturation, V; 0 at reset),
     ``estimate`` (EKF state), ``measurement`` (``[z, theta]``) and ``safe`` (the sample is inside
-    |z| < 0.19 m and |theta| < 60 deg).
+    |z| < 0.19 m and |theta| < 60 deg). At reset also ``viability``: ``"viable"``, ``"unviable"``
+    (no input within the voltage limit keeps |z| < 0.19 m after 1 s from this start, proved for
+    eq. 1) or ``"undetermined"`` (:func:`ballbeam_env.viability.start_viability`).
 
     ## Arguments
 
@@ -208,7 +211,9 @@ class BallBeamEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
         z_ref = self._fill_obs(x_hat, y, 0.0, x)
         z, th = self._scored(y, x)
         self._e0, safe = self.score.start(z, th, z_ref)
-        return self._obs.copy(), self._info(x_hat, y, z_ref, x, safe)
+        info = self._info(x_hat, y, z_ref, x, safe)
+        info["viability"] = start_viability(x0, cfg.plant_params, cfg.limits, cfg.weights)
+        return self._obs.copy(), info
 
     def step(self, action: Any) -> tuple[NDArray[np.float64], SupportsFloat, bool, bool, dict[str, Any]]:
         if self._k < 0:

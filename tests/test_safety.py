@@ -89,7 +89,8 @@ def test_filter_alone_brings_a_ball_started_outside_back():
 
 # ---------------------------------------------------------------------------- minimal intervention
 def test_safe_nominal_input_passes_unchanged():
-    f = SafetyFilter(ConstantPolicy(0.0), CTX)
+    # Each observation is a start (time 0) at a known state: no estimation margin.
+    f = SafetyFilter(ConstantPolicy(0.0), CTX, estimate_bound=False)
     rng = np.random.default_rng(0)
     for _ in range(200):
         x = rng.uniform([-0.05, -0.05, -0.2, -1.0], [0.05, 0.05, 0.2, 1.0])

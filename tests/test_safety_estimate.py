@@ -1,0 +1,174 @@
+"""The safety filter under estimation error: the EKF's error bound holds, the margins cover it,
+the filter stays safe from moving starts, and starts outside the viable set are named."""
+
+from __future__ import annotations
+
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import ballbeam_env  # noqa: F401
+from agents import cbf
+from agents.base import AgentContext
+from agents.safety import SafetyConfig, SafetyFilter
+from ballbeam_env import dynamics
+from ballbeam_env.viability import start_viability
+
+ISSUE_START = [0.1, 0.05, 0.2, 0.0]  # reached 0.2001 m with the estimate taken as the state
+
+
+class Volts:
+    """A foreign policy: a voltage from a function of the observation."""
+
+    def __init__(self, fn):
+        self.fn = fn
+
+    def predict(self, observation, state=None, episode_start=None, deterministic=True):
+        return np.array([self.fn(np.asarray(observation))], dtype=np.float32), state
+
+
+def run(policy, x0, duration=4.0, observation="estimate", **options):
+    env = gym.make(
+        "BallBeam-v0", reference="constant", level=0.0, x0=x0, duration=duration, observation=observation
+    )
+    ctx = AgentContext.from_env_config(env.unwrapped.config)
+    f = SafetyFilter(policy, ctx, **options)
+    obs, info = env.reset(seed=0)
+    f.reset()
+    rows, done = [], False
+    while not done:
+        a, _ = f.predict(obs)  # (the bound is now that of this observation's estimate)
+        b = f._bound
+        bound = None if b is None else (b.c[0].copy(), b.S[0].copy())
+        rows.append((info["time"], info["state"], info["estimate"], bound))
+        obs, _, term, trunc, info = env.step(a)
+        done = term or trunc
+    return rows, f, env
+
+
+@pytest.mark.parametrize("u", [lambda o: 10.0, lambda o: 10.0 if o[0] >= 0 else -10.0])
+def test_issue_start_stays_inside_with_the_estimate(u):
+    rows, f, _ = run(Volts(u), ISSUE_START)
+    z = max(abs(s[0]) for t, s, _, _ in rows if t > 1.0)
+    assert z < 0.19
+    assert z <= 0.1805  # the 0.18 m wall, up to sampling
+    assert f.stats["infeasible"] == 0  # the certificate held at every step
+
+
+def test_without_the_bound_the_issue_start_passes_0_19():
+    """The test can fail: trusting the estimate as the state lets the ball reach 0.2 m."""
+    rows, _, _ = run(Volts(lambda o: 10.0), ISSUE_START, estimate_bound=False)
+    assert max(abs(s[0]) for t, s, _, _ in rows if t > 1.0) >= 0.19
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_the_error_bound_contains_the_true_error(seed):
+    rng = np.random.default_rng(seed)
+    levels = rng.choice([-10.0, 10.0, 3.0, -5.0], 40)
+    x0 = [0.05 * (seed - 0.5), 0.08 * (1 - 2 * seed), 0.1, 1.0]
+    rows, _, env = run(Volts(lambda o: levels[int(o[-1] / 0.1) % 40]), x0, duration=3.0)
+    k = cbf.Constants.build(env.unwrapped.config.plant_params, SafetyConfig(), 10.0)
+    worst = 0.0
+    for _, state, est, (c, S) in rows:
+        e = state - est - c
+        g = cbf.row_margins(k, (est + c)[None], S[None])  # (the margins are finite)
+        assert np.isfinite(g).all()
+        dirs = list(np.eye(4)) + [np.array([3600.0, 2850.0, 100.0, 6.7]), rng.standard_normal(4)]
+        for d in dirs:
+            support = math.sqrt(max(d @ S @ d, 0.0))
+            worst = max(worst, abs(d @ e) / support if support > 0 else 0.0)
+            assert abs(d @ e) <= support * (1.0 + 1e-9) + 1e-12
+    assert worst > 0.05  # the bound is not vacuous far above the error
+
+
+def test_the_bound_replicates_the_ekf_covariance():
+    env = gym.make("BallBeam-v0", reference="sine", x0=ISSUE_START, duration=1.0)
+    ctx = AgentContext.from_env_config(env.unwrapped.config)
+    f = SafetyFilter(Volts(lambda o: 2.0 * math.sin(o[-1] * 7.0)), ctx)
+    obs, _ = env.reset(seed=0)
+    f.reset()
+    for _ in range(60):
+        a, _ = f.predict(obs)
+        obs, *_ = env.step(a)
+    f.predict(obs)  # the bound advances to this estimate
+    from ballbeam_env.observer import join_covariance
+
+    P = join_covariance([c[0] for c in f._bound.P])
+    np.testing.assert_allclose(P, env.unwrapped.ekf.P, rtol=1e-12, atol=1e-15)
+
+
+def test_margins_cover_every_state_of_the_ellipsoid():
+    rng = np.random.default_rng(3)
+    k = cbf.Constants.build(AgentContext().plant, SafetyConfig(), 10.0)
+    for _ in range(200):
+        x = rng.uniform([-0.18, -0.3, -0.9, -8.0], [0.18, 0.3, 0.9, 8.0])
+        A = rng.standard_normal((4, 4)) * np.array([1e-3, 0.05, 5e-3, 0.5])[:, None]
+        S = A @ A.T
+        m = cbf.row_margins(k, x[None], S[None])[0]
+        t0 = cbf.barrier_terms(k, *x, cbf.SCALAR)
+        L = np.linalg.cholesky(S + 1e-18 * np.eye(4))
+        for _ in range(20):
+            d = rng.standard_normal(4)
+            d = L @ (d / np.linalg.norm(d) * rng.uniform(0.5, 1.0) ** 0.25)
+            t1 = cbf.barrier_terms(k, *(x + d), cbf.SCALAR)
+            for j, (ia, ib) in enumerate(((4, 5), (10, 11), (12, 13), (14, 15), (16, 17), (18, 19))):
+                for u in (-10.0, 0.0, 10.0):
+                    assert t1[ia] * u + t1[ib] >= t0[ia] * u + t0[ib] - m[j] - 1e-9 * (1 + abs(t0[ib]))
+
+
+def test_state_observation_needs_no_margin():
+    """With the true state as observation there is no estimation error: the filter is the exact one."""
+    env = gym.make("BallBeam-v0", observation="state")
+    ctx = AgentContext.from_env_config(env.unwrapped.config)
+    f = SafetyFilter(Volts(lambda o: 10.0), ctx)
+    g = SafetyFilter(Volts(lambda o: 10.0), ctx, estimate_bound=False)
+    assert f._bound is None
+    obs = np.zeros(ctx.obs.size)
+    obs[0:4] = [0.15, 0.1, 0.1, 0.0]
+    assert f.predict(obs)[0] == g.predict(obs)[0]
+
+
+def test_documented_start_set():
+    k = cbf.Constants.build(AgentContext().plant, SafetyConfig(), 10.0)
+    assert cbf.start_set_margin(k, ISSUE_START, 0.1, 2.0) > 0.0
+    assert cbf.start_set_margin(k, [0.0, 0.0, math.radians(-55.0), 0.0], 0.1, 2.0) > 0.0
+    assert cbf.start_set_margin(k, [0.1, 0.2, 0.0, 0.0], 0.1, 2.0) < 0.0  # too fast
+    assert cbf.start_set_margin(k, [0.179, 0.05, 0.0, 0.0], 0.1, 2.0) < 0.0  # psi_1 < 0
+
+
+# ---------------------------------------------------------------------------- viability
+@pytest.mark.parametrize("x0", [[0.15, 0.3, 0.0, 0.0], [-0.1, -0.6, 0.0, 0.0], [0.18, 0.5, 0.3, 0.0]])
+def test_unviable_start_is_named_and_no_input_saves_it(x0):
+    env = gym.make("BallBeam-v0", reference="constant", level=0.0, x0=x0, duration=4.0)
+    _, info = env.reset(seed=0)
+    assert info["viability"] == "unviable"
+    p, dt = env.unwrapped.config.plant_params, 0.01
+    for u_of in (
+        lambda x: -10.0,
+        lambda x: 10.0,
+        lambda x: 0.0,
+        lambda x: -10.0 * np.sign(x[0] + 0.3 * x[1]),
+    ):
+        x, worst = np.array(x0, dtype=float), 0.0
+        for k in range(1, 400):
+            x = dynamics.step(x, u_of(x), dt, p)
+            if abs(x[2]) > math.pi / 2 - 0.01 or abs(x[0]) > 0.25:
+                worst = 1.0
+                break
+            if k * dt > 1.0:
+                worst = max(worst, abs(x[0]))
+        assert worst >= 0.19
+
+
+@pytest.mark.parametrize("x0", [ISSUE_START, [0.0, 0.0, math.radians(-55.0), 0.0], [-0.19, 0.0, 0.0, 0.0]])
+def test_viable_starts_are_named(x0):
+    _, info = gym.make("BallBeam-v0", x0=x0).reset(seed=0)
+    assert info["viability"] == "viable"
+    assert start_viability(x0) == "viable"
+
+
+def test_viability_rejects_bad_input():
+    with pytest.raises(ValueError, match="x0"):
+        start_viability([0.0, math.nan, 0.0, 0.0])
