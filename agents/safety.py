@@ -79,6 +79,7 @@ class SafetyConfig:
     start_speed: float = 0.1  # V0 of the start set (dz0/V0)^2 + (dtheta0/W0)^2 <= 1, m/s
     start_rate: float = 2.0  # W0 of the start set, rad/s
     noise: tuple[float, float] = (0.0, 0.0)  # bounds on the z (m) and theta (rad) measurement errors
+    friction_in_bound: bool = False  # count friction as EKF model error in the bound (conservative)
 
     def __post_init__(self) -> None:
         o = "safety"
@@ -90,8 +91,9 @@ class SafetyConfig:
             self, "theta_rates", check_vector(o, "theta_rates", self.theta_rates, 2, 0.0, 1e4, lo_open=True)
         )
         check_number(o, "rate_gain", self.rate_gain, 0.0, 1e4, lo_open=True)
-        if not isinstance(self.estimate_bound, bool):
-            raise ConfigError(f"safety.estimate_bound must be true or false, got {self.estimate_bound!r}")
+        for name in ("estimate_bound", "friction_in_bound"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"safety.{name} must be true or false, got {getattr(self, name)!r}")
         check_number(o, "start_speed", self.start_speed, 0.0, 10.0)
         check_number(o, "start_rate", self.start_rate, 0.0, 100.0)
         object.__setattr__(self, "noise", check_vector(o, "noise", self.noise, 2, 0.0, 1.0))
@@ -180,12 +182,10 @@ class SafetyFilter(Agent):
         self._k = cbf.Constants.build(ctx.plant, self.config, ctx.u_max, F)
         self._bound = None
         if self.config.estimate_bound and ctx.obs.kind == "estimate":
-            hw = ctx.hardware
-            q = math.pi / hw.encoder_counts if hw.encoder_counts else 0.0  # half a count, rad
             cfg = self.config
             self._bound = ErrorBound(
-                ctx.plant, ctx.ekf, ctx.dt, (cfg.start_speed, cfg.start_rate),
-                (cfg.noise[0], cfg.noise[1] + q), F, hw.input_delay_steps, ctx.u_max,
+                ctx.plant, ctx.ekf, ctx.dt, (cfg.start_speed, cfg.start_rate), cfg.noise,
+                F if cfg.friction_in_bound else 0.0, ctx.hardware.input_delay_steps, ctx.u_max,
             )  # fmt: skip
         self._i_u, self._i_t = ctx.obs.u_prev, ctx.obs.time
         self._d = ctx.obs.size
