@@ -9,22 +9,30 @@ voltage) is :mod:`agents.cbf`; this module applies it to an agent's observations
 
 Guarantee and its assumptions
 -----------------------------
-If (i) the plant is eq. (1) (the frictionless model; the friction of eqs. 17-18 adds a term of
-either sign relative to a wall, which the bound ``D`` does not cover), (ii) the filter's state
-``x`` is the true state, (iii) the input acts continuously (the filter runs every dt = 10 ms
-with a zero-order hold; z_max = 0.18 m leaves 1 cm of the score's 0.19 m for sampling and
-estimation), (iv) the filtered voltage meets every constraint within ``|u| <= u_max`` at all
-times, and (v) ``psi_1, psi_2, psi_3 >= 0``, ``|dtheta| <= W`` and the angle cascade are
-non-negative at the start, then ``|z| <= z_max``, ``|dtheta| <= W`` and ``|theta| <= theta_max``
-for all time (forward invariance of the cascaded safe set). Started outside it, the negative part
-of each ``psi`` decays exponentially (rate ``l4``, then ``l3``, ...) while the constraints are feasible,
-so the state returns to the safe set instead of the filter failing. When the constraints cannot
-all be met within ``|u| <= u_max`` the filter keeps them in the priority order position walls,
-servo rate, servo angle, and records an infeasible step in :attr:`SafetyFilter.stats`.
+With the true state as its input, for the frictionless model (eq. 1), the input acting
+continuously, the constraints feasible within ``|u| <= u_max`` and the cascade non-negative at the
+start, the cascaded safe set ``|z| <= z_max``, ``|dtheta| <= W``, ``|theta| <= theta_max`` is forward
+invariant (:mod:`agents.cbf`). Started outside it, the negative part of each ``psi`` decays
+exponentially while the constraints are feasible, so the state returns instead of the filter
+failing. When the constraints cannot all be met the filter keeps them in the priority order
+position walls, servo rate, servo angle, and counts an infeasible step in
+:attr:`SafetyFilter.stats`.
 
-Assumption (ii) is where the EKF enters: the filter sees the estimate. If the estimate is not
-finite the filter propagates its last finite estimate with the model (``dynamics.step``) and
-filters 0 V against it, with a warning.
+With the EKF estimate as its input (the env's default observation) the filter does not take the
+estimate for the state: :class:`agents.estimate_bound.ErrorBound` replicates the EKF's covariance
+recursion and bounds the error by an ellipsoid ``c + E(S)``, and every row is enforced at
+``x_hat + c`` with the margin :func:`agents.cbf.row_margins` that covers the whole ellipsoid, so it
+holds at the true state. The guarantee above then holds for the true state when, in addition, the
+plant and the EKF are those of the filter's context, the measurement errors stay within the
+``noise`` bounds (exact measurements by default), and the true start is in the documented start
+set (:func:`agents.cbf.start_set_margin`: the cascade non-negative and
+``(dz_0 / V0)^2 + (dtheta_0 / W0)^2 <= 1``). Where the tightened rows cannot be met, the filter
+scales the margins down to the largest fraction it can meet and counts the step as infeasible. Not covered:
+the zero-order hold (the 1 cm between 0.18 m and 0.19 m absorbs it), input delay, unbounded noise,
+friction unless ``friction_in_bound``, mismatched parameters (``docs/agents.md``).
+
+If the estimate is not finite the filter propagates its last finite estimate with the model
+(``dynamics.step``) and filters 0 V against it, with a warning.
 
 Bad actions
 -----------
@@ -119,22 +127,34 @@ def centripetal_bound(p, cfg: SafetyConfig) -> float:
 def _safe_input(k: cbf.Constants, z, dz, th, w, u_nom, ops, margins=None):
     """The filtered voltage and whether every row was met, for floats (``ops`` =
     :data:`agents.cbf.SCALAR`) or arrays (:data:`agents.cbf.ARRAY`); ``margins`` (6 floats or
-    arrays, :func:`agents.cbf.row_margins`) tighten the rows."""
+    arrays, :func:`agents.cbf.row_margins`) tighten the rows.
+
+    Where the rows tightened by the whole margins cannot be met, the margins are scaled by the
+    largest fraction (to 1/256, by bisection) for which they can, so the input stays as robust as
+    the voltage limit allows; ``feasible`` is then False.
+    """
     t = cbf.barrier_terms(k, z, dz, th, w, ops)
     if margins is None:
         lo, hi, feasible = cbf.safe_interval(t, k.u_max, ops)
         return cbf.clip_to(u_nom, lo, hi, ops), feasible
-    tight = list(t)
-    for j, m in zip((5, 11, 13, 15, 17, 19), margins, strict=True):
-        tight[j] = t[j] - m
-    lo, hi, feasible = cbf.safe_interval(tight, k.u_max, ops)
-    if not ops.logical_not(feasible).any() if ops is cbf.ARRAY else feasible:
+
+    def tightened(frac):
+        rows = list(t)
+        for j, m in zip((5, 11, 13, 15, 17, 19), margins, strict=True):
+            rows[j] = t[j] - frac * m
+        return cbf.safe_interval(rows, k.u_max, ops)
+
+    lo, hi, feasible = tightened(1.0)
+    if bool(feasible.all()) if ops is cbf.ARRAY else feasible:
         return cbf.clip_to(u_nom, lo, hi, ops), feasible
-    # Where the tightened rows cannot be met (outside the certified set), the rows at the
-    # corrected estimate without margins, as the filter does with the true state.
-    lo0, hi0, _ = cbf.safe_interval(t, k.u_max, ops)
-    lo = ops.where(feasible, lo, lo0)
-    hi = ops.where(feasible, hi, hi0)
+    good = ops.where(feasible, 1.0, 0.0)  # a fraction known feasible (or 0: the exact rows)
+    bad = ops.where(feasible, 1.0, 1.0)
+    for _ in range(8):
+        mid = 0.5 * (good + bad)
+        ok = tightened(mid)[2]
+        good = ops.where(ok, mid, good)
+        bad = ops.where(ok, bad, mid)
+    lo, hi, _ = tightened(good)
     return cbf.clip_to(u_nom, lo, hi, ops), feasible
 
 
