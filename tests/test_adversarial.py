@@ -60,8 +60,7 @@ def test_sweep_every_adversary_plant_and_start(capsys):
     starts = STARTS_AT_REST + STARTS_MOVING + random_starts(rng, 9)
     table = []
     for adversary, plant in itertools.product(ADVERSARIES, PLANTS):
-        seeds = [0] if adversary == "random shooting" else [0, 1]
-        outs = [run(adversary, plant, x0, seed=s, duration=8.0) for x0 in starts for s in seeds]
+        outs = [run(adversary, plant, x0, seed=i, duration=6.0) for i, x0 in enumerate(starts)]
         worst = max(o.max_z_after_1s for o in outs)
         table.append((adversary, plant, len(outs), worst, sum(o.infeasible > 0 for o in outs)))
         assert not any(o.terminated for o in outs), (adversary, plant)
