@@ -21,8 +21,19 @@ HW = {
     "plant": "friction",
     "plant_params": {"mu_s": 0.15, "mu_r": 0.10},
     "hardware": {"z_std": 0.001, "z_std_servo_end": 0.004, "encoder_counts": 4096, "input_delay_steps": 1},
-}  # as configs/scenarios/*_hw.yaml
-PLANTS = {"ideal": {}, "hardware": HW}
+}  # the *_hw scenarios before their fit: friction, noise, encoder, one step of delay
+
+
+def fitted_plant() -> dict:
+    """The plant of the shipped ``sine_hw`` scenario (fitted to the rig: friction, deadzone, the true
+    servo faster than the model, a beam offset, noise, encoder), as env keyword arguments."""
+    from ballbeam_eval.scenarios import resolve_scenarios
+
+    kw = resolve_scenarios(["sine_hw"])[0].env_kwargs()
+    return {k: kw[k] for k in ("plant", "plant_params", "hardware", "ekf", "randomize") if k in kw}
+
+
+PLANTS = {"ideal": {}, "hardware": HW, "fitted": fitted_plant()}
 
 STARTS_AT_REST = [
     [0.0, 0.0, math.radians(-55.0), 0.0],

@@ -32,6 +32,7 @@ def test_the_starts_are_inside_the_documented_start_set():
         ("switch at the worst moment", "ideal", STARTS_MOVING[2]),
         ("extreme voltages", "hardware", STARTS_MOVING[0]),
         ("push +10 V", "hardware", STARTS_AT_REST[4]),
+        ("chase the ends", "fitted", STARTS_MOVING[0]),
     ],
 )
 def test_adversary_stays_below_0_19(adversary, plant, x0):
