@@ -149,6 +149,14 @@ def _run_parser() -> argparse.ArgumentParser:
         "no ratios on the leaderboard",
     )
     p.add_argument(
+        "--oracle-budget",
+        type=float,
+        default=20.0,
+        metavar="SECONDS",
+        help="time for each oracle problem not in the cache (default 20; 0 = no oracle); one not "
+        "solved in time shows 'oracle not converged' (fill the cache: python -m ballbeam_eval.oracle solve)",
+    )
+    p.add_argument(
         "--no-trajectories",
         action="store_true",
         help="do not save the runs' trajectories beside the database (about 0.6 MB per 90 s run)",
@@ -293,6 +301,7 @@ def _evaluate(argv: list[str]) -> int:
         trajectories=not a.no_trajectories,
         trajectory_dir=a.trajectory_dir,
         oracle=not a.no_oracle,
+        oracle_budget=a.oracle_budget,
         trust_model=a.trust_model,
     )
     return evaluate(opts).exit_code

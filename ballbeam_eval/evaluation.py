@@ -66,6 +66,7 @@ class EvalOptions:
     progress: bool = True
     trajectories: bool = True  # save each run's trajectory beside the database
     oracle: bool = True  # the oracle of every simulated run, cached in the store (ratios)
+    oracle_budget: float = 20.0  # s per oracle problem not in the cache (0: no oracle); oracle.DEFAULT_BUDGET
     trust_model: bool = False  # load plain SB3 zips of learned agents (SB3 unpickles them)
 
 
@@ -254,7 +255,7 @@ def evaluate(opts: EvalOptions, out: TextIO | None = None) -> EvalSummary:
         raise
     session = _Session(opts, store, len(tasks))
     oracles = _start_oracles(opts, store, tasks, jobs)
-    oracle_map = {} if opts.oracle else None  # (a rig's runs: none, and the table says so)
+    oracle_map = {} if opts.oracle and opts.oracle_budget > 0 else None  # (a rig: none, and says so)
     try:
         session.run(tasks, jobs)
         if oracles is not None and not session.summary.interrupted:
@@ -275,12 +276,14 @@ def _start_oracles(opts: EvalOptions, store: Store, tasks: Sequence[RunTask], jo
     """The oracles of the evaluation's simulated runs (:class:`ballbeam_eval.oracle.OracleJobs`),
     solved in a background process while the runs go on when they run in parallel (else after
     them); None without oracles (``--no-oracle``, a rig)."""
-    if not opts.oracle or opts.backend != "sim" or not tasks:
+    if not opts.oracle or opts.oracle_budget <= 0 or opts.backend != "sim" or not tasks:
         return None
     from ballbeam_eval.oracle import OracleJobs
 
     scenarios = list({(t.scenario.name, t.scenario.config_hash): t.scenario for t in tasks}.values())
-    return OracleJobs(store, scenarios, opts.seeds, opts.duration, parallel=jobs > 1)
+    return OracleJobs(
+        store, scenarios, opts.seeds, opts.duration, parallel=jobs > 1, budget=opts.oracle_budget
+    )
 
 
 def _oracle_map(store: Store) -> dict:

@@ -42,6 +42,7 @@ __all__ = ["Entry", "aggregate", "format_table", "FORMATS", "ORACLE_LABEL"]
 FORMATS = ("md", "csv", "json")
 ORACLE_LABEL = "oracle (limit)"
 NO_ORACLE_RIG = "no oracle on a rig"
+NOT_CONVERGED = "oracle not converged"  # an oracle of NaN: IPOPT did not solve it within its budget
 
 
 @dataclass
@@ -181,6 +182,9 @@ def _add_ratio(
         e.oracle_note = NO_ORACLE_RIG
         return
     refs = [oracles.get((e.scenario_hash, int(r["seed"]), e.duration)) for r in runs]
+    if any(v is not None and math.isnan(v) for v in refs):
+        e.oracle_note = NOT_CONVERGED  # no bound: no ratio
+        return
     if any(v is None or not math.isfinite(v) or v <= 0.0 for v in refs):
         e.oracle_note = "no oracle"
         return
@@ -324,6 +328,12 @@ def pivot_markdown(entries: Sequence[Entry], bold_best: bool = True) -> str:
             f"In brackets: the ratio to the oracle of the same runs (row '{ORACLE_LABEL}': the lowest "
             "score reachable with the whole reference, the exact plant drawn and the true state known), "
             "the mean over seeds of each seed's ratio. Runs on a rig have no oracle."
+            + (
+                f" '{NOT_CONVERGED}': the solver did not converge within its time budget, so there is "
+                "no bound and no ratio (python -m ballbeam_eval.oracle solve --budget 1800 fills the cache)."
+                if any(e.oracle_note == NOT_CONVERGED for e in entries)
+                else ""
+            )
         )
     return "\n".join(lines) + "\n"
 

@@ -29,6 +29,15 @@ in the true plant (the env itself); both numbers are kept, and the leaderboard's
 the lower of the two (the replay is reachable in the true plant, so the true optimum is at
 most the replay).
 
+**Budget.** Every problem gets a time budget (``OracleSettings.max_cpu_time``, seconds; in an
+evaluation ``--oracle-budget``, default :data:`DEFAULT_BUDGET`): it bounds IPOPT's CPU and wall
+time over both solves (building the problem included), and the evaluation stops the solver
+process if it overruns. A problem IPOPT did not solve within it is stored with the status
+``"not converged"`` and its budget: it gives no ratio (the leaderboard says "oracle not
+converged"; an unconverged iterate or its replay is no bound), and a later run with a larger
+budget solves it again (``python -m ballbeam_eval.oracle solve --scenarios hardware --budget
+1800`` fills the cache once). The budget is not part of the cache key.
+
 What the oracle is not: a controller. It knows the future and the drawn plant; it is a bound on
 what full knowledge buys, so that every score can be read as a ratio to it.
 
@@ -73,7 +82,11 @@ __all__ = [
     "OracleJobs",
     "available",
     "latest_by_run",
+    "DEFAULT_BUDGET",
+    "main",
 ]
+
+DEFAULT_BUDGET = 20.0  # s per problem in an evaluation: the course scenarios' oracles take 3-15 s
 
 ORACLE_VERSION = 1  # bump when the problem or the solver changes the numbers (part of the cache key)
 
@@ -102,7 +115,9 @@ class OracleSettings:
     safety_margin: float = 1e-4  # kept inside the unsafe bounds (m for z, rad for theta)
     tol: float = 1e-8  # IPOPT's tolerance
     max_iter: int = 200  # IPOPT's iteration limit
-    max_cpu_time: float = 600.0  # IPOPT's time limit, s
+    max_cpu_time: float = (
+        600.0  # the budget: IPOPT's CPU and wall limits over both solves, s (not in the key)
+    )
     linear_solver: str = "mumps"
 
 
@@ -144,7 +159,7 @@ class OracleProblem:
             ).hexdigest(),
             "weights": dict(self.weights),
             "limits": dict(self.limits),
-            "settings": dataclasses.asdict(settings),
+            "settings": {k: v for k, v in dataclasses.asdict(settings).items() if k != "max_cpu_time"},
         }
 
     def key_hash(self, settings: OracleSettings) -> str:
@@ -172,6 +187,7 @@ class OracleResult:
     scenario_hash: str = ""
     seed: int = 0
     duration: float = 0.0
+    budget: float = math.inf  # the time budget it was solved with, s
 
     @property
     def reference_total(self) -> float:
@@ -368,23 +384,30 @@ def _score(prob: OracleProblem, z: NDArray, u: NDArray) -> tuple[float, float]:
 
 
 def solve(
-    prob: OracleProblem, settings: OracleSettings = OracleSettings(), verbose: bool = False
+    prob: OracleProblem,
+    settings: OracleSettings = OracleSettings(),
+    verbose: bool = False,
+    started: float | None = None,
 ) -> OracleResult:
     """Solve the oracle problem by multiple shooting (module docstring) and replay the inputs.
 
     With static friction (``mu_s != mu_r``) the problem is solved twice: first with rolling
     friction only (smooth, a few iterations from the preview tracker's warm start), then with
     the static-friction bump from that solution (a homotopy: far fewer iterations than a cold
-    start on the bump)."""
-    start = time.perf_counter()
+    start on the bump). Both share the budget ``settings.max_cpu_time`` counted from ``started``
+    (``time.perf_counter()``; default now); the first gets at most half of it."""
+    start = time.perf_counter() if started is None else started
+    budget = settings.max_cpu_time
     iterations = 0
     guess = None
     if prob.plant_kind == "friction" and prob.plant.mu_s != prob.plant.mu_r:
         rolling = dataclasses.replace(prob.plant, mu_s=prob.plant.mu_r)
-        v, _, it, _ = _ipopt(dataclasses.replace(prob, plant=rolling), settings, None, verbose)
+        limit = 0.5 * (budget - (time.perf_counter() - start))
+        v, _, it, _ = _ipopt(dataclasses.replace(prob, plant=rolling), settings, None, verbose, limit)
         iterations += it
         guess = v
-    v, ok, it, message = _ipopt(prob, settings, guess, verbose)
+    limit = budget - (time.perf_counter() - start)
+    v, ok, it, message = _ipopt(prob, settings, guess, verbose, limit)
     iterations += it
     n = prob.n_steps
     Xo = v[: 4 * (n + 1)].reshape(n + 1, 4)
@@ -404,14 +427,16 @@ def solve(
         solve_time=time.perf_counter() - start,
         message=message,
         u=Uo,
+        budget=budget,
     )
 
 
 def _ipopt(
-    prob: OracleProblem, settings: OracleSettings, guess: NDArray | None, verbose: bool
+    prob: OracleProblem, settings: OracleSettings, guess: NDArray | None, verbose: bool, limit: float
 ) -> tuple[NDArray, bool, int, str]:
-    """One IPOPT solve of the multiple-shooting problem; returns the primal solution
-    ``[vec(X), U]``, success, the iteration count and IPOPT's status."""
+    """One IPOPT solve of the multiple-shooting problem within ``limit`` seconds (CPU and wall;
+    at least 0.01 s); returns the primal solution ``[vec(X), U]``, success, the iteration count
+    and IPOPT's status."""
     ca = _casadi()
     n, d = prob.n_steps, prob.delay
     F = casadi_step(prob.plant, prob.dt, prob.plant_kind, prob.substeps, settings)
@@ -435,7 +460,8 @@ def _ipopt(
     opts = {
         "ipopt.tol": settings.tol,
         "ipopt.max_iter": settings.max_iter,
-        "ipopt.max_cpu_time": settings.max_cpu_time,
+        "ipopt.max_cpu_time": max(limit, 0.01),
+        "ipopt.max_wall_time": max(limit, 0.01),
         "ipopt.linear_solver": settings.linear_solver,
         "ipopt.print_level": 5 if verbose else 0,
         "ipopt.sb": "yes",
@@ -505,7 +531,7 @@ class OracleTask:
     scenario: Any  # ballbeam_eval.scenarios.Scenario
     seed: int
     duration: float | None = None
-    settings: OracleSettings = OracleSettings()
+    settings: OracleSettings = OracleSettings()  # its max_cpu_time is the task's budget
 
 
 def solve_task(task: OracleTask) -> OracleResult:
@@ -514,7 +540,7 @@ def solve_task(task: OracleTask) -> OracleResult:
     start = time.perf_counter()
     try:
         prob = problem_for(kwargs, task.seed)
-        res = solve(prob, task.settings)
+        res = solve(prob, task.settings, started=start)
     except Exception as exc:  # noqa: BLE001 - an oracle failure must not end the evaluation
         res = OracleResult(
             key_hash="",
@@ -529,6 +555,7 @@ def solve_task(task: OracleTask) -> OracleResult:
             solve_time=time.perf_counter() - start,
             message=f"{type(exc).__name__}: {exc}",
         )
+    res.budget = task.settings.max_cpu_time
     res.scenario = task.scenario.name
     res.scenario_hash = task.scenario.config_hash
     res.seed = task.seed
@@ -541,7 +568,8 @@ def solve_task(task: OracleTask) -> OracleResult:
 # ballbeam_eval.store.ORACLE_COLUMNS; part of the store's schema since its version 2): one row per
 # problem (:meth:`OracleProblem.key_hash`) and run it belongs to (scenario settings, seed, horizon;
 # the seeds of a fixed reference on a fixed plant share one problem, solved once). Errors are not
-# cached (they are tried again).
+# cached (they are tried again); a problem not converged is cached with its budget (the key
+# column's JSON has "budget", s) and solved again by a run with a larger budget.
 
 
 def store_result(
@@ -562,7 +590,7 @@ def _row(res: OracleResult, run: tuple[str, str, int, float]) -> dict[str, Any]:
     scenario, scenario_hash, seed, duration = run
     return {
         "key_hash": res.key_hash,
-        "key": json.dumps(res.key, sort_keys=True),
+        "key": json.dumps({**res.key, "budget": _finite(res.budget)}, sort_keys=True),
         "scenario": scenario,
         "scenario_hash": scenario_hash,
         "seed": int(seed),
@@ -593,14 +621,31 @@ def stored_oracles(store: Any, key_hashes: list[str] | None = None) -> list[dict
 
 def latest_by_run(oracle_rows: list[dict[str, Any]]) -> dict[RunKey, float]:
     """``(scenario_hash, seed, duration) -> reference total`` from stored oracle rows, the latest
-    of the current :data:`ORACLE_VERSION` for each (what ``evaluate.py leaderboard`` shows)."""
+    of the current :data:`ORACLE_VERSION` for each (what ``evaluate.py leaderboard`` shows); NaN
+    for a problem IPOPT did not solve (no bound: the leaderboard says "oracle not converged")."""
     out: dict[tuple[str, int, float], float] = {}
     for r in oracle_rows:
         if r["version"] != ORACLE_VERSION:
             continue
-        ref = r["reference_total"]
-        out[(r["scenario_hash"], int(r["seed"]), float(r["duration"]))] = math.inf if ref is None else ref
+        out[(r["scenario_hash"], int(r["seed"]), float(r["duration"]))] = _row_reference(r)
     return out
+
+
+def _row_reference(r: Mapping[str, Any]) -> float:
+    """A stored row's reference: its total if solved, NaN if not converged (inf if none)."""
+    if r["status"] != "solved":
+        return math.nan
+    ref = r["reference_total"]
+    return math.inf if ref is None else float(ref)
+
+
+def _row_budget(r: Mapping[str, Any]) -> float:
+    """The budget a stored row was solved with (0 if unknown), s."""
+    try:
+        budget = json.loads(r["key"]).get("budget")
+    except (TypeError, ValueError, AttributeError):
+        return 0.0
+    return math.inf if budget is None else float(budget)
 
 
 RunKey = tuple[str, int, float]  # (scenario_hash, seed, duration): how a run finds its oracle
@@ -615,7 +660,9 @@ def plan(
 ) -> tuple[list[tuple[OracleTask, list[tuple[str, str, int, float]]]], dict[RunKey, float]]:
     """The oracles an evaluation needs: the problems to solve (not in the cache; one task per
     distinct problem, with the runs ``(scenario, scenario_hash, seed, duration)`` it is the oracle
-    of) and the cached ones as ``(scenario_hash, seed, duration) -> reference total``."""
+    of) and the cached ones as ``(scenario_hash, seed, duration) -> reference total`` (NaN: not
+    converged). A problem cached as not converged with a smaller budget than
+    ``settings.max_cpu_time`` is solved again; with as large a budget it is not."""
     by_key: dict[str, list[tuple[Any, int, tuple[str, str, int, float]]]] = {}
     for s in scenarios:
         kwargs = s.env_kwargs(duration)
@@ -623,12 +670,7 @@ def plan(
         for seed in seeds or s.seeds:
             kh = problem_for(kwargs, seed, warm_start=False).key_hash(settings)
             by_key.setdefault(kh, []).append((s, seed, (s.name, s.config_hash, seed, horizon)))
-    cached: dict[str, float] = {}
-    stored: set[tuple] = set()
-    for r in stored_oracles(store, sorted(by_key)):
-        ref = r["reference_total"]
-        cached[r["key_hash"]] = math.inf if ref is None else float(ref)
-        stored.add((r["key_hash"], r["scenario_hash"], int(r["seed"]), float(r["duration"])))
+    cached, stored = _usable(stored_oracles(store, sorted(by_key)), settings.max_cpu_time)
     known: dict[RunKey, float] = {}
     tasks = []
     for kh, runs in by_key.items():
@@ -644,9 +686,29 @@ def plan(
     return tasks, known
 
 
+def _usable(rows: list[dict[str, Any]], budget: float) -> tuple[dict[str, float], set[tuple]]:
+    """The cached problems an evaluation with ``budget`` takes as they are (``key_hash ->
+    reference``, NaN: not converged with at least this budget) and the runs already recorded
+    with that outcome ``(key_hash, scenario_hash, seed, duration)``. A solved row of a problem
+    wins over a not-converged one; a problem not converged with a smaller budget is left out
+    (solved again)."""
+    solved = {r["key_hash"] for r in rows if r["status"] == "solved"}
+    cached: dict[str, float] = {}
+    stored: set[tuple] = set()
+    for r in rows:
+        kh = r["key_hash"]
+        if r["version"] != ORACLE_VERSION or (kh in solved and r["status"] != "solved"):
+            continue
+        if kh not in solved and _row_budget(r) < budget:
+            continue  # not converged with less time than this run gives it: try again
+        cached[kh] = _row_reference(r)
+        stored.add((kh, r["scenario_hash"], int(r["seed"]), float(r["duration"])))
+    return cached, stored
+
+
 def _copy_rows(store: Any, key_hash: str, runs: list[tuple[str, str, int, float]]) -> None:
-    """Record a cached oracle for more runs (the same problem)."""
-    src = store.oracle_rows([key_hash])[0]
+    """Record a cached oracle for more runs (the same problem; a solved row if there is one)."""
+    src = sorted(store.oracle_rows([key_hash]), key=lambda r: r["status"] != "solved")[0]
     rows = []
     for scenario, scenario_hash, seed, duration in runs:
         rows.append(
@@ -681,7 +743,10 @@ class OracleJobs:
 
     Use ``jobs = OracleJobs(store, scenarios, seeds, duration, parallel)``, run the evaluation,
     then ``jobs.collect(store)`` gives ``(scenario_hash, seed, duration) -> reference total`` for
-    :func:`ballbeam_eval.leaderboard.aggregate`. ``note`` says why there are none, if so.
+    :func:`ballbeam_eval.leaderboard.aggregate` (NaN: not converged within ``budget`` seconds
+    a problem). ``note`` says why there are none, if so. A background solve that overruns its
+    budget (by half of it plus 30 s) is stopped with its process; it and the problems still
+    queued behind it are not stored (tried again next time).
     """
 
     def __init__(
@@ -692,7 +757,10 @@ class OracleJobs:
         duration: float | None,
         parallel: bool,
         settings: OracleSettings = OracleSettings(),
+        budget: float = DEFAULT_BUDGET,
     ):
+        settings = dataclasses.replace(settings, max_cpu_time=float(budget))
+        self.budget = float(budget)
         self.note = ""
         self.tasks: list[tuple[OracleTask, list[tuple[str, str, int, float]]]] = []
         self.known: dict[RunKey, float] = {}
@@ -723,7 +791,7 @@ class OracleJobs:
         """Wait for (or compute) the missing oracles, store them, return every oracle of the runs."""
         if self._executor is not None:
             try:
-                results = [f.result() for f in self._futures]
+                results = self._wait()
             finally:
                 self.close()
         else:
@@ -732,20 +800,120 @@ class OracleJobs:
             self.solved.append(res)
             if res.status != "error":
                 store_result(store, res, runs)
+                ref = res.reference_total if res.status == "solved" else math.nan
                 for _, scenario_hash, seed, horizon in runs:
-                    self.known[(scenario_hash, seed, horizon)] = res.reference_total
-        errors = [r for r in results if r.status == "error"]
-        if errors:
-            self.note = f"{len(errors)} oracle(s) failed: " + "; ".join(
-                f"{r.scenario} s{r.seed}: {r.message}" for r in errors[:3]
-            )
+                    self.known[(scenario_hash, seed, horizon)] = ref
+        self.note = _note(results, self.budget)
         return dict(self.known)
 
+    def _wait(self) -> list[OracleResult]:
+        """The background results, each waited for at most its budget x 1.5 + 30 s (the solves
+        run one after the other); after an overrun the rest are errors (not stored)."""
+        from concurrent.futures import TimeoutError as FutureTimeout
+
+        results: list[OracleResult] = []
+        stopped = False
+        for f, (task, _) in zip(self._futures, self.tasks, strict=True):
+            if not stopped:
+                try:
+                    results.append(f.result(timeout=1.5 * self.budget + 30.0))
+                    continue
+                except FutureTimeout:
+                    stopped = True
+                    self.close()
+            results.append(_stopped(task, self.budget))
+        return results
+
     def close(self) -> None:
-        """Stop the background solves (Ctrl-C, an error)."""
+        """Stop the background solves (Ctrl-C, an error, an overrun)."""
         ex, self._executor = self._executor, None
         if ex is not None:
             ex.shutdown(wait=False, cancel_futures=True)
             for p in list((getattr(ex, "_processes", None) or {}).values()):
                 if p.is_alive():
                     p.terminate()
+
+
+def _stopped(task: OracleTask, budget: float) -> OracleResult:
+    """The result of a background solve stopped over its budget (an error: not stored)."""
+    return OracleResult(
+        key_hash="",
+        key={},
+        status="error",
+        total=math.nan,
+        tracking=math.nan,
+        energy=math.nan,
+        replay_total=math.nan,
+        replay_status="",
+        iterations=0,
+        solve_time=math.nan,
+        message=f"stopped: over the budget of {budget:g} s",
+        scenario=task.scenario.name,
+        seed=task.seed,
+        budget=budget,
+    )
+
+
+def _note(results: list[OracleResult], budget: float) -> str:
+    """What the table's reader must know about the oracles just solved ("" if all solved)."""
+    notes = []
+    slow = [r for r in results if r.status == "not converged"]
+    if slow:
+        notes.append(
+            f"{len(slow)} oracle(s) not converged within the budget of {budget:g} s (no ratio; "
+            "precompute with 'python -m ballbeam_eval.oracle solve --scenarios ... --budget 1800'): "
+            + ", ".join(f"{r.scenario} s{r.seed}" for r in slow[:6])
+        )
+    errors = [r for r in results if r.status == "error"]
+    if errors:
+        notes.append(
+            f"{len(errors)} oracle(s) failed: "
+            + "; ".join(f"{r.scenario} s{r.seed}: {r.message}" for r in errors[:3])
+        )
+    return "\n".join(notes)
+
+
+# ---------------------------------------------------------------------------- the command
+def main(argv: list[str] | None = None) -> int:
+    """``python -m ballbeam_eval.oracle solve --scenarios hardware --budget 1800 [--db DB]``:
+    solve (in this process, one after the other, with progress) the oracles of a scenario group
+    that the store does not have yet, or has as not converged with a smaller budget, and store
+    them; every later evaluation then finds them. Returns the exit code (1 if any did not
+    converge or failed)."""
+    import argparse
+    import sys
+
+    from ballbeam_eval.scenarios import resolve_scenarios
+    from ballbeam_eval.store import Store
+
+    ap = argparse.ArgumentParser(prog="python -m ballbeam_eval.oracle", description=main.__doc__)
+    sub = ap.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("solve", help="fill the store's oracle cache for scenarios")
+    p.add_argument("--scenarios", nargs="+", default=None, metavar="SCENARIO", help="names, groups or files")
+    p.add_argument("--db", default="results/leaderboard.sqlite", metavar="PATH|URL")
+    p.add_argument("--seeds", nargs="+", type=int, default=None)
+    p.add_argument("--duration", type=float, default=None, help="horizon, s (default: the scenario's)")
+    p.add_argument("--budget", type=float, default=1800.0, help="seconds per problem (default 1800)")
+    a = ap.parse_args(argv)
+    if a.budget <= 0:
+        ap.error("--budget must be > 0 seconds")
+    settings = OracleSettings(max_cpu_time=a.budget)
+    with Store(a.db) as store:
+        tasks, known = plan(
+            store, resolve_scenarios(a.scenarios), tuple(a.seeds or ()) or None, a.duration, settings
+        )
+        print(f"{len(known)} run(s) have their oracle already; {len(tasks)} problem(s) to solve", flush=True)
+        bad = 0
+        for i, (task, runs) in enumerate(tasks, 1):
+            print(f"[{i}/{len(tasks)}] {task.scenario.name} seed {task.seed} ...", end=" ", flush=True)
+            res = solve_task(task)
+            store_result(store, res, runs)
+            bad += res.status != "solved"
+            value = f"{res.reference_total:.4f}" if res.status == "solved" else res.message
+            print(f"{res.status} {value} ({res.iterations} it, {res.solve_time:.0f} s)", flush=True)
+    print(f"{len(tasks) - bad} solved, {bad} not", file=sys.stderr if bad else sys.stdout)
+    return 1 if bad else 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())

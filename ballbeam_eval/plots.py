@@ -330,11 +330,13 @@ def plot_leaderboard(entries: Sequence[Any], out_path: str | Path, title: str | 
     axes[0][0].set_yticks(np.arange(len(labels)), labels)
     axes[0][0].set_ylim(len(labels) - 0.5, -0.5)
     has_ratio = any(e.reference for e in entries)
+    slow = any(e.oracle_note == "oracle not converged" for e in entries)
     fig.suptitle(
         title
         or (
             "Leaderboard: mean J_total over seeds (lower is better; bars: best to worst seed"
-            + ("; in brackets: ratio to the oracle, the dotted line)" if has_ratio else ")")
+            + ("; in brackets: ratio to the oracle, the dotted line" if has_ratio else "")
+            + ("; no ratio where the oracle did not converge)" if slow else ")")
         ),
         fontsize=11,
     )

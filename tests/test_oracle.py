@@ -207,3 +207,86 @@ def test_evaluate_prints_ratios_and_caches_the_oracle(tmp_path, capsys):
         assert oracle.stored_oracles(store) == [row]
     assert evaluate.main(["leaderboard", "--db", str(tmp_path / "lb.sqlite")]) == 0
     assert f"| {ORACLE_LABEL} |" in capsys.readouterr().out
+
+
+def test_over_budget_is_cached_as_not_converged_and_retried_with_more(tmp_path):
+    """A problem IPOPT cannot solve in its budget is stored as not converged (no reference, no
+    ratio); the same budget does not try it again, a larger one does and then solves it."""
+    s = parse_scenario("reference: sine\nduration: 3\nplant: friction\nseeds: [0]\n", "tight")
+    tiny = oracle.OracleSettings(max_cpu_time=0.01, max_iter=200)
+    with Store(tmp_path / "lb.sqlite") as store:
+        ((task, runs),) = oracle.plan(store, [s], None, None, tiny)[0]
+        res = oracle.solve_task(task)
+        assert res.status == "not converged" and res.budget == 0.01
+        oracle.store_result(store, res, runs)
+        run = (s.config_hash, 0, 3.0)
+        assert math.isnan(oracle.latest_by_run(oracle.stored_oracles(store))[run])
+        tasks, known = oracle.plan(store, [s], None, None, tiny)
+        assert not tasks and math.isnan(known[run])  # the same budget: not solved again
+        more = oracle.OracleSettings(max_cpu_time=300.0)
+        assert more.max_cpu_time != tiny.max_cpu_time and task.settings == tiny
+        tasks, known = oracle.plan(store, [s], None, None, more)
+        assert len(tasks) == 1 and not known  # the budget is not part of the key: the same problem
+        assert tasks[0][0].settings.max_cpu_time == 300.0
+        res2 = oracle.solve_task(tasks[0][0])
+        assert res2.status == "solved" and res2.key_hash == res.key_hash
+        oracle.store_result(store, res2, tasks[0][1])
+        assert oracle.latest_by_run(oracle.stored_oracles(store))[run] == pytest.approx(res2.reference_total)
+        assert oracle.plan(store, [s], None, None, tiny)[0] == []  # solved wins at any budget
+
+
+def test_not_converged_oracle_gives_no_ratio_on_the_leaderboard():
+    from ballbeam_eval.leaderboard import NOT_CONVERGED, format_table
+
+    rows = [_row("a", 0, 2.0, i=1), _row("a", 1, 6.0, i=2)]
+    entries = aggregate(rows, {("abc", 0, 20.0): 1.0, ("abc", 1, 20.0): math.nan})
+    a = next(e for e in entries if not e.reference)
+    assert a.ratio is None and a.oracle_note == NOT_CONVERGED
+    md = format_table(entries, "md")
+    assert NOT_CONVERGED in md and "x)" not in md.split("\n\n")[0].split(ORACLE_LABEL)[-1]
+    assert NOT_CONVERGED in format_table(entries, "csv") and NOT_CONVERGED in format_table(entries, "json")
+
+
+def test_evaluate_with_a_tiny_oracle_budget_says_not_converged_and_zero_means_none(tmp_path, capsys):
+    import evaluate
+
+    db = str(tmp_path / "lb.sqlite")
+    args = ["--db", db, "--no-progress", "--no-plots", "--agents", "pid_lqr", "--scenarios", "sine_hw"]
+    args += ["--seeds", "0", "--duration", "2", "--jobs", "1"]
+    assert evaluate.main([*args, "--oracle-budget", "0.01"]) == 0
+    out = capsys.readouterr().out
+    assert "oracle not converged" in out and not re.search(r"\(\d+\.\d\dx\)", out)
+    with Store(tmp_path / "lb.sqlite", create=False) as store:
+        (row,) = oracle.stored_oracles(store)
+    assert row["status"] == "not converged" and row["reference_total"] is not None
+    assert evaluate.main([*args, "--oracle-budget", "0"]) == 0
+    assert "oracle" not in capsys.readouterr().out.split("\n\n")[0]
+
+
+def test_solve_command_fills_the_cache_for_later_evaluations(tmp_path, capsys):
+    import evaluate
+
+    db = str(tmp_path / "lb.sqlite")
+    argv = [
+        "solve",
+        "--scenarios",
+        "sine_hw",
+        "--db",
+        db,
+        "--seeds",
+        "0",
+        "--duration",
+        "2",
+        "--budget",
+        "300",
+    ]
+    assert oracle.main(argv) == 0
+    out = capsys.readouterr().out
+    assert "[1/1] sine_hw seed 0 ... solved" in out
+    assert oracle.main(argv) == 0 and "0 problem(s) to solve" in capsys.readouterr().out
+    args = ["--db", db, "--no-progress", "--no-plots", "--agents", "pid_lqr", "--scenarios", "sine_hw"]
+    assert (
+        evaluate.main([*args, "--seeds", "0", "--duration", "2", "--jobs", "1", "--oracle-budget", "0.01"])
+        == 0
+    )
+    assert re.search(r"\(\d+\.\d\dx\)", capsys.readouterr().out)  # the cached optimum, whatever the budget
