@@ -63,8 +63,12 @@ class CourseEvalCallback(BaseCallback):
         save_best: Callable[[Path, dict[str, Any]], None],
         best: dict[str, Any] | None = None,
         last_eval: int = 0,
+        on_evaluation: Callable[[dict[str, Any]], str | None] | None = None,
     ):
         super().__init__()
+        # called with each evaluation's summary; a returned reason (e.g. "pruned") stops training
+        self.on_evaluation = on_evaluation
+        self.stopped: str | None = None
         self.make_agent = make_agent
         self.get_normalizer = get_normalizer
         self.env_kwargs = env_kwargs
@@ -83,7 +87,7 @@ class CourseEvalCallback(BaseCallback):
     def _on_step(self) -> bool:
         if self.num_timesteps - self.last_eval >= self.settings.freq:
             self.evaluate()
-        return True
+        return self.stopped is None
 
     def _on_training_end(self) -> None:
         if self.num_timesteps > self.last_eval and params_finite(self.model):
@@ -114,6 +118,8 @@ class CourseEvalCallback(BaseCallback):
             }
             self.save_best(self.out / "best", self.best)
         self._write_row(summary, new_best)
+        if self.on_evaluation is not None and self.stopped is None:
+            self.stopped = self.on_evaluation(summary)
         return summary
 
     def _write_row(self, s: dict[str, Any], new_best: bool) -> None:

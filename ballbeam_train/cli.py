@@ -3,6 +3,8 @@
     python train.py --algo ppo --config configs/ppo.yaml --seed 0 --out runs/ppo-0
     python train.py --algo ppo --config configs/ppo.yaml --seed 0 --out runs/ppo-0 --resume
 
+    python train.py optimize --algo ppo --n-trials 30 --out studies/ppo --n-workers 2
+
 The run folder then works as an agent: ``agents.load("runs/ppo-0")`` or
 ``python evaluate.py --agents ppo:runs/ppo-0``. See ``ballbeam_train.run`` for its files.
 The same command is installed as ``ballbeam-train``; ``train.py`` at the top of the repo is a thin
@@ -68,7 +70,67 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def build_optimize_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="train.py optimize",
+        description="Tune an algorithm's hyperparameters with Optuna (ballbeam_train.study): one run "
+        "folder per trial in --out, the best config written to OUT/best.yaml",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("--algo", choices=ALGOS, default="ppo", help="stable-baselines3 algorithm")
+    p.add_argument(
+        "--n-trials", type=int, default=10, help="finished (complete or pruned) trials of the study"
+    )
+    p.add_argument(
+        "--storage",
+        default=None,
+        help="sqlite:///PATH, postgresql://USER:PASS@HOST/NAME or a journal file (.log/.journal); "
+        "default OUT/study.db",
+    )
+    p.add_argument("--study-name", default=None, help="study name in the storage (default ALGO-study)")
+    p.add_argument("--out", type=Path, required=True, help="study folder: trial run folders, best.yaml")
+    p.add_argument(
+        "--search", type=Path, default=None, help="search space YAML (default configs/search/ALGO.yaml)"
+    )
+    p.add_argument("--config", type=Path, default=None, help="base config (replaces the search space's base)")
+    p.add_argument("--timesteps", type=int, default=None, help="training budget of each trial")
+    p.add_argument("--n-workers", type=int, default=1, help="worker processes on this machine")
+    p.add_argument("--seed", type=int, default=0, help="training seed of every trial; the sampler's seed")
+    p.add_argument("--vec", choices=("auto", "subproc", "dummy", "native"), default="auto", help="vector env")
+    p.add_argument("--threads", type=int, default=1, help="torch threads of each worker")
+    return p
+
+
+def optimize_main(argv: list[str]) -> int:
+    args = build_optimize_parser().parse_args(argv)
+    from ballbeam_env.params import ConfigError
+    from ballbeam_train.study import StudyOptions, optimize
+
+    opts = StudyOptions(
+        algo=args.algo,
+        out=args.out,
+        n_trials=args.n_trials,
+        storage=args.storage,
+        study_name=args.study_name,
+        search=args.search,
+        config=args.config,
+        timesteps=args.timesteps,
+        n_workers=args.n_workers,
+        seed=args.seed,
+        vec=args.vec,
+        threads=args.threads,
+    )
+    try:
+        return optimize(opts)
+    except ConfigError as exc:
+        print(f"train.py optimize: error: {exc}", file=sys.stderr)
+        return 2
+
+
 def main(argv: list[str] | None = None) -> int:
+    rest = list(argv) if argv is not None else sys.argv[1:]
+    if rest[:1] == ["optimize"]:
+        return optimize_main(rest[1:])
     args = build_parser().parse_args(argv)
     from ballbeam_env.params import ConfigError
     from ballbeam_train.run import RunOptions, train

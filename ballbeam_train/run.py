@@ -28,6 +28,7 @@ import shlex
 import shutil
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -107,6 +108,9 @@ class RunOptions:
     device: str = "cpu"
     trust_model: bool = False
     argv: list[str] | None = None
+    # called with each validation summary; a returned reason (e.g. "pruned") ends the run early
+    # with that status, its policy saved (a hyperparameter study's pruner: ballbeam_train.study)
+    on_evaluation: Callable[[dict[str, Any]], str | None] | None = None
 
 
 def resolve_config(opts: RunOptions) -> TrainConfig:
@@ -509,6 +513,7 @@ def _callbacks(files: RunFiles) -> list[Any]:
         files.save_best,
         best=ckpt.best if ckpt is not None and ckpt.best is not None else files.meta.get("best"),
         last_eval=ckpt.last_eval if ckpt is not None else 0,
+        on_evaluation=plan.opts.on_evaluation,
     )
     callbacks = [
         DivergenceGuard(),
@@ -563,8 +568,12 @@ def run_training(files: RunFiles) -> int:
         return EXIT_DIVERGED
     files.save_policy(plan.out)
     files.save_checkpoint()
-    files.update(status="finished", finished=_now())
-    report(files)
+    stopped = files.evaluator.stopped
+    files.update(status=stopped or "finished", finished=_now())
+    if stopped:
+        print(f"{plan.out}: stopped ({stopped}) at {model.num_timesteps} timesteps")
+    else:
+        report(files)
     return EXIT_OK
 
 

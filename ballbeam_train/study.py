@@ -1,0 +1,501 @@
+"""Hyperparameter studies with Optuna: search spaces from YAML, trials as ordinary run folders.
+
+``python train.py optimize --algo ppo --n-trials 30 --out studies/ppo`` samples hyperparameters
+with a seeded TPE sampler, trains one run folder per trial (``DIR/trial_0000``, ... : loadable by
+``agents.load``, evaluable by ``evaluate.py``) and reports every validation score of the run (the
+course-score evaluation training already does) to the trial, so that the pruner stops poor
+trials early. The best finished trial's resolved config is written to ``DIR/best.yaml``, a file
+``train.py --config`` takes as it is.
+
+A search space (``configs/search/ALGO.yaml``) is data, checked like every config::
+
+    base: ../ppo.yaml         # the config the sampled values replace (relative to this file)
+    sampler: {n_startup_trials: 5}
+    pruner: {type: median, n_startup_trials: 2, n_warmup_steps: 0}   # or halving, or none
+    params:
+      learning_rate: {type: float, low: 1.0e-5, high: 1.0e-3, log: true}
+      n_epochs: {type: int, low: 3, high: 20}
+      gamma: {type: categorical, choices: [0.99, 0.995, 0.999]}
+      policy_kwargs.log_std_init: {type: float, low: -2.0, high: 0.0}   # dotted: a nested key
+
+Each parameter's bounds (or every choice) go through the training config's own checks, so an
+unknown key or a value out of its allowed range is rejected before any trial, naming the key.
+
+The study lives in ``--storage``: by default the SQLite file ``DIR/study.db``; a ``sqlite:///``
+or ``postgresql://`` URL (workers on many machines share one study), or a journal file (a path
+ending in ``.log`` or ``.journal``). On SQL storages every running trial sends a heartbeat; a
+worker that died leaves its trial marked failed after the grace period, and the trial is retried
+once with the same parameters (Optuna's ``RetryHeartbeatStaleTrialCallback``).
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import multiprocessing
+import sys
+import warnings
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from ballbeam_configs import config_path
+from ballbeam_env.params import ConfigError
+from ballbeam_env.validation import check_bool, check_int, check_number
+from ballbeam_env.yaml_io import read_yaml
+from ballbeam_train.config import ENV_ID, load_config, parse_config
+
+__all__ = [
+    "SearchSpace",
+    "ParamSpec",
+    "StudyOptions",
+    "load_search_space",
+    "parse_search_space",
+    "objective_value",
+    "optimize",
+    "open_storage",
+]
+
+STOPPED_COST = 1000.0  # one validation run stopped early weighs more than any finished run's total
+HEARTBEAT_SECONDS = 10
+GRACE_SECONDS = 30
+TOP_KEYS = {"base", "sampler", "pruner", "params"}
+PARAM_KEYS = {"float": {"low", "high", "log", "step"}, "int": {"low", "high", "log", "step"}}
+PRUNERS = ("median", "halving", "none")
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    """One sampled hyperparameter: ``name`` is a key of the config body (dots for nested keys)."""
+
+    name: str
+    kind: str  # "float", "int" or "categorical"
+    low: float | None = None
+    high: float | None = None
+    log: bool = False
+    step: float | None = None
+    choices: tuple[Any, ...] = ()
+
+    def suggest(self, trial: Any) -> Any:
+        if self.kind == "categorical":
+            return trial.suggest_categorical(self.name, list(self.choices))
+        if self.kind == "int":
+            step = int(self.step) if self.step is not None else 1
+            return trial.suggest_int(self.name, int(self.low), int(self.high), step=step, log=self.log)
+        return trial.suggest_float(self.name, self.low, self.high, step=self.step, log=self.log)
+
+    def extremes(self) -> tuple[Any, ...]:
+        """The values that, if valid, make every sampled value valid (bounds, or each choice)."""
+        return self.choices if self.kind == "categorical" else (self.low, self.high)
+
+
+@dataclass(frozen=True)
+class SearchSpace:
+    """A validated search space: the base config file, the sampler, the pruner, the parameters."""
+
+    base: Path
+    params: tuple[ParamSpec, ...]
+    n_startup_trials: int = 5
+    pruner: Mapping[str, Any] = field(default_factory=lambda: {"type": "median"})
+
+
+def _mapping(where: str, value: Any, allowed: set[str]) -> dict[str, Any]:
+    if value is None:
+        return {}
+    if not isinstance(value, Mapping):
+        raise ConfigError(f"{where} must be a mapping, got {type(value).__name__} {value!r}")
+    unknown = sorted(str(k) for k in set(value) - allowed)
+    if unknown:
+        raise ConfigError(f"unknown key(s) {unknown} in {where}; allowed: {sorted(allowed)}")
+    return dict(value)
+
+
+def nested(name: str, value: Any) -> dict[str, Any]:
+    """``"a.b", v`` -> ``{"a": {"b": v}}``."""
+    out: Any = value
+    for part in reversed(name.split(".")):
+        out = {part: out}
+    return out
+
+
+def set_nested(body: dict[str, Any], name: str, value: Any) -> None:
+    """Set the dotted key ``name`` of the config body ``body`` (creating mappings on the way)."""
+    parts = name.split(".")
+    node = body
+    for part in parts[:-1]:
+        if not isinstance(node.get(part), dict):
+            node[part] = {}
+        node = node[part]
+    node[parts[-1]] = value
+
+
+def _param(name: str, data: Any, algo: str) -> ParamSpec:
+    where = f"params.{name}"
+    if not isinstance(data, Mapping) or "type" not in data:
+        raise ConfigError(f"{where} must be a mapping with a 'type' (float, int or categorical)")
+    kind = data["type"]
+    if kind not in ("float", "int", "categorical"):
+        raise ConfigError(f"{where}.type = {kind!r}; allowed: ['float', 'int', 'categorical']")
+    allowed = PARAM_KEYS.get(kind, {"choices"}) | {"type"}
+    m = _mapping(where, data, allowed)
+    if kind == "categorical":
+        choices = m.get("choices")
+        if not isinstance(choices, list) or not choices:
+            raise ConfigError(f"{where}.choices must be a non-empty list")
+        for c in choices:
+            if c is not None and not isinstance(c, (bool, int, float, str)):
+                raise ConfigError(f"{where}.choices: {c!r} is not a number, a name or null")
+        spec = ParamSpec(name, kind, choices=tuple(choices))
+    else:
+        if "low" not in m or "high" not in m:
+            raise ConfigError(f"{where} needs 'low' and 'high'")
+        low = check_number(where, "low", _num(m["low"]))
+        high = check_number(where, "high", _num(m["high"]), lo=low, lo_open=True)
+        log = check_bool(where, "log", m.get("log", False))
+        if log and low <= 0:
+            raise ConfigError(f"{where}: log = true needs low > 0, got low = {low}")
+        step = (
+            None
+            if m.get("step") is None
+            else check_number(where, "step", _num(m["step"]), lo=0.0, lo_open=True)
+        )
+        if log and step is not None:
+            raise ConfigError(f"{where}: log and step cannot both be given")
+        if kind == "int":
+            low, high = (
+                check_int(where, "low", _int(low), -(2**62), 2**62),
+                check_int(where, "high", _int(high), -(2**62), 2**62),
+            )
+        spec = ParamSpec(name, kind, low=low, high=high, log=log, step=step)
+    for value in spec.extremes():
+        try:  # the training config's own check of this key (alone, other keys at their defaults)
+            parse_config({ENV_ID: nested(name, value)}, algo, "search space")
+        except ConfigError as exc:
+            raise ConfigError(f"{where} = {value!r} is not a valid config value: {exc}") from None
+    return spec
+
+
+def _num(v: Any) -> Any:
+    """YAML 1.1 reads ``1e-5`` as a string; the config files accept it as a number."""
+    if isinstance(v, str):
+        try:
+            return float(v)
+        except ValueError:
+            return v
+    return v
+
+
+def _int(v: float) -> Any:
+    return int(v) if float(v).is_integer() else v
+
+
+def _pruner(data: Any) -> dict[str, Any]:
+    m = _mapping(
+        "pruner", data, {"type", "n_startup_trials", "n_warmup_steps", "min_resource", "reduction_factor"}
+    )
+    kind = m.get("type", "median")
+    if kind not in PRUNERS:
+        raise ConfigError(f"pruner.type = {kind!r}; allowed: {list(PRUNERS)}")
+    out: dict[str, Any] = {"type": kind}
+    for key, lo in (
+        ("n_startup_trials", 0),
+        ("n_warmup_steps", 0),
+        ("min_resource", 1),
+        ("reduction_factor", 2),
+    ):
+        if key in m:
+            out[key] = check_int("pruner", key, m[key], lo, 10**9)
+    return out
+
+
+def parse_search_space(data: Any, algo: str, source: Path) -> SearchSpace:
+    """Validate a loaded search-space document for ``algo`` (``source`` locates a relative ``base``)."""
+    m = _mapping(str(source), data, TOP_KEYS)
+    params = _mapping(f"{source}: params", m.get("params"), {str(k) for k in m.get("params") or {}})
+    if not params:
+        raise ConfigError(f"{source}: params is empty; give at least one hyperparameter to search")
+    base_name = m.get("base", f"{algo}.yaml")
+    if not isinstance(base_name, str) or not base_name:
+        raise ConfigError(f"{source}: base must be a config file name, got {base_name!r}")
+    base = Path(source).parent / base_name
+    if not base.is_file():
+        raise ConfigError(f"{source}: base = {base_name!r}: no such config file ({base})")
+    load_config(base, algo)
+    sampler = _mapping("sampler", m.get("sampler"), {"n_startup_trials"})
+    try:
+        specs = tuple(_param(str(k), v, algo) for k, v in params.items())
+    except ConfigError as exc:
+        raise ConfigError(f"{source}: {exc}") from None
+    return SearchSpace(
+        base=base,
+        params=specs,
+        n_startup_trials=check_int(
+            "sampler", "n_startup_trials", sampler.get("n_startup_trials", 5), 0, 10**6
+        ),
+        pruner=_pruner(m.get("pruner")),
+    )
+
+
+def load_search_space(path: str | Path, algo: str) -> SearchSpace:
+    """Read and validate a search-space YAML file (strict ``safe_load``; nothing is eval'd)."""
+    return parse_search_space(read_yaml(path), algo, Path(path))
+
+
+def objective_value(summary: Mapping[str, Any]) -> float:
+    """One number per validation (lower is better), ordered like the training's best model: fewer
+    runs stopped early first (each costs :data:`STOPPED_COST`), then the mean total of the others."""
+    finite = float(summary["finite_mean"])
+    return STOPPED_COST * int(summary["failed"]) + (
+        min(finite, STOPPED_COST - 1) if math.isfinite(finite) else STOPPED_COST - 1
+    )
+
+
+# ---------------------------------------------------------------------------- the study
+@dataclass
+class StudyOptions:
+    """What ``train.py optimize`` is asked."""
+
+    algo: str
+    out: Path
+    n_trials: int = 10
+    storage: str | None = None
+    study_name: str | None = None
+    search: Path | None = None
+    config: Path | None = None  # replaces the search space's base config
+    timesteps: int | None = None
+    n_workers: int = 1
+    seed: int = 0
+    vec: str = "auto"
+    threads: int = 1
+    max_retry: int = 1
+
+
+def open_storage(url: str | None, out: Path) -> Any:
+    """The Optuna storage: SQLite ``out/study.db`` by default, an SQL URL (with heartbeats), or a journal file."""
+    import optuna
+    from optuna.storages import JournalStorage, RDBStorage, RetryHeartbeatStaleTrialCallback
+    from optuna.storages.journal import JournalFileBackend
+
+    if url is None:
+        url = f"sqlite:///{(out / 'study.db').resolve()}"
+    if "://" not in url:
+        if not url.endswith((".log", ".journal")):
+            raise ConfigError(
+                f"--storage {url!r}: give a URL (sqlite:///PATH, postgresql://USER:PASS@HOST/NAME) "
+                "or a journal file ending in .log or .journal"
+            )
+        return JournalStorage(JournalFileBackend(url))
+    warnings.filterwarnings("ignore", category=optuna.exceptions.ExperimentalWarning)  # heartbeats
+    try:
+        return RDBStorage(
+            url,
+            heartbeat_interval=HEARTBEAT_SECONDS,
+            grace_period=GRACE_SECONDS,
+            heartbeat_stale_trial_callback=RetryHeartbeatStaleTrialCallback(max_retry=1),
+            engine_kwargs={"pool_pre_ping": True} if url.startswith("postgresql") else None,
+        )
+    except (ImportError, ValueError, optuna.exceptions.StorageInternalError) as exc:
+        raise ConfigError(f"--storage: cannot open {_hide_password(url)}: {exc}") from None
+
+
+def _hide_password(url: str) -> str:
+    head, sep, tail = url.partition("@")
+    if not sep or "://" not in head:
+        return url
+    scheme, _, cred = head.partition("://")
+    return f"{scheme}://{cred.split(':')[0]}:***@{tail}" if ":" in cred else url
+
+
+def _sampler_pruner(space: SearchSpace, seed: int) -> tuple[Any, Any]:
+    import optuna
+
+    sampler = optuna.samplers.TPESampler(seed=seed, n_startup_trials=space.n_startup_trials)
+    p = dict(space.pruner)
+    kind = p.pop("type")
+    if kind == "median":
+        pruner = optuna.pruners.MedianPruner(
+            n_startup_trials=p.get("n_startup_trials", 2), n_warmup_steps=p.get("n_warmup_steps", 0)
+        )
+    elif kind == "halving":
+        pruner = optuna.pruners.SuccessiveHalvingPruner(
+            min_resource=p.get("min_resource", "auto"), reduction_factor=p.get("reduction_factor", 4)
+        )
+    else:
+        pruner = optuna.pruners.NopPruner()
+    return sampler, pruner
+
+
+def trial_config(space: SearchSpace, opts: StudyOptions, values: Mapping[str, Any]) -> dict[str, Any]:
+    """The config document of one trial: the base config's file with the sampled values set."""
+    base = opts.config if opts.config is not None else space.base
+    doc = copy.deepcopy(read_yaml(base))
+    body = doc[ENV_ID]
+    for name, value in values.items():
+        set_nested(body, name, value)
+    if opts.timesteps is not None:
+        body["n_timesteps"] = opts.timesteps
+    return doc
+
+
+class Objective:
+    """Train one run folder per trial; report its validations to the trial; prune on request."""
+
+    def __init__(self, space: SearchSpace, opts: StudyOptions):
+        self.space, self.opts = space, opts
+
+    def __call__(self, trial: Any) -> float:
+        import optuna
+
+        from ballbeam_train.run import RunOptions, train
+
+        values = {p.name: p.suggest(trial) for p in self.space.params}
+        out = Path(self.opts.out)
+        run_dir = out / f"trial_{trial.number:04d}"
+        cfg_file = out / "configs" / f"trial_{trial.number:04d}.yaml"
+        cfg_file.parent.mkdir(parents=True, exist_ok=True)
+        doc = trial_config(self.space, self.opts, values)
+        cfg_file.write_text(
+            f"# trial {trial.number} of the study; sampled: {values}\n" + yaml.safe_dump(doc, sort_keys=False)
+        )
+        trial.set_user_attr("run", str(run_dir))
+        trial.set_user_attr("config", str(cfg_file))
+        best: list[float] = []
+
+        def report(summary: dict[str, Any]) -> str | None:
+            value = objective_value(summary)
+            best.append(value)
+            trial.report(value, int(summary["timesteps"]))
+            return "pruned" if trial.should_prune() else None
+
+        code = train(
+            RunOptions(
+                algo=self.opts.algo,
+                config=cfg_file,
+                out=run_dir,
+                seed=self.opts.seed,
+                vec=self.opts.vec,
+                threads=self.opts.threads,
+                progress=False,
+                argv=["--algo", self.opts.algo, "--config", str(cfg_file), "--out", str(run_dir)],
+                on_evaluation=report,
+            )
+        )
+        if code != 0:
+            raise RuntimeError(f"trial {trial.number}: train.py ended with exit code {code} ({run_dir})")
+        from agents.run_record import RUN_FILE, read_json
+
+        if read_json(run_dir / RUN_FILE, "run record").get("status") == "pruned":
+            raise optuna.TrialPruned(f"pruned at {best[-1] if best else math.nan:.4g}")
+        if not best:
+            raise RuntimeError(f"trial {trial.number}: the run made no validation ({run_dir})")
+        return min(best)
+
+
+def _progress(study: Any, trial: Any) -> None:
+    """One line per finished trial (the study's progress, shared by every worker)."""
+    import optuna
+
+    done = [t for t in study.get_trials(deepcopy=False) if t.state.is_finished()]
+    try:
+        best = f"best trial {study.best_trial.number}: {study.best_value:.4g}"
+    except ValueError:
+        best = "no trial finished yet"
+    value = f" {trial.value:.4g}" if trial.state == optuna.trial.TrialState.COMPLETE else ""
+    print(
+        f"[study {study.study_name}] trial {trial.number} {trial.state.name.lower()}{value} ({len(done)} done; {best})",
+        flush=True,
+    )
+
+
+def load_study(opts: StudyOptions, space: SearchSpace, worker: int = 0) -> Any:
+    import optuna
+
+    sampler, pruner = _sampler_pruner(space, opts.seed + worker)
+    return optuna.create_study(
+        study_name=opts.study_name or f"{opts.algo}-study",
+        storage=open_storage(opts.storage, Path(opts.out)),
+        sampler=sampler,
+        pruner=pruner,
+        direction="minimize",
+        load_if_exists=True,
+    )
+
+
+def run_worker(opts: StudyOptions, space: SearchSpace, worker: int = 0) -> None:
+    """One worker: trials until the study has ``opts.n_trials`` finished (complete or pruned) ones."""
+    import optuna
+    import torch
+    from optuna.study import MaxTrialsCallback
+    from optuna.trial import TrialState
+
+    torch.set_num_threads(opts.threads)
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    study = load_study(opts, space, worker)
+    stop = MaxTrialsCallback(opts.n_trials, states=(TrialState.COMPLETE, TrialState.PRUNED))
+    finished = [
+        t for t in study.get_trials(deepcopy=False) if t.state in (TrialState.COMPLETE, TrialState.PRUNED)
+    ]
+    if len(finished) >= opts.n_trials:
+        return
+    study.optimize(
+        Objective(space, opts), n_trials=opts.n_trials, callbacks=[stop, _progress], catch=(ConfigError,)
+    )
+
+
+def _worker_main(opts: StudyOptions, space: SearchSpace, worker: int) -> None:
+    run_worker(opts, space, worker)
+
+
+def export_best(study: Any, out: Path) -> Path | None:
+    """Write the best finished trial's resolved config to ``out/best.yaml`` (``train.py --config`` takes it)."""
+    try:
+        trial = study.best_trial
+    except ValueError:
+        return None
+    run_dir = Path(trial.user_attrs["run"])
+    text = (run_dir / "config.yaml").read_text().splitlines()
+    body = "\n".join(line for line in text if not line.startswith("#"))
+    dest = out / "best.yaml"
+    dest.write_text(
+        f"# best trial {trial.number} of study {study.study_name}: validation {trial.value:.6g}; "
+        f"run {run_dir.name}; params {trial.params}\n{body}\n"
+    )
+    return dest
+
+
+def optimize(opts: StudyOptions) -> int:
+    """Run the study (``opts.n_workers`` processes), then export the best config; returns the exit code."""
+    search = opts.search if opts.search is not None else config_path("search", f"{opts.algo}.yaml")
+    space = load_search_space(search, opts.algo)
+    if opts.config is not None:
+        load_config(opts.config, opts.algo)
+    for flag, value, hi in (("--n-trials", opts.n_trials, 10**6), ("--n-workers", opts.n_workers, 64)):
+        if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= hi:
+            raise ConfigError(f"{flag} {value}; allowed integers in [1, {hi}]")
+    out = Path(opts.out)
+    out.mkdir(parents=True, exist_ok=True)
+    load_study(opts, space)  # creates the study (and fails on a bad storage) before any worker
+    if opts.n_workers == 1:
+        run_worker(opts, space)
+    else:
+        ctx = multiprocessing.get_context("spawn")
+        procs = [ctx.Process(target=_worker_main, args=(opts, space, i)) for i in range(opts.n_workers)]
+        for p in procs:
+            p.start()
+        for p in procs:
+            p.join()
+        bad = [p.exitcode for p in procs if p.exitcode != 0]
+        if bad:
+            print(f"train.py optimize: {len(bad)} worker(s) ended with exit codes {bad}", file=sys.stderr)
+    study = load_study(opts, space)
+    dest = export_best(study, out)
+    if dest is None:
+        print(f"study {study.study_name}: no trial finished; nothing exported", file=sys.stderr)
+        return 1
+    print(
+        f"study {study.study_name}: best trial {study.best_trial.number} ({study.best_value:.4g}); config in {dest}"
+    )
+    return 0

@@ -1,0 +1,174 @@
+"""train.py optimize and ballbeam_train.study: search spaces, a tiny study, its trials and its best config."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import yaml
+
+pytest.importorskip("stable_baselines3")
+optuna = pytest.importorskip("optuna")
+
+import agents  # noqa: E402
+from ballbeam_env.params import ConfigError  # noqa: E402
+from ballbeam_train import cli as train  # noqa: E402
+from ballbeam_train.config import load_config  # noqa: E402
+from ballbeam_train.evaluation import course_scores  # noqa: E402
+from ballbeam_train.study import load_search_space, objective_value  # noqa: E402
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def tiny_config(eval_freq: int = 64) -> dict:
+    return {
+        "BallBeam-v0": {
+            "n_timesteps": 256,
+            "n_envs": 2,
+            "policy_kwargs": {"net_arch": [16]},
+            "env_kwargs": {"duration": 1.0, "termination_penalty": 1.0, "preview_points": 10},
+            "n_steps": 64,
+            "batch_size": 64,
+            "n_epochs": 1,
+            "ballbeam": {
+                "reward_scale": 100.0,
+                "eval": {"freq": eval_freq, "episodes": 1, "seed": 9000, "duration": 2.0},
+                "checkpoint_freq": 10**6,
+            },
+        }
+    }
+
+
+def tiny_space(**extra) -> dict:
+    space = {
+        "base": "base.yaml",
+        "sampler": {"n_startup_trials": 2},
+        "pruner": {"type": "median", "n_startup_trials": 1, "n_warmup_steps": 0},
+        "params": {
+            "learning_rate": {"type": "float", "low": 1.0e-5, "high": 1.0e-2, "log": True},
+            "n_epochs": {"type": "int", "low": 1, "high": 3},
+            "policy_kwargs.log_std_init": {"type": "float", "low": -2.0, "high": 0.0},
+        },
+    }
+    space.update(extra)
+    return space
+
+
+def write_space(tmp_path: Path, space: dict) -> Path:
+    (tmp_path / "base.yaml").write_text(yaml.safe_dump(tiny_config()))
+    path = tmp_path / "space.yaml"
+    path.write_text(yaml.safe_dump(space))
+    return path
+
+
+def test_shipped_search_spaces_validate():
+    for algo in ("ppo", "sac", "td3"):
+        space = load_search_space(REPO / "configs" / "search" / f"{algo}.yaml", algo)
+        assert space.params and space.base.is_file()
+
+
+@pytest.mark.parametrize(
+    ("params", "words"),
+    [
+        (
+            {"learning_rat": {"type": "float", "low": 1e-5, "high": 1e-3}},
+            ["params.learning_rat", "learning_rat"],
+        ),
+        ({"gamma": {"type": "float", "low": 0.9, "high": 1.5}}, ["params.gamma", "1.5", "gamma"]),
+        ({"gamma": {"type": "float", "low": 0.99, "high": 0.9}}, ["params.gamma", "high"]),
+        ({"ent_coef": {"type": "float", "low": 0.0, "high": 0.1, "log": True}}, ["params.ent_coef", "log"]),
+        ({"n_epochs": {"type": "int", "low": 1, "high": 5, "spread": 2}}, ["params.n_epochs", "spread"]),
+        ({"n_steps": {"type": "categorical", "choices": [64, -1]}}, ["params.n_steps", "-1"]),
+        ({"n_steps": {"type": "uniform", "low": 1, "high": 2}}, ["params.n_steps.type", "uniform"]),
+        (
+            {"policy_kwargs.activation_fn": {"type": "categorical", "choices": ["tanh", "__import__"]}},
+            ["activation_fn"],
+        ),
+    ],
+)
+def test_bad_search_space_is_rejected_naming_the_key(tmp_path, params, words):
+    path = write_space(tmp_path, tiny_space(params=params))
+    with pytest.raises(ConfigError) as info:
+        load_search_space(path, "ppo")
+    for word in words:
+        assert word in str(info.value)
+
+
+def test_bad_search_space_top_level(tmp_path):
+    with pytest.raises(ConfigError, match="samplr"):
+        load_search_space(write_space(tmp_path, {**tiny_space(), "samplr": {}}), "ppo")
+    with pytest.raises(ConfigError, match="pruner.type"):
+        load_search_space(write_space(tmp_path, tiny_space(pruner={"type": "hyperband!"})), "ppo")
+    with pytest.raises(ConfigError, match="no such config"):
+        load_search_space(write_space(tmp_path, tiny_space(base="missing.yaml")), "ppo")
+    path = write_space(tmp_path, tiny_space())
+    path.write_text("params: {gamma: {type: float, low: 0.9, high: 0.99}}\nparams: {}\n")
+    with pytest.raises(ConfigError, match="params"):
+        load_search_space(path, "ppo")
+
+
+def test_objective_value_orders_stopped_runs_first():
+    finished = {"failed": 0, "finite_mean": 5.0}
+    assert objective_value(finished) == 5.0
+    assert objective_value({"failed": 1, "finite_mean": 0.1}) > objective_value(
+        {"failed": 0, "finite_mean": 900.0}
+    )
+    assert objective_value({"failed": 2, "finite_mean": float("inf")}) > objective_value(
+        {"failed": 1, "finite_mean": 1.0}
+    )
+
+
+def test_tiny_study_trials_are_run_folders_and_best_config_trains(tmp_path, capsys):
+    space = write_space(tmp_path, tiny_space())
+    out = tmp_path / "study"
+    argv = ["optimize", "--algo", "ppo", "--n-trials", "3", "--search", str(space), "--out", str(out)]
+    code = train.main([*argv, "--study-name", "tiny", "--vec", "dummy"])
+    assert code == 0
+    printed = capsys.readouterr().out
+    assert "[study tiny] trial 2" in printed and "best trial" in printed
+    study = optuna.load_study(study_name="tiny", storage=f"sqlite:///{out / 'study.db'}")
+    states = [t.state for t in study.trials]
+    assert len(states) == 3 and all(s.is_finished() for s in states)
+    for t in study.trials:
+        run = Path(t.user_attrs["run"])
+        assert run.parent == out and (run / "run.json").is_file()
+        agent = agents.load(run)
+        assert len(course_scores(agent, agent.env_kwargs, [1], duration=1.0)) == 1
+    best = out / "best.yaml"
+    cfg = load_config(best, "ppo")
+    assert cfg.hyperparams["n_epochs"] == study.best_trial.params["n_epochs"]
+    assert cfg.policy_kwargs["log_std_init"] == pytest.approx(
+        study.best_trial.params["policy_kwargs.log_std_init"]
+    )
+    # the exported config is taken by train.py --config as it is
+    assert (
+        train.main(
+            [
+                "--algo",
+                "ppo",
+                "--config",
+                str(best),
+                "--out",
+                str(tmp_path / "again"),
+                "--vec",
+                "dummy",
+                "--no-progress",
+                "--timesteps",
+                "128",
+            ]
+        )
+        == 0
+    )
+    # the study resumes: asking for the same number of trials runs none, asking for one more runs one
+    assert train.main([*argv, "--study-name", "tiny", "--vec", "dummy", "--n-trials", "4"]) == 0
+    study = optuna.load_study(study_name="tiny", storage=f"sqlite:///{out / 'study.db'}")
+    assert len(study.trials) == 4
+
+
+def test_bad_storage_and_options_are_errors(tmp_path, capsys):
+    space = write_space(tmp_path, tiny_space())
+    base = ["optimize", "--algo", "ppo", "--search", str(space), "--out", str(tmp_path / "s")]
+    assert train.main([*base, "--storage", "nowhere.txt"]) == 2
+    assert "journal" in capsys.readouterr().err
+    assert train.main([*base, "--n-trials", "0"]) == 2
+    assert "--n-trials" in capsys.readouterr().err
