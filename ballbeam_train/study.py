@@ -289,6 +289,8 @@ def open_storage(url: str | None, out: Path) -> Any:
             )
         return JournalStorage(JournalFileBackend(url))
     warnings.filterwarnings("ignore", category=optuna.exceptions.ExperimentalWarning)  # heartbeats
+    if url.startswith("postgresql://"):  # psycopg 3 (SQLAlchemy's default driver is psycopg2)
+        url = "postgresql+psycopg://" + url[len("postgresql://") :]
     try:
         return RDBStorage(
             url,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import pytest
@@ -32,7 +33,7 @@ def tiny_config(eval_freq: int = 64) -> dict:
             "n_epochs": 1,
             "ballbeam": {
                 "reward_scale": 100.0,
-                "eval": {"freq": eval_freq, "episodes": 1, "seed": 9000, "duration": 2.0},
+                "eval": {"freq": eval_freq, "episodes": 1, "seed": 9000, "duration": 1.0},
                 "checkpoint_freq": 10**6,
             },
         }
@@ -172,3 +173,39 @@ def test_bad_storage_and_options_are_errors(tmp_path, capsys):
     assert "journal" in capsys.readouterr().err
     assert train.main([*base, "--n-trials", "0"]) == 2
     assert "--n-trials" in capsys.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def pg_server():
+    pytest.importorskip("psycopg", reason="the PostgreSQL driver: pip install 'psycopg[binary]'")
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from pg_server import running_server
+
+    try:
+        with running_server() as server:
+            yield server
+    except LookupError as exc:
+        pytest.skip(str(exc))
+
+
+@pytest.mark.slow  # two spawned workers import torch and SB3: about 30 s on 2 idle cores
+def test_two_workers_share_one_study_on_postgresql(tmp_path, pg_server, capsys):
+    """Two worker processes on one PostgreSQL study: distinct trials, every one finished, some pruned."""
+    space = write_space(tmp_path, tiny_space(pruner={"type": "median", "n_startup_trials": 1}))
+    url = pg_server.database()
+    out = tmp_path / "study"
+    argv = ["optimize", "--algo", "ppo", "--n-trials", "5", "--search", str(space), "--out", str(out)]
+    assert (
+        train.main([*argv, "--storage", url, "--study-name", "pair", "--n-workers", "2", "--vec", "dummy"])
+        == 0
+    )
+    study = optuna.load_study(study_name="pair", storage="postgresql+psycopg" + url[len("postgresql") :])
+    trials = study.trials
+    states = [t.state for t in trials]
+    assert all(s.is_finished() for s in states)
+    finished = [s for s in states if s in (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED)]
+    assert len(finished) >= 5
+    assert optuna.trial.TrialState.PRUNED in states
+    runs = [t.user_attrs["run"] for t in trials]
+    assert len(set(runs)) == len(runs) and all((Path(r) / "run.json").is_file() for r in runs)
+    assert load_config(out / "best.yaml", "ppo").algo == "ppo"
