@@ -47,13 +47,13 @@ def _seeds(values: list[str] | None) -> tuple[int, ...] | None:
     return parse_seeds(",".join(values))
 
 
-def _positive_int(text: str) -> int:
+def _jobs(text: str) -> int:
     try:
         n = int(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {n}")
+        raise argparse.ArgumentTypeError(f"expected 0 or a positive integer, got {text!r}") from None
+    if n < 0:
+        raise argparse.ArgumentTypeError(f"expected 0 or a positive integer, got {n}")
     return n
 
 
@@ -136,10 +136,13 @@ def _run_parser() -> argparse.ArgumentParser:
     p.add_argument("--animate", action="store_true", help="also write a GIF of each run")
     p.add_argument(
         "--jobs",
-        type=_positive_int,
+        type=_jobs,
         default=_cores(),
         metavar="N",
-        help="parallel runs (default: the number of cores); results equal --jobs 1",
+        help="worker processes running the runs in parallel (default: the number of cores); every "
+        "run is isolated in a worker, so an agent that exits or crashes costs only its run. 0: run "
+        "in this process, one after the other (for a debugger; an agent that ends the process ends "
+        "the evaluation; Ctrl-C stores the run in progress). Results are the same for every N",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument(

@@ -62,7 +62,7 @@ class EvalOptions:
     plots: Path | None = None  # figures folder (comparisons of agents); None: no figures
     run_plots: bool = False  # also one figure per run (in ``plots``)
     animate: bool = False  # also one GIF per run (in ``plots``)
-    jobs: int = 1
+    jobs: int = 1  # worker processes (each run isolated); 0: in this process (debugging, patched tests)
     progress: bool = True
     trajectories: bool = True  # save each run's trajectory beside the database
     oracle: bool = True  # the oracle of every simulated run, cached in the store (ratios)
@@ -272,6 +272,10 @@ def evaluate(opts: EvalOptions, out: TextIO | None = None) -> EvalSummary:
     return session.summary
 
 
+def _jobs_label(jobs: int) -> str:
+    return "in this process" if jobs == 0 else f"with {jobs} job{'s' if jobs > 1 else ''}"
+
+
 def _start_oracles(opts: EvalOptions, store: Store, tasks: Sequence[RunTask], jobs: int):
     """The oracles of the evaluation's simulated runs (:class:`ballbeam_eval.oracle.OracleJobs`),
     solved in a background process while the runs go on when they run in parallel (else after
@@ -302,10 +306,11 @@ def _plan(opts: EvalOptions, out: TextIO) -> tuple[list[RunTask], int]:
         raise UserError(str(exc)) from None
     backend_options = _check_backend(opts)
     _check_durations(scenarios, opts.duration)
-    jobs = max(1, int(opts.jobs))
-    if opts.backend != "sim" and jobs > 1:
-        print(f"note: --backend {opts.backend} runs one run at a time (--jobs {jobs} ignored)", file=out)
-        jobs = 1
+    jobs = max(0, int(opts.jobs))
+    if opts.backend != "sim":  # one at a time, in this process: the backend handles Ctrl-C itself
+        if jobs > 1:
+            print(f"note: --backend {opts.backend} runs one run at a time (--jobs {jobs} ignored)", file=out)
+        jobs = 0
     run_plot_dir = str(opts.plots) if opts.plots is not None and (opts.run_plots or opts.animate) else None
     tasks: list[RunTask] = []
     for a in agents:
@@ -491,7 +496,7 @@ def _report(
     cpu = sum(float(r["extra"].get("cpu_time", 0.0)) for r in summary.rows)
     print(
         f"\n{len(session.index_of)} runs ({summary.failed} stopped early, {summary.errors} errors) in "
-        f"{summary.wall_time:.1f} s with {jobs} job{'s' if jobs > 1 else ''} (the runs took {cpu:.1f} CPU s); "
+        f"{summary.wall_time:.1f} s {_jobs_label(jobs)} (the runs took {cpu:.1f} CPU s); "
         f"stored in {store_label(opts.db)}" + (f"; {n_plots} figures in {opts.plots}" if n_plots else ""),
         file=out,
     )

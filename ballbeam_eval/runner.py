@@ -402,9 +402,9 @@ def _one_torch_thread() -> None:
 def run_tasks(tasks: Sequence[RunTask], jobs: int = 1) -> Iterator[RunResult]:
     """Run ``tasks``, yielding results as they finish (in any order when ``jobs > 1``).
 
-    With ``jobs == 1`` the runs execute in this process, one after the other; with more, in
-    worker processes, where a run that kills its worker is an error result and a new worker
-    takes over. On ``KeyboardInterrupt`` the workers are stopped and the exception propagates;
+    With ``jobs >= 1`` the runs execute in that many worker processes, where a run that kills
+    its worker is an error result and a new worker takes over; with ``jobs == 0``, in this
+    process, one after the other (an agent that ends the process ends the caller). On ``KeyboardInterrupt`` the workers are stopped and the exception propagates;
     every result yielded before it is complete.
     """
     with Workers(jobs) as workers:

@@ -1,8 +1,8 @@
 """A pool of worker processes that isolates each item and never outlives its parent.
 
-:class:`Workers` runs a function over items, in this process (``jobs == 1``) or in ``jobs``
-processes of its own (not a ``concurrent.futures`` pool, where one dead worker breaks every
-pending item):
+:class:`Workers` runs a function over items in ``jobs`` processes of its own (not a
+``concurrent.futures`` pool, where one dead worker breaks every pending item), or in this
+process with ``jobs == 0`` (for a debugger, or for tests that patch this process):
 
 - a worker that dies (``os._exit``, a signal, out of memory, a crash in native code) costs
   only the item it was running: ``on_death(item, message)`` gives that item's result (or
@@ -190,15 +190,16 @@ class _Worker:
 
 
 class Workers:
-    """Runs functions over items, in this process (``jobs == 1``) or in a pool of processes.
+    """Runs functions over items in a pool of ``jobs`` processes, or in this process (``jobs == 0``).
 
     Use as a context manager; leaving it stops the workers, also on an exception. Functions,
-    items and results must be picklable when ``jobs > 1``. With ``jobs == 1`` the items run in
-    this process: an item that ends the process ends the caller too.
+    items and results must be picklable when ``jobs >= 1``; one worker (``jobs == 1``) isolates
+    the items as well as many. With ``jobs == 0`` the items run in this process: an item that
+    ends the process ends the caller too.
     """
 
     def __init__(self, jobs: int = 1):
-        self.jobs = max(1, int(jobs))
+        self.jobs = max(0, int(jobs))
         self._ctx: Any = None
         self._lifeline: tuple[Connection, Connection] | None = None
         self._pool: list[_Worker] = []
@@ -221,13 +222,14 @@ class Workers:
         items: Sequence[Any],
         on_death: Callable[[Any, str], Any] | None = None,
     ) -> Iterator[Any]:
-        """Yield ``fn(item)`` for every item as each finishes (in any order when ``jobs > 1``).
+        """Yield ``fn(item)`` for every item as each finishes (in any order when ``jobs > 1``;
+        in this process, in order, when ``jobs == 0``).
 
         An exception raised by ``fn`` in a worker is raised here. A worker that dies yields
         ``on_death(item, message)`` for its item, or raises :class:`WorkerDied` if ``on_death``
         is None.
         """
-        if self.jobs <= 1 or len(items) <= 1:
+        if self.jobs == 0 or not items:
             for item in items:
                 yield fn(item)
             return

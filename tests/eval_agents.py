@@ -117,6 +117,14 @@ class Slow(LQR):
         return super().predict(observation, state, episode_start, deterministic)
 
 
+class Pid(LQR):
+    """LQR telling the process it ran in (through ``stats``, which the run's record keeps)."""
+
+    @property
+    def stats(self):
+        return {"pid": os.getpid()}
+
+
 def _bad(value):
     def make(ctx):
         agent = Bad(ctx)
@@ -151,6 +159,16 @@ def sigkill(ctx):
     agent = Signals(ctx)
     agent.sig = signal.SIGKILL
     return agent
+
+
+def sigsegv(ctx):  # a crash in native code, as the kernel reports it
+    agent = Signals(ctx)
+    agent.sig = signal.SIGSEGV
+    return agent
+
+
+def pid(ctx):
+    return Pid(ctx)
 
 
 def slow(ctx):

@@ -48,7 +48,7 @@ def db(request, tmp_path):
 
 def _evaluate(db: str, cwd: Path, first_seed: int) -> subprocess.Popen:
     argv = ["--db", db, "--no-progress", "--no-plots", "--no-oracle", "--agents", LQR, "--scenarios", "sine",
-            "--duration", "1", "--jobs", "1", "--seeds", f"{first_seed}-{first_seed + SEEDS - 1}"]  # fmt: skip
+            "--duration", "1", "--jobs", "0", "--seeds", f"{first_seed}-{first_seed + SEEDS - 1}"]  # fmt: skip
     code = "import sys; from ballbeam_eval import cli; sys.exit(cli.main(sys.argv[1:]))"
     return subprocess.Popen([sys.executable, "-c", code, *argv], cwd=cwd, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)  # fmt: skip
@@ -206,7 +206,7 @@ def test_a_read_only_database_user_reads_the_leaderboard_and_cannot_evaluate(
     assert evaluate.main(["leaderboard", "--db", viewer]) == 0
     assert "| a |" in capsys.readouterr().out
     code = evaluate.main(["--db", viewer, "--no-progress", "--no-plots", "--no-oracle", "--agents", LQR,
-                          "--scenarios", "sine", "--duration", "1", "--jobs", "1"])  # fmt: skip
+                          "--scenarios", "sine", "--duration", "1", "--jobs", "0"])  # fmt: skip
     err = capsys.readouterr().err
     assert code == 2 and "may not insert" in err and "look" not in err
 
@@ -255,7 +255,7 @@ def test_the_oracle_cache_works_on_both_back_ends(db, tmp_path, capsys, monkeypa
         pytest.skip("the oracle needs CasADi: pip install 'ballbeam-env[oracle]'")
     monkeypatch.chdir(tmp_path)
     argv = ["--db", db, "--no-progress", "--no-plots", "--agents", LQR, "--scenarios", "sine", "--duration", "1",
-            "--jobs", "1"]  # fmt: skip
+            "--jobs", "0"]  # fmt: skip
     assert evaluate.main(argv) == 0 and evaluate.main(argv) == 0
     out = capsys.readouterr().out
     assert out.count("| oracle (limit) |") == 2

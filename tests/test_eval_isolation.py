@@ -51,7 +51,7 @@ BAD = ("nan_action", "inf_action", "none_action", "string_action", "wide_action"
 @pytest.mark.parametrize("safety", ["on", "off"])
 def test_a_bad_action_ends_its_run_as_an_error_with_the_step_and_value(tmp_path, capsys, safety):
     names = [agent(n) for n in BAD]
-    code, out, err = run(capsys, *common(tmp_path, "--safety-filter", safety, "--jobs", "1"),
+    code, out, err = run(capsys, *common(tmp_path, "--safety-filter", safety, "--jobs", "0"),
                          "--agents", *names, agent("lqr"))  # fmt: skip
     assert code == 1 and "Traceback" not in err
     got = {r["agent"]: r for r in rows(tmp_path / "lb.sqlite")}
@@ -103,7 +103,7 @@ def test_run_episode_holds_the_last_input(env):
 
 
 # ---------------------------------------------------------------------------- item 3: isolation
-@pytest.mark.parametrize("jobs", ["1", "2"])
+@pytest.mark.parametrize("jobs", ["0", "1", "2"])
 def test_sys_exit_in_predict_is_an_error_of_that_run(tmp_path, capsys, jobs):
     code, _, err = run(capsys, *common(tmp_path, "--safety-filter", "off", "--jobs", jobs),
                        "--agents", agent("exits"), agent("lqr"), "--seeds", "0,1")  # fmt: skip
@@ -131,6 +131,45 @@ def test_a_killed_worker_costs_its_run_and_is_replaced(tmp_path, capsys):
         else:
             sig = "SIGKILL" if r["agent"] == agent("sigkill") else "SIGTERM"
             assert r["status"] == "error" and f"killed by {sig}" in r["stop_reason"]
+
+
+def test_with_one_job_an_agent_that_ends_its_process_costs_only_its_run(tmp_path, capsys):
+    """The default of a one-core machine, ``--jobs 1``: the runs go in one worker process, so
+    ``os._exit(3)`` in ``predict``, a SIGSEGV (a crash in native code) or a SIGKILL cost the run
+    in progress, and a new worker runs the next one."""
+    bad = {"die": "exit code 3", "sigsegv": "killed by SIGSEGV", "sigkill": "killed by SIGKILL"}
+    code, out, err = run(capsys, *common(tmp_path, "--safety-filter", "off", "--jobs", "1", "--no-oracle"),
+                         "--agents", *map(agent, bad), agent("lqr"), "--seeds", "0,1")  # fmt: skip
+    assert code == 1 and "Traceback" not in err
+    got = rows(tmp_path / "lb.sqlite")
+    assert len(got) == 8
+    for r in got:
+        name = r["agent"].rpartition(":")[2]
+        if name == "lqr":
+            assert r["status"] == "completed", r
+        else:
+            assert r["status"] == "error" and r["total"] == math.inf, r
+            assert "the worker process died" in r["stop_reason"] and bad[name] in r["stop_reason"], r
+    assert "8 runs (0 stopped early, 6 errors)" in out and "with 1 job " in out
+
+
+def test_in_process_runs_share_the_process_and_match_the_worker(tmp_path, capsys):
+    """``--jobs 0`` runs in this process (an agent's ``os.getpid()`` is ours) and stores what a
+    worker stores, digit for digit."""
+    pids = {}
+    for jobs in ("0", "1"):
+        db = tmp_path / f"j{jobs}.sqlite"
+        code, out, err = run(capsys, *common(tmp_path, "--safety-filter", "off", "--no-oracle", "--jobs", jobs, "--db", db),
+                             "--agents", agent("pid"), agent("lqr"))  # fmt: skip
+        assert code == 0, err
+        pids[jobs] = {r["agent"]: r for r in rows(db)}
+        assert ("in this process" if jobs == "0" else "with 1 job ") in out
+    ran_in = {j: pids[j][agent("pid")]["extra"]["safety_filter_stats"]["pid"] for j in pids}
+    assert ran_in["0"] == os.getpid() and ran_in["1"] != os.getpid()
+    for name in (agent("pid"), agent("lqr")):
+        r0, r1 = pids["0"][name], pids["1"][name]
+        for field in ("status", "tracking", "energy", "safety", "total", "steps"):
+            assert r0[field] == r1[field], (name, field)
 
 
 def test_exit_codes_are_documented_in_help(capsys):
@@ -210,7 +249,7 @@ def test_workers_die_with_a_killed_parent_and_release_its_stdout(tmp_path):
 # ---------------------------------------------------------------------------- item 5 (and SIGTERM on the simulator)
 @pytest.mark.parametrize("name", ["sigint", "sigterm"])
 def test_a_signal_during_a_sim_run_stores_it_as_interrupted(tmp_path, capsys, name):
-    code, out, err = run(capsys, *common(tmp_path, "--safety-filter", "off", "--jobs", "1"),
+    code, out, err = run(capsys, *common(tmp_path, "--safety-filter", "off", "--jobs", "0"),
                          "--agents", agent("lqr"), agent(name))  # fmt: skip
     assert code == 130, err
     got = rows(tmp_path / "lb.sqlite")

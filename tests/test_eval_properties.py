@@ -199,7 +199,7 @@ def test_scenario_yaml_parses_as_written_or_raises_scenario_error(doc, raw, garb
 # ---------------------------------------------------------------------------- evaluate's command line
 flags = st.lists(
     st.one_of(
-        st.tuples(st.just("--jobs"), st.sampled_from(["1", "0", "-2", "x", "1.5", ""])),
+        st.tuples(st.just("--jobs"), st.sampled_from(["0", "-1", "-2", "x", "1.5", ""])),
         st.tuples(st.just("--duration"), st.sampled_from(["0.05", "0", "-1", "nan", "inf", "0.015", "abc"])),
         st.tuples(st.just("--seeds"), st.sampled_from(["0", "0-1", "1,1", "5-2", "-1", "0-4294967295", "a"])),
         st.tuples(st.just("--scenarios"), st.sampled_from(["sine", "nope", "course/x.yaml", ""])),
@@ -219,7 +219,7 @@ flags = st.lists(
 @given(args=flags)
 def test_any_command_line_gives_a_documented_exit_code_and_no_traceback(args):
     argv = [a for pair in args for a in pair]
-    defaults = {"--agents": ["zero"], "--scenarios": ["sine"], "--duration": ["0.05"], "--jobs": ["1"]}
+    defaults = {"--agents": ["zero"], "--scenarios": ["sine"], "--duration": ["0.05"], "--jobs": ["0"]}
     for flag, value in defaults.items():
         if flag not in argv:
             argv += [flag, *value]

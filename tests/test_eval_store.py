@@ -51,7 +51,7 @@ def test_a_read_only_database_fails_before_any_run(tmp_path, capsys, monkeypatch
     ran = []
     monkeypatch.setattr(evaluation, "run_episode", lambda task: ran.append(task))
     code = evaluate.main(["--db", str(db), "--no-progress", "--no-plots", "--agents", LQR, "--scenarios", "sine",
-                          "--duration", "1", "--jobs", "1"])  # fmt: skip
+                          "--duration", "1", "--jobs", "0"])  # fmt: skip
     err = capsys.readouterr().err
     assert code == 2 and ran == [] and "Traceback" not in err
     assert "cannot write to" in err and "readonly" in err and "--db" in err
@@ -107,7 +107,7 @@ def test_json_into_a_folder_is_refused_at_start_and_leaves_no_tmp(tmp_path, caps
     out_dir = tmp_path / "out"
     out_dir.mkdir()
     code = evaluate.main(["--db", str(tmp_path / "lb.sqlite"), "--no-progress", "--no-plots", "--agents", LQR,
-                          "--scenarios", "sine", "--duration", "1", "--jobs", "1", "--json", str(out_dir)])  # fmt: skip
+                          "--scenarios", "sine", "--duration", "1", "--jobs", "0", "--json", str(out_dir)])  # fmt: skip
     err = capsys.readouterr().err
     assert code == 2 and "is a folder" in err
     assert not list(tmp_path.glob("*.tmp"))

@@ -37,6 +37,11 @@ def rows(db: Path) -> list[dict]:
         return s.runs()
 
 
+def trajectory(db: Path, run: dict) -> dict[str, np.ndarray]:
+    with Store(db, create=False) as s:
+        return s.trajectory(run)
+
+
 def base(tmp_path: Path, *extra: str) -> list[str]:
     # (no oracle: its ratios are tested in test_oracle.py)
     return ["--db", tmp_path / "lb.sqlite", "--no-progress", "--safety-filter", "off", "--no-oracle", *extra]
@@ -63,7 +68,7 @@ def test_runs_land_in_db_json_matches_and_plots_are_written(tmp_path, capsys):
         "--plots",
         tmp_path / "plots",
         "--jobs",
-        "1",
+        "0",
     )
     assert code == 0, err
     stored = rows(db)
@@ -114,7 +119,8 @@ def test_runs_land_in_db_json_matches_and_plots_are_written(tmp_path, capsys):
     assert all((tmp_path / "plots" / p).stat().st_size > 10_000 for p in pngs)
 
 
-def test_jobs_2_gives_the_same_numbers_as_jobs_1(tmp_path, capsys):
+def test_in_process_one_worker_and_two_workers_give_the_same_numbers(tmp_path, capsys):
+    """--jobs 0 (in this process), 1 and 2 store the same runs, digit for digit, trajectories too."""
     common = [
         "--agents",
         LQR,
@@ -132,21 +138,25 @@ def test_jobs_2_gives_the_same_numbers_as_jobs_1(tmp_path, capsys):
         "off",
     ]
     out = {}
-    for jobs in (1, 2):
+    for jobs in (0, 1, 2):
         db = tmp_path / f"j{jobs}.sqlite"
         code, _, err = run(capsys, *common, "--db", db, "--jobs", jobs, "--json", tmp_path / f"j{jobs}.json")
         assert code == 0, err
         out[jobs] = {(r["agent"], r["scenario"], r["seed"]): r for r in rows(db)}
-    assert out[1].keys() == out[2].keys() and len(out[1]) == 8
+    assert out[0].keys() == out[1].keys() == out[2].keys() and len(out[1]) == 8
     for key, r1 in out[1].items():
-        r2 = out[2][key]
-        for field in ("status", "tracking", "energy", "safety", "total", "steps", "stop_reason"):
-            assert r1[field] == r2[field], (key, field)
+        for jobs in (0, 2):
+            r2 = out[jobs][key]
+            for field in ("status", "tracking", "energy", "safety", "total", "steps", "stop_reason"):
+                assert r1[field] == r2[field], (key, field, jobs)
+            t1, t2 = trajectory(tmp_path / "j1.sqlite", r1), trajectory(tmp_path / f"j{jobs}.sqlite", r2)
+            assert t1.keys() == t2.keys() and all(np.array_equal(t1[k], t2[k]) for k in t1), (key, jobs)
     # The JSON lists the runs in the same order either way.
-    j1, j2 = (json.loads((tmp_path / f"j{j}.json").read_text()) for j in (1, 2))
-    assert [(r["agent"], r["scenario"], r["seed"]) for r in j1] == [
-        (r["agent"], r["scenario"], r["seed"]) for r in j2
+    order = [
+        [(r["agent"], r["scenario"], r["seed"]) for r in json.loads((tmp_path / f"j{j}.json").read_text())]
+        for j in (0, 1, 2)
     ]
+    assert order[0] == order[1] == order[2]
 
 
 def test_presets_run_behind_the_safety_filter(tmp_path, capsys):
@@ -164,7 +174,7 @@ def test_presets_run_behind_the_safety_filter(tmp_path, capsys):
         "2",
         "--no-plots",
         "--jobs",
-        "1",
+        "0",
     )
     assert code == 0, err
     r, z = rows(tmp_path / "lb.sqlite")
@@ -188,7 +198,7 @@ def test_agent_exception_is_recorded_and_the_evaluation_goes_on(tmp_path, capsys
         "1",
         "--no-plots",
         "--jobs",
-        "1",
+        "0",
     )
     assert code == 1
     assert "this agent is broken" in err and "Traceback" not in err
@@ -213,7 +223,7 @@ def test_ctrl_c_keeps_finished_runs_and_exits_130(tmp_path, capsys):
         "1",
         "--no-plots",
         "--jobs",
-        "1",
+        "0",
         "--json",
         tmp_path / "runs.json",
     )
@@ -307,7 +317,7 @@ def test_animate_writes_a_gif(tmp_path, capsys):
         tmp_path / "plots",
         "--animate",
         "--jobs",
-        "1",
+        "0",
     )
     assert code == 0, err
     (gif,) = (tmp_path / "plots").glob("*.gif")
@@ -334,7 +344,7 @@ def test_leaderboard_command_formats(tmp_path, capsys):
         "1",
         "--no-plots",
         "--jobs",
-        "1",
+        "0",
     )
     assert code == 0, err
     (tmp_path / "lb.md").unlink()
@@ -380,7 +390,7 @@ def test_rerunning_a_seed_replaces_it_on_the_leaderboard(tmp_path, capsys):
             "1",
             "--no-plots",
             "--jobs",
-            "1",
+            "0",
         )
         assert code == 0, err
     assert len(rows(db)) == 2
@@ -403,7 +413,7 @@ def test_plot_command_replots_stored_runs(tmp_path, capsys):
         "1",
         "--no-plots",
         "--jobs",
-        "1",
+        "0",
     )
     assert code == 0, err
     code, out, err = run(capsys, "plot", "--db", db, "--out", tmp_path / "again")
@@ -450,7 +460,7 @@ def test_learned_agent_brings_its_observation_layout(tmp_path, capsys, monkeypat
         "1",
         "--no-plots",
         "--jobs",
-        "1",
+        "0",
     )
     assert code == 0, err
     assert seen["load"] == (str(model), "ppo")
@@ -507,7 +517,7 @@ def test_a_factory_that_returns_no_agent(tmp_path, capsys):
         "1",
         "--no-plots",
         "--jobs",
-        "1",
+        "0",
     )
     assert code == 1 and "has no predict" in err
 
@@ -550,7 +560,7 @@ def test_malformed_scenario_yaml_names_file_line_and_key(tmp_path, capsys, text,
         (["--duration", "0.015"], "whole number of dt"),
         (["--duration", "-1"], "positive number of seconds"),
         (["--seeds", "x"], "seeds"),
-        (["--jobs", "0"], "positive integer"),
+        (["--jobs", "-1"], "expected 0 or a positive integer, got -1"),
     ],
 )
 def test_bad_options(tmp_path, capsys, args, message):
@@ -602,7 +612,7 @@ def test_database_from_an_older_schema_is_migrated(tmp_path, capsys, monkeypatch
         "1",
         "--no-plots",
         "--jobs",
-        "1",
+        "0",
     )
     assert code == 0, err
     old = store_mod.SCHEMA_VERSION
@@ -621,7 +631,7 @@ def test_database_from_an_older_schema_is_migrated(tmp_path, capsys, monkeypatch
         "1",
         "--no-plots",
         "--jobs",
-        "1",
+        "0",
     )
     assert code == 0, err
     assert (tmp_path / f"lb.sqlite.bak-v{old}").exists()
@@ -665,7 +675,7 @@ def test_module_callable_from_the_current_folder(tmp_path, capsys, monkeypatch):
     (tmp_path / "my_controller.py").write_text((AGENTS).read_text())
     monkeypatch.chdir(tmp_path)
     code, out, err = run(capsys, *base(tmp_path), "--agents", "my_controller:lqr", "--scenarios", "sine",
-                         "--duration", "1", "--no-plots", "--jobs", "1")  # fmt: skip
+                         "--duration", "1", "--no-plots", "--jobs", "0")  # fmt: skip
     assert code == 0, err
     (r,) = rows(tmp_path / "lb.sqlite")
     assert r["agent"] == "my_controller:lqr" and r["agent_kind"] == "callable" and r["status"] == "completed"
@@ -674,7 +684,7 @@ def test_module_callable_from_the_current_folder(tmp_path, capsys, monkeypatch):
 
 def test_no_trajectories(tmp_path, capsys):
     code, _, err = run(capsys, *base(tmp_path), "--agents", LQR, "--scenarios", "sine", "--duration", "1",
-                       "--no-plots", "--jobs", "1", "--no-trajectories")  # fmt: skip
+                       "--no-plots", "--jobs", "0", "--no-trajectories")  # fmt: skip
     assert code == 0, err
     (r,) = rows(tmp_path / "lb.sqlite")
     assert r["trajectory"] is None and not (tmp_path / "lb_runs").exists()
@@ -702,7 +712,7 @@ def test_list_and_leaderboard_filters(tmp_path, capsys):
     assert code == 0 and "pid_lqr" in out and "eval_random_hw" in out and "module:callable" in out
     db = tmp_path / "lb.sqlite"
     code, _, err = run(capsys, *base(tmp_path), "--agents", LQR, PUSH, "--scenarios", "sine", "square",
-                       "--duration", "1", "--no-plots", "--jobs", "1")  # fmt: skip
+                       "--duration", "1", "--no-plots", "--jobs", "0")  # fmt: skip
     assert code == 0, err
     code, out, _ = run(
         capsys, "leaderboard", "--db", db, "--agents", LQR, "--scenarios", "square", "--format", "json"

@@ -196,7 +196,7 @@ def test_evaluate_prints_ratios_and_caches_the_oracle(tmp_path, capsys):
     import evaluate
 
     args = ["--db", str(tmp_path / "lb.sqlite"), "--no-progress", "--no-plots", "--agents", "preview_lqr"]
-    args += ["--scenarios", "sine_hw", "--seeds", "0", "--duration", "1", "--jobs", "1"]
+    args += ["--scenarios", "sine_hw", "--seeds", "0", "--duration", "1", "--jobs", "0"]
     assert evaluate.main(args) == 0
     out = capsys.readouterr().out
     assert f"| {ORACLE_LABEL} |" in out and re.search(r"\(\d+\.\d\dx\)", out)

@@ -252,7 +252,7 @@ def test_evaluate_py_runs_a_trained_agent(tmp_path):
             str(tmp_path / "runs.json"),
             "--no-plots",
             "--jobs",
-            "1",
+            "0",
             "--no-progress",
             "--safety-filter",
             "off",
