@@ -252,7 +252,7 @@ def test_evaluate_with_a_tiny_oracle_budget_says_not_converged_and_zero_means_no
 
     db = str(tmp_path / "lb.sqlite")
     args = ["--db", db, "--no-progress", "--no-plots", "--agents", "pid_lqr", "--scenarios", "sine_hw"]
-    args += ["--seeds", "0", "--duration", "2", "--jobs", "1"]
+    args += ["--seeds", "0", "--duration", "2", "--jobs", "0"]
     assert evaluate.main([*args, "--oracle-budget", "0.01"]) == 0
     out = capsys.readouterr().out
     assert "oracle not converged" in out and not re.search(r"\(\d+\.\d\dx\)", out)
@@ -286,7 +286,7 @@ def test_solve_command_fills_the_cache_for_later_evaluations(tmp_path, capsys):
     assert oracle.main(argv) == 0 and "0 problem(s) to solve" in capsys.readouterr().out
     args = ["--db", db, "--no-progress", "--no-plots", "--agents", "pid_lqr", "--scenarios", "sine_hw"]
     assert (
-        evaluate.main([*args, "--seeds", "0", "--duration", "2", "--jobs", "1", "--oracle-budget", "0.01"])
+        evaluate.main([*args, "--seeds", "0", "--duration", "2", "--jobs", "0", "--oracle-budget", "0.01"])
         == 0
     )
     assert re.search(r"\(\d+\.\d\dx\)", capsys.readouterr().out)  # the cached optimum, whatever the budget
