@@ -112,6 +112,24 @@ class PreviewLQRConfig:
         check_number(o, "theta_limit", self.theta_limit, 0.0, math.pi / 2, lo_open=True, hi_open=True)
 
 
+def tracker_weights_and_horizon(config, context, spec, name: str) -> tuple[float, float, float]:
+    """The tracking weight, the energy weight and the preview horizon (s) of an LQ preview tracker.
+
+    The weights are the score's own unless the preset sets ``q_tracking`` / ``r_energy``; the
+    horizon is the observation's preview unless the preset sets a shorter ``horizon``. A longer one
+    is a ``ConfigError`` naming ``NAME.horizon`` and the allowed range.
+    """
+    q = context.weights.tracking if config.q_tracking is None else config.q_tracking
+    rho = context.weights.energy if config.r_energy is None else config.r_energy
+    horizon = spec.preview_horizon if config.horizon is None else config.horizon
+    if horizon > spec.preview_horizon + 1e-9:
+        raise ConfigError(
+            f"{name}.horizon = {horizon} s is out of range; allowed [0, {spec.preview_horizon}] "
+            "(the observation's preview_horizon)"
+        )
+    return q, rho, horizon
+
+
 @register_agent("preview_lqr")
 class PreviewLQRAgent(ClassicalAgent):
     """Infinite-horizon LQ tracker with finite preview (module docstring) on the EKF estimate."""
@@ -121,14 +139,7 @@ class PreviewLQRAgent(ClassicalAgent):
     def __init__(self, config=None, context=None):
         super().__init__(config, context)
         c, ctx, spec = self.config, self.context, self.obs_spec
-        q = ctx.weights.tracking if c.q_tracking is None else c.q_tracking
-        rho = ctx.weights.energy if c.r_energy is None else c.r_energy
-        horizon = spec.preview_horizon if c.horizon is None else c.horizon
-        if horizon > spec.preview_horizon + 1e-9:
-            raise ConfigError(
-                f"preview_lqr.horizon = {horizon} s is out of range; allowed [0, {spec.preview_horizon}] "
-                "(the observation's preview_horizon)"
-            )
+        q, rho, horizon = tracker_weights_and_horizon(c, ctx, spec, "preview_lqr")
         n = int(round(horizon / ctx.dt)) if spec.preview_points else 0
         if c.integral > 0.0:
             A, B, E = integral_model(*discrete_model(ctx.plant, ctx.dt), ctx.dt)

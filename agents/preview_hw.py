@@ -41,7 +41,7 @@ from numpy.typing import NDArray
 
 from agents.base import ClassicalAgent, register_agent
 from agents.common import ServoAngleLimit, check_number, discrete_model, dlqr
-from agents.preview import preview_gains
+from agents.preview import preview_gains, tracker_weights_and_horizon
 from ballbeam_env.dynamics import deadzone, ops_for
 from ballbeam_env.params import ConfigError
 from ballbeam_env.validation import check_int
@@ -122,14 +122,7 @@ class PreviewHWAgent(ClassicalAgent):
     def __init__(self, config=None, context=None):
         super().__init__(config, context)
         c, ctx, spec = self.config, self.context, self.obs_spec
-        q = ctx.weights.tracking if c.q_tracking is None else c.q_tracking
-        rho = ctx.weights.energy if c.r_energy is None else c.r_energy
-        horizon = spec.preview_horizon if c.horizon is None else c.horizon
-        if horizon > spec.preview_horizon + 1e-9:
-            raise ConfigError(
-                f"preview_hw.horizon = {horizon} s is out of range; allowed [0, {spec.preview_horizon}] "
-                "(the observation's preview_horizon)"
-            )
+        q, rho, horizon = tracker_weights_and_horizon(c, ctx, spec, "preview_hw")
         if spec.n_state != 4:
             raise ConfigError("preview_hw needs a state estimate in the observation ('estimate' or 'state')")
         d = c.delay_steps
