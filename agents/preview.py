@@ -101,15 +101,20 @@ class PreviewLQRConfig:
 
     def __post_init__(self) -> None:
         o = "preview_lqr"
-        if self.q_tracking is not None:
-            check_number(o, "q_tracking", self.q_tracking, 0.0, 1e9, lo_open=True)
-        if self.r_energy is not None:
-            check_number(o, "r_energy", self.r_energy, 0.0, 1e9, lo_open=True)
-        if self.horizon is not None:
-            check_number(o, "horizon", self.horizon, 0.0, 100.0)
+        check_tracker_fields(o, self)
         check_number(o, "integral", self.integral, 0.0, 1e9)
         check_number(o, "integral_limit", self.integral_limit, 0.0, 10.0, lo_open=True)
         check_number(o, "theta_limit", self.theta_limit, 0.0, math.pi / 2, lo_open=True, hi_open=True)
+
+
+def check_tracker_fields(owner: str, config) -> None:
+    """Range checks of the fields every LQ preview tracker's config has (weights and horizon)."""
+    if config.q_tracking is not None:
+        check_number(owner, "q_tracking", config.q_tracking, 0.0, 1e9, lo_open=True)
+    if config.r_energy is not None:
+        check_number(owner, "r_energy", config.r_energy, 0.0, 1e9, lo_open=True)
+    if config.horizon is not None:
+        check_number(owner, "horizon", config.horizon, 0.0, 100.0)
 
 
 def tracker_weights_and_horizon(config, context, spec, name: str) -> tuple[float, float, float]:

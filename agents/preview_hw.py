@@ -41,7 +41,7 @@ from numpy.typing import NDArray
 
 from agents.base import ClassicalAgent, register_agent
 from agents.common import ServoAngleLimit, check_number, discrete_model, dlqr
-from agents.preview import preview_gains, tracker_weights_and_horizon
+from agents.preview import check_tracker_fields, preview_gains, tracker_weights_and_horizon
 from ballbeam_env.dynamics import deadzone, ops_for
 from ballbeam_env.params import ConfigError
 from ballbeam_env.validation import check_int
@@ -96,12 +96,7 @@ class PreviewHWConfig:
 
     def __post_init__(self) -> None:
         o = "preview_hw"
-        if self.q_tracking is not None:
-            check_number(o, "q_tracking", self.q_tracking, 0.0, 1e9, lo_open=True)
-        if self.r_energy is not None:
-            check_number(o, "r_energy", self.r_energy, 0.0, 1e9, lo_open=True)
-        if self.horizon is not None:
-            check_number(o, "horizon", self.horizon, 0.0, 100.0)
+        check_tracker_fields(o, self)
         check_int(o, "delay_steps", self.delay_steps, 0, 20)
         check_number(o, "integral", self.integral, 0.0, 1e9)
         check_number(o, "integral_limit", self.integral_limit, 0.0, 10.0, lo_open=True)

@@ -542,19 +542,7 @@ def solve_task(task: OracleTask) -> OracleResult:
         prob = problem_for(kwargs, task.seed)
         res = solve(prob, task.settings, started=start)
     except Exception as exc:  # noqa: BLE001 - an oracle failure must not end the evaluation
-        res = OracleResult(
-            key_hash="",
-            key={},
-            status="error",
-            total=math.nan,
-            tracking=math.nan,
-            energy=math.nan,
-            replay_total=math.nan,
-            replay_status="",
-            iterations=0,
-            solve_time=time.perf_counter() - start,
-            message=f"{type(exc).__name__}: {exc}",
-        )
+        res = _error_result(f"{type(exc).__name__}: {exc}", solve_time=time.perf_counter() - start)
     res.budget = task.settings.max_cpu_time
     res.scenario = task.scenario.name
     res.scenario_hash = task.scenario.config_hash
@@ -836,6 +824,16 @@ class OracleJobs:
 
 def _stopped(task: OracleTask, budget: float) -> OracleResult:
     """The result of a background solve stopped over its budget (an error: not stored)."""
+    return _error_result(
+        f"stopped: over the budget of {budget:g} s",
+        scenario=task.scenario.name,
+        seed=task.seed,
+        budget=budget,
+    )
+
+
+def _error_result(message: str, solve_time: float = math.nan, **fields) -> OracleResult:
+    """An oracle that failed (status ``error``, no values): never stored, never a bound."""
     return OracleResult(
         key_hash="",
         key={},
@@ -846,11 +844,9 @@ def _stopped(task: OracleTask, budget: float) -> OracleResult:
         replay_total=math.nan,
         replay_status="",
         iterations=0,
-        solve_time=math.nan,
-        message=f"stopped: over the budget of {budget:g} s",
-        scenario=task.scenario.name,
-        seed=task.seed,
-        budget=budget,
+        solve_time=solve_time,
+        message=message,
+        **fields,
     )
 
 
