@@ -155,7 +155,9 @@ def test_env_kwargs_work_as_given_or_raise_config_error(kwargs):
     if "dt" in kwargs:
         assert cfg.dt == kwargs["dt"]
     if "x0" in kwargs:
-        assert tuple(cfg.x0) == tuple(kwargs["x0"])
+        # x0=None means "the default start" (the course's), like leaving the key out
+        expected = EnvConfig().x0 if kwargs["x0"] is None else kwargs["x0"]
+        assert tuple(cfg.x0) == tuple(expected)
 
 
 # ---------------------------------------------------------------------------- scenario YAML
