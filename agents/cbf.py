@@ -62,6 +62,7 @@ __all__ = [
     "centripetal_bound",
     "position_cascade",
     "row_margins",
+    "row_margins_components",
     "safe_interval",
     "start_set_margin",
     "worse_chain",
@@ -262,26 +263,30 @@ def row_margins(k: Constants, x: NDArray, S: NDArray) -> NDArray:
     ``u_max a K / tau sigma_theta`` for the input gain ``a K cos(theta) / tau``. The servo rows are
     affine in the state: their margin is the support alone.
     """
+    x = np.asarray(x, dtype=float)
+    S = np.asarray(S, dtype=float)
+    rows = row_margins_components(
+        k, [x[:, i] for i in range(4)], [[S[:, i, j] for j in range(4)] for i in range(4)], ARRAY
+    )
+    return np.stack(np.broadcast_arrays(*rows), axis=-1)
+
+
+def row_margins_components(k: Constants, x, S, ops) -> list:
+    """:func:`row_margins` on components: ``x`` 4 components, ``S`` 4x4 nested components, each
+    a float (one state, ``ops`` = :data:`SCALAR`) or an array (:data:`ARRAY`); returns the 6
+    margins as components."""
     (_, l1, c1, c0, l3, l4, _, _, a, K, tau, k_tau, _, rate_gain, _, m_sum, m_prod, u_max, _, _) = k  # fmt: skip
     q4 = c1 + l3 + l4
     q3 = c0 + l3 * c1 + l4 * (c1 + l3)
     g_v = l3 * c0 + l4 * (c0 + l3 * c1)
     g_z = l3 * l4 * c0
-    th, w = x[:, 2], x[:, 3]
-    sn, cs = np.sin(th), np.cos(th)
+    th, w = x[2], x[3]
+    sn, cs = ops.sin(th), ops.cos(th)
     q = q4 - 1.0 / tau
-    g = np.stack(
-        [
-            np.full_like(th, g_z),
-            np.full_like(th, g_v),
-            a * cs * (q3 - w * w) - a * sn * w * q,
-            -2.0 * a * sn * w + a * cs * q,
-        ],
-        axis=-1,
-    )
-    sig = np.sqrt(np.maximum(np.diagonal(S, axis1=1, axis2=2), 0.0))
-    s_t, s_w = sig[:, 2], sig[:, 3]
-    w_b = np.abs(w) + s_w
+    g = (g_z, g_v, a * cs * (q3 - w * w) - a * sn * w * q, -2.0 * a * sn * w + a * cs * q)
+    s_t = ops.sqrt(ops.maximum(S[2][2], 0.0))
+    s_w = ops.sqrt(ops.maximum(S[3][3], 0.0))
+    w_b = abs(w) + s_w
     rem = (
         0.5
         * a
@@ -291,15 +296,15 @@ def row_margins(k: Constants, x: NDArray, S: NDArray) -> NDArray:
             + 2.0 * s_w * s_w
         )
     )
-    wall = (
-        np.sqrt(np.maximum((g[:, None, :] @ S @ g[:, :, None])[:, 0, 0], 0.0))
-        + rem
-        + u_max * a * K / tau * s_t
-    )
+    gSg = 0.0
+    for i in range(4):
+        Si = S[i]
+        gSg = gSg + g[i] * (Si[0] * g[0] + Si[1] * g[1] + Si[2] * g[2] + Si[3] * g[3])
+    wall = ops.sqrt(ops.maximum(gSg, 0.0)) + rem + u_max * a * K / tau * s_t
     rate = abs(1.0 / tau - rate_gain) * s_w
-    ga = np.array([0.0, 0.0, -m_prod, 1.0 / tau - m_sum])
-    angle = np.sqrt(np.maximum(S @ ga @ ga, 0.0))
-    return np.stack([wall, wall, rate, rate, angle, angle], axis=-1)
+    ga2, ga3 = -m_prod, 1.0 / tau - m_sum  # the angle rows' gradient (0, 0, ga2, ga3)
+    angle = ops.sqrt(ops.maximum(ga2 * ga2 * S[2][2] + 2.0 * ga2 * ga3 * S[2][3] + ga3 * ga3 * S[3][3], 0.0))
+    return [wall, wall, rate, rate, angle, angle]
 
 
 def start_set_margin(k: Constants, x0, speed: float, rate: float) -> float:

@@ -31,6 +31,25 @@ every entry)::
     c_k = (I - K H)(J c_{k-1} + o_k)
     S_k = (I - K H)[J S_{k-1} J' (+) box(r)](I - K H)'  (+)  K box(n) K'
 
+*The measurement cut.* The EKF weighs its measurement with a small gain (``R = 0.01 m^2``), so
+the recursion above forgets the start's unknown speed only with the EKF's own time constant
+(about 2 s). But the measurement itself says more: the EKF's update ``x_hat_k = x_p + K_k nu_k``
+gives back its innovation ``nu_k`` (``H K_k`` is invertible), so the filter knows
+``y_k - H x_hat_k = (I - H K_k) nu_k`` and with it ``H e_k = y_k - H x_hat_k - n_k`` up to the
+measurement error. Each of the two measured coordinates ``i`` (``z``, ``theta``) then cuts the
+ellipsoid by the slab ``|e_i - m_i| <= delta_i`` (``delta_i`` = the noise bound plus ``1e-10``
+for the rounding of the reconstruction): the points of ``c + E(S)`` with ``e_i - c_i = t`` form
+the ellipsoid ``c + s t / g + E((1 - t^2 / g)(S - s s' / g))`` (``s = S e_i``, ``g = S_ii``), and
+their union over the ``t`` the slab leaves, ``[lo, hi]``, lies in
+``c + s mid / g + E((1 - t_min^2 / g)(S - s s' / g)) (+) segment(s half / g)`` (``mid``, ``half``:
+centre and half-width of ``[lo, hi]``, ``t_min`` its smallest ``|t|``), which replaces the
+ellipsoid when its trace is smaller. With exact measurements this finds the ball's and the servo's
+speeds within a few samples (the correlation the dynamics builds between a speed and the next
+position), instead of the EKF's seconds. The cut is applied only when the measurement errors are
+bounded as assumed: exact measurements (no noise, no encoder in the env's context) or an explicit
+``noise`` bound. A slab that misses the ellipsoid means the assumptions failed (counted in
+:attr:`ErrorBound.inconsistent`; the cut is then skipped).
+
 It starts at the first estimate ``[y_z, 0, y_theta, 0]`` with ``S_0`` holding the documented start
 set, ``(dz_0 / V0)^2 + (dtheta_0 / W0)^2 <= 1`` and the first measurement's error. The filter then
 uses ``x_hat_k + c_k`` as its state and ``S_k`` for the margins (:func:`agents.cbf.row_margins`).
@@ -40,6 +59,9 @@ parameters the filter knows; the measurement errors stay within ``noise`` (``|n_
 ``|n_theta| <= n_theta``; noise-free measurements with the encoder's quantisation ``q / 2``
 are covered exactly, Gaussian noise only up to the bound given); the filter knows the input delay;
 and the true start lies in the start set.
+
+The arithmetic is written once on components (each a Python float for one env, a NumPy array of
+the envs for a batch, as :mod:`ballbeam_env.observer` is): plain floats make one env's step fast.
 """
 
 from __future__ import annotations
@@ -54,9 +76,11 @@ from ballbeam_env import dynamics
 from ballbeam_env.observer import ekf_predict_components, ekf_update_components, measurement_variances
 from ballbeam_env.params import EKFParams, PlantParams
 
-__all__ = ["ErrorBound", "minkowski"]
+__all__ = ["ErrorBound", "minkowski", "minkowski_components", "section_components"]
 
 _FD_STEP = 1e-6  # relative step of the finite-difference Jacobian
+_RECON = 1e-10  # bound on the rounding of the reconstructed measurement residual, m or rad
+_R4 = range(4)
 
 
 def minkowski(S1: NDArray, S2: NDArray) -> NDArray:
@@ -72,12 +96,92 @@ def minkowski(S1: NDArray, S2: NDArray) -> NDArray:
     return f1 * S1 + f2 * S2
 
 
-def _box(b0: NDArray, b1: NDArray, i0: int, i1: int) -> NDArray:
-    """``E(2 diag(b^2))`` of a box with half-widths ``b0`` on entry ``i0`` and ``b1`` on ``i1``."""
-    S = np.zeros((b0.shape[0], 4, 4))
-    S[:, i0, i0] = 2.0 * b0 * b0
-    S[:, i1, i1] = 2.0 * b1 * b1
-    return S
+def _weights(t1, t2, ops):
+    """The factors ``(1 + beta, 1 + 1/beta)`` of :func:`minkowski` for traces ``t1, t2``."""
+    both = (t1 > 0.0) & (t2 > 0.0)
+    beta = ops.sqrt(ops.where(both, t2, 1.0) / ops.where(both, t1, 1.0))
+    return ops.where(both, 1.0 + beta, 1.0), ops.where(both, 1.0 + 1.0 / beta, 1.0)
+
+
+def minkowski_components(S1, S2, ops):
+    """:func:`minkowski` on components: ``S1, S2`` are 4x4 nested lists of floats or arrays."""
+    f1, f2 = _weights(sum(S1[i][i] for i in _R4), sum(S2[i][i] for i in _R4), ops)
+    return [[f1 * S1[i][j] + f2 * S2[i][j] for j in _R4] for i in _R4]
+
+
+def _diag_plus(S, d, ops):
+    """:func:`minkowski_components` of ``S`` and the diagonal ``d`` (4 components)."""
+    f1, f2 = _weights(sum(S[i][i] for i in _R4), sum(d), ops)
+    out = [[f1 * S[i][j] for j in _R4] for i in _R4]
+    for i in _R4:
+        out[i][i] = out[i][i] + f2 * d[i]
+    return out
+
+
+def _sandwich(A, S):
+    """``A S A'`` for 4x4 nested lists of components (``S`` symmetric); exactly symmetric."""
+    (S00, S01, S02, S03), (_, S11, S12, S13), (_, _, S22, S23), (_, _, _, S33) = S
+    T = []
+    for a0, a1, a2, a3 in A:  # the rows of A S
+        T.append(
+            (
+                a0 * S00 + a1 * S01 + a2 * S02 + a3 * S03,
+                a0 * S01 + a1 * S11 + a2 * S12 + a3 * S13,
+                a0 * S02 + a1 * S12 + a2 * S22 + a3 * S23,
+                a0 * S03 + a1 * S13 + a2 * S23 + a3 * S33,
+            )
+        )
+    out = [[None] * 4 for _ in _R4]
+    for i in _R4:
+        t0, t1, t2, t3 = T[i]
+        for j in range(i, 4):
+            b0, b1, b2, b3 = A[j]
+            out[i][j] = out[j][i] = t0 * b0 + t1 * b1 + t2 * b2 + t3 * b3
+    return out
+
+
+def section_components(c, S, m, delta, i, ops):
+    """The error set ``c + E(S)`` cut by the slab ``|e_i - m| <= delta`` (module docstring).
+
+    ``c`` (4 components), ``S`` (4x4 nested components), ``m`` and ``delta`` components, ``i`` the
+    measured coordinate. Returns the new ``(c, S)`` and whether the slab missed the ellipsoid
+    (the assumptions failed; the set is then left as it was)."""
+    g = S[i][i]
+    col = S[i]  # (S is symmetric: its row i is its column)
+    nu = m - c[i]
+    sq = ops.sqrt(ops.maximum(g, 0.0))
+    lo = ops.maximum(nu - delta, -sq)
+    hi = -ops.maximum(-(nu + delta), -sq)
+    bad = lo > hi + 1e-9 * sq + 1e-15
+    use = (g > 1e-300) & ops.logical_not(bad)
+    scalar = ops is dynamics._ScalarOps
+    if scalar and not use:
+        return c, S, bad
+    gs = ops.where(use, g, 1.0)
+    lo = ops.where(use, lo, 0.0)
+    hi = ops.where(use, ops.maximum(hi, lo), 0.0)
+    mid, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
+    straddle = (lo <= 0.0) & (hi >= 0.0)
+    t_min = ops.where(straddle, 0.0, -ops.maximum(-abs(lo), -abs(hi)))
+    scale = ops.maximum(1.0 - t_min * t_min / gs, 0.0)
+    v = [col[k] / gs for k in _R4]  # s / g
+    # The section scale (S - s s' / g) and the segment (half s / g)(half s / g)', summed as in
+    # minkowski_components (their traces first).
+    tr_S = S[0][0] + S[1][1] + S[2][2] + S[3][3]
+    tr_v = v[0] * v[0] + v[1] * v[1] + v[2] * v[2] + v[3] * v[3]
+    tr_sec = scale * (tr_S - (col[0] * v[0] + col[1] * v[1] + col[2] * v[2] + col[3] * v[3]))
+    f1, f2 = _weights(tr_sec, half * half * tr_v, ops)
+    better = use & (f1 * tr_sec + f2 * half * half * tr_v < tr_S)
+    if scalar and not better:
+        return c, S, bad
+    a1, a2 = f1 * scale, f2 * half * half
+    new = [[None] * 4 for _ in _R4]
+    for a in _R4:
+        for b in range(a, 4):
+            val = a1 * (S[a][b] - col[a] * v[b]) + a2 * (v[a] * v[b])
+            new[a][b] = new[b][a] = val if scalar else ops.where(better, val, S[a][b])
+    c = [ops.where(better, c[k] + mid * v[k], c[k]) for k in _R4]
+    return c, new, bad
 
 
 class ErrorBound:
@@ -101,6 +205,16 @@ class ErrorBound:
         The plant's input delay, steps.
     u_max : float
         Input bound, V (bounds the servo rate inside an interval).
+    measured : bool
+        Cut the set by the measurements (module docstring): only when their errors are within
+        ``noise``.
+
+    Attributes
+    ----------
+    c, S : ndarray
+        The centre (n, 4) and shape (n, 4, 4) of every env's error set.
+    inconsistent : int
+        Measurement cuts that missed the set (the assumptions failed), since the last resize.
     """
 
     def __init__(
@@ -113,6 +227,7 @@ class ErrorBound:
         accel: float = 0.0,
         delay: int = 0,
         u_max: float = 10.0,
+        measured: bool = True,
     ):
         self.plant, self.tuning, self.dt = plant, tuning, dt
         self.start_speed, self.start_rate = float(start[0]), float(start[1])
@@ -120,71 +235,97 @@ class ErrorBound:
         self.accel = float(accel)
         self.delay = int(delay)
         self.u_max = float(u_max)
+        self.measured = bool(measured)
         self.resize(0)
 
     def resize(self, n: int) -> None:
         """Memory for ``n`` envs, none started."""
         self.n = n
+        self.inconsistent = 0
         self.started = np.zeros(n, dtype=bool)
-        self.x_prev = np.zeros((n, 4))
-        self.P = tuple(np.zeros(n) for _ in range(10))  # the EKF's covariance, observer.P_UPPER order
-        self.c = np.zeros((n, 4))
-        self.S = np.zeros((n, 4, 4))
+        zero = 0.0 if n == 1 else np.zeros(n)  # one env on floats, a batch on arrays
+        self._x = [zero] * 4  # the last estimate
+        self._P = [zero] * 10  # the EKF's covariance, observer.P_UPPER order
+        self._c = [zero] * 4
+        self._S = [[zero] * 4 for _ in _R4]
         self.history = [deque([0.0] * self.delay) for _ in range(n)]
 
-    def start(self, rows: NDArray, x_hat: NDArray) -> None:
-        """Start the episodes of ``rows`` (bool, shape (n,)) at their first estimates."""
-        p0 = float(self.tuning.P0)
-        for j, comp in enumerate(self.P):
-            comp[rows] = p0 if j in (0, 4, 7, 9) else 0.0  # P0 I
-        self.x_prev[rows] = x_hat[rows]
-        self.c[rows] = 0.0
-        m = int(rows.sum())
-        S = np.zeros((m, 4, 4))
-        S[:, 1, 1] = self.start_speed**2
-        S[:, 3, 3] = self.start_rate**2
+    # ---------------------------------------------------------------- views (arrays, (n, ...))
+    @property
+    def c(self) -> NDArray:
+        arr = np.array(self._c, dtype=float)  # (4,) for one env, (4, n) for a batch
+        return arr.reshape(1, 4) if self.n == 1 else arr.T.copy()
+
+    @property
+    def S(self) -> NDArray:
+        arr = np.array(self._S, dtype=float)
+        return arr.reshape(1, 4, 4) if self.n == 1 else np.ascontiguousarray(arr.transpose(2, 0, 1))
+
+    @property
+    def P(self) -> tuple[NDArray, ...]:
+        return tuple(np.array(v, dtype=float).reshape(self.n) for v in self._P)
+
+    def shape_entries(self) -> list:
+        """The shape ``S`` as 4x4 nested components (floats for one env)."""
+        return self._S
+
+    def centre(self) -> list:
+        """The centre ``c`` as 4 components (floats for one env)."""
+        return self._c
+
+    # ---------------------------------------------------------------- the recursion
+    def advance(self, x_hat, u_cmd, start) -> None:
+        """Advance every env to its new estimate: ``x_hat`` 4 components, ``u_cmd`` the voltage the
+        EKF was told was applied over the last interval, ``start`` whether the env starts its
+        episode here (floats and a bool for one env; arrays of the envs for a batch). Envs that
+        start take ``x_hat`` as their first estimate; the others run the recursion."""
+        one = self.n == 1
+        if one:
+            if start:
+                self._start_one(x_hat)
+            else:
+                ua = self._applied(0, u_cmd)
+                self._c, self._S, self._P, bad = self._step(u_cmd, ua, x_hat, dynamics._ScalarOps)
+                self.inconsistent += int(bad)
+            self._x = list(x_hat)
+            self.started[0] = True
+            return
+        go = ~start
+        if go.any():
+            ua = np.array([self._applied(i, float(u_cmd[i])) if go[i] else 0.0 for i in range(self.n)])
+            c, S, P, bad = self._step(u_cmd, ua, x_hat, dynamics._ArrayOps)
+            self.inconsistent += int((bad & go).sum())
+            keep = lambda new, old: np.where(go, new, old)  # noqa: E731
+            self._c = [keep(a, b) for a, b in zip(c, self._c, strict=True)]
+            self._S = [[keep(S[i][j], self._S[i][j]) for j in _R4] for i in _R4]
+            self._P = [keep(a, b) for a, b in zip(P, self._P, strict=True)]
+        if start.any():
+            self._start_rows(start)
+        self._x = [np.array(v, dtype=float) for v in x_hat]
+        self.started[:] = True
+
+    def _first_set(self):
+        """``c_0, S_0, P_0`` of a start (module docstring), as floats."""
         nz, nth = self.noise
-        self.S[rows] = minkowski(S, _box(np.full(m, nz), np.full(m, nth), 0, 2))
+        S = [[0.0] * 4 for _ in _R4]
+        S[1][1] = self.start_speed**2
+        S[3][3] = self.start_rate**2
+        S = _diag_plus(S, [2.0 * nz * nz, 0.0, 2.0 * nth * nth, 0.0], dynamics._ScalarOps)
+        p0 = float(self.tuning.P0)
+        P = [p0 if j in (0, 4, 7, 9) else 0.0 for j in range(10)]  # P0 I
+        return [0.0] * 4, S, P
+
+    def _start_one(self, x_hat) -> None:
+        self._c, self._S, self._P = self._first_set()
+        self.history[0] = deque([0.0] * self.delay)
+
+    def _start_rows(self, rows: NDArray) -> None:
+        c0, S0, P0 = self._first_set()
+        self._c = [np.where(rows, a, b) for a, b in zip(c0, self._c, strict=True)]
+        self._S = [[np.where(rows, S0[i][j], self._S[i][j]) for j in _R4] for i in _R4]
+        self._P = [np.where(rows, a, b) for a, b in zip(P0, self._P, strict=True)]
         for i in np.flatnonzero(rows):
             self.history[i] = deque([0.0] * self.delay)
-        self.started[rows] = True
-
-    def update(self, x_hat: NDArray, u_cmd: NDArray, rows: NDArray) -> None:
-        """Advance the bound of ``rows`` (started, bool (n,)) to the new estimates ``x_hat`` (n, 4),
-        ``u_cmd`` (n,) being the voltage the EKF was told was applied over the last interval."""
-        if not rows.any():
-            return
-        idx = np.flatnonzero(rows)
-        xp = self.x_prev[idx]
-        u = u_cmd[idx].astype(float)
-        u_applied = np.array([self._applied(i, float(u_cmd[i])) for i in idx])
-        P = tuple(comp[idx] for comp in self.P)
-        x_p, K, P_new, J, phi = self._ekf_and_flow(xp, P, u, u_applied)
-        o = phi - x_p
-        S_pre = J @ self.S[idx] @ np.swapaxes(J, 1, 2)
-        r_z, r_v = self._remainder(xp, idx)
-        # Rounding in the replicated EKF and the finite differences: a relative 1e-7 of the
-        # error box on every entry (measured below 1e-9 in the tests), plus 1e-12.
-        sig = np.sqrt(np.maximum(np.diagonal(S_pre, axis1=1, axis2=2), 0.0))
-        rnd = 1e-7 * sig + 1e-12
-        D = np.zeros_like(S_pre)
-        for j, b in enumerate((r_z + rnd[:, 0], r_v + rnd[:, 1], rnd[:, 2], rnd[:, 3])):
-            D[:, j, j] = 4.0 * b * b  # a box of four half-widths lies in E(4 diag(b^2))
-        S_pre = minkowski(S_pre, D)
-        IKH = np.broadcast_to(np.eye(4), (len(idx), 4, 4)).copy()
-        IKH[:, :, 0] -= K[:, :, 0]
-        IKH[:, :, 2] -= K[:, :, 1]
-        c = (IKH @ ((J @ self.c[idx][:, :, None])[:, :, 0] + o)[:, :, None])[:, :, 0]
-        S = IKH @ S_pre @ np.swapaxes(IKH, 1, 2)
-        nz, nth = self.noise
-        if nz or nth:
-            N = _box(np.full(len(idx), nz), np.full(len(idx), nth), 0, 1)[:, :2, :2]
-            S = minkowski(S, K @ N @ np.swapaxes(K, 1, 2))
-        self.c[idx] = c
-        self.S[idx] = 0.5 * (S + np.swapaxes(S, 1, 2))
-        self.x_prev[idx] = x_hat[idx]
-        for comp, new in zip(self.P, P_new, strict=True):
-            comp[idx] = new
 
     def _applied(self, i: int, u: float) -> float:
         """The voltage the plant received over the last interval (the command ``delay`` steps ago)."""
@@ -194,55 +335,72 @@ class ErrorBound:
         h.append(u)
         return h.popleft()
 
-    def _ekf_and_flow(self, xp: NDArray, P: tuple, u: NDArray, u_applied: NDArray):
-        """The EKF's prediction ``x_p`` (m, 4), gain ``K`` (m, 4, 2) and new covariance (10
-        components) from the last estimates ``xp`` (m, 4) and covariances ``P``, and the exact flow
-        ``Phi(xp, u~)`` (m, 4) with its Jacobian ``J`` (m, 4, 4) by forward differences.
-
-        The EKF's own functions and the integrator run on floats for one env (much faster) and on
-        arrays for a batch: the same code.
-        """
-        one = xp.shape[0] == 1
-        if one:
-            comps, P, u, ua = (
-                tuple(xp[0].tolist()),
-                tuple(float(v[0]) for v in P),
-                float(u[0]),
-                float(u_applied[0]),
-            )
-            zero = 0.0
-        else:
-            comps, ua, zero = tuple(xp[:, j] for j in range(4)), u_applied, np.zeros(xp.shape[0])
-        x_p, P_p = ekf_predict_components(comps, P, u, self.dt, self.plant, self.tuning)
-        R_z, R_th = measurement_variances(comps[0], self.tuning)
-        k_z, _ = ekf_update_components((zero,) * 4, P_p, 1.0, 0.0, R_z, R_th)  # K times (1, 0)
+    def _step(self, u, ua, x_hat, ops):
+        """One step of the recursion (module docstring) on components, from the stored estimate,
+        covariance and set; returns the new ``c, S, P`` and whether a measurement missed the set."""
+        xp, P, c, S = self._x, self._P, self._c, self._S
+        zero = 0.0 * xp[0]
+        x_p, P_p = ekf_predict_components(tuple(xp), tuple(P), u, self.dt, self.plant, self.tuning)
+        R_z, R_th = measurement_variances(xp[0], self.tuning)
+        k_z, P_new = ekf_update_components((zero,) * 4, P_p, 1.0, 0.0, R_z, R_th)  # K times (1, 0)
         k_th, _ = ekf_update_components((zero,) * 4, P_p, 0.0, 1.0, R_z, R_th)  # K times (0, 1)
-        _, P_new = ekf_update_components(x_p, P_p, x_p[0], x_p[2], R_z, R_th)
-        p, dt = self.plant, self.dt
-        base = dynamics.step_components(*comps, ua, dt, p)
-        cols = []
-        for j in range(4):
-            h = _FD_STEP * (max(1.0, abs(comps[j])) if one else np.maximum(1.0, np.abs(comps[j])))
-            pert = list(comps)
-            pert[j] = comps[j] + h
-            out = dynamics.step_components(*pert, ua, dt, p)
-            cols.append([(o - b) / h for o, b in zip(out, base, strict=True)])
-        if one:  # (plain lists to arrays of a batch of one)
-            J = np.array(cols).T[None]
-            K = np.array([k_z, k_th]).T[None]
-            return np.array([x_p]), K, tuple(np.array([v]) for v in P_new), J, np.array([base])
-        shape = (xp.shape[0],)
-        J = np.stack([np.stack(np.broadcast_arrays(*c), axis=-1) for c in cols], axis=-1)
-        K = np.stack([np.stack(k_z, axis=-1), np.stack(k_th, axis=-1)], axis=-1)
-        x_p = np.stack(np.broadcast_arrays(*x_p), axis=-1)
-        phi = np.stack(np.broadcast_arrays(*base), axis=-1)
-        return x_p, K, tuple(np.reshape(v, shape) for v in P_new), J, phi
+        xc = [xp[i] + c[i] for i in _R4]  # the centre of the last set: the flow is linearised there
+        phi, J = self._flow(xc, ua, ops)
+        r_z, r_v = self._remainder(xc, S, ops)
+        S_pre = _sandwich(J, S)
+        # Rounding in the replicated EKF and the finite differences: a relative 1e-7 of the
+        # error box on every entry (measured below 1e-9 in the tests), plus 1e-12.
+        rnd = [1e-7 * ops.sqrt(ops.maximum(S_pre[i][i], 0.0)) + 1e-12 for i in _R4]
+        b = (r_z + rnd[0], r_v + rnd[1], rnd[2], rnd[3])
+        S_pre = _diag_plus(S_pre, [4.0 * v * v for v in b], ops)  # a box of 4 lies in E(4 diag(b^2))
+        IKH = [
+            [(1.0 if i == j else 0.0) - (k_z[i] if j == 0 else k_th[i] if j == 2 else 0.0) for j in _R4]
+            for i in _R4
+        ]
+        o = [phi[i] - x_p[i] for i in _R4]
+        c = [IKH[i][0] * o[0] + IKH[i][1] * o[1] + IKH[i][2] * o[2] + IKH[i][3] * o[3] for i in _R4]
+        S = _sandwich(IKH, S_pre)
+        nz, nth = self.noise
+        if nz or nth:
+            N = [
+                [2.0 * nz * nz * k_z[i] * k_z[j] + 2.0 * nth * nth * k_th[i] * k_th[j] for j in _R4]
+                for i in _R4
+            ]
+            S = minkowski_components(S, N, ops)
+        bad = zero != zero  # False, in the batch's shape
+        if self.measured:
+            # The innovation from x_hat - x_p = K nu (rows z and theta), then m = y - H x_hat.
+            d0, d2 = x_hat[0] - x_p[0], x_hat[2] - x_p[2]
+            a, b_, c_, d = k_z[0], k_th[0], k_z[2], k_th[2]
+            det = a * d - b_ * c_
+            nu0 = (d * d0 - b_ * d2) / det
+            nu2 = (a * d2 - c_ * d0) / det
+            for i, m, n in ((0, nu0 - d0, nz), (2, nu2 - d2, nth)):
+                c, S, cut_bad = section_components(c, S, m, n + _RECON, i, ops)
+                bad = bad | cut_bad
+        return c, S, list(P_new), bad
 
-    def _remainder(self, xp: NDArray, idx: NDArray) -> tuple[NDArray, NDArray]:
-        """Half-widths of ``r_k`` on ``z`` and ``dz`` (module docstring)."""
+    def _flow(self, xp, ua, ops):
+        """The exact flow ``Phi(xp, u~)`` (4 components) and its Jacobian ``J`` (4x4 nested) by
+        forward differences of :func:`~ballbeam_env.dynamics.step_components`."""
+        p, dt = self.plant, self.dt
+        base = dynamics.step_components(*xp, ua, dt, p)
+        J = [[None] * 4 for _ in _R4]
+        for j in _R4:
+            h = _FD_STEP * ops.maximum(1.0, abs(xp[j]))
+            pert = list(xp)
+            pert[j] = xp[j] + h
+            out = dynamics.step_components(*pert, ua, dt, p)
+            for i in _R4:
+                J[i][j] = (out[i] - base[i]) / h
+        return base, J
+
+    def _remainder(self, xc, S, ops):
+        """Half-widths of ``r_k`` on ``z`` and ``dz`` (module docstring), from the last set
+        (centre ``xc``, shape ``S``)."""
         p, dt, F = self.plant, self.dt, self.accel
-        sig = np.sqrt(np.maximum(np.diagonal(self.S[idx], axis1=1, axis2=2), 0.0))
-        w_b = np.maximum(np.abs(xp[:, 3] + self.c[idx, 3]) + sig[:, 3], p.K * self.u_max)
+        s_z, s_t, s_w = (ops.sqrt(ops.maximum(S[i][i], 0.0)) for i in (0, 2, 3))
+        w_b = ops.maximum(abs(xc[3]) + s_w, p.K * self.u_max)
         cr = (5.0 / 7.0) * (p.r_g / p.L) ** 2
         arm = 0.5 * p.L + 0.25  # (the ball is on the beam)
         a = p.gain
@@ -251,7 +409,6 @@ class ErrorBound:
         H_zw = 2.0 * cr * w_b
         H_tw = 2.0 * cr * arm * w_b
         H_zt = cr * w_b * w_b
-        s_z, s_t, s_w = sig[:, 0], sig[:, 2], sig[:, 3]
         quad = (
             H_tt * s_t * s_t
             + H_ww * s_w * s_w

@@ -174,8 +174,9 @@ class SafetyFilter(Agent):
     ----------
     stats : dict
         ``steps``, ``interventions`` (steps where the output differs from the nominal),
-        ``infeasible`` (steps where not every constraint could be met) and ``max_correction`` (V)
-        since the last :meth:`reset`.
+        ``infeasible`` (steps where not every constraint could be met), ``max_correction`` (V) and
+        ``bound_inconsistent`` (measurements that contradicted the estimation bound: its
+        assumptions failed, :mod:`agents.estimate_bound`) since the last :meth:`reset`.
 
     Notes
     -----
@@ -202,10 +203,12 @@ class SafetyFilter(Agent):
         self._k = cbf.Constants.build(ctx.plant, self.config, ctx.u_max, F)
         self._bound = None
         if self.config.estimate_bound and ctx.obs.kind == "estimate":
-            cfg = self.config
+            cfg, hw = self.config, ctx.hardware
+            exact = not (hw.z_std or hw.z_std_servo_end or hw.theta_std or hw.encoder_counts)
             self._bound = ErrorBound(
                 ctx.plant, ctx.ekf, ctx.dt, (cfg.start_speed, cfg.start_rate), cfg.noise,
-                F if cfg.friction_in_bound else 0.0, ctx.hardware.input_delay_steps, ctx.u_max,
+                F if cfg.friction_in_bound else 0.0, hw.input_delay_steps, ctx.u_max,
+                exact or any(cfg.noise),
             )  # fmt: skip
         self._i_u, self._i_t = ctx.obs.u_prev, ctx.obs.time
         self._d = ctx.obs.size
@@ -225,6 +228,7 @@ class SafetyFilter(Agent):
             "interventions": 0,
             "infeasible": 0,
             "max_correction": 0.0,
+            "bound_inconsistent": 0,
         }
 
     def _forget(self, n: int) -> None:
@@ -273,10 +277,7 @@ class SafetyFilter(Agent):
                 u_nom = float(check_action(action, None, self._who, skip=None if known else True)[0])
             margins = None
             if self._bound is not None and known:
-                row = obs.reshape(1, d)
-                xc, m = self._bounded(row[:, 0:4], row, np.array([restart]))
-                z, dz, th, w = xc[0].tolist()
-                margins = m[0].tolist()
+                z, dz, th, w, margins = self._bounded_one(z, dz, th, w, obs.reshape(d), restart)
             elif self._bound is not None:
                 self._bound.started[:] = False  # restarted at the next finite estimate
             u = self._filter_one(z, dz, th, w, u_nom, margins)
@@ -308,11 +309,23 @@ class SafetyFilter(Agent):
         ``x + c`` and the rows' margins (n, 6)."""
         b = self._bound
         start = restart | ~b.started | (obs[:, self._i_t] <= 0.5 * self.context.dt)
-        b.update(x, obs[:, self._i_u], ~start)
-        if start.any():
-            b.start(start, x)
+        before = b.inconsistent
+        b.advance([x[:, j] for j in range(4)], obs[:, self._i_u], start)
+        self.stats["bound_inconsistent"] += b.inconsistent - before
         xc = x + b.c
-        return xc, cbf.row_margins(self._k, xc, b.S)
+        m = cbf.row_margins_components(self._k, [xc[:, j] for j in range(4)], b.shape_entries(), cbf.ARRAY)
+        return xc, np.stack(np.broadcast_arrays(*m), axis=-1)
+
+    def _bounded_one(self, z: float, dz: float, th: float, w: float, obs: NDArray, restart: bool):
+        """:meth:`_bounded` for one env on floats: the corrected estimate and its 6 margins."""
+        b = self._bound
+        t, u_prev = obs[self._i_t].item(), obs[self._i_u].item()
+        before = b.inconsistent
+        b.advance((z, dz, th, w), u_prev, restart or not b.started[0] or t <= 0.5 * self.context.dt)
+        self.stats["bound_inconsistent"] += b.inconsistent - before
+        c = b.centre()
+        xc = (z + c[0], dz + c[1], th + c[2], w + c[3])
+        return (*xc, cbf.row_margins_components(self._k, xc, b.shape_entries(), cbf.SCALAR))
 
     # ------------------------------------------------------------------ the filter
     def safe_input(self, x: NDArray, u_nom: float) -> tuple[float, bool]:

@@ -3,6 +3,7 @@ the filter stays safe from moving starts, and starts outside the viable set are 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import gymnasium as gym
@@ -12,8 +13,10 @@ import pytest
 import ballbeam_env  # noqa: F401
 from agents import cbf
 from agents.base import AgentContext
+from agents.rollout import run_episode
 from agents.safety import SafetyConfig, SafetyFilter
 from ballbeam_env import dynamics
+from ballbeam_env.params import HardwareParams
 from ballbeam_env.viability import start_viability
 
 ISSUE_START = [0.1, 0.05, 0.2, 0.0]  # reached 0.2001 m with the estimate taken as the state
@@ -81,6 +84,83 @@ def test_the_error_bound_contains_the_true_error(seed):
             worst = max(worst, abs(d @ e) / support if support > 0 else 0.0)
             assert abs(d @ e) <= support * (1.0 + 1e-9) + 1e-12
     assert worst > 0.05  # the bound is not vacuous far above the error
+
+
+def test_the_measurement_cut_finds_the_speeds_within_a_few_samples():
+    """From the issue's start (0.05 m/s the first estimate cannot see) the cut by the exact
+    measurements bounds the speeds to micrometres per second within 0.1 s; the EKF's own
+    recursion alone still allows about 0.09 m/s then."""
+    rows, f, _ = run(Volts(lambda o: 10.0), ISSUE_START, duration=0.2)
+    sig = np.sqrt(np.maximum(np.diag(rows[10][3][1]), 0.0))  # at t = 0.1 s
+    assert sig[1] < 1e-4 and sig[3] < 1e-3, sig
+    assert f.stats["bound_inconsistent"] == 0
+    f._bound.measured = False
+    rows, _ = run_with(f, ISSUE_START, duration=0.2)
+    sig = np.sqrt(np.maximum(np.diag(rows[10][3][1]), 0.0))
+    assert sig[1] > 0.05, sig
+
+
+def run_with(f, x0, duration):
+    """Run the filter ``f`` (already built for the default ideal env) from ``x0``."""
+    env = gym.make("BallBeam-v0", reference="constant", level=0.0, x0=x0, duration=duration)
+    obs, info = env.reset(seed=0)
+    f.reset()
+    rows, done = [], False
+    while not done:
+        a, _ = f.predict(obs)
+        b = f._bound
+        rows.append((info["time"], info["state"], info["estimate"], (b.c[0].copy(), b.S[0].copy())))
+        obs, _, term, trunc, info = env.step(a)
+        done = term or trunc
+    return rows, f
+
+
+def test_the_cut_is_off_for_unbounded_noise_and_on_with_a_noise_bound():
+    env = gym.make("BallBeam-v0", hardware={"z_std": 0.003})
+    ctx = AgentContext.from_env_config(env.unwrapped.config)
+    assert not SafetyFilter(Volts(lambda o: 0.0), ctx)._bound.measured
+    assert SafetyFilter(Volts(lambda o: 0.0), ctx, noise=(0.012, 0.0))._bound.measured
+    assert SafetyFilter(Volts(lambda o: 0.0), AgentContext())._bound.measured  # exact by default
+
+
+def test_a_measurement_that_contradicts_the_bound_is_counted():
+    """The filter is told the measurements are exact while the sensor is noisy: the
+    measurements soon fall outside the bound, and the filter says so."""
+    env = gym.make("BallBeam-v0", reference="constant", level=0.0, duration=1.0, hardware={"z_std": 0.003})
+    ctx = dataclasses.replace(AgentContext.from_env_config(env.unwrapped.config), hardware=HardwareParams())
+    f = SafetyFilter(Volts(lambda o: 0.0), ctx)
+    run_episode(f, env, seed=0)
+    assert f.stats["bound_inconsistent"] > 0
+
+
+class BatchVolts:
+    """A voltage per observation row, from the row's time and index."""
+
+    def predict(self, observation, state=None, episode_start=None, deterministic=True):
+        obs = np.asarray(observation)
+        rows = obs.reshape(-1, obs.shape[-1])
+        u = [8.0 * math.sin(7.0 * r[-1] + 1.3 * r[0] * 100.0) for r in rows]
+        if obs.ndim == 1:
+            return np.array(u, dtype=np.float32), state
+        return np.array(u, dtype=np.float32).reshape(-1, 1), state
+
+
+def test_one_env_on_floats_and_a_batch_on_arrays_give_the_same_bound():
+    starts = [ISSUE_START, [0.0, 0.0, math.radians(-55.0), 0.0], [-0.05, -0.08, 0.1, 1.0]]
+    envs = [gym.make("BallBeam-v0", reference="sine", x0=x0, duration=1.0) for x0 in starts]
+    ctx = AgentContext.from_env_config(envs[0].unwrapped.config)
+    singles = [SafetyFilter(BatchVolts(), ctx) for _ in starts]
+    batch = SafetyFilter(BatchVolts(), ctx)
+    obs = [env.reset(seed=0)[0] for env in envs]
+    for k in range(80):
+        a_batch, _ = batch.predict(np.stack(obs), episode_start=np.full(3, k == 0))
+        for i, (env, f) in enumerate(zip(envs, singles, strict=True)):
+            a, _ = f.predict(obs[i], episode_start=np.array([k == 0]))
+            np.testing.assert_allclose(a[0], a_batch[i, 0], rtol=1e-6)
+            np.testing.assert_allclose(f._bound.c[0], batch._bound.c[i], rtol=1e-9, atol=1e-15)
+            np.testing.assert_allclose(f._bound.S[0], batch._bound.S[i], rtol=1e-9, atol=1e-18)
+            obs[i] = env.step(a)[0]
+    assert batch.stats["steps"] == sum(f.stats["steps"] for f in singles)
 
 
 def test_the_bound_replicates_the_ekf_covariance():
