@@ -20,9 +20,11 @@ position walls, servo rate, servo angle, and counts an infeasible step in
 
 With the EKF estimate as its input (the env's default observation) the filter does not take the
 estimate for the state: :class:`agents.estimate_bound.ErrorBound` replicates the EKF's covariance
-recursion and bounds the error by an ellipsoid ``c + E(S)``, and every row is enforced at
-``x_hat + c`` with the margin :func:`agents.cbf.row_margins` that covers the whole ellipsoid, so it
-holds at the true state. The guarantee above then holds for the true state when, in addition, the
+recursion and bounds the error by an ellipsoid ``c + E(S)``, cut by what each measurement
+says (with exact measurements the speeds are known within a few samples), and every row is
+enforced at ``x_hat + c`` with the margin :func:`agents.cbf.row_margins` that covers the whole
+ellipsoid, so it holds at the true state. A measurement outside the set (an assumption failed) is
+counted in ``stats["bound_inconsistent"]``. The guarantee above then holds for the true state when, in addition, the
 plant and the EKF are those of the filter's context, the measurement errors stay within the
 ``noise`` bounds (exact measurements by default), and the true start is in the documented start
 set (:func:`agents.cbf.start_set_margin`: the cascade non-negative and
