@@ -76,41 +76,30 @@ from ballbeam_env import dynamics
 from ballbeam_env.observer import ekf_predict_components, ekf_update_components, measurement_variances
 from ballbeam_env.params import EKFParams, PlantParams
 
-__all__ = ["ErrorBound", "minkowski", "minkowski_components", "section_components"]
+__all__ = ["ErrorBound", "minkowski_components", "section_components"]
 
 _FD_STEP = 1e-6  # relative step of the finite-difference Jacobian
 _RECON = 1e-10  # bound on the rounding of the reconstructed measurement residual, m or rad
 _R4 = range(4)
 
 
-def minkowski(S1: NDArray, S2: NDArray) -> NDArray:
-    """An outer ellipsoid of the Minkowski sum ``E(S1) + E(S2)`` (shapes (n, 4, 4)):
-    ``(1 + beta) S1 + (1 + 1/beta) S2`` with the trace-minimising ``beta = sqrt(tr S2 / tr S1)``;
-    exact when either is zero."""
-    t1 = np.trace(S1, axis1=1, axis2=2)
-    t2 = np.trace(S2, axis1=1, axis2=2)
-    both = (t1 > 0.0) & (t2 > 0.0)
-    beta = np.sqrt(np.where(both, t2, 1.0) / np.where(both, t1, 1.0))
-    f1 = np.where(both, 1.0 + beta, 1.0)[:, None, None]
-    f2 = np.where(both, 1.0 + 1.0 / beta, 1.0)[:, None, None]
-    return f1 * S1 + f2 * S2
-
-
 def _weights(t1, t2, ops):
-    """The factors ``(1 + beta, 1 + 1/beta)`` of :func:`minkowski` for traces ``t1, t2``."""
+    """The factors ``(1 + beta, 1 + 1/beta)`` of :func:`minkowski_components` for traces ``t1, t2``."""
     both = (t1 > 0.0) & (t2 > 0.0)
     beta = ops.sqrt(ops.where(both, t2, 1.0) / ops.where(both, t1, 1.0))
     return ops.where(both, 1.0 + beta, 1.0), ops.where(both, 1.0 + 1.0 / beta, 1.0)
 
 
 def minkowski_components(S1, S2, ops):
-    """:func:`minkowski` on components: ``S1, S2`` are 4x4 nested lists of floats or arrays."""
+    """An outer ellipsoid of the Minkowski sum ``E(S1) + E(S2)``: ``(1 + beta) S1 + (1 + 1/beta) S2``
+    with the trace-minimising ``beta = sqrt(tr S2 / tr S1)``, exact when either is zero; ``S1, S2``
+    are 4x4 nested lists of components (floats or arrays)."""
     f1, f2 = _weights(sum(S1[i][i] for i in _R4), sum(S2[i][i] for i in _R4), ops)
     return [[f1 * S1[i][j] + f2 * S2[i][j] for j in _R4] for i in _R4]
 
 
 def _diag_plus(S, d, ops):
-    """:func:`minkowski_components` of ``S`` and the diagonal ``d`` (4 components)."""
+    """:func:`minkowski_components` of ``S`` and the diagonal matrix ``d`` (4 components)."""
     f1, f2 = _weights(sum(S[i][i] for i in _R4), sum(d), ops)
     out = [[f1 * S[i][j] for j in _R4] for i in _R4]
     for i in _R4:
