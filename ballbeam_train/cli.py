@@ -2,6 +2,7 @@
 
     python train.py --algo ppo --config configs/ppo.yaml --seed 0 --out runs/ppo-0
     python train.py --algo ppo --config configs/ppo.yaml --seed 0 --out runs/ppo-0 --resume
+    python train.py --algo dagger --config configs/dagger.yaml --seed 0 --out runs/dagger-0
 
     python train.py optimize --algo ppo --n-trials 30 --out studies/ppo --n-workers 2
 
@@ -27,7 +28,12 @@ def build_parser() -> argparse.ArgumentParser:
         description=__doc__.split("\n\n")[0],
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
-    p.add_argument("--algo", choices=ALGOS, default="ppo", help="stable-baselines3 algorithm")
+    p.add_argument(
+        "--algo",
+        choices=(*ALGOS, "dagger"),
+        default="ppo",
+        help="stable-baselines3 algorithm, or dagger: imitation of a classical agent (ballbeam_train.imitation)",
+    )
     p.add_argument(
         "--config", type=Path, default=None, help="hyperparameter YAML (default configs/ALGO.yaml)"
     )
@@ -135,6 +141,8 @@ def main(argv: list[str] | None = None) -> int:
     from ballbeam_env.params import ConfigError
     from ballbeam_train.run import RunOptions, train
 
+    if args.algo == "dagger":
+        from ballbeam_train.imitation import train_dagger as train
     config = args.config or config_path(f"{args.algo}.yaml")
     opts = RunOptions(
         algo=args.algo,
