@@ -29,7 +29,17 @@ from typing import Any
 from agents.run_record import ALGOS
 from ballbeam_env.params import ConfigError
 
-__all__ = ["AgentSpec", "AgentError", "parse_agent", "parse_agents", "build_agent", "LAYOUT_KEYS", "LEARNED"]
+__all__ = [
+    "AgentSpec",
+    "AgentError",
+    "parse_agent",
+    "parse_agents",
+    "build_agent",
+    "default_agents",
+    "pretrained_dir",
+    "LAYOUT_KEYS",
+    "LEARNED",
+]
 
 LEARNED = ALGOS  # the one list, agents.run_record.ALGOS
 # The env settings a learned agent brings: its observation layout. Everything else (plant,
@@ -242,6 +252,57 @@ def parse_agents(specs: list[str] | None, trusted: bool = False) -> list[AgentSp
     if not out:
         raise AgentError("no agents given")
     return out
+
+
+def pretrained_dir() -> Path:
+    """The repository's ``pretrained/`` folder (beside the packages in a checkout; a wheel has none)."""
+    return Path(__file__).resolve().parents[1] / "pretrained"
+
+
+def _shipped_models(folder: Path) -> list[str]:
+    """``ALGO:PATH`` of every trained agent in ``folder`` (a subfolder with ``run.json`` and
+    ``model.json``), sorted by name; the algorithm is read from the run record as JSON."""
+    specs = []
+    for sub in sorted(p for p in folder.iterdir() if p.is_dir()) if folder.is_dir() else []:
+        if not ((sub / "run.json").is_file() and (sub / "model.json").is_file()):
+            continue
+        try:
+            algo = json.loads((sub / "run.json").read_text()).get("algo")
+        except (OSError, ValueError, AttributeError):
+            continue
+        if algo in LEARNED:
+            try:
+                path = sub.relative_to(Path.cwd())
+            except ValueError:
+                path = sub
+            specs.append(f"{algo}:{path}")
+    return specs
+
+
+def default_agents() -> tuple[list[str], str | None]:
+    """The agents of the default leaderboard: every preset, then the shipped pretrained agents
+    (``pretrained/*``) when they and the RL stack are there; and, when they are missing, one line
+    saying why (``None`` when nothing is missing)."""
+    import agents
+
+    specs = list(agents.available())
+    folder = pretrained_dir()
+    learned = _shipped_models(folder)
+    if not learned:
+        if folder.is_dir():
+            why = f"no models in {folder}"
+        else:
+            why = "no pretrained/ folder (a wheel ships none; run from a clone of the repository)"
+        return specs, f"note: no learned agents on this leaderboard: {why}"
+    try:
+        import stable_baselines3  # noqa: F401
+        import torch  # noqa: F401
+    except ImportError as exc:
+        return specs, (
+            f"note: the learned agents ({', '.join(learned)}) are left out: the RL stack is not "
+            f"installed ({exc}); pip install torch==2.13.0 && pip install -e '.[rl]'"
+        )
+    return specs + learned, None
 
 
 def _jsonable(obj: Any) -> Any:

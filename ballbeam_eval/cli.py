@@ -79,7 +79,8 @@ def _run_parser() -> argparse.ArgumentParser:
         nargs="+",
         metavar="AGENT",
         help="presets (see `evaluate.py list`), ppo:PATH / sac:PATH for trained models, "
-        "module:callable for your own factory; comma or space separated (default: every preset)",
+        "module:callable for your own factory; comma or space separated (default: every preset and "
+        "the learned agents in pretrained/ when the RL stack is installed)",
     )
     p.add_argument(
         "--scenarios",
@@ -286,8 +287,15 @@ def _evaluate(argv: list[str]) -> int:
     if a.animate and a.no_plots:
         raise UserError("--animate writes into the plots folder; drop --no-plots")
     db = a.db or DEFAULT_DB
+    names = _names(a.agents)
+    if names is None:  # the default leaderboard: the presets and the shipped learned agents
+        from ballbeam_eval.agent_specs import default_agents
+
+        names, note = default_agents()
+        if note:
+            print(note, file=sys.stderr)
     opts = EvalOptions(
-        agents=_names(a.agents),
+        agents=names,
         scenarios=_names(a.scenarios),
         seeds=_seeds(a.seeds),
         backend=a.backend,

@@ -194,3 +194,23 @@ def test_dagger_learns_the_expert(tmp_path):
     mine = course_scores(agent, agent.env_kwargs, [9002], duration=30.0)[0]["total"]
     ref = course_scores(expert, agent.env_kwargs, [9002], duration=30.0)[0]["total"]
     assert mine < 1.25 * ref, (mine, ref)
+
+
+def test_the_shipped_policy_acts_like_its_expert_on_its_own_path():
+    """pretrained/dagger (a plain network) stays near preview_lqr's voltage on the states it
+    reaches itself, from the course's start on a square wave (the transient included)."""
+    path = REPO / "pretrained" / "dagger"
+    agent = agents.load(path)
+    meta = json.loads((path / "run.json").read_text())
+    assert meta["trainer"] == "dagger" and meta["expert"] == "preview_lqr" and agent.base_agent is None
+    env = gym.make("BallBeam-v0", **{**agent.env_kwargs, "reference": "square", "duration": 10.0})
+    expert = agents.make("preview_lqr", AgentContext.from_env_config(env.unwrapped.config), safety=False)
+    obs, _ = env.reset(seed=0)
+    gaps, done = [], False
+    while not done:
+        u, _ = agent.predict(obs)
+        gaps.append(abs(float(u[0]) - float(expert.predict(obs)[0][0])))
+        obs, _, term, trunc, _ = env.step(u)
+        done = term or trunc
+    assert not term and len(gaps) == 1000
+    assert max(gaps) < 0.5 and np.mean(gaps) < 0.05, (max(gaps), np.mean(gaps))
