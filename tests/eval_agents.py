@@ -6,7 +6,6 @@ and read only the observation and the :class:`agents.AgentContext`, like a user'
 
 from __future__ import annotations
 
-import gc
 import os
 import signal
 import sys
@@ -106,11 +105,6 @@ class Signals(LQR):
 
     def predict(self, observation, state=None, episode_start=None, deterministic=True):
         if self.steps == 20:
-            # Collect first: Python runs a signal's handler at its next check, and if that check
-            # falls inside a finaliser that a garbage collection started, the KeyboardInterrupt is
-            # raised there and swallowed ("Exception ignored in ..."); after a long test session
-            # there is a lot of garbage (seen once in a full suite at load 19).
-            gc.collect()
             os.kill(os.getpid(), self.sig)
         return super().predict(observation, state, episode_start, deterministic)
 
