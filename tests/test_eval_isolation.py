@@ -247,8 +247,18 @@ def test_workers_die_with_a_killed_parent_and_release_its_stdout(tmp_path):
 
 
 # ---------------------------------------------------------------------------- item 5 (and SIGTERM on the simulator)
+@pytest.fixture
+def ctrl_c_handled():
+    """Python's Ctrl-C handler, as in an interactive session: a process started in the background
+    of a non-interactive shell (``pytest &``, nohup) inherits SIGINT ignored, and then Python
+    installs no handler and the agent's SIGINT does nothing."""
+    old = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, old)
+
+
 @pytest.mark.parametrize("name", ["sigint", "sigterm"])
-def test_a_signal_during_a_sim_run_stores_it_as_interrupted(tmp_path, capsys, name):
+def test_a_signal_during_a_sim_run_stores_it_as_interrupted(tmp_path, capsys, name, ctrl_c_handled):
     code, out, err = run(capsys, *common(tmp_path, "--safety-filter", "off", "--jobs", "0"),
                          "--agents", agent("lqr"), agent(name))  # fmt: skip
     assert code == 130, err
