@@ -1,23 +1,25 @@
 """The one simulation path: the pieces of an env's control interval, written once.
 
 ``BallBeamEnv`` (through its simulator backend) and ``BallBeamVectorEnv`` are built from these
-functions and from the model's (:func:`~ballbeam_env.dynamics.step_components`, the EKF's
+functions and from the model's compiled kernels (:mod:`ballbeam_env.kernels`:
+:func:`~ballbeam_env.kernels.plant_batch` and :func:`~ballbeam_env.kernels.observe_batch`, compiled
+from :func:`~ballbeam_env.dynamics.step_components`, the EKF's
 :func:`~ballbeam_env.observer.ekf_step_components`, :mod:`ballbeam_env.sensors` and
-:class:`~ballbeam_env.scoring.StepScore`): one env runs them on floats (or arrays of one row),
-the vector env on arrays of shape ``(N,)``, so the two give the same numbers. They are pure
-functions of arrays, numbers and frozen parameters (a ring buffer is updated in place), ready to
-be compiled.
+:class:`~ballbeam_env.scoring.StepScore`): one env runs them on a batch of one, the vector env on
+``N``, so the two give the same numbers.
 
 One control interval::
 
     u      = voltages(action)                      validated, saturated
     u_d, h = sensors.delay_push(delay, h, u)       the input delay (if any)
-    x      = dynamics.step_components(x, u_d, ...) eq. (1) over dt, the input held
-    y      = sensors.measure_rows(x, ...)          noise, encoder
-    x_hat  = observer.ekf_step_components(...)     predict with u, update with y
+    x, y   = kernels.plant_batch(x, u_d, ...)      eq. (1) over dt, the input held; exact or
+                                                   quantised measurement (noise: sensors.measure_rows)
     ref    = the reference now and ahead           (reference_grid, or reference_rows)
-    obs    = fill_observation(out, ...)            the observation vector
-    reward = StepScore.step(...)                   the sample's share of the score
+    x_hat, obs, reward = kernels.observe_batch(...)  EKF predict with u, update with y; the
+                                                   observation vector; the sample's share of the score
+
+:func:`fill_observation` and the NumPy functions named above are the readable reference of the
+kernels (``BallBeamVectorEnv(compiled=False)`` runs them; the resets use them).
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from ballbeam_env.kernels import saturate
 from ballbeam_env.params import ConfigError
 from ballbeam_env.reference_grid import grid_stride
 from ballbeam_env.references import Reference, evaluate_references, reference_is_random
@@ -102,14 +105,16 @@ def voltages(action: Any, n: int | None, u_max: float) -> Any:
         return min(max(u, -u_max), u_max)
     if a.shape != (n, 1) and a.shape != (n,):
         raise ValueError(f"actions must be voltages of shape {shape}, got shape {a.shape}")
-    a = a.reshape(n).astype(float, copy=False)
-    finite = np.isfinite(a)
-    if not finite.all():
-        bad = ~finite
+    a = a.reshape(n)
+    if a.dtype.kind != "f" or a.dtype.itemsize not in (4, 8):
+        a = a.astype(float)
+    out = np.empty(n)
+    if saturate(a, float(u_max), out):  # (compiled: the saturation and the count of non-finite entries)
+        bad = ~np.isfinite(a)
         raise ValueError(
             f"actions must be finite voltages; env(s) {np.flatnonzero(bad).tolist()} got {a[bad].tolist()}"
         )
-    return np.minimum(np.maximum(a, -u_max), u_max)
+    return out
 
 
 def fill_observation(out: NDArray, layout: tuple, first: Any, ref: tuple, u: Any, t: Any) -> NDArray:

@@ -29,10 +29,12 @@ over 2 s (``tests/test_dynamics.py``).
 from __future__ import annotations
 
 import math
+from collections import namedtuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from ballbeam_env._jit import jitable
 from ballbeam_env.params import PlantParams
 
 __all__ = [
@@ -55,11 +57,16 @@ __all__ = [
     "friction_direction",
     "ops_for",
     "deadzone",
+    "PlantRecord",
 ]
 
 PLANTS = ("ideal", "friction")
 
 _FIVE_SEVENTHS = 5.0 / 7.0
+
+PlantRecord = namedtuple("PlantRecord", ["g", "r_g", "L", "K", "tau", "gain"])
+PlantRecord.__doc__ = """The fields of :class:`~ballbeam_env.params.PlantParams` the model functions read, as a
+record numba can type: compiled kernels call the model functions with one (same units)."""
 
 
 class _ScalarOps:
@@ -118,6 +125,7 @@ def deadzone(u, width, ops: type = _ArrayOps):
     return ops.sign(u) * ops.maximum(abs(u) - width, 0.0)
 
 
+@jitable
 def accel_terms(s, c2, dtheta, p: PlantParams):
     """Eq. (1)'s ball acceleration split as ``ddz = G - (L/2 - z) C`` at a servo state.
 
@@ -217,6 +225,7 @@ def jacobian(x: ArrayLike, p: PlantParams) -> tuple[NDArray, NDArray]:
     return A, B
 
 
+@jitable
 def jacobian_terms(z, s, c, dtheta, p: PlantParams):
     """The non-trivial entries ``alpha = dF_2/dz``, ``beta = dF_2/dtheta``, ``gamma = dF_2/ddtheta``
     of :func:`jacobian` from ``z``, ``s`` = sin(theta), ``c`` = cos(theta); elementwise."""
@@ -251,6 +260,7 @@ def euler_step(x: ArrayLike, u: ArrayLike, dt: float, p: PlantParams) -> NDArray
     return np.stack(np.broadcast_arrays(*out), axis=-1)
 
 
+@jitable
 def euler_step_components(z, dz, th, dth, u, dt: float, p: PlantParams, s, c):
     """:func:`euler_step` on components (floats or arrays), given ``s`` = sin(th), ``c`` = cos(th)."""
     G, C = accel_terms(s, c * c, dth, p)
@@ -424,6 +434,7 @@ def step_components(z, dz, th, dth, u, dt: float, p: PlantParams, plant: str = "
     return z, dz, th_end, dth_end
 
 
+@jitable
 def _servo_at(th, w, d, dtau, s, e):
     """The exact servo angle and rate a time ``s`` into the interval (``e = exp(-s / tau)``,
     ``w = K u``, ``d = dtheta0 - w``, ``dtau = d tau``); elementwise, as :func:`servo_response`."""

@@ -14,7 +14,8 @@ from ballbeam_env.backends.base import Backend
 from ballbeam_env.backends.sim import SimBackend
 from ballbeam_env.config import EnvConfig, check_x0
 from ballbeam_env.core import fill_observation, reference_plan, reference_rows, reset_options, voltages
-from ballbeam_env.observer import EKF
+from ballbeam_env.kernels import observation_layout, observe_batch, score_row
+from ballbeam_env.observer import EKF, ekf_constants, sigmoid_terms
 from ballbeam_env.params import ConfigError
 from ballbeam_env.reference_grid import ReferenceGrid
 from ballbeam_env.references import Reference, make_reference, reference_is_random
@@ -113,7 +114,7 @@ class BallBeamEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
     input delay), ``randomize`` (per-episode K, tau, friction), ``observation``,
     ``preview_horizon``, ``preview_points``, ``termination_penalty``, ``substeps``; and
     ``backend`` (a :class:`~ballbeam_env.backends.Backend`, the simulator by default) and
-    ``ekf_impl`` (``"fast"``, the default: the batch EKF equations on floats; ``"filterpy"``: the
+    ``ekf_impl`` (``"fast"``, the default: the compiled batch EKF on one env; ``"filterpy"``: the
     same filter through filterpy's ``ExtendedKalmanFilter``, the reference, about 10x slower).
 
     Errors: a bad option (an unknown key, a value out of range, ``x0`` with the ball off the
@@ -180,6 +181,7 @@ class BallBeamEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
         window = min(self.n_steps + 1, 1024) if self._windowed else self.n_steps + 1
         self._grid = None if stride is None else ReferenceGrid(1, cfg.dt, stride, spec.preview_points, window)
         self._obs = np.zeros(spec.size)
+        self._init_kernel_buffers()
         self._k = -1  # -1: reset() not called yet
         self._done = False
         self.reference: Reference | None = None
@@ -204,13 +206,12 @@ class BallBeamEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
         self._k = 0
         self._done = False
         self._u = 0.0
-        self._tracking_sum = 0.0
-        self._energy_sum = 0.0
-        self._unsafe = False
+        self._sums[:] = 0.0
+        self._unsafe[0] = False
         x = self.backend.state if self.backend.provides_state else None
         z_ref = self._fill_obs(x_hat, y, 0.0, x)
         z, th = self._scored(y, x)
-        self._e0, safe = self.score.start(z, th, z_ref)
+        self._e0[0], safe = self.score.start(z, th, z_ref)
         info = self._info(x_hat, y, z_ref, x, safe)
         info["viability"] = start_viability(x0, cfg.plant_params, cfg.limits, cfg.weights)
         return self._obs.copy(), info
@@ -224,20 +225,16 @@ class BallBeamEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
         y = np.asarray(self.backend.apply(u), dtype=float)
         self._check_measurement(y)
         self._k = k = self._k + 1
-        t = k * self.dt
-        x_hat = self.ekf.step(u, y)
-        self._u = u
         x = self.backend.state if self.backend.provides_state else None  # the true state, once
-        z_ref = self._fill_obs(x_hat, y, t, x)
-        z, th = self._scored(y, x)
-        reward, safe, terminated, truncated, self._tracking_sum, self._energy_sum, self._unsafe = (
-            self.score.step(
-                k, t, z, th, z_ref, u, self._e0, self._tracking_sum, self._energy_sum, self._unsafe
-            )
-        )
+        self._u = u
+        z_ref = self._observe(u, y, x, k)
+        flags = self._flags
+        reward, safe = float(self._reward[0]), bool(flags[0, 0])
+        terminated, truncated = bool(flags[1, 0]), bool(flags[2, 0])
+        x_hat = self._XH[:, 0].copy()
         info = self._info(x_hat, y, z_ref, x, safe)
         if terminated:
-            info["stop_reason"] = self.score.stop_reason(z)
+            info["stop_reason"] = self.score.stop_reason(self._scored(y, x)[0])
         if terminated or truncated:
             self._done = True
             info["episode_cost"] = self.episode_cost(completed=not terminated)
@@ -247,7 +244,8 @@ class BallBeamEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
 
     def episode_cost(self, completed: bool = True) -> dict[str, float]:
         """The score of the episode so far: tracking, energy, safety and total (inf if not completed)."""
-        return self.score.episode_cost(self._tracking_sum, self._energy_sum, self._unsafe, completed)
+        sums = self._sums
+        return self.score.episode_cost(float(sums[0, 0]), float(sums[1, 0]), bool(self._unsafe[0]), completed)
 
     def render(self):
         if self.render_mode is None:
@@ -273,6 +271,55 @@ class BallBeamEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
         self.backend.close()
 
     # ------------------------------------------------------------------ helpers
+    def _init_kernel_buffers(self) -> None:
+        """The arrays of one env, shaped as a batch of one, that :func:`~ballbeam_env.kernels.observe_batch`
+        reads and writes (the EKF's own component columns with the fast EKF)."""
+        cfg, ekf = self.config, self.ekf
+        self._fast_ekf = ekf.impl == "fast"
+        self._XH = ekf.xc if self._fast_ekf else np.zeros((4, 1))
+        self._PH = ekf.Pc if self._fast_ekf else np.zeros((10, 1))
+        self._E = ekf.constants if self._fast_ekf else ekf_constants(cfg.plant_params, cfg.ekf)
+        self._e_sig = ekf.e_sig if self._fast_ekf else np.zeros(1)
+        self._X1, self._Y1 = np.zeros((4, 1)), np.zeros((2, 1))
+        self._u1, self._k1 = np.zeros(1), np.zeros(1, dtype=np.int64)
+        self._ref3 = np.zeros((3, 1))
+        self._zr1, self._dzr1, self._ddzr1 = self._ref3
+        self._preview1 = np.zeros((1, self.obs_spec.preview_points))
+        self._obs1 = self._obs.reshape(1, -1)
+        self._scored1 = (self._X1[0], self._X1[2]) if self.backend.provides_state else self._Y1
+        self._score_row, self._obs_layout = score_row(self.score), observation_layout(self.obs_spec)
+        self._e0, self._sums, self._unsafe = np.zeros(1), np.zeros((2, 1)), np.zeros(1, dtype=bool)
+        self._reward, self._flags = np.zeros(1), np.zeros((3, 1), dtype=bool)
+
+    def _observe(self, u: float, y: NDArray, x: NDArray | None, k: int) -> float:
+        """EKF (the fast one inside the kernel), observation and score of sample ``k``, as a batch
+        of one through :func:`~ballbeam_env.kernels.observe_batch`; returns ``z_ref``."""
+        if self._fast_ekf:
+            sigmoid_terms(self._XH[0], self.config.ekf, self._e_sig)
+        else:
+            self._XH[:, 0] = self.ekf.step(u, y)
+        self._Y1[:, 0] = y
+        if x is not None:
+            self._X1[:, 0] = x
+        self._u1[0] = u
+        self._k1[0] = k
+        if self._grid is not None:
+            zr, dzr, ddzr, ahead = self._grid.lookup_one(k)
+        else:
+            zr, dzr, ddzr, ahead = (
+                v[0] for v in reference_rows([self.reference], np.array([k * self.dt]), self._times)
+            )
+        ref = self._ref3
+        ref[0, 0], ref[1, 0], ref[2, 0] = zr, dzr, ddzr
+        self._preview1[0] = ahead
+        zs, ths = self._scored1
+        observe_batch(
+            self._XH, self._PH, self._X1, self._Y1, self._u1, self._k1, self.dt, self._E, self._e_sig,
+            self._fast_ekf, self._zr1, self._dzr1, self._ddzr1, self._preview1, self._obs_layout,
+            self._obs1, zs, ths, self._score_row, self._e0, self._sums, self._unsafe, self._reward, self._flags,
+        )  # fmt: skip
+        return float(zr)
+
     def _check_measurement(self, y: NDArray) -> None:
         if y.shape != (2,) or not (math.isfinite(y[0]) and math.isfinite(y[1])):
             raise RuntimeError(

@@ -12,19 +12,24 @@ It starts at ``x_hat[0] = [y_z(0), 0, y_theta(0), 0]`` (the first measurement, z
 the previous estimate.
 
 :func:`ekf_predict_components` and :func:`ekf_update_components` are the equations, written once
-on the components of ``x`` and ``P`` so that they run on Python floats (one env, :class:`EKF`) and
-on arrays (the vector env) alike; :func:`ekf_predict` and :func:`ekf_update` wrap them for arrays of
-shape (..., 4) and (..., 4, 4). ``EKF(impl="filterpy")`` runs the same model functions through
-filterpy's ``ExtendedKalmanFilter``, the reference the fast path is tested against.
+on the components of ``x`` and ``P`` so that they run on Python floats and on arrays alike;
+:func:`ekf_predict` and :func:`ekf_update` wrap them for arrays of shape (..., 4) and (..., 4, 4).
+:func:`ekf_step_column` and :func:`ekf_batch` are the same functions compiled (numba, from this
+source), the EKF of the envs (:class:`EKF`, one column; the vector env, ``N``).
+``EKF(impl="filterpy")`` runs the same model functions through filterpy's
+``ExtendedKalmanFilter``, the reference the compiled path is tested against.
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 from numpy.typing import ArrayLike, NDArray
 
 from ballbeam_env import dynamics
+from ballbeam_env._jit import jitable, njit, refresh_caches
 from ballbeam_env.params import ConfigError, EKFParams, PlantParams
 
 __all__ = [
@@ -36,9 +41,14 @@ __all__ = [
     "ekf_predict",
     "ekf_update",
     "ekf_predict_components",
+    "ekf_predict_terms",
     "ekf_update_components",
     "ekf_start_components",
     "ekf_step_components",
+    "ekf_constants",
+    "sigmoid_terms",
+    "ekf_step_column",
+    "ekf_batch",
     "split_covariance",
     "join_covariance",
     "EKF",
@@ -87,20 +97,26 @@ def ekf_predict_components(x, P, u, dt: float, plant: PlantParams, tuning: EKFPa
     ``P`` (order :data:`P_UPPER`), floats for one filter or arrays for a batch.
 
     ``x_p`` is the Euler step of eq. (1); ``P_p = A P A^T + Q`` with ``A = I + dt dF/dx`` written
-    out for its sparsity (rows 0, 2 and 3 of ``A`` are constant).
+    out for its sparsity (rows 0, 2 and 3 of ``A`` are constant): :func:`ekf_predict_terms`.
     """
+    th = x[2]
+    ops = dynamics.ops_for(x[0], u)
+    return ekf_predict_terms(x, P, u, dt, plant, tuning.Q, ops.sin(th), ops.cos(th))
+
+
+@jitable
+def ekf_predict_terms(x, P, u, dt: float, plant, Q, s, c):
+    """:func:`ekf_predict_components` given ``s`` = sin(theta), ``c`` = cos(theta) and the
+    process noise variances ``Q``; elementwise arithmetic only (also compiled into the kernels)."""
     z, v, th, w = x
     P00, P01, P02, P03, P11, P12, P13, P22, P23, P33 = P
-    ops = dynamics.ops_for(z, u)
-    s = ops.sin(th)
-    c = ops.cos(th)
     alpha, beta, gamma = dynamics.jacobian_terms(z, s, c, w, plant)
     x_p = dynamics.euler_step_components(z, v, th, w, u, dt, plant, s, c)
     a = dt * alpha
     b = dt * beta
     g = dt * gamma
     e = 1.0 + dt * (-1.0 / plant.tau)
-    Q0, Q1, Q2, Q3 = tuning.Q
+    Q0, Q1, Q2, Q3 = Q
     # M = A P (the entries needed), then P_p = M A^T + Q (upper triangle).
     M00 = P00 + dt * P01
     M01 = P01 + dt * P11
@@ -127,6 +143,7 @@ def ekf_predict_components(x, P, u, dt: float, plant: PlantParams, tuning: EKFPa
     return x_p, P_p
 
 
+@jitable
 def ekf_update_components(x_p, P_p, y_z, y_theta, R_z, R_theta, R_zt=None):
     """Measurement update of eq. (11), Joseph form, on components (see
     :func:`ekf_predict_components`); ``H`` selects z and theta, ``R = [[R_z, R_zt], [R_zt, R_theta]]``
@@ -216,6 +233,59 @@ def ekf_step_components(x, P, u, y_z, y_theta, dt: float, plant: PlantParams, tu
     return ekf_update_components(x_p, P_p, y_z, y_theta, R_z, R_theta)
 
 
+def ekf_constants(plant: PlantParams, tuning: EKFParams) -> NDArray:
+    """The constants of the compiled EKF (:func:`ekf_step_column`) as one array: the model's
+    ``g, r_g, L, K, tau, gain`` (a :class:`~ballbeam_env.dynamics.PlantRecord`), ``Q0..Q3``,
+    ``R_z, R_theta``, eq. (16)'s ``r_base, r_extra`` and 1 for ``R_model="sigmoid"`` (else 0)."""
+    p = plant
+    return np.array(
+        [p.g, p.r_g, p.L, p.K, p.tau, p.gain, *tuning.Q, *tuning.R, tuning.r_base, tuning.r_extra]
+        + [1.0 if tuning.R_model == "sigmoid" else 0.0],
+        dtype=float,
+    )
+
+
+def sigmoid_terms(z_prev: NDArray, tuning: EKFParams, out: NDArray) -> NDArray:
+    """``exp(steepness (z_prev + offset))`` of eq. (16) into ``out`` (what
+    :func:`measurement_variances` computes, with NumPy's ``exp``; the compiled EKF takes it
+    ready-made); left as it is with ``R_model="constant"``."""
+    if tuning.R_model == "sigmoid":
+        np.exp(tuning.steepness * (z_prev + tuning.offset), out=out)
+    return out
+
+
+@njit
+def ekf_step_column(XH, PH, i, u, y_z, y_theta, E, e_sig, dt):
+    """:func:`ekf_step_components` compiled, for column ``i`` of the estimates ``XH`` (4, N) and
+    covariances ``PH`` (10, N) (in place): the variances at the previous estimate (eq. 16 from
+    ``e_sig`` = :func:`sigmoid_terms`), the prediction with ``u`` and the update with
+    ``(y_z, y_theta)``, through the same :func:`ekf_predict_terms` and
+    :func:`ekf_update_components`. ``E``: :func:`ekf_constants`."""
+    x = (XH[0, i], XH[1, i], XH[2, i], XH[3, i])
+    P = (PH[0, i], PH[1, i], PH[2, i], PH[3, i], PH[4, i], PH[5, i], PH[6, i], PH[7, i], PH[8, i], PH[9, i])
+    R_z = E[12] + E[13] / (1.0 + e_sig) if E[14] != 0.0 else E[10]
+    plant = dynamics.PlantRecord(E[0], E[1], E[2], E[3], E[4], E[5])
+    s = math.sin(x[2])
+    c = math.cos(x[2])
+    x_p, P_p = ekf_predict_terms(x, P, u, dt, plant, (E[6], E[7], E[8], E[9]), s, c)
+    x, P = ekf_update_components(x_p, P_p, y_z, y_theta, R_z, E[11])
+    for j in range(4):
+        XH[j, i] = x[j]
+    for j in range(10):
+        PH[j, i] = P[j]
+
+
+@njit
+def ekf_batch(XH, PH, u, Y, E, e_sig, dt):
+    """:func:`ekf_step_column` for every column: inputs ``u`` (N,), measurements ``Y`` (2, N)."""
+    for i in range(XH.shape[1]):
+        ekf_step_column(XH, PH, i, u[i], Y[0, i], Y[1, i], E, e_sig[i], dt)
+
+
+# numba's cache notices a change of this file only; the model's dynamics are compiled in too.
+refresh_caches((ekf_step_column, ekf_batch), (__file__, dynamics.__file__))
+
+
 def split_covariance(P: ArrayLike) -> tuple:
     """The 10 components (order :data:`P_UPPER`) of covariances of shape (..., 4, 4)."""
     P = np.asarray(P, dtype=float)
@@ -275,6 +345,7 @@ def _hjac(x: NDArray) -> NDArray:
 
 
 EKF_IMPLS = ("fast", "filterpy")
+_DIAGONAL = tuple(k for k, (i, j) in enumerate(P_UPPER) if i == j)
 
 
 class EKF:
@@ -289,10 +360,11 @@ class EKF:
     dt : float
         Control period, s.
     impl : {"fast", "filterpy"}
-        ``"fast"`` (default) runs :func:`ekf_predict_components` / :func:`ekf_update_components`
-        on Python floats, the same functions the vector env runs on arrays. ``"filterpy"`` runs
+        ``"fast"`` (default) runs the compiled :func:`ekf_batch` on one column (the
+        :func:`ekf_predict_terms` / :func:`ekf_update_components` the NumPy path runs, compiled),
+        as the vector env does on ``N``. ``"filterpy"`` runs
         the same model functions through filterpy's ``ExtendedKalmanFilter``: the reference
-        implementation, equal to the fast path to 1e-12 (``tests/test_vector_env.py``) and
+        implementation, equal to the compiled path to 1e-12 (``tests/test_vector_env.py``) and
         about ten times slower.
     """
 
@@ -307,22 +379,29 @@ class EKF:
             self._kf = _EulerEKF(plant, dt)
             self._kf.Q = np.diag(tuning.Q)
         else:
-            self._xc: tuple = (0.0, 0.0, 0.0, 0.0)
-            self._Pc: tuple = (tuning.P0, 0.0, 0.0, 0.0, tuning.P0, 0.0, 0.0, tuning.P0, 0.0, tuning.P0)
+            # The estimate and covariance in component form, one column (the compiled batch EKF
+            # of one filter); the env passes them to its step kernel, updated in place.
+            self.xc = np.zeros((4, 1))
+            self.Pc = np.zeros((10, 1))
+            self.Pc[list(_DIAGONAL), 0] = tuning.P0
+            self.constants = ekf_constants(plant, tuning)
+            self.e_sig = np.zeros(1)
+            self._u = np.zeros(1)
+            self._y = np.zeros((2, 1))
 
     @property
     def x(self) -> NDArray:
         """The current estimate, shape (4,)."""
         if self.impl == "filterpy":
             return self._kf.x[:, 0].copy()
-        return np.array(self._xc)
+        return self.xc[:, 0].copy()
 
     @property
     def P(self) -> NDArray:
         """The current covariance, shape (4, 4)."""
         if self.impl == "filterpy":
             return self._kf.P.copy()
-        return join_covariance(self._Pc)
+        return join_covariance(self.Pc[:, 0])
 
     def reset(self, y0: ArrayLike) -> NDArray:
         """Start from the first measurement ``y0 = [z, theta]``; return the estimate."""
@@ -331,7 +410,9 @@ class EKF:
             self._kf.x = x[:, None]
             self._kf.P = P
         else:
-            self._xc, self._Pc = ekf_start_components(float(x[0]), float(x[2]), float(self.tuning.P0))
+            xs, Ps = ekf_start_components(float(x[0]), float(x[2]), float(self.tuning.P0))
+            self.xc[:, 0] = xs
+            self.Pc[:, 0] = Ps
         return self.x
 
     def step(self, u_prev: float, y: ArrayLike) -> NDArray:
@@ -344,7 +425,8 @@ class EKF:
             kf.predict(u=float(u_prev))
             kf.update(np.asarray(y, dtype=float)[:, None], _hjac, _hx, R=R)
             return self.x
-        self._xc, self._Pc = ekf_step_components(
-            self._xc, self._Pc, float(u_prev), float(y[0]), float(y[1]), self.dt, self.plant, self.tuning
-        )
-        return np.array(self._xc)
+        self._u[0] = u_prev
+        self._y[:, 0] = y
+        sigmoid_terms(self.xc[0], self.tuning, self.e_sig)
+        ekf_batch(self.xc, self.Pc, self._u, self._y, self.constants, self.e_sig, self.dt)
+        return self.xc[:, 0].copy()

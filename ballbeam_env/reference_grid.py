@@ -8,12 +8,15 @@ references themselves (the same :func:`~ballbeam_env.references.segment_values` 
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from ballbeam_env import references
+from ballbeam_env._jit import njit, refresh_caches
 from ballbeam_env.references import (
     KIND_CONSTANT,
     Reference,
@@ -24,7 +27,6 @@ from ballbeam_env.references import (
 
 __all__ = ["ReferenceGrid", "grid_stride"]
 
-_FILL_CHUNK = 64  # rows per evaluation chunk of ReferenceGrid
 _BIG = np.int64(2**62)
 
 
@@ -76,7 +78,8 @@ def _segment_grid(
 ):
     """``z`` at samples ``j0[r] .. j0[r] + width - 1`` of each reference, and ``dz``, ``ddz`` at
     the first ``n_deriv`` of them: :func:`segment_values` with each segment's coefficients
-    repeated over the samples where it is active (no per-sample search)."""
+    repeated over the samples where it is active (no per-sample search). The NumPy reference of
+    the compiled :func:`_fill_segments` the grid uses (``tests/test_kernels.py``)."""
     bounds, coefs = zip(*tables, strict=True)
     sizes = [len(b) for b in bounds]
     b = np.concatenate(bounds)
@@ -96,6 +99,38 @@ def _segment_grid(
     dz = aw[:, d] * np.cos(phase[:, d])
     ddz = aww[:, d] * s[:, d]
     return z, dz, ddz
+
+
+@njit
+def _fill_segments(zp, dz, ddz, rows, bounds, coefs, offsets, j0, width, n_deriv, col, dt):
+    """:func:`_segment_grid` and :meth:`ReferenceGrid._store_z` compiled: row ``rows[a]`` of the
+    tables from column ``col``, samples ``j0[a] ..`` (``width`` of ``z``, ``n_deriv`` of ``dz`` and
+    ``ddz``), its segments ``offsets[a] .. offsets[a + 1]`` of the flat ``bounds``, ``coefs``. Each
+    sample takes the segment active there, as the repeat of :func:`_segment_grid` does, and the
+    same formula (:func:`~ballbeam_env.references.segment_values`)."""
+    stride, planes = zp.shape[1], zp.shape[2]
+    for a in range(rows.shape[0]):
+        r = rows[a]
+        seg, last = offsets[a], offsets[a + 1] - 1
+        for j in range(width):
+            sample = j0[a] + j
+            while seg < last and bounds[seg + 1] <= sample:
+                seg += 1
+            t = sample * dt
+            phase = coefs[0, seg] * (t - coefs[5, seg])
+            s = math.sin(phase)
+            sign = 1.0 if s > 0.0 else (-1.0 if s < 0.0 else 0.0)
+            c = col + j
+            m = c // stride
+            if m < planes:
+                zp[r, c % stride, m] = coefs[1, seg] * s + coefs[2, seg] * sign + coefs[6, seg]
+            if j < n_deriv:
+                dz[r, c] = coefs[3, seg] * math.cos(phase)
+                ddz[r, c] = coefs[4, seg] * s
+
+
+# numba's cache notices a change of this file only; the formula is also that of references.py.
+refresh_caches((_fill_segments,), (__file__, references.__file__))
 
 
 class ReferenceGrid:
@@ -187,13 +222,13 @@ class ReferenceGrid:
         width = n + self.span
         tables = [self._tables[r] for r in rows]
         if all(table is not None for table in tables):
-            # In chunks of rows, so that the temporaries stay in the cache.
-            for a in range(0, len(rows), _FILL_CHUNK):
-                b = a + _FILL_CHUNK
-                z, dz, ddz = _segment_grid(tables[a:b], j0[a:b], width, n, self.dt)
-                self._store_z(rows[a:b], z, col)
-                self.dz[rows[a:b], col : col + n] = dz
-                self.ddz[rows[a:b], col : col + n] = ddz
+            bounds, coefs = zip(*tables, strict=True)
+            offsets = np.zeros(len(tables) + 1, dtype=np.int64)
+            np.cumsum([len(b) for b in bounds], out=offsets[1:])
+            _fill_segments(
+                self.zp, self.dz, self.ddz, np.asarray(rows, dtype=np.int64), np.concatenate(bounds),
+                np.concatenate(coefs, axis=1), offsets, np.asarray(j0, dtype=np.int64), width, n, col, self.dt,
+            )  # fmt: skip
         else:
             t = (j0[:, None] + np.arange(width)) * self.dt
             z, dz, ddz = evaluate_references(refs, t)

@@ -1,21 +1,24 @@
-"""``gym.make_vec("BallBeam-v0", num_envs=N)``: N ball-and-beam envs stepped as NumPy batch operations.
+"""``gym.make_vec("BallBeam-v0", num_envs=N)``: N ball-and-beam envs stepped as one compiled batch.
 
-The vector env runs the single env's functions on arrays of shape ``(N,)`` (one simulation path,
-:mod:`ballbeam_env.core`): the same voltage parsing, integrator
-(:func:`ballbeam_env.dynamics.step_components`), sensors and input delay
-(:mod:`ballbeam_env.sensors`), EKF start and step (:func:`ballbeam_env.observer.ekf_start_components`,
-:func:`~ballbeam_env.observer.ekf_step_components`), reference evaluation
-(:class:`ballbeam_env.reference_grid.ReferenceGrid`, with the envs' random segment tables
-stacked into padded arrays), observation assembly and reward and episode cost
-(:class:`ballbeam_env.scoring.StepScore`).
-Env ``i`` of ``reset(seed=s)`` is therefore the single env after ``reset(seed=s + i)``, to
-rounding: ``tests/test_vector_env.py`` checks 1e-12, and where ``math.sin`` and ``np.sin`` agree
-(they do on the machine of ``docs/benchmark.md``) the two agree bit for bit.
+The vector env runs the single env's simulation path (:mod:`ballbeam_env.core`) on ``N`` envs:
+the same voltage parsing, the compiled kernels of :mod:`ballbeam_env.kernels` (one interval of
+plant, measurement, EKF, observation and score over the batch: the integrator of
+:func:`ballbeam_env.dynamics.step_components`, the EKF of
+:func:`~ballbeam_env.observer.ekf_step_components`, the score of
+:class:`ballbeam_env.scoring.StepScore`), the sensors and input delay
+(:mod:`ballbeam_env.sensors`), the EKF start (:func:`~ballbeam_env.observer.ekf_start_components`)
+and the reference tables (:class:`ballbeam_env.reference_grid.ReferenceGrid`, with the envs'
+random segment tables stacked into padded arrays). ``compiled=False`` runs those NumPy functions
+themselves on arrays of shape ``(N,)`` instead: the readable reference the kernels are tested
+against (``tests/test_kernels.py``).
+Env ``i`` of ``reset(seed=s)`` is therefore the single env after ``reset(seed=s + i)``:
+``tests/test_vector_env.py`` checks 1e-12; both run the same kernels, so here they agree bit for bit.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 import types
 from typing import Any
 
@@ -29,7 +32,15 @@ from numpy.typing import NDArray
 from ballbeam_env import dynamics
 from ballbeam_env.config import EnvConfig, check_start_states
 from ballbeam_env.core import fill_observation, reference_plan, reference_rows, reset_options, voltages
-from ballbeam_env.observer import ekf_start_components, ekf_step_components
+from ballbeam_env.kernels import (
+    PLANT_ROWS,
+    observation_layout,
+    observe_batch,
+    plant_batch,
+    plant_rows,
+    score_row,
+)
+from ballbeam_env.observer import ekf_constants, ekf_start_components, ekf_step_components, sigmoid_terms
 from ballbeam_env.params import ConfigError
 from ballbeam_env.reference_grid import ReferenceGrid
 from ballbeam_env.references import make_reference, make_references, reference_is_random
@@ -44,14 +55,6 @@ INFO_KEYS = ("time", "reference", "voltage", "estimate", "measurement", "state",
 # aligned (every env reads the same table column at each step, and all move to the next window
 # together); an env reset in the middle of a window only evaluates the rest of it.
 _WINDOW = 256
-
-
-def _columns(comps) -> NDArray:
-    """The components ``comps`` (arrays of shape (N,)) as the columns of an (N, len(comps)) array."""
-    out = np.empty((len(comps), len(comps[0])))
-    for j, c in enumerate(comps):
-        out[j] = c
-    return out.T
 
 
 class BallBeamVectorEnv(VectorEnv):
@@ -87,6 +90,9 @@ class BallBeamVectorEnv(VectorEnv):
     (:func:`~ballbeam_env.start_states.start_state_rng` of its seed), as a single env reset with
     ``options={"x0": sampler.draw(rng)}`` would.
 
+    ``compiled=False`` steps through the NumPy reference functions instead of the compiled kernels
+    (the same numbers, to rounding; several times slower; for tests and for reading).
+
     Info (dict of arrays, each key with its boolean mask ``"_" + key``, as Gymnasium's vector
     envs): ``time``, ``reference``, ``voltage``, ``estimate`` ``(N, 4)``, ``measurement``
     ``(N, 2)``, ``state`` ``(N, 4)``, ``safe``; at the end of an episode ``episode_cost`` (a dict
@@ -104,6 +110,7 @@ class BallBeamVectorEnv(VectorEnv):
         autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
         ekf_impl: str = "fast",
         start_states: StartStateSampler | None = None,
+        compiled: bool = True,
         **kwargs: Any,
     ):
         if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
@@ -156,14 +163,12 @@ class BallBeamVectorEnv(VectorEnv):
         self._init_references()
 
         self._layout = (spec.n_state, spec.preview, spec.u_prev, spec.time)
+        self.compiled = bool(compiled)
         self._nominal = cfg.plant_params
         self._plant: Any = cfg.plant_params
-        if cfg.randomize.active:  # per-env K, tau, mu_s, mu_r: arrays in a PlantParams-like record
-            fields = dataclasses.asdict(cfg.plant_params)
-            self._plant = types.SimpleNamespace(
-                **{**fields, **{f: np.full(n, fields[f]) for f in RANDOMIZED_FIELDS}}
-            )
+        self._init_kernels()
         hw = cfg.hardware
+        self._quantum = 2.0 * math.pi / hw.encoder_counts if hw.encoder_counts else 0.0
         self._noisy = bool(hw.z_std or hw.z_std_servo_end or hw.theta_std)
         self._delay = delay_line(hw.input_delay_steps, n)
         self._delay_head = 0
@@ -227,7 +232,6 @@ class BallBeamVectorEnv(VectorEnv):
     def step(self, actions: Any):
         if self._k is None:
             raise RuntimeError("call reset() before step()")
-        cfg = self.config
         u = voltages(actions, self.num_envs, self._u_max)
         resetting = self._done.copy() if self.autoreset_mode == AutoresetMode.NEXT_STEP else None
 
@@ -235,48 +239,29 @@ class BallBeamVectorEnv(VectorEnv):
         u_applied = u
         if self._delay.shape[0]:  # the voltage applied is the one commanded input_delay_steps ago
             u_applied, self._delay_head = delay_push(self._delay, self._delay_head, u)
-        self._x = dynamics.step_components(*self._x, u_applied, self.dt, self._plant, cfg.plant, cfg.substeps)
-        if self._noisy and resetting is not None and resetting.any():
-            # An env about to be reset draws no sensor noise in its discarded step.
-            live = np.flatnonzero(~resetting)
-            y = (self._x[0].copy(), self._x[2].copy())
-            y_live = self._measure(live)
-            y[0][live], y[1][live] = y_live
-            self._y = y
-        else:
-            self._y = self._measure(self._rows)
-        self._xh, self._Ph = ekf_step_components(
-            self._xh, self._Ph, u, self._y[0], self._y[1], self.dt, self._nominal, cfg.ekf
-        )
-        self._k = k = self._k + 1
-        t = k * self.dt
-        self._u = u
-        # (An env that ended at the last step takes one more, discarded, step before its reset.)
-        self._ref = self._lookup(k if self._per_env_ref else np.minimum(k, self.n_steps), None)
-        z, th = self._x[0], self._x[2]
-        reward, self._safe, terminated, truncated_env, self._tsum, self._esum, self._unsafe = self.score.step(
-            k, t, z, th, self._ref[0], u, self._e0, self._tsum, self._esum, self._unsafe
-        )
+        interval = self._interval_compiled if self.compiled else self._interval_numpy
+        obs, reward, terminated, truncated_env = interval(u, u_applied, resetting)
         truncated = truncated_env
         if self.max_episode_steps is not None:
-            truncated = truncated | (~terminated & (k >= self.max_episode_steps))
-        if resetting is not None and resetting.any():
+            truncated = truncated | (~terminated & (self._k >= self.max_episode_steps))
+        any_reset = resetting is not None and bool(resetting.any())
+        if any_reset:
             reward[resetting] = 0.0
             terminated[resetting] = False
             truncated[resetting] = False
             truncated_env = truncated_env & ~resetting
         done = terminated | truncated
-        obs = self._observation()
+        any_done = bool(done.any())
         info = self._info()
-        if done.any():
+        if any_done:
             self._add_episode_info(info, terminated | truncated_env, terminated)
 
-        if resetting is not None and resetting.any():
+        if any_reset:
             rows = np.flatnonzero(resetting)
             self._reset_rows(rows, None)
             self._observation(rows, obs)
             self._info(rows, info)
-        elif self.autoreset_mode == AutoresetMode.SAME_STEP and done.any():
+        elif self.autoreset_mode == AutoresetMode.SAME_STEP and any_done:
             rows = np.flatnonzero(done)
             final_obs = np.empty(self.num_envs, dtype=object)
             for i in rows:
@@ -296,6 +281,76 @@ class BallBeamVectorEnv(VectorEnv):
         self._done = done
         return obs, reward, terminated, truncated, info
 
+    def _interval_compiled(self, u: NDArray, u_applied: NDArray, resetting: NDArray | None) -> tuple:
+        """One interval through the compiled kernels (:mod:`ballbeam_env.kernels`): the plant and
+        its exact or quantised measurement, then the EKF, observation and score, in place."""
+        cfg = self.config
+        plant_batch(
+            self._X, u_applied, self._table, self._nodes, self._decay, self.dt, cfg.substeps,
+            self._friction, self._Y, self._quantum,
+        )  # fmt: skip
+        if self._noisy:
+            self._measure_noisy(resetting)
+        sigmoid_terms(self._XH[0], cfg.ekf, self._e_sig)
+        k = self._k
+        k += 1
+        # (An env that ended at the last step takes one more, discarded, step before its reset.)
+        self._ref = zr, dzr, ddzr, preview = self._lookup(
+            k if self._per_env_ref else np.minimum(k, self.n_steps), None
+        )
+        self._u = u
+        n = self.num_envs
+        obs = np.empty((n, self._obs_size))
+        reward = np.empty(n)
+        flags = np.empty((3, n), dtype=bool)
+        observe_batch(
+            self._XH, self._PH, self._X, self._Y, u, k, self.dt, self._E, self._e_sig, True,
+            zr, dzr, ddzr, preview, self._obs_layout, obs, self._X[0], self._X[2], self._score_row,
+            self._e0, self._T, self._unsafe, reward, flags,
+        )  # fmt: skip
+        self._safe = flags[0]
+        return obs, reward, flags[1], flags[2]
+
+    def _interval_numpy(self, u: NDArray, u_applied: NDArray, resetting: NDArray | None) -> tuple:
+        """One interval through the NumPy reference functions on arrays of shape ``(N,)`` (the
+        readable reference of the compiled kernels: ``compiled=False``)."""
+        cfg = self.config
+        x = dynamics.step_components(*self._x, u_applied, self.dt, self._plant, cfg.plant, cfg.substeps)
+        for comp, v in zip(self._x, x, strict=True):
+            comp[...] = v
+        if self._noisy:
+            self._measure_noisy(resetting)
+        else:
+            for comp, v in zip(self._y, self._measure(self._rows), strict=True):
+                comp[...] = v
+        xh, Ph = ekf_step_components(
+            self._xh, self._Ph, u, self._y[0], self._y[1], self.dt, self._nominal, cfg.ekf
+        )
+        for comp, v in zip(self._xh + self._Ph, xh + Ph, strict=True):
+            comp[...] = v
+        self._k = k = self._k + 1
+        t = k * self.dt
+        self._u = u
+        self._ref = self._lookup(k if self._per_env_ref else np.minimum(k, self.n_steps), None)
+        z, th = self._x[0], self._x[2]
+        reward, self._safe, terminated, truncated_env, tsum, esum, self._unsafe = self.score.step(
+            k, t, z, th, self._ref[0], u, self._e0, self._tsum, self._esum, self._unsafe
+        )
+        self._tsum[...] = tsum
+        self._esum[...] = esum
+        return self._observation(), reward, terminated, truncated_env
+
+    def _measure_noisy(self, resetting: NDArray | None) -> None:
+        """The noisy measurements into ``Y``, each env drawing from its own generator; an env
+        about to be reset draws no sensor noise in its discarded step (its ``Y`` is the state)."""
+        if resetting is not None and resetting.any():
+            live = np.flatnonzero(~resetting)
+            self._Y[0], self._Y[1] = self._x[0], self._x[2]
+            y_live = self._measure(live)
+            self._Y[0, live], self._Y[1, live] = y_live
+        else:
+            self._Y[0], self._Y[1] = self._measure(self._rows)
+
     def render(self) -> tuple[NDArray, ...] | None:
         """One ``rgb_array`` frame per env."""
         if self.render_mode is None:
@@ -306,7 +361,7 @@ class BallBeamVectorEnv(VectorEnv):
             from ballbeam_env.render import Renderer
 
             self._renderer = Renderer(self.config.plant_params, self.render_mode, self.metadata["render_fps"])
-        states = np.stack(self._x, axis=-1)
+        states = self._X.T
         return tuple(
             self._renderer.draw(states[i], float(self._ref[0][i]), float(self._u[i]))
             for i in range(self.num_envs)
@@ -329,17 +384,42 @@ class BallBeamVectorEnv(VectorEnv):
     def _allocate(self) -> None:
         n = self.num_envs
         zeros = np.zeros
-        self._x = tuple(zeros(n) for _ in range(4))
-        self._y = (zeros(n), zeros(n))
-        self._xh = tuple(zeros(n) for _ in range(4))
-        self._Ph = tuple(zeros(n) for _ in range(10))
+        # Component blocks (rows: the components, columns: the envs) for the kernels, and their
+        # rows as the tuples of components the NumPy functions take (views, shared).
+        self._X, self._Y, self._XH, self._PH = zeros((4, n)), zeros((2, n)), zeros((4, n)), zeros((10, n))
+        self._x, self._y, self._xh, self._Ph = (
+            tuple(self._X),
+            tuple(self._Y),
+            tuple(self._XH),
+            tuple(self._PH),
+        )
         self._k = zeros(n, dtype=np.int64)
         self._u = zeros(n)
-        self._tsum, self._esum, self._e0 = zeros(n), zeros(n), zeros(n)
+        self._T, self._e0 = zeros((2, n)), zeros(n)
+        self._tsum, self._esum = self._T
         self._unsafe = zeros(n, dtype=bool)
         self._safe = zeros(n, dtype=bool)
         self._done = zeros(n, dtype=bool)
         self._ref = (zeros(n), zeros(n), zeros(n), zeros((n, self.obs_spec.preview_points)))
+
+    def _init_kernels(self) -> None:
+        """The arrays the kernels read besides the state: the plant table (one column per env;
+        randomised rows are shared with ``self._plant``), the RK4 nodes and the servo's decay,
+        the EKF's and the score's constants and the observation layout."""
+        cfg, n = self.config, self.num_envs
+        self._table = plant_rows(cfg.plant_params, n)
+        nodes, decay = dynamics._servo_nodes(cfg.dt, cfg.substeps, cfg.plant_params.tau)
+        self._nodes = np.array(nodes)
+        self._decay = np.repeat(np.array(decay)[:, None], n, axis=1)
+        if cfg.randomize.active:  # per-env K, tau, mu_s, mu_r in a PlantParams-like record
+            fields = dataclasses.asdict(cfg.plant_params)
+            rows = {f: self._table[PLANT_ROWS.index(f)] for f in RANDOMIZED_FIELDS}
+            self._plant = types.SimpleNamespace(**{**fields, **rows})
+        self._friction = cfg.plant == "friction"
+        self._E = ekf_constants(cfg.plant_params, cfg.ekf)
+        self._e_sig = np.zeros(n)
+        self._score_row, self._obs_layout = score_row(self.score), observation_layout(self.obs_spec)
+        self._obs_size = self.obs_spec.size
 
     def _init_references(self) -> None:
         """The envs' references: a random one per env, drawn at each reset, or one shared by all;
@@ -393,6 +473,8 @@ class BallBeamVectorEnv(VectorEnv):
             self._grid.assign(rows, [self._refs[i] for i in rows])
         if cfg.randomize.active:
             randomize_rows(self._plant, self._nominal, cfg.randomize, self._rngs, rows)
+            _, decay = dynamics._servo_nodes(self.dt, cfg.substeps, self._plant.tau[rows])
+            self._decay[:, rows] = np.stack(decay)
         for j, comp in enumerate(self._x):
             comp[rows] = x0[:, j]
         self._delay[:, rows] = 0.0
@@ -461,9 +543,9 @@ class BallBeamVectorEnv(VectorEnv):
                 "time": self._k * self.dt,
                 "reference": self._ref[0].copy(),
                 "voltage": self._u.copy(),
-                "estimate": _columns(self._xh),
-                "measurement": _columns(self._y),
-                "state": _columns(self._x),
+                "estimate": self._XH.copy().T,
+                "measurement": self._Y.copy().T,
+                "state": self._X.copy().T,
                 "safe": self._safe.copy(),
             }
             for key in INFO_KEYS:
