@@ -7,11 +7,16 @@ It prints Markdown (the "## Speed" section of ``docs/benchmark.md`` is one run's
 
 1. steps/s of ``gym.make("BallBeam-v0")`` and of ``gym.make("CartPole-v1")``, and their ratio;
 2. env-steps/s of ``gym.make_vec("BallBeam-v0", num_envs=N)`` (the native vector env) and of
-   CartPole's native vector env, N = 16, 256, 1024, and their ratios;
+   CartPole's native vector env, N = 16, 256, 1024, 4096, their ratios, the cost per env-step
+   and per vector step;
 3. the wall time of one full 90 s ``pid_lqr`` evaluation episode (agent and CBF filter included),
    split into the env's and the agent's share;
-4. PPO training frames/s (stable-baselines3) on the native vector env and on subprocess envs;
-5. a profile of where a step's time goes.
+4. the cost of a fresh process's first ``gym.make`` and step (imports and the compiled kernels'
+   cache load included), in a subprocess;
+5. PPO training frames/s (stable-baselines3) on the native vector env at several batch sizes, and
+   the share of the time spent stepping the env (training is learner-bound below 50%);
+6. a profile of where a step's time goes;
+7. the issue's targets, each with its measured ratio.
 
 Both envs get uniformly random actions (CartPole's usual benchmark; BallBeam episodes then end
 after about 1.1 s, so resets and fresh random references are part of the cost), and BallBeam
@@ -28,7 +33,9 @@ import cProfile
 import os
 import platform
 import pstats
+import resource
 import statistics
+import subprocess
 import sys
 import time
 from collections.abc import Callable
@@ -282,13 +289,38 @@ class _StandIn:
         return np.clip(np.array([-self.K @ e], np.float32), -10, 10), None
 
 
-# ---------------------------------------------------------------------------- 4. PPO
-def bench_ppo(n_envs: int, total: int, n_steps: int) -> list[dict[str, Any]]:
+# ---------------------------------------------------------------------------- 4. first call
+FIRST_CALL = """
+import time
+w, c = time.perf_counter(), time.process_time()
+import gymnasium as gym
+import ballbeam_env
+env = gym.make("BallBeam-v0")
+env.reset(seed=0)
+env.step(env.action_space.sample())
+print(time.perf_counter() - w, time.process_time() - c)
+"""
+
+
+def bench_first_call(repeats: int) -> list[tuple[float, float]]:
+    """Wall and CPU s of a fresh process's imports, first ``gym.make``, reset and step (measured
+    inside the process, so the interpreter's own start is not counted)."""
+    out = []
+    for _ in range(repeats):
+        proc = subprocess.run([sys.executable, "-c", FIRST_CALL], capture_output=True, text=True, check=True)
+        wall, cpu = (float(v) for v in proc.stdout.split())
+        out.append((wall, cpu))
+    return out
+
+
+# ---------------------------------------------------------------------------- 5. PPO
+def bench_ppo(sizes: list[int], total: int) -> list[dict[str, Any]]:
+    """PPO (SB3 ``MlpPolicy``, n_steps 256, 4 epochs, one torch thread) on the native vector env
+    at each batch size: frames/s of training and of rollout collection, and the share of the run
+    spent inside the env's ``step`` (the rest is the policy and the learner)."""
     import torch
     from stable_baselines3 import PPO
     from stable_baselines3.common.callbacks import BaseCallback
-    from stable_baselines3.common.env_util import make_vec_env
-    from stable_baselines3.common.vec_env import SubprocVecEnv
 
     from ballbeam_train.sb3 import make_sb3_vec_env
 
@@ -301,23 +333,29 @@ def bench_ppo(n_envs: int, total: int, n_steps: int) -> list[dict[str, Any]]:
             self._t = 0.0
 
         def _on_rollout_start(self) -> None:
-            self._t = time.perf_counter()
+            self._t = time.process_time()
 
         def _on_rollout_end(self) -> None:
-            self.rollout += time.perf_counter() - self._t
+            self.rollout += time.process_time() - self._t
 
         def _on_step(self) -> bool:
             return True
 
     rows = []
-    makers = {
-        "native vector env (ballbeam_train.sb3)": lambda: make_sb3_vec_env(n_envs, seed=0),
-        "SubprocVecEnv of gym.make": lambda: make_vec_env(
-            "ballbeam_env:BallBeam-v0", n_envs=n_envs, seed=0, vec_env_cls=SubprocVecEnv
-        ),
-    }
-    for name, maker in makers.items():
-        venv = maker()
+    for n_envs in sizes:
+        venv = make_sb3_vec_env(n_envs, seed=0)
+        inner = venv.venv if hasattr(venv, "venv") else venv
+        clock = {"env": 0.0}
+        step_wait = inner.step_wait
+
+        def timed_step_wait(step_wait=step_wait, clock=clock):
+            c = time.process_time()
+            out = step_wait()
+            clock["env"] += time.process_time() - c
+            return out
+
+        inner.step_wait = timed_step_wait
+        n_steps = max(16, 4096 // n_envs)
         model = PPO(
             "MlpPolicy",
             venv,
@@ -328,19 +366,28 @@ def bench_ppo(n_envs: int, total: int, n_steps: int) -> list[dict[str, Any]]:
             seed=0,
             verbose=0,
         )
-        clock = RolloutClock()
-        t0 = time.perf_counter()
-        model.learn(total, callback=clock)
-        wall = time.perf_counter() - t0
+        rollout = RolloutClock()
+        w, c = time.perf_counter(), time.process_time()
+        model.learn(total, callback=rollout)
+        wall, cpu = time.perf_counter() - w, time.process_time() - c
         frames = model.num_timesteps
         rows.append(
-            {"env": name, "frames": frames, "fps": frames / wall, "rollout_fps": frames / clock.rollout}
+            {
+                "n_envs": n_envs,
+                "n_steps": n_steps,
+                "frames": frames,
+                "fps": frames / wall,
+                "fps_cpu": frames / cpu,
+                "rollout_fps_cpu": frames / max(rollout.rollout, 1e-9),
+                "env_share": clock["env"] / cpu,
+            }
         )
         venv.close()
     return rows
 
 
-# ---------------------------------------------------------------------------- 5. profile
+# ---------------------------------------------------------------------------- 6. profile
+KERNELS = ("plant_batch", "observe_batch", "saturate", "_fill_segments", "ekf_batch")
 _CATEGORIES = (
     ("integration (dynamics.step_components, SimBackend, sensors)", ("dynamics.py", "sim.py", "sensors.py")),
     ("EKF (observer.py)", ("observer.py",)),
@@ -355,8 +402,13 @@ _CATEGORIES = (
 
 def _categorise(stats: pstats.Stats) -> list[tuple[str, float]]:
     totals: dict[str, float] = {}
-    for (filename, _, _func), (_, _, tottime, _, _) in stats.stats.items():  # type: ignore[attr-defined]
+    for (filename, _, func), (_, _, tottime, _, _) in stats.stats.items():  # type: ignore[attr-defined]
         cat = "NumPy/builtins called from these"
+        if func in KERNELS:
+            totals["compiled kernels (plant, EKF, observation, score, reference fill)"] = (
+                totals.get("compiled kernels (plant, EKF, observation, score, reference fill)", 0.0) + tottime
+            )
+            continue
         for name, keys in _CATEGORIES:
             if any(k in filename for k in keys):
                 cat = name
@@ -394,6 +446,20 @@ def profile(steps: int, n_vec: int, vec_steps: int) -> dict[str, Any]:
     st = pstats.Stats(prof)
     out["vector"] = _categorise(st)
     out["vector_top"] = _top(st, 8)
+    venv = gym.make_vec("BallBeam-v0", num_envs=n_vec)  # random actions: resets and new references
+    venv.reset(seed=0)
+    rng = np.random.default_rng(0)
+    acts = [rng.uniform(-10, 10, (n_vec, 1)).astype(np.float32) for _ in range(16)]
+    for i in range(20):
+        venv.step(acts[i % 16])
+    prof = cProfile.Profile()
+    prof.enable()
+    for i in range(vec_steps):
+        venv.step(acts[i % 16])
+    prof.disable()
+    st = pstats.Stats(prof)
+    out["vector_random"] = _categorise(st)
+    out["vector_random_top"] = _top(st, 8)
     return out
 
 
@@ -407,11 +473,103 @@ def _top(stats: pstats.Stats, n: int) -> list[tuple[str, float]]:
 
 
 # ---------------------------------------------------------------------------- report
+def _cpu_ns_per_env_step(row: dict[str, Any]) -> float:
+    return 1e9 / row["bb"][1]
+
+
+def _print_vector(vector: list[dict[str, Any]]) -> None:
+    print("### Vector env: `gym.make_vec(..., num_envs=N)`, both native (`vector_entry_point`)\n")
+    print(
+        "| N | BallBeam-v0 case | BallBeam-v0 env-steps/s (wall / CPU) | CartPole-v1 env-steps/s "
+        "(wall / CPU) | ratio (wall / CPU) | BallBeam CPU ns per env-step | CPU us per vector step |"
+    )
+    print("|---|---|---|---|---|---|---|")
+    for r in vector:
+        ns = _cpu_ns_per_env_step(r)
+        print(
+            f"| {r['n']} | {r['case']} | {_fmt_rate(r['bb'][0])} / {_fmt_rate(r['bb'][1])} | "
+            f"{_fmt_rate(r['cp'][0])} / {_fmt_rate(r['cp'][1])} | {r['ratio'][0]:.2f} / {r['ratio'][1]:.2f} | "
+            f"{ns:.0f} | {ns * r['n'] / 1e3:.1f} |"
+        )
+    print()
+
+
+def _print_ppo(ppo: list[dict[str, Any]], total: int) -> None:
+    print(
+        f"### PPO training on the native vector env (stable-baselines3 MlpPolicy, {total} frames, "
+        "n_steps 4096 / N, batch 256, 4 epochs, one torch thread)\n"
+    )
+    print(
+        "| N (envs) | frames | training frames/s (wall / CPU) | rollout frames/s (CPU) | env share of the CPU time |"
+    )
+    print("|---|---|---|---|---|")
+    for r in ppo:
+        print(
+            f"| {r['n_envs']} | {r['frames']} | {r['fps']:.0f} / {r['fps_cpu']:.0f} | "
+            f"{r['rollout_fps_cpu']:.0f} | {100 * r['env_share']:.0f}% |"
+        )
+    bound = [r["n_envs"] for r in ppo if r["env_share"] < 0.5]
+    print(
+        "\nLearner-bound (the env under half the time) at N = "
+        + (", ".join(str(n) for n in bound) if bound else "none of these")
+        + ".\n"
+    )
+
+
+def _targets(single, vector, first, ep) -> list[tuple[str, str, bool | None]]:
+    """The issue's targets: (target, measured, met; None: judged against an earlier run)."""
+    out = []
+    by = {(r["n"], r["case"]): r for r in vector}
+    r = by.get((1024, "random actions"))
+    if r:
+        out.append(
+            (
+                "vector env N = 1024, random actions: >= 0.5x CartPole (CPU)",
+                f"{r['ratio'][1]:.2f}x",
+                r["ratio"][1] >= 0.5,
+            )
+        )
+    for case in ("random actions", "0 V, level start"):
+        lo, hi = by.get((256, case)), by.get((4096, case))
+        if lo and hi:
+            flat = _cpu_ns_per_env_step(hi) / _cpu_ns_per_env_step(lo)
+            out.append(
+                (
+                    f"per-env cost flat from N = 256 to 4096 ({case})",
+                    f"{flat:.2f} (cost at 4096 / cost at 256)",
+                    flat <= 1.15,
+                )
+            )
+    for case in ("random actions", "0 V, level start"):
+        r = by.get((16, case))
+        if r:
+            us = _cpu_ns_per_env_step(r) * 16 / 1e3
+            out.append((f"vector step at N = 16 under 20 us ({case}, CPU)", f"{us:.1f} us", us < 20.0))
+    rs = single[0]
+    out.append(
+        ("single env >= 0.5x CartPole (random actions, CPU)", f"{rs['ratio'][1]:.2f}x", rs["ratio"][1] >= 0.5)
+    )
+    cpu = statistics.median(c for _, c in first)
+    out.append(("fresh process: first gym.make + step under about 2 s (CPU)", f"{cpu:.2f} s", cpu < 2.0))
+    out.append(
+        (
+            "90 s classical episode (pid_lqr + CBF filter), CPU: as before or faster",
+            f"{ep['full'][1]:.3f} s",
+            None,
+        )
+    )
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--quick", action="store_true", help="fewer repeats and a shorter PPO run")
-    p.add_argument("--no-ppo", action="store_true", help="skip the PPO comparison")
-    p.add_argument("--sizes", type=int, nargs="+", default=[16, 256, 1024], help="vector env sizes")
+    p.add_argument("--no-ppo", action="store_true", help="skip the PPO runs")
+    p.add_argument("--sizes", type=int, nargs="+", default=[16, 256, 1024, 4096], help="vector env sizes")
+    p.add_argument("--ppo-sizes", type=int, nargs="+", default=[16, 64, 256], help="PPO batch sizes (envs)")
+    p.add_argument(
+        "--ppo-frames", type=int, default=None, help="PPO frames per size (default 50000, quick 8192)"
+    )
     args = p.parse_args(argv)
     quick = args.quick
     repeats = 3 if quick else 7
@@ -441,18 +599,7 @@ def main(argv: list[str] | None = None) -> int:
     sys.stdout.flush()
 
     vector = bench_vector(args.sizes, 60_000 if quick else 200_000, repeats if not quick else 3, rng)
-    print("### Vector env: `gym.make_vec(..., num_envs=N)`, both native (`vector_entry_point`)\n")
-    print(
-        "| N | BallBeam-v0 case | BallBeam-v0 env-steps/s (wall / CPU) | CartPole-v1 env-steps/s "
-        "(wall / CPU) | ratio (wall / CPU) |"
-    )
-    print("|---|---|---|---|---|")
-    for r in vector:
-        print(
-            f"| {r['n']} | {r['case']} | {_fmt_rate(r['bb'][0])} / {_fmt_rate(r['bb'][1])} | "
-            f"{_fmt_rate(r['cp'][0])} / {_fmt_rate(r['cp'][1])} | {r['ratio'][0]:.2f} / {r['ratio'][1]:.2f} |"
-        )
-    print()
+    _print_vector(vector)
     sys.stdout.flush()
 
     ep = bench_episode(2 if quick else 5)
@@ -472,32 +619,42 @@ def main(argv: list[str] | None = None) -> int:
     print()
     sys.stdout.flush()
 
+    first = bench_first_call(2 if quick else 3)
+    print("### A fresh process: imports, first `gym.make`, reset and step\n")
+    print("| run | wall s | CPU s |")
+    print("|---|---|---|")
+    for i, (w, c) in enumerate(first):
+        print(f"| {i + 1} | {w:.2f} | {c:.2f} |")
+    print()
+    sys.stdout.flush()
+
     if not args.no_ppo:
-        n_envs = 16
-        total = 8192 if quick else 32768
-        ppo = bench_ppo(n_envs, total, 256)
-        print(
-            f"### PPO training (stable-baselines3 MlpPolicy, {n_envs} envs, n_steps 256, 4 epochs, "
-            "one torch thread)\n"
-        )
-        print("| envs | frames | training frames/s | rollout frames/s |")
-        print("|---|---|---|---|")
-        for r in ppo:
-            print(f"| {r['env']} | {r['frames']} | {r['fps']:.0f} | {r['rollout_fps']:.0f} |")
-        if len(ppo) == 2:
-            print(
-                f"\nNative / subprocess: {ppo[0]['fps'] / ppo[1]['fps']:.2f}x training, "
-                f"{ppo[0]['rollout_fps'] / ppo[1]['rollout_fps']:.2f}x rollout collection."
-            )
-        print()
+        total = args.ppo_frames or (8192 if quick else 50_000)
+        _print_ppo(bench_ppo(args.ppo_sizes, total), total)
         sys.stdout.flush()
 
     prof = profile(2000 if quick else 5000, 1024, 30 if quick else 100)
-    print("### Where the time goes (cProfile, own time by module; 0 V from a level start)\n")
-    for key, title in (("single", "one env through gym.make"), ("vector", "vector env, N = 1024")):
+    print("### Where the time goes (cProfile, own time by module)\n")
+    titles = (
+        ("single", "one env through gym.make, 0 V from a level start"),
+        ("vector", "vector env, N = 1024, 0 V from a level start"),
+        ("vector_random", "vector env, N = 1024, random actions (resets included)"),
+    )
+    for key, title in titles:
         print(f"{title}: " + "; ".join(f"{name} {100 * share:.0f}%" for name, share in prof[key]) + ".")
         print("Top functions: " + ", ".join(f"{n} {100 * s:.0f}%" for n, s in prof[key + "_top"]) + ".\n")
-    print(f"Load average at the end: {_load()}.")
+
+    print("### Targets\n")
+    print("| target | measured | met |")
+    print("|---|---|---|")
+    for target, measured, met in _targets(single, vector, first, ep):
+        verdict = "compare with the run before" if met is None else "yes" if met else "**no**"
+        print(f"| {target} | {measured} | {verdict} |")
+    print()
+    children = resource.getrusage(resource.RUSAGE_SELF)
+    print(
+        f"Load average at the end: {_load()}; this run used {children.ru_utime + children.ru_stime:.0f} CPU s."
+    )
     return 0
 
 
