@@ -163,6 +163,11 @@ class BallBeamEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
             if isinstance(backend, Backend)
             else SimBackend(cfg.plant_params, cfg.plant, cfg.dt, cfg.hardware, cfg.randomize, cfg.substeps)
         )
+        if cfg.observation.kind == "state" and not self.backend.provides_state:
+            raise ConfigError(
+                f"observation = 'state'; allowed with this backend ({type(self.backend).__name__}, which has "
+                "no true state: a rig measures z and theta only): 'estimate' or 'measurement'"
+            )
         self.ekf = EKF(cfg.plant_params, cfg.ekf, cfg.dt, impl=ekf_impl)
         u_max = self._u_max = cfg.limits.u_max
         self.action_space = spaces.Box(-u_max, u_max, shape=(1,), dtype=np.float32)

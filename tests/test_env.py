@@ -439,6 +439,14 @@ def test_a_backend_without_state_is_scored_on_measurements():
     assert total == pytest.approx(-info["episode_cost"]["total"], rel=1e-12)
 
 
+def test_the_state_observation_needs_a_backend_with_a_state():
+    with pytest.raises(ConfigError, match="observation = 'state'.*'estimate' or 'measurement'"):
+        BallBeamEnv(backend=MeasuredOnlyBackend(), observation="state")
+    env = BallBeamEnv(backend=MeasuredOnlyBackend(), observation="measurement", duration=0.05)
+    obs, _ = env.reset(seed=0)
+    assert obs[:2].tolist() == [0.0, 0.0]
+
+
 def test_bad_backend_measurement_is_reported():
     class Broken(MeasuredOnlyBackend):
         def apply(self, u):
