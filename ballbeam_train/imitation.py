@@ -67,6 +67,7 @@ from ballbeam_train.run import (
     CONFIG_FILE,
     EXIT_INTERRUPTED,
     EXIT_OK,
+    RunFolderError,
     RunOptions,
     _check_options,
     _clear_run,
@@ -513,7 +514,12 @@ def start_dagger(opts: RunOptions) -> DaggerRun:
         raise ConfigError("normalize.norm_obs: false; DAgger always normalises the features")
     out = Path(opts.out)
     identity = {"trainer": TRAINER, "seed": opts.seed, "config_digest": cfg.digest(budget=False)}
-    check_out_folder(out, identity, False, opts.force)
+    try:
+        check_out_folder(out, identity, False, opts.force)
+    except RunFolderError as exc:  # a DAgger run cannot be resumed: only --force is an option
+        raise RunFolderError(
+            str(exc).replace("pass --resume to continue it or --force", "pass --force")
+        ) from None
     model = _model(cfg.train, opts.seed, opts.device)
     if opts.force:
         _clear_run(out)

@@ -148,6 +148,11 @@ def test_tiny_run_trains_saves_reloads_and_evaluates(tmp_path, capsys):
     filtered = agents.load(out, safety=True)
     res = course_scores(filtered, agent.env_kwargs, [9100], duration=2.0)
     assert summarize(res)["n"] == 1
+    before = (out / "model.pt").read_bytes()
+    assert dagger(tmp_path, tiny()) == 2  # the folder holds this run: kept, --force offered
+    err = capsys.readouterr().err
+    assert "--force" in err and "--resume" not in err
+    assert (out / "model.pt").read_bytes() == before
 
 
 def test_loaded_model_acts_like_the_one_in_memory(tmp_path):
