@@ -325,3 +325,53 @@ def test_the_evaluation_digest_covers_the_weights(trained, tmp_path):
     (run / "best" / "model.pt").write_bytes(bytes(blob))
     after = (_file_digest(run), _file_digest(run / "best" / "model.json"))
     assert before[0] != after[0] and before[1] != after[1]
+
+
+# ---------------------------------------------------------------------------- randomised training
+def test_tiny_randomised_residual_run_saves_reloads_and_evaluates(tmp_path):
+    """A residual policy on ``preview_hw`` trained on randomised hardware-like plants (the shipped
+    ``ppo_residual_hw`` config's env settings, a tiny budget, the native vector env) saves in the
+    safe format, reloads through agents.load with its plant, noise and base agent, acts as the
+    model in memory, and runs a hardware-like scenario to its end."""
+    from ballbeam_configs import config_path
+    from ballbeam_eval.scenarios import resolve_scenarios
+    from ballbeam_train.config import load_config
+    from ballbeam_train.evaluation import course_scores
+    from ballbeam_train.run import RunOptions, plan_run, start_run
+    from ballbeam_train.vec import make_vec_env
+
+    shipped = load_config(config_path("ppo_residual_hw.yaml"), "ppo")
+    rnd = shipped.env_kwargs["randomize"]
+    assert shipped.ballbeam.residual is not None and shipped.ballbeam.residual.agent == "preview_hw"
+    assert min(rnd["K_rel"], rnd["tau_rel"], rnd["mu_s_rel"], rnd["mu_r_rel"]) > 0
+    cfg = json.loads(json.dumps(CFG))
+    body = cfg["BallBeam-v0"]
+    body["env_kwargs"] = {**dict(shipped.env_kwargs), "duration": 1.0, "preview_points": 10}
+    body["ballbeam"]["residual"] = {"agent": "preview_hw", "scale": 1.0}
+    path = tmp_path / "cfg.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    plan = plan_run(RunOptions(algo="ppo", config=path, out=tmp_path / "r", vec="native", progress=False))
+    venv = make_vec_env(plan.cfg, 0, "native", plan.residual)
+    try:
+        files = start_run(plan, venv)
+        files.model.learn(128)  # two rollouts of 64 steps: weights and normalisation moved
+        files.save_policy(plan.out)
+        in_memory = files.make_agent(files.model, files.normalizer())
+    finally:
+        venv.close()
+    loaded = agents.load(plan.out)
+    assert loaded.base_agent is not None and loaded.env_kwargs["randomize"] == rnd
+    assert loaded.env_kwargs["hardware"] == shipped.env_kwargs["hardware"]
+    env = gym.make("BallBeam-v0", **{**loaded.env_kwargs, "reference": "random", "duration": 1.0})
+    obs, _ = env.reset(seed=3)
+    for a in (in_memory, loaded):
+        a.reset()
+    for step in range(40):  # plants drawn at random, the base agent with its delay memory
+        start = np.array([step == 0])
+        u_mem, _ = in_memory.predict(obs, episode_start=start)
+        np.testing.assert_allclose(loaded.predict(obs, episode_start=start)[0], u_mem, **F32)
+        obs, *_ = env.step(u_mem)
+    (sine_hw,) = resolve_scenarios(["sine_hw"])
+    kw = {**sine_hw.env_kwargs(), "preview_points": 10}
+    (res,) = course_scores(loaded, kw, [0], reference=kw["reference"], duration=2.0, x0=kw["x0"])
+    assert "stop_reason" not in res and 0 < res["total"] < 100

@@ -75,7 +75,14 @@ def run(tmp_path, algo="ppo", out="run", *extra, cfg=None):
 
 # ---------------------------------------------------------------------------- configs
 def test_shipped_configs_validate():
-    for algo, name in (("ppo", "ppo"), ("ppo", "ppo_residual"), ("sac", "sac"), ("td3", "td3")):
+    shipped = (
+        ("ppo", "ppo"),
+        ("ppo", "ppo_residual"),
+        ("ppo", "ppo_residual_hw"),
+        ("sac", "sac"),
+        ("td3", "td3"),
+    )
+    for algo, name in shipped:
         cfg = load_config(REPO / "configs" / f"{name}.yaml", algo)
         assert cfg.algo == algo and cfg.n_timesteps > 0
         assert cfg.ballbeam.eval.duration == 90.0  # the course's runs

@@ -1,0 +1,44 @@
+# Residual PPO on the hardware-like plant with domain randomisation: a bounded correction
+# (+-0.5 V) on top of the hardware LQ preview tracker (preset preview_hw, no safety filter), whose
+# voltage the policy also sees. The training plant is the one fitted to the report's Table V
+# (the _hw scenarios' friction, deadzone, beam offset, servo K x 1.3 and tau x 0.536, 2.7 mm
+# ball-sensor noise, the 4096-count encoder), with every episode's servo gain and time constant
+# drawn within +-15 % and both friction coefficients within +-40 %: narrower than the held-out
+# robust group's ranges. Train with the native vector env:
+#   python train.py --algo ppo --config configs/ppo_residual_hw.yaml --seed 0 --out runs/ppo-residual-hw-0 --vec native
+# docs/benchmark.md ("Hardware-like learned agents") has the budget, the wall time and the scores.
+BallBeam-v0:
+  n_timesteps: 6.0e5
+  policy: MlpPolicy
+  n_envs: 32
+  normalize: {norm_obs: true, norm_reward: true}
+  policy_kwargs:
+    net_arch: {pi: [64, 64], vf: [128, 128]}
+    activation_fn: tanh
+    log_std_init: -1.0    # in units of the residual's 0.5 V: 0.18 V of exploration noise
+  env_kwargs:
+    duration: 30
+    termination_penalty: 100.0
+    plant: friction
+    plant_params: {mu_s: 0.0708, mu_r: 0.0755, u_deadzone: 0.453, theta_offset: -0.0397}
+    hardware: {z_std: 0.00267, z_std_servo_end: 0.0033, encoder_counts: 4096, input_delay_steps: 0}
+    ekf: {R_model: sigmoid}
+    randomize: {K_rel: 0.15, tau_rel: 0.15, mu_s_rel: 0.4, mu_r_rel: 0.4, K_scale: 1.3, tau_scale: 0.536}
+  learning_rate: 5.0e-5
+  n_steps: 256          # x 32 envs = 8192 samples per update
+  batch_size: 1024
+  n_epochs: 5
+  gamma: 0.99
+  gae_lambda: 0.9
+  clip_range: 0.2
+  ent_coef: 0.0
+  vf_coef: 0.5
+  max_grad_norm: 0.5
+  target_kl: 0.01
+  ballbeam:
+    residual: {agent: preview_hw, scale: 0.5}
+    reward_scale: 3000
+    start: {course: 0.5, tester: 0.1, z: 0.05, dz: 0.05, theta: 0.1, dtheta: 0.2}
+    features: {preview_stride: 2, relative: true}
+    eval: {freq: 150000, episodes: 3, seed: 9000, duration: 90}
+    checkpoint_freq: 100000
