@@ -402,7 +402,7 @@ def test_export_makes_a_small_loadable_folder(tmp_path):
     assert export_main([str(tmp_path / "r"), str(dest)]) == 2  # not empty: refused without --force
 
 
-@pytest.mark.parametrize("name", ["ppo", "ppo_residual", "dagger"])
+@pytest.mark.parametrize("name", ["ppo", "ppo_residual", "dagger", "ppo_residual_hw"])
 def test_pretrained_models_load_and_act(name):
     path = REPO / "pretrained" / name
     if not (path / "model.json").is_file():
