@@ -101,7 +101,12 @@ def build_optimize_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", type=Path, default=None, help="base config (replaces the search space's base)")
     p.add_argument("--timesteps", type=int, default=None, help="training budget of each trial")
     p.add_argument("--n-workers", type=int, default=1, help="worker processes on this machine")
-    p.add_argument("--seed", type=int, default=0, help="training seed of every trial; the sampler's seed")
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help="trial n trains with seed SEED + n; the sampler draws trial n from (SEED, n)",
+    )
     p.add_argument("--vec", choices=("auto", "subproc", "dummy", "native"), default="auto", help="vector env")
     p.add_argument("--threads", type=int, default=1, help="torch threads of each worker")
     return p

@@ -26,6 +26,12 @@ or ``postgresql://`` URL (workers on many machines share one study), or a journa
 ending in ``.log`` or ``.journal``). On SQL storages every running trial sends a heartbeat; a
 worker that died leaves its trial marked failed after the grace period, and the trial is retried
 once with the same parameters (Optuna's ``RetryHeartbeatStaleTrialCallback``).
+
+Seeds come from the trial number, which the storage makes unique in the study: trial ``n`` trains
+with seed ``--seed + n``, and the sampler draws trial ``n``'s values from a generator seeded with
+``(--seed, n)``. Workers started several times with the same ``--seed`` therefore neither train
+two trials with the same seed nor sample the same values twice, and a study is reproducible
+trial by trial.
 """
 
 from __future__ import annotations
@@ -57,6 +63,7 @@ __all__ = [
     "objective_value",
     "optimize",
     "open_storage",
+    "trial_seed",
 ]
 
 STOPPED_COST = 1000.0  # one validation run stopped early weighs more than any finished run's total
@@ -311,10 +318,42 @@ def _hide_password(url: str) -> str:
     return f"{scheme}://{cred.split(':')[0]}:***@{tail}" if ":" in cred else url
 
 
+def trial_seed(seed: int, number: int) -> int:
+    """The training seed of trial ``number`` of a study run with ``--seed seed``."""
+    from ballbeam_train.run import MAX_SEED
+
+    return (seed + number) % (MAX_SEED + 1)
+
+
+def _sampler_class() -> type:
+    import numpy as np
+    from optuna.samplers import TPESampler
+
+    class TrialSeededTPESampler(TPESampler):
+        """TPE whose random draws for a trial are seeded by ``(seed, trial number)``.
+
+        A plain ``TPESampler(seed=s)`` replays the same sequence in every process, so two
+        invocations on one study with the same ``--seed`` would sample the same values.
+        """
+
+        def __init__(self, seed: int, **kwargs: Any):
+            super().__init__(seed=seed, **kwargs)
+            self._base_seed = seed
+
+        def before_trial(self, study: Any, trial: Any) -> None:
+            entropy = np.random.SeedSequence([self._base_seed, trial.number]).generate_state(2)
+            # TPE's own generator and that of its random (startup) sampler
+            self._rng.rng.seed(int(entropy[0]))
+            self._random_sampler._rng.rng.seed(int(entropy[1]))
+            super().before_trial(study, trial)
+
+    return TrialSeededTPESampler
+
+
 def _sampler_pruner(space: SearchSpace, seed: int) -> tuple[Any, Any]:
     import optuna
 
-    sampler = optuna.samplers.TPESampler(seed=seed, n_startup_trials=space.n_startup_trials)
+    sampler = _sampler_class()(seed=seed, n_startup_trials=space.n_startup_trials)
     p = dict(space.pruner)
     kind = p.pop("type")
     if kind == "median":
@@ -364,6 +403,7 @@ class Objective:
         )
         trial.set_user_attr("run", str(run_dir))
         trial.set_user_attr("config", str(cfg_file))
+        trial.set_user_attr("seed", trial_seed(self.opts.seed, trial.number))
         best: list[float] = []
 
         def report(summary: dict[str, Any]) -> str | None:
@@ -377,7 +417,7 @@ class Objective:
                 algo=self.opts.algo,
                 config=cfg_file,
                 out=run_dir,
-                seed=self.opts.seed,
+                seed=trial_seed(self.opts.seed, trial.number),
                 vec=self.opts.vec,
                 threads=self.opts.threads,
                 progress=False,
@@ -412,10 +452,10 @@ def _progress(study: Any, trial: Any) -> None:
     )
 
 
-def load_study(opts: StudyOptions, space: SearchSpace, worker: int = 0) -> Any:
+def load_study(opts: StudyOptions, space: SearchSpace) -> Any:
     import optuna
 
-    sampler, pruner = _sampler_pruner(space, opts.seed + worker)
+    sampler, pruner = _sampler_pruner(space, opts.seed)
     return optuna.create_study(
         study_name=opts.study_name or f"{opts.algo}-study",
         storage=open_storage(opts.storage, Path(opts.out)),
@@ -426,7 +466,7 @@ def load_study(opts: StudyOptions, space: SearchSpace, worker: int = 0) -> Any:
     )
 
 
-def run_worker(opts: StudyOptions, space: SearchSpace, worker: int = 0) -> None:
+def run_worker(opts: StudyOptions, space: SearchSpace) -> None:
     """One worker: trials until the study has ``opts.n_trials`` finished (complete or pruned) ones."""
     import optuna
     import torch
@@ -435,7 +475,7 @@ def run_worker(opts: StudyOptions, space: SearchSpace, worker: int = 0) -> None:
 
     torch.set_num_threads(opts.threads)
     optuna.logging.set_verbosity(optuna.logging.WARNING)
-    study = load_study(opts, space, worker)
+    study = load_study(opts, space)
     stop = MaxTrialsCallback(opts.n_trials, states=(TrialState.COMPLETE, TrialState.PRUNED))
     finished = [
         t for t in study.get_trials(deepcopy=False) if t.state in (TrialState.COMPLETE, TrialState.PRUNED)
@@ -447,8 +487,8 @@ def run_worker(opts: StudyOptions, space: SearchSpace, worker: int = 0) -> None:
     )
 
 
-def _worker_main(opts: StudyOptions, space: SearchSpace, worker: int) -> None:
-    run_worker(opts, space, worker)
+def _worker_main(opts: StudyOptions, space: SearchSpace) -> None:
+    run_worker(opts, space)
 
 
 def export_best(study: Any, out: Path) -> Path | None:
@@ -484,7 +524,7 @@ def optimize(opts: StudyOptions) -> int:
         run_worker(opts, space)
     else:
         ctx = multiprocessing.get_context("spawn")
-        procs = [ctx.Process(target=_worker_main, args=(opts, space, i)) for i in range(opts.n_workers)]
+        procs = [ctx.Process(target=_worker_main, args=(opts, space)) for _ in range(opts.n_workers)]
         for p in procs:
             p.start()
         for p in procs:

@@ -16,7 +16,13 @@ from ballbeam_env.params import ConfigError  # noqa: E402
 from ballbeam_train import cli as train  # noqa: E402
 from ballbeam_train.config import load_config  # noqa: E402
 from ballbeam_train.evaluation import course_scores  # noqa: E402
-from ballbeam_train.study import load_search_space, objective_value  # noqa: E402
+from ballbeam_train.study import (  # noqa: E402
+    StudyOptions,
+    load_search_space,
+    load_study,
+    objective_value,
+    trial_seed,
+)
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -119,6 +125,34 @@ def test_objective_value_orders_stopped_runs_first():
     )
 
 
+def _sampled(study, n: int) -> None:
+    """``n`` trials of a quick objective (no training) on ``study``."""
+    space = {p.name: p for p in load_search_space(REPO / "configs" / "search" / "ppo.yaml", "ppo").params}
+    study.optimize(lambda t: sum(float(hash(str(p.suggest(t))) % 97) for p in space.values()), n_trials=n)
+
+
+def test_separate_invocations_with_one_seed_do_not_repeat_trials(tmp_path):
+    """Workers started several times with the same --seed: distinct sampled values and training seeds;
+    the same (seed, trial number) samples the same values in another study (reproducible)."""
+    space = load_search_space(REPO / "configs" / "search" / "ppo.yaml", "ppo")
+    for name in "abc":
+        (tmp_path / name).mkdir()
+    opts = StudyOptions(algo="ppo", out=tmp_path / "a", seed=3)
+    for _ in range(2):  # two invocations, one after the other, on one storage
+        _sampled(load_study(opts, space), 3)
+    trials = load_study(opts, space).trials
+    assert len(trials) == 6
+    assert len({tuple(sorted(t.params.items())) for t in trials}) == 6
+    assert len({trial_seed(3, t.number) for t in trials}) == 6
+    # a fresh study with the same seed, run in one invocation, repeats trial by trial
+    again = StudyOptions(algo="ppo", out=tmp_path / "b", seed=3)
+    _sampled(load_study(again, space), 6)
+    assert [t.params for t in load_study(again, space).trials] == [t.params for t in trials]
+    other = StudyOptions(algo="ppo", out=tmp_path / "c", seed=4)
+    _sampled(load_study(other, space), 1)
+    assert load_study(other, space).trials[0].params != trials[0].params
+
+
 def test_tiny_study_trials_are_run_folders_and_best_config_trains(tmp_path, capsys):
     space = write_space(tmp_path, tiny_space())
     out = tmp_path / "study"
@@ -130,6 +164,11 @@ def test_tiny_study_trials_are_run_folders_and_best_config_trains(tmp_path, caps
     study = optuna.load_study(study_name="tiny", storage=f"sqlite:///{out / 'study.db'}")
     states = [t.state for t in study.trials]
     assert len(states) == 3 and all(s.is_finished() for s in states)
+    seeds = [
+        agents.run_record.read_json(Path(t.user_attrs["run"]) / "run.json", "run")["seed"]
+        for t in study.trials
+    ]
+    assert seeds == [0, 1, 2]  # trial n trains with --seed + n
     for t in study.trials:
         run = Path(t.user_attrs["run"])
         assert run.parent == out and (run / "run.json").is_file()
