@@ -109,6 +109,20 @@ def build_optimize_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--vec", choices=("auto", "subproc", "dummy", "native"), default="auto", help="vector env")
     p.add_argument("--threads", type=int, default=1, help="torch threads of each worker")
+    p.add_argument(
+        "--n-evaluations",
+        type=int,
+        default=None,
+        help="validations per trial, evenly over its budget (the pruner's reports; default: the "
+        "config's ballbeam.eval.freq)",
+    )
+    p.add_argument(
+        "--heartbeat",
+        type=int,
+        default=10,
+        help="seconds between a running trial's heartbeats (SQL storages); a trial silent for 3 "
+        "heartbeats (a killed worker's) is marked failed and retried once",
+    )
     return p
 
 
@@ -130,6 +144,8 @@ def optimize_main(argv: list[str]) -> int:
         seed=args.seed,
         vec=args.vec,
         threads=args.threads,
+        heartbeat=args.heartbeat,
+        n_evaluations=args.n_evaluations,
     )
     try:
         return optimize(opts)

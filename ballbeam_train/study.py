@@ -52,7 +52,7 @@ from ballbeam_configs import config_path
 from ballbeam_env.params import ConfigError
 from ballbeam_env.validation import check_bool, check_int, check_number
 from ballbeam_env.yaml_io import read_yaml
-from ballbeam_train.config import ENV_ID, load_config, parse_config
+from ballbeam_train.config import ENV_ID, TrainConfig, load_config, parse_config
 
 __all__ = [
     "SearchSpace",
@@ -67,8 +67,8 @@ __all__ = [
 ]
 
 STOPPED_COST = 1000.0  # one validation run stopped early weighs more than any finished run's total
-HEARTBEAT_SECONDS = 10
-GRACE_SECONDS = 30
+HEARTBEAT_SECONDS = 10  # a running trial's heartbeat interval (--heartbeat)
+GRACE_FACTOR = 3  # a trial whose last heartbeat is older than 3 intervals is marked failed
 TOP_KEYS = {"base", "sampler", "pruner", "params"}
 PARAM_KEYS = {"float": {"low", "high", "log", "step"}, "int": {"low", "high", "log", "step"}}
 PRUNERS = ("median", "halving", "none")
@@ -278,10 +278,16 @@ class StudyOptions:
     vec: str = "auto"
     threads: int = 1
     max_retry: int = 1
+    heartbeat: int = HEARTBEAT_SECONDS
+    n_evaluations: int | None = None  # validations per trial (sets ballbeam.eval.freq)
 
 
-def open_storage(url: str | None, out: Path) -> Any:
-    """The Optuna storage: SQLite ``out/study.db`` by default, an SQL URL (with heartbeats), or a journal file."""
+def open_storage(url: str | None, out: Path, heartbeat: int = HEARTBEAT_SECONDS, max_retry: int = 1) -> Any:
+    """The Optuna storage: SQLite ``out/study.db`` by default, an SQL URL (with heartbeats), or a journal file.
+
+    On SQL storages a running trial beats every ``heartbeat`` seconds; a trial silent for
+    :data:`GRACE_FACTOR` beats is marked failed by the next worker that starts a trial, and
+    retried up to ``max_retry`` times with the same parameters."""
     import optuna
     from optuna.storages import JournalStorage, RDBStorage, RetryHeartbeatStaleTrialCallback
     from optuna.storages.journal import JournalFileBackend
@@ -301,9 +307,9 @@ def open_storage(url: str | None, out: Path) -> Any:
     try:
         return RDBStorage(
             url,
-            heartbeat_interval=HEARTBEAT_SECONDS,
-            grace_period=GRACE_SECONDS,
-            heartbeat_stale_trial_callback=RetryHeartbeatStaleTrialCallback(max_retry=1),
+            heartbeat_interval=heartbeat,
+            grace_period=GRACE_FACTOR * heartbeat,
+            heartbeat_stale_trial_callback=RetryHeartbeatStaleTrialCallback(max_retry=max_retry),
             engine_kwargs={"pool_pre_ping": True} if url.startswith("postgresql") else None,
         )
     except (ImportError, ValueError, optuna.exceptions.StorageInternalError) as exc:
@@ -378,6 +384,10 @@ def trial_config(space: SearchSpace, opts: StudyOptions, values: Mapping[str, An
         set_nested(body, name, value)
     if opts.timesteps is not None:
         body["n_timesteps"] = opts.timesteps
+    if opts.n_evaluations is not None:  # rl-zoo's --n-evaluations: validations evenly over the budget
+        total = int(float(body.get("n_timesteps", TrainConfig.n_timesteps)))
+        ballbeam = body.setdefault("ballbeam", {})
+        ballbeam.setdefault("eval", {})["freq"] = max(1, total // opts.n_evaluations)
     return doc
 
 
@@ -458,7 +468,7 @@ def load_study(opts: StudyOptions, space: SearchSpace) -> Any:
     sampler, pruner = _sampler_pruner(space, opts.seed)
     return optuna.create_study(
         study_name=opts.study_name or f"{opts.algo}-study",
-        storage=open_storage(opts.storage, Path(opts.out)),
+        storage=open_storage(opts.storage, Path(opts.out), opts.heartbeat, opts.max_retry),
         sampler=sampler,
         pruner=pruner,
         direction="minimize",
@@ -514,7 +524,12 @@ def optimize(opts: StudyOptions) -> int:
     space = load_search_space(search, opts.algo)
     if opts.config is not None:
         load_config(opts.config, opts.algo)
-    for flag, value, hi in (("--n-trials", opts.n_trials, 10**6), ("--n-workers", opts.n_workers, 64)):
+    for flag, value, hi in (
+        ("--n-trials", opts.n_trials, 10**6),
+        ("--n-workers", opts.n_workers, 64),
+        ("--heartbeat", opts.heartbeat, 3600),
+        ("--n-evaluations", 1 if opts.n_evaluations is None else opts.n_evaluations, 1000),
+    ):
         if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= hi:
             raise ConfigError(f"{flag} {value}; allowed integers in [1, {hi}]")
     out = Path(opts.out)

@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import os
+import signal
+import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -248,3 +252,64 @@ def test_two_workers_share_one_study_on_postgresql(tmp_path, pg_server, capsys):
     runs = [t.user_attrs["run"] for t in trials]
     assert len(set(runs)) == len(runs) and all((Path(r) / "run.json").is_file() for r in runs)
     assert load_config(out / "best.yaml", "ppo").algo == "ppo"
+
+
+def _pg(url: str) -> str:
+    return "postgresql+psycopg" + url[len("postgresql") :]
+
+
+def _wait_for(predicate, timeout: float, what: str, proc=None) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return
+        if proc is not None and proc.poll() is not None:
+            pytest.fail(f"the worker ended (exit code {proc.returncode}) before {what}")
+        time.sleep(0.5)
+    pytest.fail(f"{what}: not after {timeout} s")
+
+
+def test_killed_worker_does_not_block_the_study(tmp_path, pg_server):
+    """A worker SIGKILLed mid-trial: its trial ends failed (no heartbeat), is retried with the same
+    parameters by the next worker, and the study finishes where it stopped."""
+    space = write_space(tmp_path, tiny_space())
+    url = pg_server.database()
+    out = tmp_path / "study"
+    argv = ["optimize", "--algo", "ppo", "--search", str(space), "--out", str(out), "--storage", url]
+    argv += ["--study-name", "killed", "--vec", "dummy", "--n-trials", "3", "--heartbeat", "1"]
+    log = tmp_path / "killed.log"
+    with log.open("w") as sink:  # a first trial far too long to finish before the kill
+        proc = subprocess.Popen(
+            [sys.executable, str(REPO / "train.py"), *argv, "--timesteps", "10000000"],
+            stdout=sink,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+        )
+    try:
+        study = None
+
+        def reported() -> bool:
+            nonlocal study
+            try:
+                study = optuna.load_study(study_name="killed", storage=_pg(url))
+            except KeyError:  # not created yet
+                return False
+            return any(
+                t.intermediate_values for t in study.get_trials(states=[optuna.trial.TrialState.RUNNING])
+            )
+
+        _wait_for(reported, 240, "a validation reported by the running trial", proc)
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+    time.sleep(4)  # more than 3 heartbeats of silence
+    killed = study.trials[0]
+    assert killed.state == optuna.trial.TrialState.RUNNING  # nobody has noticed yet
+    assert train.main(argv) == 0  # the next worker: fails the stale trial, retries it, finishes
+    trials = optuna.load_study(study_name="killed", storage=_pg(url)).trials
+    assert trials[0].state == optuna.trial.TrialState.FAIL
+    retries = [t for t in trials if t.system_attrs.get("failed_trial") == 0]
+    assert len(retries) == 1 and retries[0].params == killed.params and retries[0].state.is_finished()
+    finished = [t for t in trials if t.state != optuna.trial.TrialState.FAIL]
+    assert len(finished) == 3 and all(t.state.is_finished() for t in finished)
+    assert (out / "best.yaml").is_file()
