@@ -104,6 +104,8 @@ class CourseEvalCallback(BaseCallback):
         summary["tracking"] = float(np.mean([r["tracking"] for r in results]))
         summary["energy"] = float(np.mean([r["energy"] for r in results]))
         summary["stops"] = [r.get("stop_reason") for r in results if "stop_reason" in r]
+        summary["stop_times"] = [r["stop_time"] for r in results if "stop_time" in r]  # s
+        summary["duration"] = self.settings.duration
         summary["seconds"] = time.perf_counter() - t0
         self.last_summary = summary
         self.logger.record("eval/course_total", summary["mean"] if math.isfinite(summary["mean"]) else np.nan)

@@ -253,11 +253,24 @@ def load_search_space(path: str | Path, algo: str) -> SearchSpace:
 
 def objective_value(summary: Mapping[str, Any]) -> float:
     """One number per validation (lower is better), ordered like the training's best model: fewer
-    runs stopped early first (each costs :data:`STOPPED_COST`), then the mean total of the others."""
+    runs stopped early first (each costs :data:`STOPPED_COST`), then the mean total of the others.
+
+    When every run stopped (early in training, and with short trial budgets, the usual case),
+    the runs that lasted longer are better: the mean lost fraction of the course
+    (``1 - stop_time / duration``) times ``STOPPED_COST - 1`` takes the place of the total, so
+    trials still differ where no run finishes.
+    """
     finite = float(summary["finite_mean"])
-    return STOPPED_COST * int(summary["failed"]) + (
-        min(finite, STOPPED_COST - 1) if math.isfinite(finite) else STOPPED_COST - 1
-    )
+    if math.isfinite(finite):
+        rest = min(finite, STOPPED_COST - 1)
+    elif summary.get("stop_times") and summary.get("duration"):
+        lost = [
+            1.0 - min(max(float(t) / float(summary["duration"]), 0.0), 1.0) for t in summary["stop_times"]
+        ]
+        rest = (STOPPED_COST - 1) * sum(lost) / len(lost)
+    else:
+        rest = STOPPED_COST - 1
+    return STOPPED_COST * int(summary["failed"]) + rest
 
 
 # ---------------------------------------------------------------------------- the study

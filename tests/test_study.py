@@ -127,6 +127,13 @@ def test_objective_value_orders_stopped_runs_first():
     assert objective_value({"failed": 2, "finite_mean": float("inf")}) > objective_value(
         {"failed": 1, "finite_mean": 1.0}
     )
+    # every run stopped: the later they stopped, the better; never better than one run fewer stopped
+    early = {"failed": 2, "finite_mean": float("inf"), "stop_times": [1.0, 2.0], "duration": 90.0}
+    late = {**early, "stop_times": [80.0, 89.0]}
+    assert (
+        objective_value(late) < objective_value(early) < objective_value({**early, "stop_times": [0.0, 0.0]})
+    )
+    assert objective_value(late) > objective_value({"failed": 1, "finite_mean": 998.0})
 
 
 def _sampled(study, n: int) -> None:
