@@ -39,6 +39,8 @@ from __future__ import annotations
 import copy
 import math
 import multiprocessing
+import os
+import socket
 import sys
 import warnings
 from collections.abc import Mapping
@@ -427,6 +429,7 @@ class Objective:
         trial.set_user_attr("run", str(run_dir))
         trial.set_user_attr("config", str(cfg_file))
         trial.set_user_attr("seed", trial_seed(self.opts.seed, trial.number))
+        trial.set_user_attr("worker", f"{socket.gethostname()}:{os.getpid()}")
         best: list[float] = []
 
         def report(summary: dict[str, Any]) -> str | None:

@@ -238,26 +238,26 @@ def pg_server():
         pytest.skip(str(exc))
 
 
-@pytest.mark.slow  # two spawned workers import torch and SB3: about 30 s on 2 idle cores
-def test_two_workers_share_one_study_on_postgresql(tmp_path, pg_server, capsys):
-    """Two worker processes on one PostgreSQL study: distinct trials, every one finished, some pruned."""
+def test_two_workers_share_one_study_on_postgresql(tmp_path, pg_server):
+    """Two worker processes on one PostgreSQL study: distinct trials, every one finished, some pruned.
+
+    About 30 s of CPU (two spawned workers import torch and SB3, then 8 tiny trials)."""
     space = write_space(tmp_path, tiny_space(pruner={"type": "median", "n_startup_trials": 1}))
     url = pg_server.database()
     out = tmp_path / "study"
-    argv = ["optimize", "--algo", "ppo", "--n-trials", "5", "--search", str(space), "--out", str(out)]
-    assert (
-        train.main([*argv, "--storage", url, "--study-name", "pair", "--n-workers", "2", "--vec", "dummy"])
-        == 0
-    )
-    study = optuna.load_study(study_name="pair", storage="postgresql+psycopg" + url[len("postgresql") :])
-    trials = study.trials
+    argv = ["optimize", "--algo", "ppo", "--n-trials", "8", "--search", str(space), "--out", str(out)]
+    argv += ["--storage", url, "--study-name", "pair", "--n-workers", "2", "--vec", "dummy"]
+    assert train.main(argv) == 0
+    trials = optuna.load_study(study_name="pair", storage=_pg(url)).trials
     states = [t.state for t in trials]
     assert all(s.is_finished() for s in states)
     finished = [s for s in states if s in (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED)]
-    assert len(finished) >= 5
+    assert len(finished) >= 8
     assert optuna.trial.TrialState.PRUNED in states
+    assert len({t.user_attrs["worker"] for t in trials}) == 2  # both workers ran trials of the study
     runs = [t.user_attrs["run"] for t in trials]
     assert len(set(runs)) == len(runs) and all((Path(r) / "run.json").is_file() for r in runs)
+    assert len({t.user_attrs["seed"] for t in trials}) == len(trials)
     assert load_config(out / "best.yaml", "ppo").algo == "ppo"
 
 
@@ -317,6 +317,7 @@ def test_killed_worker_does_not_block_the_study(tmp_path, pg_server):
     assert trials[0].state == optuna.trial.TrialState.FAIL
     retries = [t for t in trials if t.system_attrs.get("failed_trial") == 0]
     assert len(retries) == 1 and retries[0].params == killed.params and retries[0].state.is_finished()
+    assert retries[0].user_attrs["worker"] != killed.user_attrs["worker"]  # the next worker ran it
     finished = [t for t in trials if t.state != optuna.trial.TrialState.FAIL]
     assert len(finished) == 3 and all(t.state.is_finished() for t in finished)
     assert (out / "best.yaml").is_file()
