@@ -35,6 +35,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -94,8 +95,10 @@ class PreviewHWConfig:
     velocity_blend: float = 0.25  # v = blend * dz_ref + (1 - blend) * dz_hat
     theta_limit: float = math.radians(56.0)  # never drive the servo past +-this, rad
 
+    owner: ClassVar[str] = "preview_hw"  # the name in error messages
+
     def __post_init__(self) -> None:
-        o = "preview_hw"
+        o = self.owner
         check_tracker_fields(o, self)
         check_int(o, "delay_steps", self.delay_steps, 0, 20)
         check_number(o, "integral", self.integral, 0.0, 1e9)
@@ -117,9 +120,9 @@ class PreviewHWAgent(ClassicalAgent):
     def __init__(self, config=None, context=None):
         super().__init__(config, context)
         c, ctx, spec = self.config, self.context, self.obs_spec
-        q, rho, horizon = tracker_weights_and_horizon(c, ctx, spec, "preview_hw")
+        q, rho, horizon = tracker_weights_and_horizon(c, ctx, spec, c.owner)
         if spec.n_state != 4:
-            raise ConfigError("preview_hw needs a state estimate in the observation ('estimate' or 'state')")
+            raise ConfigError(f"{c.owner} needs a state estimate in the observation ('estimate' or 'state')")
         d = c.delay_steps
         self._integral = c.integral > 0.0
         A, B, E = delay_integral_model(*discrete_model(ctx.plant, ctx.dt), ctx.dt, d, self._integral)
@@ -145,8 +148,12 @@ class PreviewHWAgent(ClassicalAgent):
         self._past: deque[float] = deque([0.0] * self.config.delay_steps)
 
     def act(self, obs: NDArray) -> float:
-        c, spec = self.config, self.obs_spec
         z, dz, th, w = obs[0:4].tolist()
+        return self._track(obs, z, dz, th, w)
+
+    def _track(self, obs: NDArray, z: float, dz: float, th: float, w: float) -> float:
+        """The voltage for the state estimate ``(z, dz, th, w)`` and the observation's reference."""
+        c, spec = self.config, self.obs_spec
         z_ref, dz_ref = obs.item(spec.ref.start), obs.item(spec.ref.start + 1)
         d = c.delay_steps
         if d:  # the input the filter let through, in the line now (as the motor sees it)
@@ -170,6 +177,11 @@ class PreviewHWAgent(ClassicalAgent):
         if d:
             self._past.popleft()
             self._past.append(u)
+        return self._voltage(u)
+
+    def _voltage(self, u: float) -> float:
+        """The voltage commanded for the tracker's input ``u`` (what should pass the deadzone)."""
+        c = self.config
         if self._deadzone and abs(u) > c.deadzone_band:  # the voltage whose output through the deadzone is u
             u += self._deadzone * math.tanh(u / c.deadzone_smooth)
         return u
