@@ -12,13 +12,14 @@ import agents
 import ballbeam_env  # noqa: F401 - registers BallBeam-v0
 from agents.base import AgentContext
 from agents.preview_hw import PreviewHWAgent, PreviewHWConfig
-from agents.preview_vc import PreviewVCAgent, PreviewVCConfig
+from agents.preview_vc import PreviewVCAgent, PreviewVCConfig, lead_matrix
 from ballbeam_env.params import ConfigError, PlantParams
 from ballbeam_eval.scenarios import resolve_scenarios
 
 
 @pytest.mark.parametrize(
-    "key, value", [("bias_time", -1.0), ("bias_time", "3"), ("deadzone_band", -0.1), ("delay_steps", 2.5)]
+    "key, value",
+    [("bias_time", -1.0), ("bias_time", "3"), ("lead", 1.5), ("deadzone_band", -0.1), ("delay_steps", 2.5)],
 )
 def test_bad_config_names_the_agent_and_the_key(key, value):
     with pytest.raises(ConfigError, match=f"preview_vc.*{key}|{key}.*preview_vc"):
@@ -46,8 +47,8 @@ def test_a_constant_velocity_bias_is_removed():
     ctx = AgentContext()
     cfg = {"delay_steps": 0, "friction_gain": 0.0}
     ref = PreviewHWAgent(PreviewHWConfig(**cfg), ctx)
-    ours = PreviewVCAgent(PreviewVCConfig(bias_time=0.5, **cfg), ctx)
-    off = PreviewVCAgent(PreviewVCConfig(bias_time=0.0, **cfg), ctx)
+    ours = PreviewVCAgent(PreviewVCConfig(bias_time=0.5, lead=0.0, **cfg), ctx)
+    off = PreviewVCAgent(PreviewVCConfig(bias_time=0.0, lead=0.0, **cfg), ctx)
     for k in range(600):
         want = float(ref.predict(_ramp_obs(ctx, k, 0.02, 0.0))[0][0])
         got = float(ours.predict(_ramp_obs(ctx, k, 0.02, 0.015))[0][0])
@@ -58,7 +59,7 @@ def test_a_constant_velocity_bias_is_removed():
 
 def test_nothing_is_sent_inside_the_deadzone_band():
     ctx = AgentContext(plant=PlantParams(u_deadzone=0.45))
-    agent = PreviewVCAgent(PreviewVCConfig(delay_steps=0, bias_time=0.0), ctx)
+    agent = PreviewVCAgent(PreviewVCConfig(delay_steps=0, bias_time=0.0, lead=0.0), ctx)
     hw = PreviewHWAgent(PreviewHWConfig(delay_steps=0, deadzone_band=0.3, deadzone_smooth=0.1), ctx)
     obs = np.zeros(ctx.obs.size)
     seen_small = seen_large = False
@@ -75,6 +76,22 @@ def test_nothing_is_sent_inside_the_deadzone_band():
             seen_large = True
             assert u == pytest.approx(u_hw, rel=1e-6)  # above the band: preview_hw's inversion
     assert seen_small and seen_large
+
+
+def test_the_lead_matrix_interpolates_the_preview_ahead():
+    offsets = np.arange(1, 41) * 0.05
+    knots = np.concatenate(([0.0], offsets))
+    r = np.sin(1.3 * knots) + 0.2 * knots  # a smooth reference at the preview points
+    S = lead_matrix(offsets, 0.15)
+    inside = knots + 0.15 <= knots[-1]
+    np.testing.assert_allclose(
+        (S @ r)[inside], (np.sin(1.3 * (knots + 0.15)) + 0.2 * (knots + 0.15))[inside], atol=5e-3
+    )
+    np.testing.assert_allclose((S @ r)[~inside], r[-1])  # held beyond the preview
+    np.testing.assert_allclose(
+        lead_matrix(offsets, 0.1) @ r, np.concatenate((r[2:], [r[-1]] * 2)), atol=1e-12
+    )
+    np.testing.assert_allclose(S.sum(axis=1), 1.0)
 
 
 def _hw_env(**randomize):
