@@ -24,7 +24,8 @@ plants (``docs/agents.md``, "Hardware-like plants"); nominal parameters only, as
   still sends that voltage: it moves nothing (it is inside the deadzone) but costs energy. Here it
   sends 0 V; above the band it inverts the deadzone as before (band 0.3 V, smoothing 0.1 V).
 
-The step cost is that of the preview tracker plus a few multiplications.
+On a plant declared frictionless (``plant_model = "ideal"``) it does not offset the angle against
+friction (``preview_hw`` does, and pays for it there). The step cost is that of the preview tracker plus a few multiplications.
 """
 
 from __future__ import annotations
@@ -67,6 +68,8 @@ class PreviewVCAgent(PreviewHWAgent):
 
     def __init__(self, config=None, context=None):
         super().__init__(config, context)
+        if self.context.plant_model != "friction":  # no friction to compensate on the ideal plant
+            self._friction = 0.0
         if self.config.lead > 0.0:
             self.ff_weights = self.ff_weights @ lead_matrix(self.obs_spec.preview_offsets, self.config.lead)
 
