@@ -24,19 +24,43 @@ Friction (eqs. 17-18) is not smooth; the oracle optimises a smooth approximation
 with ``a`` the frictionless acceleration, ``n = (5 g / 7)(r_g / L)|cos(theta)|``,
 ``v_eps = 1 mm/s`` and ``v_s = 5 v_eps``: rolling friction with a tanh in place of the sign,
 and static friction as a Stribeck-like bump near rest (a "stuck" ball creeps at about v_eps).
-It equals the true model wherever |dz| >> v_s. The optimal inputs are then replayed open-loop
-in the true plant (the env itself); both numbers are kept, and the leaderboard's reference is
-the lower of the two (the replay is reachable in the true plant, so the true optimum is at
-most the replay).
+It equals the true model wherever |dz| >> v_s. A servo deadzone is smoothed at ``u_eps = 1 mV``
+(``sign`` by a tanh, ``max(., 0)`` by a softplus). The optimal inputs are then replayed
+open-loop in the true plant (the env's NumPy model, the run's delay); both numbers are kept,
+and the leaderboard's reference is the lower of the two (the replay is reached in the true
+plant, so the true optimum is at most the replay).
+
+**Continuation.** At these scales the problem is stiff (a tanh of 1 mm/s, a softplus of 1 mV):
+solved directly from a tracker's inputs, IPOPT regularises its Hessian at every iteration and
+crawls (the fitted 90 s hardware plants stopped at 2 x 200 iterations; on a 20 s ``sine_hw``
+run to convergence it took 446 iterations to reach 1.045, a poor local optimum). So a smoothed
+model is solved first with every smoothing scale ``continuation[0] = 50`` times larger, then
+each next factor (20, 10, 5, 2, 1) from the previous primal-dual solution (IPOPT's warm start):
+the smooth first stages move far from the warm start (at most ``stage_iter`` iterations each),
+the last ones take 3-5 iterations each; only the last stage, the problem above, decides the
+status. The same 20 s problem: 0.914 in 95 iterations. The NLP is built once with the factor
+as its parameter. The warm start is ``preview_hw`` (``agents/preview_hw.py``) on a plant with
+friction, a deadzone or a beam offset, ``preview_lqr`` on the ideal plant, each on the true
+state in the drawn plant. The problem is not convex: what is found is a local optimum (paths
+through other stages found optima within about 1 % of it on ``sine_hw``), so the reference is the
+best score found with full knowledge, and a ratio slightly below 1 is possible.
 
 **Budget.** Every problem gets a time budget (``OracleSettings.max_cpu_time``, seconds; in an
-evaluation ``--oracle-budget``, default :data:`DEFAULT_BUDGET`): it bounds IPOPT's CPU and wall
-time over both solves (building the problem included), and the evaluation stops the solver
-process if it overruns. A problem IPOPT did not solve within it is stored with the status
-``"not converged"`` and its budget: it gives no ratio (the leaderboard says "oracle not
-converged"; an unconverged iterate or its replay is no bound), and a later run with a larger
-budget solves it again (``python -m ballbeam_eval.oracle solve --scenarios hardware --budget
-1800`` fills the cache once). The budget is not part of the cache key.
+evaluation ``--oracle-budget``, default :data:`DEFAULT_BUDGET`): it bounds the solve over all
+stages (building the problem and the warm start included; an iteration callback stops IPOPT at
+it), and the evaluation stops the solver process if it overruns. A problem IPOPT did not solve
+within it is stored with the status ``"not converged"`` and its budget: it gives no ratio (the
+leaderboard says "oracle not converged"; an unconverged iterate or its replay is no bound), and
+a later run with a larger budget solves it again (``python -m ballbeam_eval.oracle solve
+--scenarios hardware --budget 1800`` fills the cache once). The budget is not part of the cache
+key.
+
+**Shipped.** The solved oracles of the built-in scenarios and seeds (groups course, hardware,
+robust) ship as data, ``configs/oracles.json`` (:func:`shipped_rows`), written by ``python -m
+ballbeam_eval.oracle solve --scenarios course hardware robust --fresh --export
+configs/oracles.json``: a problem the store has not solved is seeded from the row of its key
+hash, so a fresh clone solves nothing for them; a changed plant, reference, setting or
+:data:`ORACLE_VERSION` changes the key and the shipped row is ignored (solved again).
 
 What the oracle is not: a controller. It knows the future and the drawn plant; it is a bound on
 what full knowledge buys, so that every score can be read as a ratio to it.
@@ -88,7 +112,7 @@ __all__ = [
 
 DEFAULT_BUDGET = 20.0  # s per problem in an evaluation: the course scenarios' oracles take 3-15 s
 
-ORACLE_VERSION = 1  # bump when the problem or the solver changes the numbers (part of the cache key)
+ORACLE_VERSION = 2  # bump when the problem or the solver changes the numbers (part of the cache key)
 
 
 class OracleUnavailable(RuntimeError):
@@ -114,7 +138,9 @@ class OracleSettings:
     u_eps: float = 1e-3  # voltage scale of the smoothed servo deadzone (when the plant has one), V
     safety_margin: float = 1e-4  # kept inside the unsafe bounds (m for z, rad for theta)
     tol: float = 1e-8  # IPOPT's tolerance
-    max_iter: int = 200  # IPOPT's iteration limit
+    max_iter: int = 200  # IPOPT's iteration limit (of the continuation's last stage)
+    continuation: tuple[float, ...] = (50.0, 20.0, 10.0, 5.0, 2.0, 1.0)  # smoothing factors, in turn
+    stage_iter: int = 60  # iteration limit of the continuation's stages before the last
     max_cpu_time: float = (
         600.0  # the budget: IPOPT's CPU and wall limits over both solves, s (not in the key)
     )
@@ -204,10 +230,11 @@ def reference_total(status: str, total: float | None, replay_total: float | None
 
 
 # ---------------------------------------------------------------------------- the model on symbols
-def _smooth_ball_acceleration(a, N, v, p: PlantParams, settings: OracleSettings, ca):
-    """The smoothed eqs. (17)-(18) (module docstring) at ball velocity ``v``."""
-    mu = p.mu_r + (p.mu_s - p.mu_r) * ca.exp(-((v / settings.v_static) ** 2))
-    return a - N * mu * ca.tanh(v / settings.v_eps)
+def _smooth_ball_acceleration(a, N, v, p: PlantParams, settings: OracleSettings, ca, scale=1.0):
+    """The smoothed eqs. (17)-(18) (module docstring) at ball velocity ``v``, the velocity
+    scales multiplied by ``scale`` (the continuation's factor, a number or a symbol)."""
+    mu = p.mu_r + (p.mu_s - p.mu_r) * ca.exp(-((v / (scale * settings.v_static)) ** 2))
+    return a - N * mu * ca.tanh(v / (scale * settings.v_eps))
 
 
 def _smooth_ops(eps: float, ca) -> type:
@@ -244,21 +271,25 @@ def casadi_step(
     plant: str = "ideal",
     substeps: int = 2,
     settings: OracleSettings = OracleSettings(),
+    continuation: bool = False,
 ):
     """``F(x, u) -> x+``: :func:`ballbeam_env.dynamics.step_components` as a CasADi function
     (SX), built from the same pure functions (``_servo_nodes``, ``_servo_at``, ``accel_terms``);
-    friction is the smooth approximation of the module docstring."""
+    friction is the smooth approximation of the module docstring. With ``continuation``,
+    ``F(x, u, s)``: every smoothing scale (``v_eps``, ``v_static``, ``u_eps``) times ``s``."""
     ca = _casadi()
     _check_plant_options(p)
     x = ca.SX.sym("x", 4)
     u_sym = u = ca.SX.sym("u")
+    s_sym = ca.SX.sym("s") if continuation else None
+    scale = s_sym if continuation else 1.0
     z, dz, th, dth = x[0], x[1], x[2], x[3]
     friction = plant == "friction"
     h = dt / substeps
     hh, h6 = 0.5 * h, h / 6.0
     nodes, decay = dynamics._servo_nodes(dt, substeps, p.tau)
     if p.u_deadzone > 0.0:
-        u = dynamics.deadzone(u, p.u_deadzone, _smooth_ops(settings.u_eps, ca))
+        u = dynamics.deadzone(u, p.u_deadzone, _smooth_ops(scale * settings.u_eps, ca))
     w = p.K * u
     d = dth - w
     dtau = d * p.tau
@@ -277,7 +308,7 @@ def casadi_step(
 
     def acc(j, zz, v):
         a = G[j] - (half_L - zz) * C[j]
-        return _smooth_ball_acceleration(a, Nf[j], v, p, settings, ca) if friction else a
+        return _smooth_ball_acceleration(a, Nf[j], v, p, settings, ca, scale) if friction else a
 
     for i in range(substeps):
         j = 2 * i
@@ -290,7 +321,8 @@ def casadi_step(
         k4v = acc(j + 2, z + h * k3z, k4z)
         z = z + h6 * (dz + 2.0 * k2z + 2.0 * k3z + k4z)
         dz = dz + h6 * (k1v + 2.0 * k2v + 2.0 * k3v + k4v)
-    return ca.Function("F", [x, u_sym], [ca.vertcat(z, dz, th_end, dth_end)])
+    inputs = [x, u_sym, s_sym] if continuation else [x, u_sym]
+    return ca.Function("F", inputs, [ca.vertcat(z, dz, th_end, dth_end)])
 
 
 # ---------------------------------------------------------------------------- the problem of a run
@@ -334,9 +366,13 @@ def problem_for(env_kwargs: Mapping[str, Any], seed: int, warm_start: bool = Tru
 
 
 def _warm_start(env_kwargs: Mapping[str, Any], seed: int, prob: OracleProblem) -> tuple[NDArray, NDArray]:
-    """States and inputs of the preview tracker in the run's plant, on the true state."""
+    """States and inputs of the preview tracker in the run's plant, on the true state:
+    ``preview_hw`` (designed for the run's delay, friction and deadzone compensated) on a plant
+    with friction, a deadzone or a beam offset, the plain ``preview_lqr`` on the ideal plant
+    (each is the closer to the optimum there); both are given the drawn plant."""
     from agents.base import AgentContext
     from agents.preview import PreviewLQRAgent, PreviewLQRConfig
+    from agents.preview_hw import PreviewHWAgent, PreviewHWConfig
 
     kw = dict(env_kwargs)
     kw["observation"] = "state"
@@ -351,8 +387,11 @@ def _warm_start(env_kwargs: Mapping[str, Any], seed: int, prob: OracleProblem) -
             "the warm-start env drew another plant or reference than the run"
         )  # pragma: no cover
     ctx = dataclasses.replace(AgentContext.from_env_config(env.config), plant=prob.plant)
-    cfg = PreviewLQRConfig(integral=1e4 if prob.plant_kind == "friction" else 0.0)
-    agent = PreviewLQRAgent(cfg, ctx)
+    p = prob.plant
+    if prob.plant_kind == "friction" or p.u_deadzone > 0.0 or p.theta_offset != 0.0:
+        agent = PreviewHWAgent(PreviewHWConfig(delay_steps=prob.delay), ctx)
+    else:
+        agent = PreviewLQRAgent(PreviewLQRConfig(), ctx)
     agent.reset()
     xs = [np.asarray(env.backend.state)]
     us = []
@@ -391,24 +430,34 @@ def solve(
 ) -> OracleResult:
     """Solve the oracle problem by multiple shooting (module docstring) and replay the inputs.
 
-    With static friction (``mu_s != mu_r``) the problem is solved twice: first with rolling
-    friction only (smooth, a few iterations from the preview tracker's warm start), then with
-    the static-friction bump from that solution (a homotopy: far fewer iterations than a cold
-    start on the bump). Both share the budget ``settings.max_cpu_time`` counted from ``started``
-    (``time.perf_counter()``; default now); the first gets at most half of it."""
+    When the model is smoothed (friction, a deadzone), by continuation on the smoothing: the
+    problem is solved with every smoothing scale ``settings.continuation[0]`` times its final
+    value, then each next factor from the previous solution (primal and dual, IPOPT's warm
+    start), down to the last factor 1, the problem of the module docstring. The first stages,
+    far smoother, move the inputs far from the warm start in few iterations; the later ones
+    take a few iterations each. Only the last stage's convergence counts (``status``). All
+    stages share the budget ``settings.max_cpu_time`` counted from ``started``
+    (``time.perf_counter()``; default now)."""
     start = time.perf_counter() if started is None else started
-    budget = settings.max_cpu_time
-    iterations = 0
-    guess = None
-    if prob.plant_kind == "friction" and prob.plant.mu_s != prob.plant.mu_r:
-        rolling = dataclasses.replace(prob.plant, mu_s=prob.plant.mu_r)
-        limit = 0.5 * (budget - (time.perf_counter() - start))
-        v, _, it, _ = _ipopt(dataclasses.replace(prob, plant=rolling), settings, None, verbose, limit)
+    nlp = _MultipleShooting(prob, settings, verbose)
+    factors = _factors(prob, settings)
+    v, lam = nlp.initial_guess(), None
+    iterations, ok, message = 0, False, "budget spent before the solve"
+    for i, factor in enumerate(factors):
+        deadline = start + settings.max_cpu_time
+        if time.perf_counter() >= deadline:
+            message = f"budget spent before stage {i + 1} of {len(factors)}"
+            break
+        last = i == len(factors) - 1
+        v, lam, ok_stage, it, message = nlp.solve(
+            factor, v, lam, deadline, math.inf if last else settings.stage_iter
+        )
         iterations += it
-        guess = v
-    limit = budget - (time.perf_counter() - start)
-    v, ok, it, message = _ipopt(prob, settings, guess, verbose, limit)
-    iterations += it
+        ok = ok_stage and last
+        if len(factors) > 1:
+            message = f"stage {i + 1}/{len(factors)} (x{factor:g}): {message}"
+        if verbose:
+            print(f"oracle: {message}, {it} iterations, {time.perf_counter() - start:.1f} s", flush=True)
     n = prob.n_steps
     Xo = v[: 4 * (n + 1)].reshape(n + 1, 4)
     Uo = v[4 * (n + 1) :]
@@ -427,52 +476,135 @@ def solve(
         solve_time=time.perf_counter() - start,
         message=message,
         u=Uo,
-        budget=budget,
+        budget=settings.max_cpu_time,
     )
 
 
-def _ipopt(
-    prob: OracleProblem, settings: OracleSettings, guess: NDArray | None, verbose: bool, limit: float
-) -> tuple[NDArray, bool, int, str]:
-    """One IPOPT solve of the multiple-shooting problem within ``limit`` seconds (CPU and wall;
-    at least 0.01 s); returns the primal solution ``[vec(X), U]``, success, the iteration count
-    and IPOPT's status."""
-    ca = _casadi()
-    n, d = prob.n_steps, prob.delay
-    F = casadi_step(prob.plant, prob.dt, prob.plant_kind, prob.substeps, settings)
-    X = ca.MX.sym("X", 4, n + 1)
-    U = ca.MX.sym("U", n)
-    applied = ca.vertcat(ca.MX.zeros(d), U[: n - d]) if d else U
-    g = F.map(n, "serial")(X[:, :n], applied.T) - X[:, 1:]
-    w = prob.weights
-    e = X[0, :].T - prob.r
-    obj = w["tracking"] / n * ca.sumsqr(e) + w["energy"] / n * (ca.sumsqr(U) + U[n - 1] ** 2)
-    V = ca.vertcat(ca.vec(X), U)
-    lbx, ubx = _bounds(prob, settings)
-    if guess is not None:
-        x_init = guess
-    elif prob.warm is not None:
-        Xw, Uw = prob.warm
-        x_init = np.concatenate((Xw.reshape(-1), Uw))  # vec(X) is column-major: x_0, x_1, ...
-    else:
-        x_init = np.concatenate((np.tile(prob.x0, n + 1), np.zeros(n)))
-    x_init = np.clip(x_init, lbx, ubx)
-    opts = {
-        "ipopt.tol": settings.tol,
-        "ipopt.max_iter": settings.max_iter,
-        "ipopt.max_cpu_time": max(limit, 0.01),
-        "ipopt.max_wall_time": max(limit, 0.01),
-        "ipopt.linear_solver": settings.linear_solver,
-        "ipopt.print_level": 5 if verbose else 0,
-        "ipopt.sb": "yes",
-        "print_time": verbose,
-        "ipopt.mu_strategy": "adaptive",
-    }
-    solver = ca.nlpsol("oracle", "ipopt", {"x": V, "f": obj, "g": ca.vec(g)}, opts)
-    sol = solver(x0=x_init, lbx=lbx, ubx=ubx, lbg=0.0, ubg=0.0)
-    stats = solver.stats()
-    v = np.asarray(sol["x"]).reshape(-1)
-    return v, bool(stats.get("success")), int(stats.get("iter_count", 0)), str(stats.get("return_status", ""))
+def _factors(prob: OracleProblem, settings: OracleSettings) -> tuple[float, ...]:
+    """The continuation's factors on the smoothing scales (just 1 when nothing is smoothed)."""
+    smoothed = prob.plant_kind == "friction" or prob.plant.u_deadzone > 0.0
+    factors = tuple(float(f) for f in settings.continuation) if smoothed else ()
+    return factors if factors and factors[-1] == 1.0 else (*factors, 1.0)
+
+
+class _Stop:
+    """IPOPT's iteration callback that stops it (``User_Requested_Stop``) past ``deadline``
+    (``time.perf_counter()``) or after ``max_iter`` iterations: the budget across stages and an
+    intermediate stage's iteration limit without building a solver for each."""
+
+    def __new__(cls, nx: int, ng: int):
+        ca = _casadi()
+
+        class Stop(ca.Callback):
+            def __init__(self):
+                ca.Callback.__init__(self)
+                self.deadline, self.max_iter, self.calls = math.inf, math.inf, 0
+                self.construct("oracle_stop", {})
+
+            def get_n_in(self):
+                return ca.nlpsol_n_out()
+
+            def get_n_out(self):
+                return 1
+
+            def get_name_in(self, i):
+                return ca.nlpsol_out(i)
+
+            def get_name_out(self, i):
+                return "stop"
+
+            def get_sparsity_in(self, i):
+                sizes = {"f": 1, "x": nx, "lam_x": nx, "g": ng, "lam_g": ng}
+                n = sizes.get(ca.nlpsol_out(i), 0)
+                return ca.Sparsity.dense(n) if n else ca.Sparsity(0, 0)
+
+            def eval(self, arg):
+                self.calls += 1  # (called once before the first iteration)
+                return [1 if time.perf_counter() > self.deadline or self.calls > self.max_iter else 0]
+
+        return Stop()
+
+
+class _MultipleShooting:
+    """The multiple-shooting NLP of a problem with the smoothing factor as its parameter, and
+    its IPOPT solvers (a cold one for the first stage, a warm-started one for the next)."""
+
+    def __init__(self, prob: OracleProblem, settings: OracleSettings, verbose: bool):
+        ca = _casadi()
+        self.prob, self.settings, self.verbose = prob, settings, verbose
+        n, d = prob.n_steps, prob.delay
+        F = casadi_step(prob.plant, prob.dt, prob.plant_kind, prob.substeps, settings, continuation=True)
+        X = ca.MX.sym("X", 4, n + 1)
+        U = ca.MX.sym("U", n)
+        S = ca.MX.sym("s")
+        applied = ca.vertcat(ca.MX.zeros(d), U[: n - d]) if d else U
+        g = F.map(n, "serial")(X[:, :n], applied.T, ca.repmat(S, 1, n)) - X[:, 1:]
+        w = prob.weights
+        e = X[0, :].T - prob.r
+        obj = w["tracking"] / n * ca.sumsqr(e) + w["energy"] / n * (ca.sumsqr(U) + U[n - 1] ** 2)
+        self.nlp = {"x": ca.vertcat(ca.vec(X), U), "f": obj, "g": ca.vec(g), "p": S}
+        self.lbx, self.ubx = _bounds(prob, settings)
+        self.stop = _Stop(5 * n + 4, 4 * n)
+        self._solvers: dict[bool, Any] = {}
+
+    def initial_guess(self) -> NDArray:
+        prob, n = self.prob, self.prob.n_steps
+        if prob.warm is not None:
+            Xw, Uw = prob.warm
+            x_init = np.concatenate((Xw.reshape(-1), Uw))  # vec(X) is column-major: x_0, x_1, ...
+        else:
+            x_init = np.concatenate((np.tile(prob.x0, n + 1), np.zeros(n)))
+        return np.clip(x_init, self.lbx, self.ubx)
+
+    def _solver(self, warm: bool):
+        if warm not in self._solvers:
+            s = self.settings
+            opts = {
+                "ipopt.tol": s.tol,
+                "ipopt.max_iter": s.max_iter,
+                "ipopt.max_cpu_time": max(s.max_cpu_time, 0.01),  # (a backstop: the callback stops it)
+                "ipopt.max_wall_time": max(s.max_cpu_time, 0.01),
+                "ipopt.linear_solver": s.linear_solver,
+                "ipopt.print_level": 5 if self.verbose else 0,
+                "ipopt.sb": "yes",
+                "print_time": False,
+                "ipopt.mu_strategy": "adaptive",
+                "iteration_callback": self.stop,
+            }
+            if warm:  # from the previous stage's primal-dual solution: start near the end of its path
+                opts.update(
+                    {
+                        "ipopt.warm_start_init_point": "yes",
+                        "ipopt.mu_init": 1e-6,
+                        "ipopt.warm_start_bound_push": 1e-9,
+                        "ipopt.warm_start_mult_bound_push": 1e-9,
+                    }
+                )
+            self._solvers[warm] = _casadi().nlpsol("oracle", "ipopt", self.nlp, opts)
+        return self._solvers[warm]
+
+    def solve(
+        self,
+        factor: float,
+        v: NDArray,
+        lam: tuple[NDArray, NDArray] | None,
+        deadline: float,
+        max_iter: float = math.inf,
+    ) -> tuple[NDArray, tuple[NDArray, NDArray], bool, int, str]:
+        """One IPOPT solve at the smoothing ``factor`` from ``v`` (and multipliers ``lam``) until
+        ``deadline`` or ``max_iter`` iterations (besides IPOPT's own limit): the primal solution
+        ``[vec(X), U]``, its multipliers, success, the iteration count and IPOPT's status."""
+        solver = self._solver(lam is not None)
+        self.stop.deadline, self.stop.max_iter, self.stop.calls = deadline, max_iter + 1, 0
+        kw = {"x0": v, "lbx": self.lbx, "ubx": self.ubx, "lbg": 0.0, "ubg": 0.0, "p": factor}
+        if lam is not None:
+            kw.update(lam_x0=lam[0], lam_g0=lam[1])
+        sol = solver(**kw)
+        stats = solver.stats()
+        out = np.asarray(sol["x"]).reshape(-1)
+        mult = (np.asarray(sol["lam_x"]).reshape(-1), np.asarray(sol["lam_g"]).reshape(-1))
+        status = str(stats.get("return_status", ""))
+        return out, mult, status == "Solve_Succeeded", int(stats.get("iter_count", 0)), status
 
 
 def _bounds(prob: OracleProblem, settings: OracleSettings) -> tuple[NDArray, NDArray]:
@@ -645,12 +777,15 @@ def plan(
     seeds: tuple[int, ...] | None,
     duration: float | None,
     settings: OracleSettings = OracleSettings(),
+    use_shipped: bool = True,
 ) -> tuple[list[tuple[OracleTask, list[tuple[str, str, int, float]]]], dict[RunKey, float]]:
     """The oracles an evaluation needs: the problems to solve (not in the cache; one task per
     distinct problem, with the runs ``(scenario, scenario_hash, seed, duration)`` it is the oracle
     of) and the cached ones as ``(scenario_hash, seed, duration) -> reference total`` (NaN: not
     converged). A problem cached as not converged with a smaller budget than
-    ``settings.max_cpu_time`` is solved again; with as large a budget it is not."""
+    ``settings.max_cpu_time`` is solved again; with as large a budget it is not. A problem the
+    store has not solved is first looked up in the shipped oracles (``use_shipped``) and the
+    store seeded from them."""
     by_key: dict[str, list[tuple[Any, int, tuple[str, str, int, float]]]] = {}
     for s in scenarios:
         kwargs = s.env_kwargs(duration)
@@ -658,7 +793,10 @@ def plan(
         for seed in seeds or s.seeds:
             kh = problem_for(kwargs, seed, warm_start=False).key_hash(settings)
             by_key.setdefault(kh, []).append((s, seed, (s.name, s.config_hash, seed, horizon)))
-    cached, stored = _usable(stored_oracles(store, sorted(by_key)), settings.max_cpu_time)
+    rows = stored_oracles(store, sorted(by_key))
+    if use_shipped and _seed_from_shipped(store, by_key, rows):
+        rows = stored_oracles(store, sorted(by_key))
+    cached, stored = _usable(rows, settings.max_cpu_time)
     known: dict[RunKey, float] = {}
     tasks = []
     for kh, runs in by_key.items():
@@ -672,6 +810,147 @@ def plan(
         for _, _, run in runs:
             known[(run[1], run[2], run[3])] = cached[kh]
     return tasks, known
+
+
+# ---------------------------------------------------------------------------- the shipped oracles
+# configs/oracles.json (installed as ballbeam_configs/oracles.json): the solved oracles of the
+# built-in scenarios and seeds, rows of the ``oracles`` table (data, produced by
+# ``python -m ballbeam_eval.oracle solve --scenarios course hardware robust --export PATH``).
+# A problem the store has not solved is seeded from the row of the same key hash; a row whose
+# key no longer matches (a changed plant, reference, solver or ORACLE_VERSION) is never found
+# by its problem and so ignored: the problem is solved again.
+SHIPPED_FORMAT = 1
+
+
+def shipped_path():
+    """Where the shipped oracles are (``configs/oracles.json``, ``$BALLBEAM_CONFIGS`` if set)."""
+    from ballbeam_configs import config_path
+
+    return config_path("oracles.json")
+
+
+def shipped_rows(path=None) -> dict[str, list[dict[str, Any]]]:
+    """The shipped oracle rows by key hash, only solved rows of this :data:`ORACLE_VERSION` whose
+    stored key hashes to their key hash (``{}`` if there is no file)."""
+    path = shipped_path() if path is None else path
+    try:
+        with open(path, encoding="utf-8") as fh:
+            data = json.load(fh)
+    except FileNotFoundError:
+        return {}
+    if not isinstance(data, dict) or data.get("format") != SHIPPED_FORMAT:
+        raise ValueError(f"{path}: not a shipped-oracles file of format {SHIPPED_FORMAT}")
+    out: dict[str, list[dict[str, Any]]] = {}
+    for r in data.get("rows", []):
+        if r.get("version") != ORACLE_VERSION or r.get("status") != "solved":
+            continue
+        if _key_digest(r["key"]) != r["key_hash"]:
+            continue  # edited by hand or of another key layout: not trusted
+        out.setdefault(r["key_hash"], []).append(r)
+    return out
+
+
+def _key_digest(key_json: str) -> str:
+    """The key hash of a stored row's key JSON (the budget it holds is not part of the key)."""
+    key = {k: v for k, v in json.loads(key_json).items() if k != "budget"}
+    blob = json.dumps(key, sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(blob.encode()).hexdigest()[:20]
+
+
+def _seed_from_shipped(store: Any, by_key: Mapping[str, list], rows: list[dict[str, Any]]) -> bool:
+    """Write the shipped oracles of the problems in ``by_key`` the store has not solved into it,
+    for the runs of ``by_key``; True if any."""
+    solved = {r["key_hash"] for r in rows if r["status"] == "solved" and r["version"] == ORACLE_VERSION}
+    todo = [kh for kh in by_key if kh not in solved]
+    if not todo:
+        return False
+    shipped = shipped_rows()
+    new = []
+    for kh in todo:
+        if kh in shipped:
+            src = shipped[kh][0]
+            for _, _, (scenario, scenario_hash, seed, duration) in by_key[kh]:
+                new.append(
+                    {
+                        **{c: src[c] for c in _ROW_FIELDS},
+                        "scenario": scenario,
+                        "scenario_hash": scenario_hash,
+                        "seed": int(seed),
+                        "duration": float(duration),
+                    }
+                )
+    if new:
+        store.put_oracles(new)
+    return bool(new)
+
+
+_ROW_FIELDS = (
+    "key_hash",
+    "key",
+    "version",
+    "status",
+    "total",
+    "tracking",
+    "energy",
+    "replay_total",
+    "replay_status",
+    "reference_total",
+    "iterations",
+    "solve_time",
+    "message",
+    "created",
+)
+
+
+def export(store: Any, scenarios: list[Any], path, seeds=None, duration=None) -> int:
+    """Write the store's solved oracles of ``scenarios`` (their seeds, or ``seeds``) into the
+    shipped-oracles file ``path``, replacing the rows of those scenarios and keeping the others;
+    returns the number of rows written for them (only problems the store has solved)."""
+    wanted: dict[str, list[tuple[str, str, int, float]]] = {}
+    for s in scenarios:
+        kwargs = s.env_kwargs(duration)
+        horizon = float(kwargs.get("duration", 90.0))
+        for seed in seeds or s.seeds:
+            kh = problem_for(kwargs, seed, warm_start=False).key_hash(OracleSettings())
+            wanted.setdefault(kh, []).append((s.name, s.config_hash, seed, horizon))
+    solved = {}
+    for r in stored_oracles(store, sorted(wanted)):
+        if r["status"] == "solved" and r["version"] == ORACLE_VERSION:
+            solved[r["key_hash"]] = r
+    names = {s.name for s in scenarios}
+    try:
+        with open(path, encoding="utf-8") as fh:
+            old = json.load(fh).get("rows", [])
+    except FileNotFoundError:
+        old = []
+    rows = [r for r in old if r.get("scenario") not in names]
+    for kh, runs in wanted.items():
+        if kh in solved:
+            for scenario, scenario_hash, seed, horizon in runs:
+                rows.append(
+                    {
+                        **{c: solved[kh][c] for c in _ROW_FIELDS},
+                        "scenario": scenario,
+                        "scenario_hash": scenario_hash,
+                        "seed": int(seed),
+                        "duration": horizon,
+                    }
+                )
+    rows.sort(key=lambda r: (r["scenario"], r["seed"], r["duration"]))
+    doc = {
+        "format": SHIPPED_FORMAT,
+        "description": (
+            "Solved oracles of the built-in scenarios (ballbeam_eval.oracle), rows of the store's "
+            "oracles table; produced by 'python -m ballbeam_eval.oracle solve --scenarios course "
+            "hardware robust --export configs/oracles.json'. A row whose key no longer matches its "
+            "problem is ignored (the problem is solved again)."
+        ),
+        "rows": rows,
+    }
+    with open(path, "w", encoding="utf-8") as fh:
+        json.dump(doc, fh, indent=1, sort_keys=True)
+        fh.write("\n")
+    return sum(len(runs) for kh, runs in wanted.items() if kh in solved)
 
 
 def _usable(rows: list[dict[str, Any]], budget: float) -> tuple[dict[str, float], set[tuple]]:
@@ -871,11 +1150,13 @@ def _note(results: list[OracleResult], budget: float) -> str:
 
 # ---------------------------------------------------------------------------- the command
 def main(argv: list[str] | None = None) -> int:
-    """``python -m ballbeam_eval.oracle solve --scenarios hardware --budget 1800 [--db DB]``:
-    solve (in this process, one after the other, with progress) the oracles of a scenario group
-    that the store does not have yet, or has as not converged with a smaller budget, and store
-    them; every later evaluation then finds them. Returns the exit code (1 if any did not
-    converge or failed)."""
+    """``python -m ballbeam_eval.oracle solve --scenarios hardware --budget 1800 [--db DB]
+    [--export PATH] [--fresh]``: solve (in this process, one after the other, with progress) the
+    oracles of a scenario group that the store does not have yet (nor the shipped file, unless
+    ``--fresh``), or has as not converged with a smaller budget, and store them; every later
+    evaluation then finds them. ``--export PATH`` then writes the solved ones into a
+    shipped-oracles file (``configs/oracles.json``: the rows of these scenarios replaced, the
+    others kept). Returns the exit code (1 if any did not converge or failed)."""
     import argparse
     import sys
 
@@ -890,14 +1171,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seeds", nargs="+", type=int, default=None)
     p.add_argument("--duration", type=float, default=None, help="horizon, s (default: the scenario's)")
     p.add_argument("--budget", type=float, default=1800.0, help="seconds per problem (default 1800)")
+    p.add_argument("--export", default=None, metavar="PATH", help="write the solved oracles into this file")
+    p.add_argument("--fresh", action="store_true", help="do not seed the store from the shipped oracles")
     a = ap.parse_args(argv)
     if a.budget <= 0:
         ap.error("--budget must be > 0 seconds")
     settings = OracleSettings(max_cpu_time=a.budget)
+    scenarios, seeds = resolve_scenarios(a.scenarios), tuple(a.seeds or ()) or None
     with Store(a.db) as store:
-        tasks, known = plan(
-            store, resolve_scenarios(a.scenarios), tuple(a.seeds or ()) or None, a.duration, settings
-        )
+        tasks, known = plan(store, scenarios, seeds, a.duration, settings, use_shipped=not a.fresh)
         print(f"{len(known)} run(s) have their oracle already; {len(tasks)} problem(s) to solve", flush=True)
         bad = 0
         for i, (task, runs) in enumerate(tasks, 1):
@@ -905,8 +1187,14 @@ def main(argv: list[str] | None = None) -> int:
             res = solve_task(task)
             store_result(store, res, runs)
             bad += res.status != "solved"
-            value = f"{res.reference_total:.4f}" if res.status == "solved" else res.message
-            print(f"{res.status} {value} ({res.iterations} it, {res.solve_time:.0f} s)", flush=True)
+            value = f"{res.total:.4f}, replay {res.replay_total:.4f}" if res.status == "solved" else ""
+            print(
+                f"{res.status} {value} ({res.iterations} it, {res.solve_time:.0f} s; {res.message})",
+                flush=True,
+            )
+        if a.export:
+            n = export(store, scenarios, a.export, seeds, a.duration)
+            print(f"{n} run(s) written to {a.export}", flush=True)
     print(f"{len(tasks) - bad} solved, {bad} not", file=sys.stderr if bad else sys.stdout)
     return 1 if bad else 0
 

@@ -4,6 +4,7 @@ solution and the course figures, its cache, and the leaderboard's ratios to it."
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import re
 
@@ -290,3 +291,101 @@ def test_solve_command_fills_the_cache_for_later_evaluations(tmp_path, capsys):
         == 0
     )
     assert re.search(r"\(\d+\.\d\dx\)", capsys.readouterr().out)  # the cached optimum, whatever the budget
+
+
+# ---------------------------------------------------------------------------- the shipped oracles
+SHIPPED_GROUPS = ("course", "hardware", "robust")
+
+
+def test_shipped_oracles_match_the_current_problems():
+    """Every built-in scenario and seed of the course, hardware and robust groups has a solved
+    shipped oracle of the same key, and every shipped row is the oracle of a current problem: a
+    plant, reference, solver setting or ORACLE_VERSION changed without re-exporting
+    (``python -m ballbeam_eval.oracle solve --scenarios course hardware robust --export
+    configs/oracles.json``) fails here."""
+    from ballbeam_eval.scenarios import resolve_scenarios
+
+    shipped = oracle.shipped_rows()
+    by_run = {(r["scenario"], r["seed"], r["duration"]): kh for kh, rows in shipped.items() for r in rows}
+    missing, current = [], set()
+    for s in resolve_scenarios(list(SHIPPED_GROUPS)):
+        kwargs = s.env_kwargs()
+        for seed in s.seeds:
+            kh = oracle.problem_for(kwargs, seed, warm_start=False).key_hash(oracle.OracleSettings())
+            run = (s.name, seed, float(kwargs.get("duration", 90.0)))
+            current.add(run)
+            if by_run.get(run) != kh:
+                missing.append(run)
+    assert not missing, f"no shipped oracle of the current problem for {missing}: re-export"
+    with open(oracle.shipped_path(), encoding="utf-8") as fh:
+        rows = json.load(fh)["rows"]
+    stale = [(r["scenario"], r["seed"], r["duration"]) for r in rows]
+    assert sorted(set(stale) - current) == [] and len(rows) == len(current)
+    for r in rows:
+        assert r["status"] == "solved" and r["reference_total"] == pytest.approx(
+            oracle.reference_total(r["status"], r["total"], r["replay_total"])
+        )
+
+
+def _tiny(tmp_path, amplitude: float = 0.05):
+    """A 1 s friction scenario, written as ``tiny_shipped.yaml`` (for the command's --scenarios)."""
+    from ballbeam_eval.scenarios import resolve_scenarios
+
+    path = tmp_path / f"tiny_shipped_{int(amplitude * 1000)}" / "tiny_shipped.yaml"
+    path.parent.mkdir()
+    path.write_text(
+        f"reference: {{kind: square, amplitude: {amplitude}, period: 2.0}}\nduration: 1\nplant: friction\n"
+        "seeds: [0, 1]\n"
+    )
+    (s,) = resolve_scenarios([str(path)])
+    return s, path
+
+
+def test_the_store_is_seeded_from_shipped_oracles_and_a_changed_problem_is_solved_again(
+    tmp_path, monkeypatch
+):
+    path = tmp_path / "oracles.json"
+    monkeypatch.setattr(oracle, "shipped_path", lambda: path)
+    s, yaml_path = _tiny(tmp_path)
+    argv = ["solve", "--db", str(tmp_path / "a.sqlite"), "--budget", "300", "--scenarios", str(yaml_path)]
+    assert oracle.main([*argv, "--export", str(path)]) == 0
+    doc = json.loads(path.read_text())
+    assert doc["format"] == oracle.SHIPPED_FORMAT and {r["seed"] for r in doc["rows"]} == {0, 1}
+    assert len({r["key_hash"] for r in doc["rows"]}) == 1  # a fixed reference: one problem, two runs
+    with Store(tmp_path / "fresh.sqlite") as store:  # a fresh clone: nothing solved, all from the file
+        tasks, known = oracle.plan(store, [s], None, None)
+        assert not tasks and set(known) == {(s.config_hash, seed, 1.0) for seed in (0, 1)}
+        assert known[(s.config_hash, 0, 1.0)] == pytest.approx(doc["rows"][0]["reference_total"])
+        assert len(oracle.stored_oracles(store)) == 2  # seeded into the store: nothing to read next time
+        changed, _ = _tiny(tmp_path, 0.04)  # another reference: the shipped row's key no longer matches
+        tasks, known = oracle.plan(store, [changed], None, None)
+        assert len(tasks) == 1 and not known
+    rows = doc["rows"]
+    forged = json.loads(rows[0]["key"])
+    forged["u_max"] = 5.0  # a key edited by hand no longer hashes to its key hash: ignored
+    for r in rows:
+        r["key"] = json.dumps(forged, sort_keys=True)
+    path.write_text(json.dumps(doc))
+    assert oracle.shipped_rows() == {}
+    with Store(tmp_path / "fresh2.sqlite") as store:
+        assert len(oracle.plan(store, [s], None, None)[0]) == 1
+        assert len(oracle.plan(store, [s], None, None, use_shipped=False)[0]) == 1
+
+
+def test_export_replaces_the_rows_of_its_scenarios_and_keeps_the_others(tmp_path):
+    path = tmp_path / "oracles.json"
+    other = {"scenario": "other", "seed": 0, "duration": 1.0, "key_hash": "x", "key": "{}", "version": 0}
+    path.write_text(json.dumps({"format": oracle.SHIPPED_FORMAT, "rows": [other]}))
+    s, _ = _tiny(tmp_path)
+    with Store(tmp_path / "a.sqlite") as store:
+        assert oracle.export(store, [s], path) == 0  # nothing solved yet: nothing written for it
+        ((task, runs),) = oracle.plan(store, [s], None, None, use_shipped=False)[0]
+        oracle.store_result(store, oracle.solve_task(task), runs)
+        assert oracle.export(store, [s], path) == 2
+        assert oracle.export(store, [s], path) == 2  # again: replaced, not added
+    rows = json.loads(path.read_text())["rows"]
+    assert [(r["scenario"], r["seed"]) for r in rows] == [
+        ("other", 0),
+        ("tiny_shipped", 0),
+        ("tiny_shipped", 1),
+    ]
