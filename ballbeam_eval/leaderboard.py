@@ -16,8 +16,8 @@ A row label is the agent's name, with `` [no filter]`` when it ran without the s
 `` @rig`` for the backend; a column is the scenario, with ``[N s]`` when it ran with a horizon
 other than its own.
 
-Ratios to the oracle (:mod:`ballbeam_eval.oracle`, the lowest score any controller could reach
-on the same run: the same plant draw, reference, horizon and initial state): given the oracles
+Ratios to the oracle (:mod:`ballbeam_eval.oracle`, the best score found for the same run with
+full knowledge: the same plant draw, reference, horizon and initial state): given the oracles
 ``(scenario_hash, seed, duration) -> total``, each group gets ``ratio`` = the mean over its seeds
 of ``total_seed / oracle_seed`` (so a random-reference group weighs every seed's difficulty
 alike), infinite if a seed failed, absent unless every seed has an oracle. Each column gets a
@@ -325,8 +325,8 @@ def pivot_markdown(entries: Sequence[Entry], bold_best: bool = True) -> str:
     if any(e.reference or e.ratio is not None or e.oracle_note for e in entries):
         lines.append("")
         lines.append(
-            f"In brackets: the ratio to the oracle of the same runs (row '{ORACLE_LABEL}': the lowest "
-            "score reachable with the whole reference, the exact plant drawn and the true state known), "
+            f"In brackets: the ratio to the oracle of the same runs (row '{ORACLE_LABEL}': the best "
+            "score found with the whole reference, the exact plant drawn and the true state known), "
             "the mean over seeds of each seed's ratio. Runs on a rig have no oracle."
             + (
                 f" '{NOT_CONVERGED}': the solver did not converge within its time budget, so there is "

@@ -1,4 +1,4 @@
-"""The oracle of a run: the lowest course score any controller could reach on it.
+"""The oracle of a run: the best course score found for it with full knowledge of the run.
 
 For one scenario, seed and horizon, the oracle knows everything a controller on the rig does not:
 the whole reference, the exact plant drawn for that run (parameters after randomisation,
@@ -1151,12 +1151,13 @@ def _note(results: list[OracleResult], budget: float) -> str:
 # ---------------------------------------------------------------------------- the command
 def main(argv: list[str] | None = None) -> int:
     """``python -m ballbeam_eval.oracle solve --scenarios hardware --budget 1800 [--db DB]
-    [--export PATH] [--fresh]``: solve (in this process, one after the other, with progress) the
+    [--export PATH] [--fresh]`` (or ``export --scenarios ... [--db DB] PATH``): solve (in this process, one after the other, with progress) the
     oracles of a scenario group that the store does not have yet (nor the shipped file, unless
     ``--fresh``), or has as not converged with a smaller budget, and store them; every later
     evaluation then finds them. ``--export PATH`` then writes the solved ones into a
     shipped-oracles file (``configs/oracles.json``: the rows of these scenarios replaced, the
-    others kept). Returns the exit code (1 if any did not converge or failed)."""
+    others kept; the ``export`` command only that). Returns the exit code (1 if any did not
+    converge or failed)."""
     import argparse
     import sys
 
@@ -1165,19 +1166,31 @@ def main(argv: list[str] | None = None) -> int:
 
     ap = argparse.ArgumentParser(prog="python -m ballbeam_eval.oracle", description=main.__doc__)
     sub = ap.add_subparsers(dest="command", required=True)
-    p = sub.add_parser("solve", help="fill the store's oracle cache for scenarios")
-    p.add_argument("--scenarios", nargs="+", default=None, metavar="SCENARIO", help="names, groups or files")
-    p.add_argument("--db", default="results/leaderboard.sqlite", metavar="PATH|URL")
-    p.add_argument("--seeds", nargs="+", type=int, default=None)
-    p.add_argument("--duration", type=float, default=None, help="horizon, s (default: the scenario's)")
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument(
+        "--scenarios", nargs="+", default=None, metavar="SCENARIO", help="names, groups or files"
+    )
+    common.add_argument("--db", default="results/leaderboard.sqlite", metavar="PATH|URL")
+    common.add_argument("--seeds", nargs="+", type=int, default=None)
+    common.add_argument("--duration", type=float, default=None, help="horizon, s (default: the scenario's)")
+    p = sub.add_parser("solve", parents=[common], help="fill the store's oracle cache for scenarios")
     p.add_argument("--budget", type=float, default=1800.0, help="seconds per problem (default 1800)")
-    p.add_argument("--export", default=None, metavar="PATH", help="write the solved oracles into this file")
+    p.add_argument(
+        "--export", default=None, metavar="PATH", help="then write the solved oracles into this file"
+    )
     p.add_argument("--fresh", action="store_true", help="do not seed the store from the shipped oracles")
+    e = sub.add_parser("export", parents=[common], help="write the store's solved oracles of scenarios")
+    e.add_argument("path", metavar="PATH", help="the shipped-oracles file (configs/oracles.json)")
     a = ap.parse_args(argv)
+    scenarios, seeds = resolve_scenarios(a.scenarios), tuple(a.seeds or ()) or None
+    if a.command == "export":
+        with Store(a.db, create=False) as store:
+            n = export(store, scenarios, a.path, seeds, a.duration)
+        print(f"{n} run(s) written to {a.path}", flush=True)
+        return 0
     if a.budget <= 0:
         ap.error("--budget must be > 0 seconds")
     settings = OracleSettings(max_cpu_time=a.budget)
-    scenarios, seeds = resolve_scenarios(a.scenarios), tuple(a.seeds or ()) or None
     with Store(a.db) as store:
         tasks, known = plan(store, scenarios, seeds, a.duration, settings, use_shipped=not a.fresh)
         print(f"{len(known)} run(s) have their oracle already; {len(tasks)} problem(s) to solve", flush=True)
