@@ -305,7 +305,6 @@ NOT_SHIPPED_YET = {
     ("safety_hw", 0, 90.0),
     ("safety_hw", 1, 90.0),
     ("safety_hw", 2, 90.0),
-    ("robust_hw", 7002, 90.0),
 }
 
 
