@@ -300,8 +300,6 @@ SHIPPED_GROUPS = ("course", "hardware", "robust")
 # budget. Solve and export them (the command in the test below, --scenarios NAME), then remove
 # them here: a listed run that is shipped fails too, so this list cannot go stale.
 NOT_SHIPPED_YET = {
-    ("eval_random_hw", 1001, 90.0),
-    ("eval_random_hw", 1002, 90.0),
     ("safety_hw", 0, 90.0),
     ("safety_hw", 1, 90.0),
     ("safety_hw", 2, 90.0),
