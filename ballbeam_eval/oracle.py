@@ -1034,10 +1034,14 @@ class OracleJobs:
         self.solved: list[OracleResult] = []
         self._executor = None
         self._futures: list = []
-        if not available():
-            self.note = "no oracle ratios: CasADi is not installed (pip install 'ballbeam-env[oracle]')"
-            return
         self.tasks, self.known = plan(store, scenarios, seeds, duration, settings)
+        if self.tasks and not available():  # the stored and shipped oracles need no solver
+            self.note = (
+                f"no oracle ratio for {len(self.tasks)} problem(s) that are neither stored nor shipped: "
+                "CasADi is not installed (pip install 'ballbeam-env[oracle]')"
+            )
+            self.tasks = []
+            return
         self.tasks.sort(key=lambda t: -(t[0].duration or t[0].scenario.duration))  # the longest first
         if parallel and self.tasks:
             import multiprocessing as mp

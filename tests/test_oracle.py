@@ -386,6 +386,22 @@ def test_the_store_is_seeded_from_shipped_oracles_and_a_changed_problem_is_solve
         assert len(oracle.plan(store, [s], None, None, use_shipped=False)[0]) == 1
 
 
+def test_shipped_oracles_give_ratios_without_casadi(tmp_path, monkeypatch):
+    from ballbeam_eval.scenarios import resolve_scenarios
+
+    monkeypatch.setattr(oracle, "available", lambda: False)  # as if casadi were not installed
+    (sine,) = resolve_scenarios(["sine"])
+    tiny, _ = _tiny(tmp_path)  # neither stored nor shipped: it needs the solver
+    with Store(tmp_path / "a.sqlite") as store:
+        jobs = oracle.OracleJobs(store, [sine, tiny], None, None, parallel=False)
+        assert jobs.tasks == [] and "CasADi is not installed" in jobs.note
+        known = jobs.collect(store)
+    with open(oracle.shipped_path(), encoding="utf-8") as fh:
+        (row,) = [r for r in json.load(fh)["rows"] if r["scenario"] == "sine" and r["seed"] == 0]
+    assert known[(sine.config_hash, 0, 90.0)] == row["reference_total"]
+    assert not any(k[0] == tiny.config_hash for k in known)  # no ratio, and no solver started
+
+
 def test_export_replaces_the_rows_of_its_scenarios_and_keeps_the_others(tmp_path):
     path = tmp_path / "oracles.json"
     other = {"scenario": "other", "seed": 0, "duration": 1.0, "key_hash": "x", "key": "{}", "version": 0}
