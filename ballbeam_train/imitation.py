@@ -76,6 +76,7 @@ from ballbeam_train.run import (
     _versions,
     _write_json,
     check_out_folder,
+    size_overrides,
 )
 
 __all__ = [
@@ -369,15 +370,7 @@ def resolve_dagger_config(opts: RunOptions) -> DaggerConfig:
     if opts.vec not in ("auto", "native"):
         raise ConfigError(f"--vec {opts.vec}: DAgger collects on the native vector env only")
     cfg = load_dagger_config(opts.config)
-    train = cfg.train
-    if opts.n_envs is not None:
-        if opts.n_envs < 1:
-            raise ConfigError(f"--n-envs {opts.n_envs}; allowed an integer >= 1")
-        train = train.replace(n_envs=opts.n_envs)
-    if opts.timesteps is not None:
-        if opts.timesteps < 1:
-            raise ConfigError(f"--timesteps {opts.timesteps}; allowed an integer >= 1")
-        train = train.replace(n_timesteps=opts.timesteps)
+    train = size_overrides(cfg.train, opts)
     if opts.eval_episodes is not None:
         ev = {**dataclasses.asdict(train.ballbeam.eval), "episodes": opts.eval_episodes}
         try:

@@ -113,9 +113,8 @@ class RunOptions:
     on_evaluation: Callable[[dict[str, Any]], str | None] | None = None
 
 
-def resolve_config(opts: RunOptions) -> TrainConfig:
-    """The config file with the command line's overrides applied (and validated)."""
-    cfg = load_config(opts.config, opts.algo)
+def size_overrides(cfg: TrainConfig, opts: RunOptions) -> TrainConfig:
+    """``cfg`` with the command line's ``--n-envs`` and ``--timesteps`` (validated) applied."""
     if opts.n_envs is not None:
         if opts.n_envs < 1:
             raise ConfigError(f"--n-envs {opts.n_envs}; allowed an integer >= 1")
@@ -124,6 +123,12 @@ def resolve_config(opts: RunOptions) -> TrainConfig:
         if opts.timesteps < 1:
             raise ConfigError(f"--timesteps {opts.timesteps}; allowed an integer >= 1")
         cfg = cfg.replace(n_timesteps=opts.timesteps)
+    return cfg
+
+
+def resolve_config(opts: RunOptions) -> TrainConfig:
+    """The config file with the command line's overrides applied (and validated)."""
+    cfg = size_overrides(load_config(opts.config, opts.algo), opts)
     if opts.residual is not None or opts.residual_scale is not None:
         cur = cfg.ballbeam.residual
         name = opts.residual if opts.residual is not None else (cur.agent if cur else None)
