@@ -15,6 +15,7 @@ import pytest
 from sqlalchemy import create_engine, insert, inspect
 from sqlalchemy.exc import OperationalError
 from sqlalchemy.pool import NullPool
+from test_eval_store import record  # one test record for both store test files
 
 from ballbeam_eval import cli as evaluate
 from ballbeam_eval import store as store_mod
@@ -196,7 +197,7 @@ def test_a_read_only_database_user_reads_the_leaderboard_and_cannot_evaluate(
 
     url = pg_server.database()
     with Store(url) as s:
-        s.add_run(_record("r1"))
+        s.add_run(record("r1"))
     role = "viewer_" + url.rsplit("/", 1)[1]  # roles belong to the server: one per test database
     with psycopg.connect(url, autocommit=True) as conn:
         conn.execute(f"CREATE ROLE {role} LOGIN PASSWORD 'look'")
@@ -231,20 +232,10 @@ def test_a_retried_insert_whose_first_attempt_committed_is_stored_once(tmp_path,
 
     monkeypatch.setattr(store_mod, "LOCK_TIMEOUT", 0.01)
     monkeypatch.setattr(store.engine, "begin", LostAnswer)
-    row = store.add_run(_record("u1"))
+    row = store.add_run(record("u1"))
     monkeypatch.undo()
     assert len(calls) == 2 and [r["id"] for r in store.runs()] == [row]
     store.close()
-
-
-def _record(uid: str) -> dict:
-    return {
-        "uid": uid, "evaluation": "e", "created": "now", "agent": "a", "agent_kind": "preset", "agent_config": {},
-        "agent_hash": "h", "scenario": "s", "scenario_config": {}, "scenario_hash": "h", "seed": 0, "backend": "sim",
-        "backend_options": {}, "safety_filter": 1, "status": "completed", "stop_reason": None, "tracking": 1.0,
-        "energy": 1.0, "safety": 0.0, "total": 2.0, "duration": 1.0, "sim_time": 1.0, "steps": 100,
-        "wall_time": 0.1, "package_version": "0", "git_commit": None, "extra": {},
-    }  # fmt: skip
 
 
 def test_the_oracle_cache_works_on_both_back_ends(db, tmp_path, capsys, monkeypatch):
@@ -269,7 +260,7 @@ def test_reading_waits_for_no_writer_on_sqlite(tmp_path, monkeypatch):
     monkeypatch.setattr(store_mod, "LOCK_TIMEOUT", 0.2)
     db = tmp_path / "lb.sqlite"
     with Store(db) as s:
-        s.add_run(_record("a"))
+        s.add_run(record("a"))
         holder = sqlite3.connect(db, isolation_level=None)
         holder.execute("BEGIN IMMEDIATE")
         try:
