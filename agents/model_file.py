@@ -35,6 +35,7 @@ from pathlib import Path
 from typing import Any
 
 from agents.run_record import ALGOS, ModelFileError, read_json
+from ballbeam_env.validation import check_keys
 
 __all__ = [
     "FORMAT",
@@ -123,9 +124,7 @@ def validate_policy_kwargs(kwargs: Any, algo: str, where: str = "policy_kwargs")
     if not isinstance(kwargs, Mapping):
         raise ModelFileError(f"{where} must be a mapping, got {type(kwargs).__name__}")
     allowed = POLICY_KWARGS[algo] | ({"use_sde"} if algo != "td3" else set())
-    unknown = sorted(set(kwargs) - allowed)
-    if unknown:
-        raise ModelFileError(f"{where}: unknown key(s) {unknown}; allowed: {sorted(allowed)}")
+    check_keys(where, kwargs, allowed, ModelFileError)
     out: dict[str, Any] = {}
     for k, v in kwargs.items():
         if k == "net_arch":

@@ -17,6 +17,7 @@ from agents.base import Agent, AgentContext, ClassicalAgent, registered
 from agents.safety import SafetyFilter
 from ballbeam_configs import config_path
 from ballbeam_env.params import ConfigError
+from ballbeam_env.validation import check_keys
 from ballbeam_env.yaml_io import read_yaml
 
 __all__ = ["agent_classes", "available", "config_dir", "load_preset", "make"]
@@ -47,10 +48,7 @@ def load_preset(name: str) -> dict[str, Any]:
     data = read_yaml(path)  # ConfigError naming the file on malformed YAML or a key given twice
     if not isinstance(data, Mapping) or "agent" not in data:
         raise ConfigError(f"{path}: a preset must be a mapping with an 'agent' key")
-    allowed = {"agent", "description", "params", "safety"}
-    unknown = sorted(set(data) - allowed)
-    if unknown:
-        raise ConfigError(f"{path}: unknown key(s) {unknown}; allowed: {sorted(allowed)}")
+    check_keys(str(path), data, {"agent", "description", "params", "safety"})
     return dict(data)
 
 

@@ -12,7 +12,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from ballbeam_env.validation import ConfigError
+from ballbeam_env.validation import ConfigError, check_keys
 from ballbeam_env.validation import check_int as _check_int
 from ballbeam_env.validation import check_number as _check_range
 
@@ -238,7 +238,5 @@ def from_mapping(cls: type, data: Mapping[str, Any] | Any, owner: str) -> Any:
     if not isinstance(data, Mapping):
         raise ConfigError(f"{owner} must be a mapping of {cls.__name__} fields, got {type(data).__name__}")
     known = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - known)
-    if unknown:
-        raise ConfigError(f"unknown key(s) {unknown} in {owner}; allowed: {sorted(known)}")
+    check_keys(owner, data, known)
     return cls(**dict(data))

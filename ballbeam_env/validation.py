@@ -14,12 +14,12 @@ from __future__ import annotations
 
 import math
 import numbers
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from typing import Any
 
 import numpy as np
 
-__all__ = ["ConfigError", "check_bool", "check_int", "check_number", "check_vector", "key_name"]
+__all__ = ["ConfigError", "check_bool", "check_int", "check_keys", "check_number", "check_vector", "key_name"]
 
 
 class ConfigError(ValueError):
@@ -33,6 +33,21 @@ def key_name(owner: str, name: str) -> str:
 
 def _interval(lo: float, hi: float, lo_open: bool, hi_open: bool) -> str:
     return f"{'(' if lo_open else '['}{lo}, {hi}{')' if hi_open else ']'}"
+
+
+def check_keys(
+    where: str, data: Iterable[Any], allowed: Iterable[Any], error: type[Exception] = ConfigError
+) -> None:
+    """Raise ``error`` naming ``where``, the unknown keys of ``data`` and the allowed ones, if any.
+
+    Every reader of a mapping rejects unknown keys with this one message::
+
+        unknown key(s) ['Kk'] in plant; allowed: ['K', 'L', ...]
+    """
+    allowed = set(allowed)
+    unknown = sorted((k for k in data if k not in allowed), key=str)
+    if unknown:
+        raise error(f"unknown key(s) {unknown} in {where}; allowed: {sorted(allowed, key=str)}")
 
 
 def check_number(

@@ -21,6 +21,7 @@ from typing import Any, TextIO
 
 from ballbeam_env.params import ConfigError
 from ballbeam_env.provenance import code_version
+from ballbeam_env.validation import check_keys
 from ballbeam_eval import leaderboard as lb
 from ballbeam_eval.agent_specs import parse_agents
 from ballbeam_eval.runner import RunResult, RunTask, error_result, result_view, run_episode
@@ -133,9 +134,7 @@ def _check_rig_options(spec: str) -> None:
             raise ValueError("emulator. options are only for --rig emulator")
         if quanser is not None and kind != "quanser":
             raise ValueError("quanser. options are only for --rig quanser:CARD")
-        unknown = sorted(set(emulator or {}) - set(_EMULATOR_KEYS))
-        if unknown:
-            raise ValueError(f"unknown emulator option(s) {unknown}; allowed: {sorted(_EMULATOR_KEYS)}")
+        check_keys("emulator options", emulator or {}, _EMULATOR_KEYS, ValueError)
         if isinstance(baudrate, bool) or not isinstance(baudrate, int) or baudrate <= 0:
             raise ValueError(f"baudrate must be a positive integer, got {baudrate!r}")
         RigConfig.from_options(options)

@@ -56,7 +56,7 @@ from agents.learned import LearnedAgent, make_base_agent
 from agents.model_file import save_model
 from agents.run_record import NORM_FILE, RUN_FILE
 from ballbeam_env.params import ConfigError
-from ballbeam_env.validation import check_int, check_number
+from ballbeam_env.validation import check_int, check_keys, check_number
 from ballbeam_env.yaml_io import read_yaml
 from ballbeam_train.callbacks import _score_key, params_finite
 from ballbeam_train.config import ENV_ID, EvalSettings, TrainConfig, parse_config
@@ -123,9 +123,7 @@ class ImitationSettings:
         if not isinstance(data, Mapping):
             raise ConfigError(f"{_OWNER} must be a mapping, got {type(data).__name__}")
         names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - names)
-        if unknown:
-            raise ConfigError(f"unknown key(s) {unknown} in {_OWNER}; allowed: {sorted(names)}")
+        check_keys(_OWNER, data, names)
         kw: dict[str, Any] = {}
         for key, value in data.items():
             kw[key] = _check_setting(key, value)

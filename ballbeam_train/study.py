@@ -52,7 +52,7 @@ import yaml
 
 from ballbeam_configs import config_path
 from ballbeam_env.params import ConfigError
-from ballbeam_env.validation import check_bool, check_int, check_number
+from ballbeam_env.validation import check_bool, check_int, check_keys, check_number
 from ballbeam_env.yaml_io import read_yaml
 from ballbeam_train.config import ENV_ID, TrainConfig, load_config, parse_config
 
@@ -116,9 +116,7 @@ def _mapping(where: str, value: Any, allowed: set[str]) -> dict[str, Any]:
         return {}
     if not isinstance(value, Mapping):
         raise ConfigError(f"{where} must be a mapping, got {type(value).__name__} {value!r}")
-    unknown = sorted(str(k) for k in set(value) - allowed)
-    if unknown:
-        raise ConfigError(f"unknown key(s) {unknown} in {where}; allowed: {sorted(allowed)}")
+    check_keys(where, value, allowed)
     return dict(value)
 
 

@@ -127,7 +127,7 @@ def test_bad_rig_options_are_a_usage_error_before_any_run(tmp_path, capsys):
     for spec, message in (
         ("emulator,u_maxx=3", "u_maxx"),
         ("emulator,u_max=abc", "u_max"),
-        ("emulator,emulator.speed=2", "unknown emulator option"),
+        ("emulator,emulator.speed=2", "unknown key(s) ['speed'] in emulator options"),
         ("serial:/dev/null,emulator.latency=0.01", "only for --rig emulator"),
         ("serial:/dev/null,baudrate=-5", "baudrate"),
     ):

@@ -30,7 +30,7 @@ def test_bad_preset_files_are_clear_errors(preset_dir):
     (preset_dir / "badfield.yaml").write_text("agent: zero\nparams: {gain: 2}\n")
     with pytest.raises(ConfigError, match=r"twice.yaml.*duplicate key 'agent'"):
         agents.make("twice")
-    with pytest.raises(ConfigError, match=r"extra.yaml: unknown key\(s\) \['colour'\]"):
+    with pytest.raises(ConfigError, match=r"unknown key\(s\) \['colour'\] in .*extra.yaml"):
         agents.make("extra")
     with pytest.raises(ConfigError, match="nokind.yaml: a preset must be a mapping with an 'agent' key"):
         agents.make("nokind")

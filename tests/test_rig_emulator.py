@@ -225,7 +225,7 @@ def test_factory_rejects_bad_specs():
         make_backend("rig", cfg, rig="bogus")
     with pytest.raises(ValueError, match="only for rig='emulator'"):
         make_backend("rig", cfg, rig="serial:/dev/null", emulator={})
-    with pytest.raises(ValueError, match="unknown emulator option"):
+    with pytest.raises(ValueError, match=r"unknown key\(s\) \['lag'\] in emulator options"):
         make_backend("rig", cfg, rig="emulator", emulator={"lag": 1})
     with pytest.raises(ValueError, match="unknown backend"):
         make_backend("hardware", cfg)

@@ -7,8 +7,8 @@ import math
 import pytest
 
 from ballbeam_env.params import ConfigError as ParamsConfigError
-from ballbeam_env.params import PlantParams
-from ballbeam_env.validation import ConfigError, check_bool, check_int, check_number, check_vector
+from ballbeam_env.params import PlantParams, from_mapping
+from ballbeam_env.validation import ConfigError, check_bool, check_int, check_keys, check_number, check_vector
 
 
 def test_numbers_in_and_out_of_the_interval():
@@ -46,3 +46,18 @@ def test_the_parameter_dataclasses_use_it():
     assert ParamsConfigError is ConfigError
     with pytest.raises(ConfigError, match=r"^plant\.tau = -1\.0 is out of range; allowed \(0"):
         PlantParams(tau=-1.0)
+
+
+def test_unknown_keys_are_named_with_the_allowed_ones():
+    check_keys("plant", {"K": 1.0, "L": 0.4}, {"K", "L", "tau"})  # a subset passes
+    check_keys("plant", {}, set())
+    with pytest.raises(
+        ConfigError, match=r"^unknown key\(s\) \['Kk', 'mass'\] in plant; allowed: \['K', 'L'\]$"
+    ):
+        check_keys("plant", {"mass": 1, "K": 2, "Kk": 3}, ["L", "K"])
+    with pytest.raises(ValueError, match=r"unknown key\(s\) \[1, 'a'\] in opts") as err:  # any error class
+        check_keys("opts", {"a": 0, 1: 0}, {"b"}, ValueError)
+    assert type(err.value) is ValueError
+    # the dataclass sections' reader uses it
+    with pytest.raises(ParamsConfigError, match=r"unknown key\(s\) \['mass'\] in plant_params; allowed: \["):
+        from_mapping(PlantParams, {"mass": 1}, "plant_params")

@@ -11,6 +11,7 @@ from typing import Any
 
 from ballbeam_env.backends.base import Backend, BackendError
 from ballbeam_env.backends.sim import SimBackend
+from ballbeam_env.validation import check_keys
 
 __all__ = ["Backend", "BackendError", "SimBackend", "BACKENDS", "RIG_SPECS", "make_backend", "parse_rig_spec"]
 
@@ -171,9 +172,7 @@ _EMULATOR_KEYS = (
 
 
 def _emulator_args(cfg, opts: dict[str, Any]) -> list[str]:
-    unknown = sorted(set(opts) - set(_EMULATOR_KEYS))
-    if unknown:
-        raise ValueError(f"unknown emulator option(s) {unknown}; allowed: {sorted(_EMULATOR_KEYS)}")
+    check_keys("emulator options", opts, _EMULATOR_KEYS, ValueError)
     p = cfg.plant_params
     hw = cfg.hardware
     noise = (
