@@ -32,16 +32,19 @@ Opened read-only, an older database is read as it is.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
 import shutil
+import signal
 import socket
 import sqlite3
 import sys
 import tempfile
+import threading
 import time
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -263,6 +266,58 @@ def _probe_folder(folder: Path) -> None:
 def _is_sqlite(path: Path) -> bool:
     with open(path, "rb") as fh:
         return fh.read(16) == b"SQLite format 3\x00"
+
+
+class _SignalHold:
+    """Hold SIGINT and SIGTERM back while a run is written, then deliver them.
+
+    In the main thread (the only one Python delivers signals to) each signal's handler is replaced
+    by one that notes the signal; on leaving, the handlers are restored and every noted signal is
+    handed to its handler, so a Ctrl-C arrives as a ``KeyboardInterrupt`` after the write instead of
+    in the middle of a zip file. :meth:`released` lets signals through for a while (waiting for a
+    lock must stay interruptible). Signals whose handler Python did not install are not touched.
+    """
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self) -> None:
+        self._old: dict[int, Any] = {}
+        self._noted: list[int] = []
+
+    def __enter__(self) -> _SignalHold:
+        if threading.current_thread() is threading.main_thread():
+            for sig in self.SIGNALS:
+                old = signal.getsignal(sig)
+                if old is not None:
+                    self._old[sig] = signal.signal(sig, self._note)
+        return self
+
+    def _note(self, signum: int, frame: Any) -> None:
+        self._noted.append(signum)
+
+    def __exit__(self, *exc: object) -> None:
+        old, self._old = self._old, {}
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+        noted, self._noted = dict.fromkeys(self._noted), []
+        for sig in noted:  # once each, in the order they came
+            handler = old.get(sig)
+            if callable(handler):
+                handler(sig, None)
+            elif handler == signal.SIG_DFL:
+                os.kill(os.getpid(), sig)
+
+    @contextlib.contextmanager
+    def released(self) -> Iterator[None]:
+        """Signals through (the held ones delivered first) inside a hold; a no-op outside one."""
+        held = bool(self._old)
+        if held:
+            self.__exit__()
+        try:
+            yield
+        finally:
+            if held:
+                self.__enter__()
 
 
 def _reason(exc: BaseException) -> str:
@@ -553,9 +608,19 @@ class Store:
     def add_run(self, record: Mapping[str, Any], trajectory: Mapping[str, np.ndarray] | None = None) -> int:
         """Store one run: its trajectory (if any) then its row, in one transaction. Returns the row id.
 
+        SIGINT and SIGTERM are held back while it writes and delivered when it is done, so a signal
+        never leaves half a trajectory file or a stored file without its row (waiting for a lock,
+        the store still lets them through).
+
         ``record`` maps column names (all but ``id`` and ``trajectory``) to values; the JSON
         columns may be given as Python objects; ``host`` defaults to this machine's name.
         """
+        with _SignalHold() as hold:  # a Ctrl-C or SIGTERM now is delivered once the run is stored
+            return self._add_run(record, trajectory, hold)
+
+    def _add_run(
+        self, record: Mapping[str, Any], trajectory: Mapping[str, np.ndarray] | None, hold: _SignalHold
+    ) -> int:
         row = dict(record)
         row.pop("id", None)
         row.setdefault("host", socket.gethostname())
@@ -585,7 +650,7 @@ class Store:
                 found = conn.execute(text("SELECT id FROM runs WHERE uid = :uid"), {"uid": values["uid"]})
                 return int(found.scalar_one())
 
-        return self._write(write, f"the run (its trajectory is kept in {row.get('trajectory')})")
+        return self._write(write, f"the run (its trajectory is kept in {row.get('trajectory')})", hold)
 
     def _save_trajectory(self, uid: str, trajectory: Mapping[str, np.ndarray]) -> str:
         self.runs_dir.mkdir(parents=True, exist_ok=True)
@@ -616,7 +681,7 @@ class Store:
                 pass
         return removed
 
-    def _write(self, fn: Callable[[Connection], Any], what: str) -> Any:
+    def _write(self, fn: Callable[[Connection], Any], what: str, hold: _SignalHold | None = None) -> Any:
         """Run ``fn`` in its own transaction; while another process holds the lock (SQLite) or the
         server cannot be reached (PostgreSQL), wait and retry (saying so on stderr) for up to
         :data:`LOCK_GIVE_UP` seconds."""
@@ -642,7 +707,8 @@ class Store:
                         file=sys.stderr,
                     )
                     told = True
-                time.sleep(min(1.0, LOCK_TIMEOUT))
+                with hold.released() if hold else contextlib.nullcontext():  # Ctrl-C stops a lock wait
+                    time.sleep(min(1.0, LOCK_TIMEOUT))
             except sa_exc.SQLAlchemyError as exc:
                 raise StoreError(f"cannot write {what} to {self.label}: {_reason(exc)}") from None
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import signal
 import sqlite3
 import threading
 import time
@@ -134,6 +135,59 @@ def test_add_run_removes_its_npz_tmp_on_interrupt(tmp_path, monkeypatch):
     with pytest.raises(KeyboardInterrupt):
         store.add_run(record(), {"t": np.zeros(3)})
     assert not list((tmp_path / "lb_runs").glob("*.tmp")) and store.runs() == []
+    store.close()
+
+
+def test_a_signal_while_a_run_is_written_is_delivered_once_it_is_stored(tmp_path, monkeypatch):
+    """A real SIGINT in the middle of the trajectory's write (it once surfaced as zipfile's "Can't
+    close the ZIP file while there is an open writing handle" instead of the Ctrl-C): the file and
+    the row are written whole, then the KeyboardInterrupt arrives."""
+    import numpy as np
+
+    store = Store(tmp_path / "lb.sqlite")
+    real = np.savez_compressed
+
+    def signalled(fh, **arrays):
+        os.kill(os.getpid(), signal.SIGINT)  # arrives while the zip file is open
+        time.sleep(0.05)
+        real(fh, **arrays)
+
+    monkeypatch.setattr(store_mod.np, "savez_compressed", signalled)
+    old = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            store.add_run(record(), {"t": np.arange(3.0)})
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # restored
+    finally:
+        signal.signal(signal.SIGINT, old)
+    (row,) = store.runs()
+    assert row["uid"] == "u1" and not list(store.runs_dir.glob("*.tmp"))
+    with np.load(store.runs_dir / "u1.npz") as npz:
+        assert npz["t"].tolist() == [0.0, 1.0, 2.0]
+    store.close()
+
+
+def test_a_ctrl_c_while_a_run_waits_for_a_lock_stops_the_wait(tmp_path, monkeypatch):
+    db = tmp_path / "lb.sqlite"
+    Store(db).close()
+    monkeypatch.setattr(store_mod, "LOCK_TIMEOUT", 0.1)
+    monkeypatch.setattr(store_mod, "LOCK_GIVE_UP", 30.0)
+    store = Store(db)
+    holder = sqlite3.connect(db, isolation_level=None, check_same_thread=False)
+    holder.execute("BEGIN EXCLUSIVE")
+    threading.Timer(0.5, os.kill, (os.getpid(), signal.SIGINT)).start()
+    old = signal.signal(signal.SIGINT, signal.default_int_handler)
+    t0 = time.monotonic()
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            store.add_run(record())
+        assert time.monotonic() - t0 < 10.0  # not held until the 30 s give-up
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # restored
+    finally:
+        signal.signal(signal.SIGINT, old)
+        holder.execute("ROLLBACK")
+        holder.close()
+    assert store.runs() == []
     store.close()
 
 
