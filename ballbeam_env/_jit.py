@@ -14,7 +14,9 @@ Every compiled kernel (the simulation core, the safety filter's inner loops) is 
 A model function written once for NumPy (floats or arrays) is made callable from the kernels with
 :func:`jitable` (numba's ``register_jitable``): Python calls still run the plain function, and a
 compiled kernel that calls it compiles the same source. That is how the kernels share the model
-instead of copying it. numba's cache notices a change of the kernel's own file only, so a module
+instead of copying it. A helper that must branch (a sign, a maximum, a choice) is written for
+floats and arrays in Python and given its float body for kernels with :func:`scalar_overload`.
+numba's cache notices a change of the kernel's own file only, so a module
 with kernels calls :func:`refresh_caches` with the files they compile from.
 
 Setting the environment variable ``NUMBA_DISABLE_JIT=1`` (numba's own switch) runs every kernel as
@@ -29,9 +31,9 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 import numba
-from numba.extending import register_jitable
+from numba.extending import overload, register_jitable
 
-__all__ = ["JIT_OPTIONS", "jitable", "njit", "refresh_caches"]
+__all__ = ["JIT_OPTIONS", "jitable", "njit", "refresh_caches", "scalar_overload"]
 
 F = TypeVar("F", bound=Callable[..., Any])
 
@@ -49,9 +51,18 @@ def njit(func: F | None = None, **options: Any) -> Any:
     return numba.njit(**merged)(func)
 
 
-def jitable(func: F) -> F:
-    """Let compiled kernels call ``func`` (compiled from its source); Python calls are unchanged."""
-    register_jitable(func)
+def jitable(func: F | None = None, **options: Any) -> Any:
+    """Let compiled kernels call ``func`` (compiled from its source); Python calls are unchanged.
+
+    Usable bare (``@jitable``) or with numba's options (``@jitable(inline="always")``: the
+    function's code is inlined into every kernel calling it, for the small functions of the
+    per-env inner loops)."""
+    if func is None:
+        return lambda f: jitable(f, **options)
+    if options:
+        register_jitable(**options)(func)
+    else:
+        register_jitable(func)
     return func
 
 
@@ -81,3 +92,10 @@ def refresh_caches(kernels: Iterable[Any], sources: Iterable[str | Path]) -> Non
                 marker.write_text(stamp)
             except OSError:
                 pass  # a read-only cache folder: numba then compiles in memory
+
+
+def scalar_overload(func: Callable[..., Any], scalar: Callable[..., Any]) -> None:
+    """Compile ``scalar`` wherever a kernel calls ``func``: ``func`` is an elementwise helper that
+    Python calls with floats or arrays (it dispatches itself), ``scalar`` its float-only body
+    (the same formula) for compiled code."""
+    overload(func, jit_options={"fastmath": False}, strict=False)(lambda *args: scalar)

@@ -34,7 +34,7 @@ from collections import namedtuple
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ballbeam_env._jit import jitable
+from ballbeam_env._jit import jitable, scalar_overload
 from ballbeam_env.params import PlantParams
 
 __all__ = [
@@ -58,15 +58,56 @@ __all__ = [
     "ops_for",
     "deadzone",
     "PlantRecord",
+    "step_scalar",
 ]
 
 PLANTS = ("ideal", "friction")
 
 _FIVE_SEVENTHS = 5.0 / 7.0
 
-PlantRecord = namedtuple("PlantRecord", ["g", "r_g", "L", "K", "tau", "gain"])
+PlantRecord = namedtuple(
+    "PlantRecord", ["g", "r_g", "L", "K", "tau", "gain", "mu_s", "mu_r", "u_deadzone", "theta_offset"]
+)
 PlantRecord.__doc__ = """The fields of :class:`~ballbeam_env.params.PlantParams` the model functions read, as a
 record numba can type: compiled kernels call the model functions with one (same units)."""
+
+
+# Elementwise helpers for floats and arrays alike (the model's functions take either). Python
+# calls dispatch on the type; compiled kernels get the float body (``_jit.scalar_overload``).
+def _sign_float(v):
+    return 1.0 if v > 0 else (-1.0 if v < 0 else 0.0)
+
+
+def _maximum_float(a, b):
+    return a if a >= b else b
+
+
+def _where_float(cond, a, b):
+    return a if cond else b
+
+
+def _sign(v):
+    """``sign(v)`` (0 at 0) of a float or an array."""
+    return np.sign(v) if isinstance(v, np.ndarray) else _sign_float(v)
+
+
+def _maximum(a, b):
+    """``max(a, b)`` elementwise, floats or arrays."""
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        return np.maximum(a, b)
+    return _maximum_float(a, b)
+
+
+def _where(cond, a, b):
+    """``a`` where ``cond`` else ``b``, floats or arrays."""
+    if isinstance(cond, np.ndarray) or isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        return np.where(cond, a, b)
+    return _where_float(cond, a, b)
+
+
+scalar_overload(_sign, _sign_float)
+scalar_overload(_maximum, _maximum_float)
+scalar_overload(_where, _where_float)
 
 
 class _ScalarOps:
@@ -116,16 +157,20 @@ def ops_for(*values) -> type:
     return _ScalarOps
 
 
-def deadzone(u, width, ops: type = _ArrayOps):
+@jitable
+def deadzone(u, width, ops: type | None = None):
     """The voltage that moves the servo through a motor deadzone of half-width ``width`` (V).
 
     ``u_eff = sign(u) max(|u| - width, 0)``: no motion while ``|u| <= width`` (the motor and gear
-    friction the voltage must overcome), the excess beyond it. Elementwise (floats or arrays).
+    friction the voltage must overcome), the excess beyond it. Elementwise (floats or arrays;
+    ``ops`` an elementwise namespace for other number types, e.g. symbolic ones).
     """
-    return ops.sign(u) * ops.maximum(abs(u) - width, 0.0)
+    if ops is not None:
+        return ops.sign(u) * ops.maximum(abs(u) - width, 0.0)
+    return _sign(u) * _maximum(abs(u) - width, 0.0)
 
 
-@jitable
+@jitable(inline="always")
 def accel_terms(s, c2, dtheta, p: PlantParams):
     """Eq. (1)'s ball acceleration split as ``ddz = G - (L/2 - z) C`` at a servo state.
 
@@ -172,17 +217,25 @@ def ball_acceleration_friction(
     return friction_acceleration(a, n, direction, p, _ArrayOps)
 
 
-def friction_direction(dz, ops: type = _ArrayOps, v_stick: float = 1e-6):
+@jitable
+def friction_direction(dz, ops: type | None = None, v_stick: float = 1e-6):
     """The friction branch of a ball: 0 if stationary (``|dz| <= v_stick``), else ``sign(dz)``."""
-    return ops.where(abs(dz) <= v_stick, 0.0, ops.sign(dz))
+    if ops is not None:
+        return ops.where(abs(dz) <= v_stick, 0.0, ops.sign(dz))
+    return _where(abs(dz) <= v_stick, 0.0, _sign(dz))
 
 
-def friction_acceleration(a, n, direction, p: PlantParams, ops: type = _ArrayOps):
+@jitable
+def friction_acceleration(a, n, direction, p: PlantParams, ops: type | None = None):
     """Eqs. (17)-(18) from the frictionless acceleration ``a``, the normal-force factor
     ``n = |(5 g / 7)(r_g / L) cos(theta)|`` and the branch ``direction``; elementwise."""
-    stationary = ops.sign(a) * ops.maximum(0.0, abs(a) - p.mu_s * n)
+    if ops is not None:
+        stationary = ops.sign(a) * ops.maximum(0.0, abs(a) - p.mu_s * n)
+        rolling = a - direction * p.mu_r * n
+        return ops.where(direction == 0, stationary, rolling)
+    stationary = _sign(a) * _maximum(0.0, abs(a) - p.mu_s * n)
     rolling = a - direction * p.mu_r * n
-    return ops.where(direction == 0, stationary, rolling)
+    return _where(direction == 0, stationary, rolling)
 
 
 def continuous_dynamics(x: ArrayLike, u: ArrayLike, p: PlantParams, plant: str = "ideal") -> NDArray:
@@ -225,7 +278,7 @@ def jacobian(x: ArrayLike, p: PlantParams) -> tuple[NDArray, NDArray]:
     return A, B
 
 
-@jitable
+@jitable(inline="always")
 def jacobian_terms(z, s, c, dtheta, p: PlantParams):
     """The non-trivial entries ``alpha = dF_2/dz``, ``beta = dF_2/dtheta``, ``gamma = dF_2/ddtheta``
     of :func:`jacobian` from ``z``, ``s`` = sin(theta), ``c`` = cos(theta); elementwise."""
@@ -260,7 +313,7 @@ def euler_step(x: ArrayLike, u: ArrayLike, dt: float, p: PlantParams) -> NDArray
     return np.stack(np.broadcast_arrays(*out), axis=-1)
 
 
-@jitable
+@jitable(inline="always")
 def euler_step_components(z, dz, th, dth, u, dt: float, p: PlantParams, s, c):
     """:func:`euler_step` on components (floats or arrays), given ``s`` = sin(th), ``c`` = cos(th)."""
     G, C = accel_terms(s, c * c, dth, p)
@@ -364,77 +417,117 @@ def step_components(z, dz, th, dth, u, dt: float, p: PlantParams, plant: str = "
     :func:`step`, the simulated backend and the vector env all call it. ``p`` may carry arrays
     for ``K`` and ``tau`` (per-env randomised plants).
     """
-    ops = ops_for(z, u, p.tau)  # (the components of x are all floats or all arrays)
     friction = plant == "friction"
-    h = dt / substeps
-    hh = 0.5 * h
-    h6 = h / 6.0
     nodes, decay = _servo_nodes(dt, substeps, p.tau)
+    if ops_for(z, u, p.tau) is _ScalarOps:  # (the components of x are all floats or all arrays)
+        return step_scalar(z, dz, th, dth, u, dt, p, friction, substeps, nodes, decay)
+    h = dt / substeps
     width = p.u_deadzone
     if isinstance(width, np.ndarray) or width > 0.0:
-        u = deadzone(u, width, ops)
+        u = deadzone(u, width)
     w = p.K * u  # steady-state servo rate, rad/s
     offset = p.theta_offset  # the beam is level at theta = -offset
     d = dth - w
     dtau = d * p.tau
     half_L = 0.5 * p.L
-    # The exact servo trajectory at every RK4 node, and eq. (1)'s G and C terms there: node by
-    # node for one env, as one (nodes, batch) array for a batch (the same elementwise formulas).
-    if ops is _ArrayOps:
-        s_col = np.asarray(nodes)[:, None]
-        e_col = np.asarray(decay)[:, None] if np.ndim(decay[0]) == 0 else np.stack(decay)
-        th_n, dth_n = _servo_at(th, w, d, dtau, s_col, e_col)
-        sn = np.sin(th_n + offset) if offset else np.sin(th_n)
-        c2 = 1.0 - sn * sn
-        G, C = accel_terms(sn, c2, dth_n, p)
-        th_end, dth_end = th_n[-1], dth_n[-1]
-    else:
-        G, C, c2 = [], [], []
-        for s, e in zip(nodes, decay, strict=True):
-            th_end, dth_end = _servo_at(th, w, d, dtau, s, e)
-            sn = math.sin(th_end + offset)
-            c2_j = 1.0 - sn * sn
-            g_j, c_j = accel_terms(sn, c2_j, dth_end, p)
-            G.append(g_j)
-            C.append(c_j)
-            c2.append(c2_j)
-    if friction:
-        fs = _FIVE_SEVENTHS * p.g * (p.r_g / p.L)
-        Nf = [fs * ops.sqrt(c) for c in c2]  # |friction_scale(theta)| at the nodes
+    # The exact servo trajectory at every RK4 node, and eq. (1)'s G and C terms there, as one
+    # (nodes, batch) array (the formulas of _node_terms).
+    s_col = np.asarray(nodes)[:, None]
+    e_col = np.asarray(decay)[:, None] if np.ndim(decay[0]) == 0 else np.stack(decay)
+    th_n, dth_n = _servo_at(th, w, d, dtau, s_col, e_col)
+    sn = np.sin(th_n + offset) if offset else np.sin(th_n)
+    c2 = 1.0 - sn * sn
+    G, C = accel_terms(sn, c2, dth_n, p)
+    Nf = _FIVE_SEVENTHS * p.g * (p.r_g / p.L) * np.sqrt(c2) if friction else np.zeros(len(nodes))
     for i in range(substeps):
         j = 2 * i
-        G0, C0, G1, C1, G2, C2 = G[j], C[j], G[j + 1], C[j + 1], G[j + 2], C[j + 2]
-        if friction:
-            # The friction branch (stationary, rolling forward or back) is fixed over the substep.
-            direction = friction_direction(dz, ops)
-            N0, N1, N2 = Nf[j], Nf[j + 1], Nf[j + 2]
-        # RK4 stages; eq. (1) at the stage's ball position: ddz = G - (L/2 - z) C.
-        k1v = G0 - (half_L - z) * C0
-        if friction:
-            k1v = friction_acceleration(k1v, N0, direction, p, ops)
-        k2z = dz + hh * k1v
-        k2v = G1 - (half_L - (z + hh * dz)) * C1
-        if friction:
-            k2v = friction_acceleration(k2v, N1, direction, p, ops)
-        k3z = dz + hh * k2v
-        k3v = G1 - (half_L - (z + hh * k2z)) * C1
-        if friction:
-            k3v = friction_acceleration(k3v, N1, direction, p, ops)
-        k4z = dz + h * k3v
-        k4v = G2 - (half_L - (z + h * k3z)) * C2
-        if friction:
-            k4v = friction_acceleration(k4v, N2, direction, p, ops)
-        z = z + h6 * (dz + 2.0 * k2z + 2.0 * k3z + k4z)
-        dz_new = dz + h6 * (k1v + 2.0 * k2v + 2.0 * k3v + k4v)
-        if friction:
-            # A rolling ball whose velocity crossed zero has stopped; whether it starts again is
-            # decided by static friction in the next substep.
-            dz_new = ops.where((direction != 0) & (ops.sign(dz_new) != direction), 0.0, dz_new)
-        dz = dz_new
-    return z, dz, th_end, dth_end
+        z, dz = _rk4_substep(
+            z, dz, G[j], C[j], G[j + 1], C[j + 1], G[j + 2], C[j + 2], Nf[j], Nf[j + 1], Nf[j + 2],
+            h, half_L, p, friction,
+        )  # fmt: skip
+    return z, dz, th_n[-1], dth_n[-1]
 
 
-@jitable
+@jitable(inline="always")
+def step_scalar(z, dz, th, dth, u, dt, p, friction, substeps, nodes, decay):
+    """:func:`step_components` of one env on floats: the model's integrator itself, which the
+    compiled kernels (:func:`ballbeam_env.kernels.plant_batch`) run for every env.
+
+    ``p`` is a :class:`~ballbeam_env.params.PlantParams` or a :class:`PlantRecord`; ``friction``
+    selects eqs. (17)-(18); ``nodes`` and ``decay`` are the RK4 node times and the servo's decay
+    ``exp(-s / tau)`` there (:func:`_servo_nodes`, NumPy's ``exp``). Returns ``(z, dz, theta,
+    dtheta)`` after ``dt``.
+    """
+    h = dt / substeps
+    width = p.u_deadzone
+    if width > 0.0:
+        u = deadzone(u, width)
+    w = p.K * u  # steady-state servo rate, rad/s
+    offset = p.theta_offset  # the beam is level at theta = -offset
+    d = dth - w
+    dtau = d * p.tau
+    half_L = 0.5 * p.L
+    fs = _FIVE_SEVENTHS * p.g * (p.r_g / p.L)
+    G0, C0, c2, th_e, dth_e = _node_terms(th, w, d, dtau, nodes[0], decay[0], offset, p)
+    N0 = fs * math.sqrt(c2) if friction else 0.0
+    for i in range(substeps):
+        j = 2 * i
+        G1, C1, c2, th_e, dth_e = _node_terms(th, w, d, dtau, nodes[j + 1], decay[j + 1], offset, p)
+        N1 = fs * math.sqrt(c2) if friction else 0.0
+        G2, C2, c2, th_e, dth_e = _node_terms(th, w, d, dtau, nodes[j + 2], decay[j + 2], offset, p)
+        N2 = fs * math.sqrt(c2) if friction else 0.0
+        z, dz = _rk4_substep(z, dz, G0, C0, G1, C1, G2, C2, N0, N1, N2, h, half_L, p, friction)
+        G0, C0, N0 = G2, C2, N2
+    return z, dz, th_e, dth_e
+
+
+@jitable(inline="always")
+def _node_terms(th, w, d, dtau, s, e, offset, p):
+    """The exact servo at an RK4 node (time ``s``, decay ``e``), eq. (1)'s ``G``, ``C`` there
+    and ``cos^2`` of the angle the ball feels (floats)."""
+    th_j, dth_j = _servo_at(th, w, d, dtau, s, e)
+    sn = math.sin(th_j + offset)
+    c2 = 1.0 - sn * sn
+    G, C = accel_terms(sn, c2, dth_j, p)
+    return G, C, c2, th_j, dth_j
+
+
+@jitable(inline="always")
+def _rk4_substep(z, dz, G0, C0, G1, C1, G2, C2, N0, N1, N2, h, half_L, p, friction):
+    """One RK4 step of length ``h`` for the ball, given eq. (1)'s ``G``, ``C`` (and the normal
+    force factors ``N`` for friction) at the step's start, middle and end; floats or arrays.
+
+    With friction the branch (stationary, rolling forward or back) is fixed over the step, and a
+    rolling ball whose velocity crossed zero has stopped (static friction decides in the next
+    step whether it starts again).
+    """
+    hh = 0.5 * h
+    h6 = h / 6.0
+    direction = friction_direction(dz) if friction else 0.0
+    # RK4 stages; eq. (1) at the stage's ball position: ddz = G - (L/2 - z) C.
+    k1v = G0 - (half_L - z) * C0
+    if friction:
+        k1v = friction_acceleration(k1v, N0, direction, p)
+    k2z = dz + hh * k1v
+    k2v = G1 - (half_L - (z + hh * dz)) * C1
+    if friction:
+        k2v = friction_acceleration(k2v, N1, direction, p)
+    k3z = dz + hh * k2v
+    k3v = G1 - (half_L - (z + hh * k2z)) * C1
+    if friction:
+        k3v = friction_acceleration(k3v, N1, direction, p)
+    k4z = dz + h * k3v
+    k4v = G2 - (half_L - (z + h * k3z)) * C2
+    if friction:
+        k4v = friction_acceleration(k4v, N2, direction, p)
+    z_new = z + h6 * (dz + 2.0 * k2z + 2.0 * k3z + k4z)
+    dz_new = dz + h6 * (k1v + 2.0 * k2v + 2.0 * k3v + k4v)
+    if friction:
+        dz_new = _where((direction != 0) & (_sign(dz_new) != direction), 0.0, dz_new)
+    return z_new, dz_new
+
+
+@jitable(inline="always")
 def _servo_at(th, w, d, dtau, s, e):
     """The exact servo angle and rate a time ``s`` into the interval (``e = exp(-s / tau)``,
     ``w = K u``, ``d = dtheta0 - w``, ``dtau = d tau``); elementwise, as :func:`servo_response`."""

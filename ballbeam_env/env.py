@@ -236,7 +236,7 @@ class BallBeamEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
         flags = self._flags
         reward, safe = float(self._reward[0]), bool(flags[0, 0])
         terminated, truncated = bool(flags[1, 0]), bool(flags[2, 0])
-        x_hat = self._XH[:, 0].copy()
+        x_hat = self._XH[0].copy()
         info = self._info(x_hat, y, z_ref, x, safe)
         if terminated:
             info["stop_reason"] = self.score.stop_reason(self._scored(y, x)[0])
@@ -250,7 +250,7 @@ class BallBeamEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
     def episode_cost(self, completed: bool = True) -> dict[str, float]:
         """The score of the episode so far: tracking, energy, safety and total (inf if not completed)."""
         sums = self._sums
-        return self.score.episode_cost(float(sums[0, 0]), float(sums[1, 0]), bool(self._unsafe[0]), completed)
+        return self.score.episode_cost(float(sums[0, 0]), float(sums[0, 1]), bool(self._unsafe[0]), completed)
 
     def render(self):
         if self.render_mode is None:
@@ -281,31 +281,31 @@ class BallBeamEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
         reads and writes (the EKF's own component columns with the fast EKF)."""
         cfg, ekf = self.config, self.ekf
         self._fast_ekf = ekf.impl == "fast"
-        self._XH = ekf.xc if self._fast_ekf else np.zeros((4, 1))
-        self._PH = ekf.Pc if self._fast_ekf else np.zeros((10, 1))
+        self._XH = ekf.xc if self._fast_ekf else np.zeros((1, 4))
+        self._PH = ekf.Pc if self._fast_ekf else np.zeros((1, 10))
         self._E = ekf.constants if self._fast_ekf else ekf_constants(cfg.plant_params, cfg.ekf)
         self._e_sig = ekf.e_sig if self._fast_ekf else np.zeros(1)
-        self._X1, self._Y1 = np.zeros((4, 1)), np.zeros((2, 1))
+        self._X1, self._Y1 = np.zeros((1, 4)), np.zeros((1, 2))
         self._u1, self._k1 = np.zeros(1), np.zeros(1, dtype=np.int64)
         self._ref3 = np.zeros((3, 1))
         self._zr1, self._dzr1, self._ddzr1 = self._ref3
         self._preview1 = np.zeros((1, self.obs_spec.preview_points))
         self._obs1 = self._obs.reshape(1, -1)
-        self._scored1 = (self._X1[0], self._X1[2]) if self.backend.provides_state else self._Y1
+        self._scored1 = (self._X1[:, 0], self._X1[:, 2]) if self.backend.provides_state else self._Y1.T
         self._score_row, self._obs_layout = score_row(self.score), observation_layout(self.obs_spec)
-        self._e0, self._sums, self._unsafe = np.zeros(1), np.zeros((2, 1)), np.zeros(1, dtype=bool)
+        self._e0, self._sums, self._unsafe = np.zeros(1), np.zeros((1, 2)), np.zeros(1, dtype=bool)
         self._reward, self._flags = np.zeros(1), np.zeros((3, 1), dtype=bool)
 
     def _observe(self, u: float, y: NDArray, x: NDArray | None, k: int) -> float:
         """EKF (the fast one inside the kernel), observation and score of sample ``k``, as a batch
         of one through :func:`~ballbeam_env.kernels.observe_batch`; returns ``z_ref``."""
         if self._fast_ekf:
-            sigmoid_terms(self._XH[0], self.config.ekf, self._e_sig)
+            sigmoid_terms(self._XH[:, 0], self.config.ekf, self._e_sig)
         else:
-            self._XH[:, 0] = self.ekf.step(u, y)
-        self._Y1[:, 0] = y
+            self._XH[0] = self.ekf.step(u, y)
+        self._Y1[0] = y
         if x is not None:
-            self._X1[:, 0] = x
+            self._X1[0] = x
         self._u1[0] = u
         self._k1[0] = k
         if self._grid is not None:

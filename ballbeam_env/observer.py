@@ -14,8 +14,8 @@ the previous estimate.
 :func:`ekf_predict_components` and :func:`ekf_update_components` are the equations, written once
 on the components of ``x`` and ``P`` so that they run on Python floats and on arrays alike;
 :func:`ekf_predict` and :func:`ekf_update` wrap them for arrays of shape (..., 4) and (..., 4, 4).
-:func:`ekf_step_column` and :func:`ekf_batch` are the same functions compiled (numba, from this
-source), the EKF of the envs (:class:`EKF`, one column; the vector env, ``N``).
+:func:`ekf_step_row` and :func:`ekf_batch` are the same functions compiled (numba, from this
+source), the EKF of the envs (:class:`EKF`, one row; the vector env, ``N``).
 ``EKF(impl="filterpy")`` runs the same model functions through filterpy's
 ``ExtendedKalmanFilter``, the reference the compiled path is tested against.
 """
@@ -47,7 +47,7 @@ __all__ = [
     "ekf_step_components",
     "ekf_constants",
     "sigmoid_terms",
-    "ekf_step_column",
+    "ekf_step_row",
     "ekf_batch",
     "split_covariance",
     "join_covariance",
@@ -104,7 +104,7 @@ def ekf_predict_components(x, P, u, dt: float, plant: PlantParams, tuning: EKFPa
     return ekf_predict_terms(x, P, u, dt, plant, tuning.Q, ops.sin(th), ops.cos(th))
 
 
-@jitable
+@jitable(inline="always")
 def ekf_predict_terms(x, P, u, dt: float, plant, Q, s, c):
     """:func:`ekf_predict_components` given ``s`` = sin(theta), ``c`` = cos(theta) and the
     process noise variances ``Q``; elementwise arithmetic only (also compiled into the kernels)."""
@@ -217,6 +217,7 @@ def ekf_update_components(x_p, P_p, y_z, y_theta, R_z, R_theta, R_zt=None):
     return x, P
 
 
+@jitable(inline="always")
 def ekf_start_components(y_z, y_theta, P0: float):
     """The filter's start in component form: ``x = (y_z, 0, y_theta, 0)`` (the first measurement,
     zero rates) and ``P = P0 I`` (order :data:`P_UPPER`). Floats for one env, arrays for a batch
@@ -234,7 +235,7 @@ def ekf_step_components(x, P, u, y_z, y_theta, dt: float, plant: PlantParams, tu
 
 
 def ekf_constants(plant: PlantParams, tuning: EKFParams) -> NDArray:
-    """The constants of the compiled EKF (:func:`ekf_step_column`) as one array: the model's
+    """The constants of the compiled EKF (:func:`ekf_step_row`) as one array: the model's
     ``g, r_g, L, K, tau, gain`` (a :class:`~ballbeam_env.dynamics.PlantRecord`), ``Q0..Q3``,
     ``R_z, R_theta``, eq. (16)'s ``r_base, r_extra`` and 1 for ``R_model="sigmoid"`` (else 0)."""
     p = plant
@@ -254,36 +255,37 @@ def sigmoid_terms(z_prev: NDArray, tuning: EKFParams, out: NDArray) -> NDArray:
     return out
 
 
-@njit
-def ekf_step_column(XH, PH, i, u, y_z, y_theta, E, e_sig, dt):
-    """:func:`ekf_step_components` compiled, for column ``i`` of the estimates ``XH`` (4, N) and
-    covariances ``PH`` (10, N) (in place): the variances at the previous estimate (eq. 16 from
-    ``e_sig`` = :func:`sigmoid_terms`), the prediction with ``u`` and the update with
+@njit(inline="always")
+def ekf_step_row(xh, ph, u, y_z, y_theta, E, e_sig, dt):
+    """:func:`ekf_step_components` compiled, for one filter's estimate ``xh`` (4,) and covariance
+    ``ph`` (10,) (in place, e.g. an env's row of a batch): the variances at the previous estimate
+    (eq. 16 from ``e_sig`` = :func:`sigmoid_terms`), the prediction with ``u`` and the update with
     ``(y_z, y_theta)``, through the same :func:`ekf_predict_terms` and
     :func:`ekf_update_components`. ``E``: :func:`ekf_constants`."""
-    x = (XH[0, i], XH[1, i], XH[2, i], XH[3, i])
-    P = (PH[0, i], PH[1, i], PH[2, i], PH[3, i], PH[4, i], PH[5, i], PH[6, i], PH[7, i], PH[8, i], PH[9, i])
+    x = (xh[0], xh[1], xh[2], xh[3])
+    P = (ph[0], ph[1], ph[2], ph[3], ph[4], ph[5], ph[6], ph[7], ph[8], ph[9])
     R_z = E[12] + E[13] / (1.0 + e_sig) if E[14] != 0.0 else E[10]
-    plant = dynamics.PlantRecord(E[0], E[1], E[2], E[3], E[4], E[5])
+    plant = dynamics.PlantRecord(E[0], E[1], E[2], E[3], E[4], E[5], 0.0, 0.0, 0.0, 0.0)
     s = math.sin(x[2])
     c = math.cos(x[2])
     x_p, P_p = ekf_predict_terms(x, P, u, dt, plant, (E[6], E[7], E[8], E[9]), s, c)
     x, P = ekf_update_components(x_p, P_p, y_z, y_theta, R_z, E[11])
     for j in range(4):
-        XH[j, i] = x[j]
+        xh[j] = x[j]
     for j in range(10):
-        PH[j, i] = P[j]
+        ph[j] = P[j]
 
 
 @njit
 def ekf_batch(XH, PH, u, Y, E, e_sig, dt):
-    """:func:`ekf_step_column` for every column: inputs ``u`` (N,), measurements ``Y`` (2, N)."""
-    for i in range(XH.shape[1]):
-        ekf_step_column(XH, PH, i, u[i], Y[0, i], Y[1, i], E, e_sig[i], dt)
+    """:func:`ekf_step_row` for every row: estimates ``XH`` (N, 4), covariances ``PH`` (N, 10),
+    inputs ``u`` (N,), measurements ``Y`` (N, 2)."""
+    for i in range(XH.shape[0]):
+        ekf_step_row(XH[i], PH[i], u[i], Y[i, 0], Y[i, 1], E, e_sig[i], dt)
 
 
 # numba's cache notices a change of this file only; the model's dynamics are compiled in too.
-refresh_caches((ekf_step_column, ekf_batch), (__file__, dynamics.__file__))
+refresh_caches((ekf_step_row, ekf_batch), (__file__, dynamics.__file__))
 
 
 def split_covariance(P: ArrayLike) -> tuple:
@@ -360,7 +362,7 @@ class EKF:
     dt : float
         Control period, s.
     impl : {"fast", "filterpy"}
-        ``"fast"`` (default) runs the compiled :func:`ekf_batch` on one column (the
+        ``"fast"`` (default) runs the compiled :func:`ekf_batch` on one row (the
         :func:`ekf_predict_terms` / :func:`ekf_update_components` the NumPy path runs, compiled),
         as the vector env does on ``N``. ``"filterpy"`` runs
         the same model functions through filterpy's ``ExtendedKalmanFilter``: the reference
@@ -379,29 +381,29 @@ class EKF:
             self._kf = _EulerEKF(plant, dt)
             self._kf.Q = np.diag(tuning.Q)
         else:
-            # The estimate and covariance in component form, one column (the compiled batch EKF
+            # The estimate and covariance in component form, one row (the compiled batch EKF
             # of one filter); the env passes them to its step kernel, updated in place.
-            self.xc = np.zeros((4, 1))
-            self.Pc = np.zeros((10, 1))
-            self.Pc[list(_DIAGONAL), 0] = tuning.P0
+            self.xc = np.zeros((1, 4))
+            self.Pc = np.zeros((1, 10))
+            self.Pc[0, list(_DIAGONAL)] = tuning.P0
             self.constants = ekf_constants(plant, tuning)
             self.e_sig = np.zeros(1)
             self._u = np.zeros(1)
-            self._y = np.zeros((2, 1))
+            self._y = np.zeros((1, 2))
 
     @property
     def x(self) -> NDArray:
         """The current estimate, shape (4,)."""
         if self.impl == "filterpy":
             return self._kf.x[:, 0].copy()
-        return self.xc[:, 0].copy()
+        return self.xc[0].copy()
 
     @property
     def P(self) -> NDArray:
         """The current covariance, shape (4, 4)."""
         if self.impl == "filterpy":
             return self._kf.P.copy()
-        return join_covariance(self.Pc[:, 0])
+        return join_covariance(self.Pc[0])
 
     def reset(self, y0: ArrayLike) -> NDArray:
         """Start from the first measurement ``y0 = [z, theta]``; return the estimate."""
@@ -411,8 +413,8 @@ class EKF:
             self._kf.P = P
         else:
             xs, Ps = ekf_start_components(float(x[0]), float(x[2]), float(self.tuning.P0))
-            self.xc[:, 0] = xs
-            self.Pc[:, 0] = Ps
+            self.xc[0] = xs
+            self.Pc[0] = Ps
         return self.x
 
     def step(self, u_prev: float, y: ArrayLike) -> NDArray:
@@ -426,7 +428,7 @@ class EKF:
             kf.update(np.asarray(y, dtype=float)[:, None], _hjac, _hx, R=R)
             return self.x
         self._u[0] = u_prev
-        self._y[:, 0] = y
-        sigmoid_terms(self.xc[0], self.tuning, self.e_sig)
+        self._y[0] = y
+        sigmoid_terms(self.xc[:, 0], self.tuning, self.e_sig)
         ekf_batch(self.xc, self.Pc, self._u, self._y, self.constants, self.e_sig, self.dt)
-        return self.xc[:, 0].copy()
+        return self.xc[0].copy()

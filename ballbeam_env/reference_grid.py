@@ -102,35 +102,88 @@ def _segment_grid(
 
 
 @njit
-def _fill_segments(zp, dz, ddz, rows, bounds, coefs, offsets, j0, width, n_deriv, col, dt):
+def _fill_segments(zp, dd, rows, bounds, coefs, j0, width, n_deriv, col, dt):
     """:func:`_segment_grid` and :meth:`ReferenceGrid._store_z` compiled: row ``rows[a]`` of the
     tables from column ``col``, samples ``j0[a] ..`` (``width`` of ``z``, ``n_deriv`` of ``dz`` and
-    ``ddz``), its segments ``offsets[a] .. offsets[a + 1]`` of the flat ``bounds``, ``coefs``. Each
-    sample takes the segment active there, as the repeat of :func:`_segment_grid` does, and the
-    same formula (:func:`~ballbeam_env.references.segment_values`)."""
+    ``ddz`` into ``dd[r, c, 0]`` and ``dd[r, c, 1]``), from its segment table: the first samples
+    ``bounds[r, :]`` of its segments (``_BIG`` after the last) and their coefficients
+    ``coefs[r, :, :]``. Each sample takes the segment active there, as the repeat of
+    :func:`_segment_grid` does, and the same formula
+    (:func:`~ballbeam_env.references.segment_values`)."""
     stride, planes = zp.shape[1], zp.shape[2]
     for a in range(rows.shape[0]):
         r = rows[a]
-        seg, last = offsets[a], offsets[a + 1] - 1
+        seg = 0
         for j in range(width):
             sample = j0[a] + j
-            while seg < last and bounds[seg + 1] <= sample:
+            while bounds[r, seg + 1] <= sample:
                 seg += 1
+            cf = coefs[r, seg]
             t = sample * dt
-            phase = coefs[0, seg] * (t - coefs[5, seg])
+            phase = cf[0] * (t - cf[5])
             s = math.sin(phase)
             sign = 1.0 if s > 0.0 else (-1.0 if s < 0.0 else 0.0)
             c = col + j
             m = c // stride
             if m < planes:
-                zp[r, c % stride, m] = coefs[1, seg] * s + coefs[2, seg] * sign + coefs[6, seg]
+                zp[r, c % stride, m] = cf[1] * s + cf[2] * sign + cf[6]
             if j < n_deriv:
-                dz[r, c] = coefs[3, seg] * math.cos(phase)
-                ddz[r, c] = coefs[4, seg] * s
+                dd[r, c, 0] = cf[3] * math.cos(phase)
+                dd[r, c, 1] = cf[4] * s
+
+
+@njit
+def _grid_bound(start, dt):
+    """The first sample ``j`` with ``j dt >= start`` (:func:`_grid_tables`' settled ``ceil``)."""
+    b = np.ceil(start / dt)
+    if not (math.isfinite(b) and b < 2.0**62):
+        return _BIG
+    j = np.int64(b)
+    if (j - 1) * dt >= start:
+        j -= 1
+    if j * dt < start:
+        j += 1
+    return j
+
+
+@njit
+def _random_tables(rows, u, counts, limits, dt, bounds, coefs):
+    """The segment tables of the course's random references (the arrays of
+    :func:`~ballbeam_env.references.random_segments_batch` and :func:`_grid_tables`, compiled):
+    row ``rows[a]`` from the draws ``u[a]`` (per segment: kind, amplitude, period) of its
+    ``counts[a]`` segments; ``limits`` = (sine amplitude max, square amplitude max, period min,
+    period max)."""
+    sine_max, square_max, period_min, period_max = limits[0], limits[1], limits[2], limits[3]
+    two_pi = 2.0 * np.pi
+    for a in range(rows.shape[0]):
+        r = rows[a]
+        t = 0.0
+        m = counts[a]
+        for s in range(m + 1):
+            cf = coefs[r, s]
+            if s < m:
+                period = period_min + (period_max - period_min) * u[a, s, 2]
+                sine = u[a, s, 0] < 0.5
+                amp = 0.0 + ((sine_max if sine else square_max) - 0.0) * u[a, s, 1]
+                start = t
+                t = t + period
+            else:  # after the end: a zero segment (constant, period 1)
+                period, sine, amp, start = 1.0, False, 0.0, t
+            w = two_pi / period
+            cf[0] = w
+            cf[1] = amp if sine else 0.0
+            cf[2] = amp if (s < m and not sine) else 0.0
+            cf[3] = amp * w if sine else 0.0
+            cf[4] = -amp * w * w if sine else 0.0
+            cf[5] = start if s < m else 0.0
+            cf[6] = 0.0
+            bounds[r, s] = _grid_bound(start, dt)
+        bounds[r, 0] = -_BIG
+        bounds[r, m + 1] = _BIG
 
 
 # numba's cache notices a change of this file only; the formula is also that of references.py.
-refresh_caches((_fill_segments,), (__file__, references.__file__))
+refresh_caches((_fill_segments, _grid_bound, _random_tables), (__file__, references.__file__))
 
 
 class ReferenceGrid:
@@ -171,13 +224,18 @@ class ReferenceGrid:
         # that the sample now and the preview points, stride samples apart, are contiguous.
         self._planes = -(-(window + self.span) // stride) + 1
         self.zp = np.zeros((n, stride, self._planes))
-        self.dz = np.zeros((n, window))
-        self.ddz = np.zeros((n, window))
+        # dz_ref and ddz_ref side by side (one cache line per sample and row): dd[r, c] = (dz, ddz).
+        self.dd = np.zeros((n, window, 2))
+        self.dz, self.ddz = self.dd[:, :, 0], self.dd[:, :, 1]
         self.j0 = np.zeros(n, dtype=np.int64)  # sample at column 0 of each row
         self.limit = np.zeros(n, dtype=np.int64)  # columns of the current window evaluated
         self.column = 0  # aligned: the column of the last lookup of all rows
         self.refs: list[Reference | None] = [None] * n
-        self._tables: list[tuple[NDArray, NDArray] | None] = [None] * n  # per SegmentReference row
+        # Each row's segment table (a SegmentReference's; none for a callable): the first sample
+        # of each segment (then _BIG) and the segment's coefficients, grown as needed.
+        self.tabled = np.zeros(n, dtype=bool)
+        self.bounds = np.zeros((n, 0), dtype=np.int64)
+        self.coefs = np.zeros((n, 0, 7))
         self._rows = np.arange(n)
         # view[r, c] = z[r, c : c + span + 1 : stride]: the sample now and the preview points.
         # view[r, j % stride, j // stride] = z_ref at samples j, j + stride, ..., j + span.
@@ -194,10 +252,41 @@ class ReferenceGrid:
         tables = _grid_tables([ref for _, ref in seg], self.dt) if seg else []
         for r, ref in zip(rows, refs, strict=True):
             self.refs[r] = ref
-            self._tables[r] = None
-        for (r, _), table in zip(seg, tables, strict=True):
-            self._tables[r] = table
-        rows = np.asarray(rows, dtype=np.intp)
+            self.tabled[r] = False
+        if tables:
+            self._reserve(max(len(b) for b, _ in tables) + 1)
+        for (r, _), (b, coefs) in zip(seg, tables, strict=True):
+            self.bounds[r, : len(b)] = b
+            self.bounds[r, len(b)] = _BIG
+            self.coefs[r, : len(b)] = coefs.T
+            self.tabled[r] = True
+        self._place(np.asarray(rows, dtype=np.intp), start, first)
+
+    def assign_random(self, rows: NDArray, u: NDArray, counts: NDArray, limits: NDArray) -> None:
+        """:meth:`assign` of the course's random references drawn as ``u`` and ``counts``
+        (:func:`~ballbeam_env.references.random_segment_draws`), their tables built by a compiled
+        kernel (no :class:`SegmentReference` objects; ``refs`` of these rows becomes None);
+        ``limits``: sine and square amplitude maxima, period minimum and maximum."""
+        self._reserve(int(counts.max()) + 2 if len(counts) else 0)
+        _random_tables(rows, u, counts, limits, self.dt, self.bounds, self.coefs)
+        for r in rows.tolist():
+            self.refs[r] = None
+        self.tabled[rows] = True
+        self._place(rows, 0, None)
+
+    def _reserve(self, size: int) -> None:
+        """Room for segment tables of ``size`` entries (the sentinel included)."""
+        cap = self.bounds.shape[1]
+        if size > cap:
+            cap = max(size, 2 * cap)
+            bounds = np.zeros((self.n, cap), dtype=np.int64)
+            coefs = np.zeros((self.n, cap, 7))
+            bounds[:, : self.bounds.shape[1]] = self.bounds
+            coefs[:, : self.coefs.shape[1]] = self.coefs
+            self.bounds, self.coefs = bounds, coefs
+
+    def _place(self, rows: NDArray, start: int, first: int | None) -> None:
+        """Evaluate the windows of rows just assigned (see :meth:`assign`)."""
         if not self.aligned:
             self._fill(rows, np.full(len(rows), start, dtype=np.int64), first)
             return
@@ -217,19 +306,15 @@ class ReferenceGrid:
     def _fill(self, rows: NDArray, j0: NDArray, first: int | None = None, col: int = 0) -> None:
         """Evaluate ``rows`` from sample ``j0`` (per row) into table columns ``col`` onwards:
         ``first`` samples (default the window) and the preview span after them."""
-        refs = [self.refs[r] for r in rows]
         n = self.window - col if first is None else min(first, self.window - col)
         width = n + self.span
-        tables = [self._tables[r] for r in rows]
-        if all(table is not None for table in tables):
-            bounds, coefs = zip(*tables, strict=True)
-            offsets = np.zeros(len(tables) + 1, dtype=np.int64)
-            np.cumsum([len(b) for b in bounds], out=offsets[1:])
+        if self.tabled[rows].all():
             _fill_segments(
-                self.zp, self.dz, self.ddz, np.asarray(rows, dtype=np.int64), np.concatenate(bounds),
-                np.concatenate(coefs, axis=1), offsets, np.asarray(j0, dtype=np.int64), width, n, col, self.dt,
+                self.zp, self.dd, np.asarray(rows, dtype=np.int64), self.bounds, self.coefs,
+                np.asarray(j0, dtype=np.int64), width, n, col, self.dt,
             )  # fmt: skip
         else:
+            refs = [self.refs[r] for r in rows]
             t = (j0[:, None] + np.arange(width)) * self.dt
             z, dz, ddz = evaluate_references(refs, t)
             self._store_z(rows, z, col)

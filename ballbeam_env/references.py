@@ -52,6 +52,9 @@ __all__ = [
     "make_reference",
     "make_references",
     "random_segments_batch",
+    "random_segment_draws",
+    "random_limits",
+    "random_spec_limits",
     "validate_reference_spec",
 ]
 
@@ -344,30 +347,12 @@ def random_segments_batch(
 ) -> list[SegmentReference]:
     """:func:`random_segments` for several generators at once (a vector env's resets): reference
     ``i`` is drawn from ``rngs[i]`` exactly as ``random_segments(rngs[i], ...)`` would draw it."""
-    sine_amplitude_max = _num(sine_amplitude_max, "reference.sine_amplitude_max", 0.0, Z_LIMIT)
-    square_amplitude_max = _num(square_amplitude_max, "reference.square_amplitude_max", 0.0, Z_LIMIT)
-    period_min = _num(period_min, "reference.period_min", 1e-2, 1e6)
-    period_max = _num(period_max, "reference.period_max", period_min, 1e6)
-    if not duration > 0.0:
-        raise ConfigError("random.segments must be a non-empty list of segments")
-    # The draws are, per segment: U[0, 1) for the kind, then the amplitude and the period, each
-    # ``low + (high - low) U[0, 1)`` (what Generator.uniform computes). They are taken as one
-    # block from a copy of each generator's state; the generator then advances by exactly the
-    # draws used, so the stream is that of the segment-by-segment loop and the arrays are those
-    # from_segments would build from its segments.
-    saved = [rng.bit_generator.state for rng in rngs]
-    n = 3 * (int(duration / period_min) + 2)
-    while True:
-        u = np.stack([rng.random(n) for rng in rngs]).reshape(len(rngs), -1, 3)
-        periods = period_min + (period_max - period_min) * u[:, :, 2]
-        ends = np.cumsum(periods, axis=1)  # sequential sums, as t += period
-        covered = ends >= duration
-        if covered[:, -1].all():
-            break
-        for rng, state in zip(rngs, saved, strict=True):
-            rng.bit_generator.state = state
-        n *= 2
-    counts = (np.argmax(covered, axis=1) + 1).tolist()
+    sine_amplitude_max, square_amplitude_max, period_min, period_max = random_limits(
+        sine_amplitude_max, square_amplitude_max, period_min, period_max
+    )
+    u, counts = random_segment_draws(rngs, duration, period_min, period_max)
+    periods = period_min + (period_max - period_min) * u[:, :, 2]
+    ends = np.cumsum(periods, axis=1)  # sequential sums, as t += period
     is_sine = u[:, :, 0] < 0.5
     amps = 0.0 + (np.where(is_sine, sine_amplitude_max, square_amplitude_max) - 0.0) * u[:, :, 1]
     kinds = np.where(is_sine, KIND_SINE, KIND_SQUARE)
@@ -377,14 +362,60 @@ def random_segments_batch(
     for block in (starts, kinds, amps, periods, zeros):
         block.setflags(write=False)
     out = []
-    for r, (rng, state, m) in enumerate(zip(rngs, saved, counts, strict=True)):
-        rng.bit_generator.state = state
-        rng.random(3 * m)  # consume exactly the draws used
+    for r, m in enumerate(counts):
         st = starts[r, :m]
         # Local phase: each segment's time origin is its start. (The arrays are row views of
         # this batch's blocks, read-only.)
         out.append(SegmentReference(st, kinds[r, :m], amps[r, :m], periods[r, :m], st, zeros[:m], end[r]))
     return out
+
+
+def random_limits(
+    sine_amplitude_max: Any = 0.15,
+    square_amplitude_max: Any = 0.10,
+    period_min: Any = 6.0,
+    period_max: Any = 10.0,
+) -> tuple[float, float, float, float]:
+    """The parameters of the course's random generator, checked (:class:`ConfigError` naming the
+    one out of range) and as floats."""
+    sine_amplitude_max = _num(sine_amplitude_max, "reference.sine_amplitude_max", 0.0, Z_LIMIT)
+    square_amplitude_max = _num(square_amplitude_max, "reference.square_amplitude_max", 0.0, Z_LIMIT)
+    period_min = _num(period_min, "reference.period_min", 1e-2, 1e6)
+    period_max = _num(period_max, "reference.period_max", period_min, 1e6)
+    return sine_amplitude_max, square_amplitude_max, period_min, period_max
+
+
+def random_segment_draws(
+    rngs: Sequence[np.random.Generator], duration: float, period_min: float, period_max: float
+) -> tuple[NDArray, NDArray]:
+    """The uniform draws of the course's random references, one per generator, without building
+    them: ``u`` of shape ``(len(rngs), S, 3)`` (per segment: the kind, the amplitude and the
+    period draw; rows padded past their segments) and ``counts`` (segments per reference).
+
+    Per segment the generator gives U[0, 1) for the kind, then the amplitude and the period, each
+    ``low + (high - low) U[0, 1)`` (what Generator.uniform computes); segments are drawn until the
+    periods cover ``duration``. The draws are taken as one block from a copy of each generator's
+    state; the generator then advances by exactly the draws used, so its stream is that of the
+    segment-by-segment loop.
+    """
+    if not duration > 0.0:
+        raise ConfigError("random.segments must be a non-empty list of segments")
+    saved = [rng.bit_generator.state for rng in rngs]
+    n = 3 * (int(duration / period_min) + 2)
+    while True:
+        u = np.stack([rng.random(n) for rng in rngs]).reshape(len(rngs), -1, 3)
+        periods = period_min + (period_max - period_min) * u[:, :, 2]
+        covered = np.cumsum(periods, axis=1) >= duration  # sequential sums, as t += period
+        if covered[:, -1].all():
+            break
+        for rng, state in zip(rngs, saved, strict=True):
+            rng.bit_generator.state = state
+        n *= 2
+    counts = np.argmax(covered, axis=1) + 1
+    for rng, state, m in zip(rngs, saved, counts.tolist(), strict=True):
+        rng.bit_generator.state = state
+        rng.random(3 * m)  # consume exactly the draws used
+    return u, counts
 
 
 def make_references(
@@ -400,6 +431,19 @@ def make_references(
         _check_named_params(name, named)
         return list(random_segments_batch(rngs, duration, **named))
     return [make_reference(spec, rng, duration, params) for rng in rngs]
+
+
+def random_spec_limits(spec: Any, params: Mapping[str, Any] | None = None) -> tuple[float, ...] | None:
+    """The checked parameters (:func:`random_limits`) of a ``"random"`` reference ``spec`` as
+    :func:`make_references` reads them; None for any other reference."""
+    named = dict(params or {})
+    if isinstance(spec, Mapping) and "segments" not in spec and spec.get("kind") == "random":
+        named = {**{k: v for k, v in spec.items() if k != "kind"}, **named}
+        spec = "random"
+    if not (isinstance(spec, str) and spec == "random"):
+        return None
+    _check_named_params(spec, named)
+    return random_limits(**named)
 
 
 def _check_named_params(spec: str, params: Mapping[str, Any]) -> None:

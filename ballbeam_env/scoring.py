@@ -21,10 +21,10 @@ import math
 import numpy as np
 from numpy.typing import ArrayLike
 
-from ballbeam_env.dynamics import ops_for
+from ballbeam_env._jit import jitable, scalar_overload
 from ballbeam_env.params import LimitParams, ScoreParams
 
-__all__ = ["episode_cost", "StepScore", "COST_KEYS"]
+__all__ = ["episode_cost", "StepScore", "COST_KEYS", "score_sample"]
 
 COST_KEYS = ("tracking", "energy", "safety", "total")
 
@@ -97,6 +97,15 @@ class StepScore:
         self.weights = weights
         self.limits = limits
         self.penalty = termination_penalty
+        w, lim = weights, limits
+        self.row = np.array(
+            [n_steps, self.wt, self.we, w.safety, w.z_unsafe, w.theta_unsafe, w.safety_after]
+            + [lim.z_stop, lim.theta_stop, termination_penalty],
+            dtype=float,
+        )
+        """The constants of :func:`score_sample`: ``n_steps``, the tracking and energy weights per
+        sample, the safety weight, ``z_unsafe``, ``theta_unsafe``, ``safety_after``, ``z_stop``,
+        ``theta_stop``, the termination penalty."""
 
     def safe(self, z, th):
         """The sample is inside |z| < z_unsafe and |theta| < theta_unsafe."""
@@ -112,27 +121,12 @@ class StepScore:
     def step(self, k, t, z, th, z_ref, u, e0, tracking_sum, energy_sum, unsafe):
         """Score sample ``k`` (time ``t``): ball ``z``, servo ``th``, reference ``z_ref`` and the
         input ``u`` applied over the interval that ended there; ``e0`` is sample 0's squared
-        tracking error (charged at k = 1).
+        tracking error (charged at k = 1). Floats or arrays (:func:`score_sample`, which the
+        compiled kernels run on floats).
 
         Returns ``(reward, safe, terminated, truncated, tracking_sum, energy_sum, unsafe)``.
         """
-        not_ = ops_for(z, k, u).logical_not
-        # (A bool times a float is the float or 0.0, for Python floats and arrays alike.)
-        e = z - z_ref
-        e2 = e * e + e0 * (k == 1)
-        u2 = u * u
-        u2 = u2 + u2 * (k == self.n_steps)  # the sample k = N holds the last input
-        cost = self.wt * e2 + self.we * u2
-        w = self.weights
-        az, ath = abs(z), abs(th)
-        safe = (az < w.z_unsafe) & (ath < w.theta_unsafe)  # (self.safe, sharing |z| and |theta|)
-        charge = not_(safe) & (t > w.safety_after) & not_(unsafe)
-        cost = cost + w.safety * charge
-        lim = self.limits
-        terminated = not_((az <= lim.z_stop) & (ath <= lim.theta_stop))
-        truncated = not_(terminated) & (k >= self.n_steps)
-        reward = -cost - self.penalty * terminated
-        return reward, safe, terminated, truncated, tracking_sum + e2, energy_sum + u2, unsafe | charge
+        return score_sample(k, t, z, th, z_ref, u, e0, tracking_sum, energy_sum, unsafe, self.row)
 
     def episode_cost(self, tracking_sum, energy_sum, unsafe, completed) -> dict:
         """``tracking``, ``energy``, ``safety`` and ``total`` (inf where not ``completed``) from the
@@ -150,3 +144,39 @@ class StepScore:
     def stop_reason(self, z) -> str:
         """Why a run whose ball is at ``z`` stopped early."""
         return "ball off the beam" if abs(z) > self.limits.z_stop else "servo past its range"
+
+
+def _not_bool(a):
+    return not a
+
+
+def _not(a):
+    """Logical not of a bool or a bool array."""
+    return np.logical_not(a) if isinstance(a, np.ndarray) else not a
+
+
+scalar_overload(_not, _not_bool)
+
+
+@jitable(inline="always")
+def score_sample(k, t, z, th, z_ref, u, e0, tracking_sum, energy_sum, unsafe, S):
+    """:meth:`StepScore.step` with its constants ``S`` (:attr:`StepScore.row`): floats or arrays
+    in Python, floats in the compiled kernels (the one writing of the score's tests).
+
+    Returns ``(reward, safe, terminated, truncated, tracking_sum, energy_sum, unsafe)``.
+    """
+    n_steps = S[0]
+    # (A bool times a float is the float or 0.0, for Python floats and arrays alike.)
+    e = z - z_ref
+    e2 = e * e + e0 * (k == 1)
+    u2 = u * u
+    u2 = u2 + u2 * (k == n_steps)  # the sample k = N holds the last input
+    cost = S[1] * e2 + S[2] * u2
+    az, ath = abs(z), abs(th)
+    safe = (az < S[4]) & (ath < S[5])  # (StepScore.safe, sharing |z| and |theta|)
+    charge = _not(safe) & (t > S[6]) & _not(unsafe)
+    cost = cost + S[3] * charge
+    terminated = _not((az <= S[7]) & (ath <= S[8]))
+    truncated = _not(terminated) & (k >= n_steps)
+    reward = -cost - S[9] * terminated
+    return reward, safe, terminated, truncated, tracking_sum + e2, energy_sum + u2, unsafe | charge

@@ -30,20 +30,30 @@ from gymnasium.vector.utils import batch_space
 from numpy.typing import NDArray
 
 from ballbeam_env import dynamics
+from ballbeam_env import kernels as kn
 from ballbeam_env.config import EnvConfig, check_start_states
 from ballbeam_env.core import fill_observation, reference_plan, reference_rows, reset_options, voltages
 from ballbeam_env.kernels import (
     PLANT_ROWS,
+    ended_costs,
     observation_layout,
-    observe_batch,
     plant_batch,
     plant_rows,
     score_row,
+    vector_start,
+    vector_step,
+    vector_write,
 )
 from ballbeam_env.observer import ekf_constants, ekf_start_components, ekf_step_components, sigmoid_terms
 from ballbeam_env.params import ConfigError
 from ballbeam_env.reference_grid import ReferenceGrid
-from ballbeam_env.references import make_reference, make_references, reference_is_random
+from ballbeam_env.references import (
+    make_reference,
+    make_references,
+    random_segment_draws,
+    random_spec_limits,
+    reference_is_random,
+)
 from ballbeam_env.sensors import RANDOMIZED_FIELDS, delay_line, delay_push, measure_rows, randomize_rows
 from ballbeam_env.start_states import StartStateSampler, start_state_rng
 
@@ -167,10 +177,7 @@ class BallBeamVectorEnv(VectorEnv):
         self._nominal = cfg.plant_params
         self._plant: Any = cfg.plant_params
         self._init_kernels()
-        hw = cfg.hardware
-        self._quantum = 2.0 * math.pi / hw.encoder_counts if hw.encoder_counts else 0.0
-        self._noisy = bool(hw.z_std or hw.z_std_servo_end or hw.theta_std)
-        self._delay = delay_line(hw.input_delay_steps, n)
+        self._delay = delay_line(cfg.hardware.input_delay_steps, n)
         self._delay_head = 0
         self._rngs: list[np.random.Generator] | None = None
         self._start_rngs: list[np.random.Generator] | None = None
@@ -211,9 +218,18 @@ class BallBeamVectorEnv(VectorEnv):
                 if seeds[i] is not None:
                     self._rngs[i] = seeding.np_random(seeds[i])[0]
                     self._start_rngs[i] = start_state_rng(seeds[i])
-        self._reset_rows(rows, None if x0 is None else x0[rows])
+        x0 = None if x0 is None else x0[rows]
+        if not self.compiled:
+            self._reset_rows(rows, x0)
+            self._done[rows] = False
+            return self._observation(), self._info()
+        obs, block = np.empty((n, self._obs_size)), np.empty((kn.INFO_ROWS, self._info_cols))
+        self._safe = self._safe.copy()  # (the last step's info holds the old one)
+        self._start_rows(rows, x0, obs, block, self._safe)
+        vector_write(self._B, self._k, *self._kernel_args, obs, block)
         self._done[rows] = False
-        return self._observation(), self._info()
+        self._n_done = int(self._done.sum())
+        return obs, self._info_block(block, self._safe.copy())
 
     def _seeds(self, seed: Any) -> list[int | None]:
         """Each env's seed: ``seed + i`` (also seeding ``np_random``), a list's entries, or None."""
@@ -233,14 +249,128 @@ class BallBeamVectorEnv(VectorEnv):
         if self._k is None:
             raise RuntimeError("call reset() before step()")
         u = voltages(actions, self.num_envs, self._u_max)
+        if self.compiled:
+            return self._step_compiled(u)
+        return self._step_numpy(u)
+
+    def _step_compiled(self, u: NDArray) -> tuple:
+        """One control interval of every env through :func:`~ballbeam_env.kernels.vector_step`
+        (plant, EKF, reference, observation, info and score in one call), then the autoresets
+        (:func:`~ballbeam_env.kernels.vector_start`)."""
+        n = self.num_envs
+        ua = u
+        if self._delay.shape[0]:  # the voltage applied is the one commanded input_delay_steps ago
+            ua, self._delay_head = delay_push(self._delay, self._delay_head, u)
+        resetting = self._done
+        if self._aligned:  # every env reads the next column; at the window's end, the next window
+            grid = self._grid
+            c = grid.column + 1
+            if c >= grid.limit[0]:
+                grid._fill(grid._rows, grid.j0 + c, grid.window)
+                c = 0
+            grid.column = c
+        if self._sigmoid:
+            sigmoid_terms(self._XH[:, 0], self.config.ekf, self._e_sig)
+        if self._noisy:  # the plant, then each env's own noise draws
+            cfg = self.config
+            plant_batch(
+                self._X, ua, self._table, self._nodes, self._decay, self.dt, cfg.substeps,
+                self._friction, self._Y, self._quantum,
+            )  # fmt: skip
+            self._measure_noisy(resetting if self._n_done and self._next_step else None)
+        if self._grid is None:
+            self._given_references(self._k + 1, self._rows)
+        obs, reward = np.empty((n, self._obs_size)), np.empty(n)
+        flags, block, done = (
+            np.empty((4, n), dtype=bool),
+            np.empty((kn.INFO_ROWS, self._info_cols)),
+            np.empty(n, dtype=bool),
+        )
+        n_done, n_term, n_ended = vector_step(
+            self._B,
+            self._k,
+            self._unsafe,
+            resetting,
+            done,
+            u,
+            ua,
+            *self._kernel_args,
+            obs,
+            reward,
+            flags,
+            block,
+        )
+        self._safe = safe = flags[0]
+        info = self._info_block(block, safe)
+        terminated, truncated = flags[1], flags[2]
+        if n_ended:
+            costs = np.empty((4, n))
+            ended_costs(
+                self._B, self._unsafe, flags, self.score.wt, self.score.we, self.score.weights.safety, costs
+            )
+            info["episode_cost"] = dict(zip(("tracking", "energy", "safety", "total"), costs, strict=True))
+            info["_episode_cost"] = flags[3]
+        if n_term:
+            self._add_stop_reasons(info, terminated)
+        if self._next_step:
+            if self._n_done:
+                self._start_rows(np.flatnonzero(resetting), None, obs, block, safe)
+            self._n_done = n_done
+        elif n_done:
+            rows = np.flatnonzero(done)
+            final_obs = np.empty(n, dtype=object)
+            for i in rows.tolist():
+                final_obs[i] = obs[i].copy()
+            final_info = {
+                key: (value.copy() if isinstance(value, np.ndarray) else value) for key, value in info.items()
+            }
+            self._start_rows(rows, None, obs, block, safe)
+            for key in ("episode_cost", "stop_reason"):
+                info.pop(key, None)
+                info.pop("_" + key, None)
+            info["final_obs"], info["_final_obs"] = final_obs, done.copy()
+            info["final_info"], info["_final_info"] = final_info, done.copy()
+            done[:] = False
+        self._done = done
+        return obs, reward, terminated, truncated, info
+
+    def _info_block(self, block: NDArray, safe: NDArray) -> dict[str, Any]:
+        """The info dict as views of a fresh info block (rows :data:`~ballbeam_env.kernels.INFO_ROWS`)."""
+        n, every = self.num_envs, self._all_true
+        info: dict[str, Any] = {
+            "time": block[0, :n],
+            "_time": every,
+            "reference": block[1, :n],
+            "_reference": every,
+            "voltage": block[2, :n],
+            "_voltage": every,
+            "estimate": block[3:7, :n].T,
+            "_estimate": every,
+            "measurement": block[7:9, :n].T,
+            "_measurement": every,
+            "state": block[9:13, :n].T,
+            "_state": every,
+            "safe": safe,
+            "_safe": every,
+        }
+        return info
+
+    def _add_stop_reasons(self, info: dict[str, Any], terminated: NDArray) -> None:
+        reason = np.full(self.num_envs, None, dtype=object)
+        for i in np.flatnonzero(terminated).tolist():
+            reason[i] = self.score.stop_reason(self._X[i, 0])
+        info["stop_reason"] = reason
+        info["_stop_reason"] = terminated.copy()
+
+    def _step_numpy(self, u: NDArray) -> tuple:
+        """One control interval through the NumPy reference functions (``compiled=False``)."""
         resetting = self._done.copy() if self.autoreset_mode == AutoresetMode.NEXT_STEP else None
 
         # One control interval for every env: plant, measurement, EKF, reference, score.
         u_applied = u
         if self._delay.shape[0]:  # the voltage applied is the one commanded input_delay_steps ago
             u_applied, self._delay_head = delay_push(self._delay, self._delay_head, u)
-        interval = self._interval_compiled if self.compiled else self._interval_numpy
-        obs, reward, terminated, truncated_env = interval(u, u_applied, resetting)
+        obs, reward, terminated, truncated_env = self._interval_numpy(u, u_applied, resetting)
         truncated = truncated_env
         if self.max_episode_steps is not None:
             truncated = truncated | (~terminated & (self._k >= self.max_episode_steps))
@@ -281,36 +411,6 @@ class BallBeamVectorEnv(VectorEnv):
         self._done = done
         return obs, reward, terminated, truncated, info
 
-    def _interval_compiled(self, u: NDArray, u_applied: NDArray, resetting: NDArray | None) -> tuple:
-        """One interval through the compiled kernels (:mod:`ballbeam_env.kernels`): the plant and
-        its exact or quantised measurement, then the EKF, observation and score, in place."""
-        cfg = self.config
-        plant_batch(
-            self._X, u_applied, self._table, self._nodes, self._decay, self.dt, cfg.substeps,
-            self._friction, self._Y, self._quantum,
-        )  # fmt: skip
-        if self._noisy:
-            self._measure_noisy(resetting)
-        sigmoid_terms(self._XH[0], cfg.ekf, self._e_sig)
-        k = self._k
-        k += 1
-        # (An env that ended at the last step takes one more, discarded, step before its reset.)
-        self._ref = zr, dzr, ddzr, preview = self._lookup(
-            k if self._per_env_ref else np.minimum(k, self.n_steps), None
-        )
-        self._u = u
-        n = self.num_envs
-        obs = np.empty((n, self._obs_size))
-        reward = np.empty(n)
-        flags = np.empty((3, n), dtype=bool)
-        observe_batch(
-            self._XH, self._PH, self._X, self._Y, u, k, self.dt, self._E, self._e_sig, True,
-            zr, dzr, ddzr, preview, self._obs_layout, obs, self._X[0], self._X[2], self._score_row,
-            self._e0, self._T, self._unsafe, reward, flags,
-        )  # fmt: skip
-        self._safe = flags[0]
-        return obs, reward, flags[1], flags[2]
-
     def _interval_numpy(self, u: NDArray, u_applied: NDArray, resetting: NDArray | None) -> tuple:
         """One interval through the NumPy reference functions on arrays of shape ``(N,)`` (the
         readable reference of the compiled kernels: ``compiled=False``)."""
@@ -328,28 +428,32 @@ class BallBeamVectorEnv(VectorEnv):
         )
         for comp, v in zip(self._xh + self._Ph, xh + Ph, strict=True):
             comp[...] = v
-        self._k = k = self._k + 1
+        self._k += 1
+        k = self._k
         t = k * self.dt
-        self._u = u
+        self._u[...] = u
         self._ref = self._lookup(k if self._per_env_ref else np.minimum(k, self.n_steps), None)
+        self._B[:, kn.B_ZR] = self._ref[0]
         z, th = self._x[0], self._x[2]
-        reward, self._safe, terminated, truncated_env, tsum, esum, self._unsafe = self.score.step(
+        reward, self._safe, terminated, truncated_env, tsum, esum, unsafe = self.score.step(
             k, t, z, th, self._ref[0], u, self._e0, self._tsum, self._esum, self._unsafe
         )
         self._tsum[...] = tsum
         self._esum[...] = esum
+        self._unsafe[...] = unsafe
         return self._observation(), reward, terminated, truncated_env
 
     def _measure_noisy(self, resetting: NDArray | None) -> None:
         """The noisy measurements into ``Y``, each env drawing from its own generator; an env
         about to be reset draws no sensor noise in its discarded step (its ``Y`` is the state)."""
+        Y = self._Y
         if resetting is not None and resetting.any():
             live = np.flatnonzero(~resetting)
-            self._Y[0], self._Y[1] = self._x[0], self._x[2]
+            Y[:, 0], Y[:, 1] = self._x[0], self._x[2]
             y_live = self._measure(live)
-            self._Y[0, live], self._Y[1, live] = y_live
+            Y[live, 0], Y[live, 1] = y_live
         else:
-            self._Y[0], self._Y[1] = self._measure(self._rows)
+            Y[:, 0], Y[:, 1] = self._measure(self._rows)
 
     def render(self) -> tuple[NDArray, ...] | None:
         """One ``rgb_array`` frame per env."""
@@ -361,10 +465,9 @@ class BallBeamVectorEnv(VectorEnv):
             from ballbeam_env.render import Renderer
 
             self._renderer = Renderer(self.config.plant_params, self.render_mode, self.metadata["render_fps"])
-        states = self._X.T
+        states, z_ref = self._X, self._B[:, kn.B_ZR]
         return tuple(
-            self._renderer.draw(states[i], float(self._ref[0][i]), float(self._u[i]))
-            for i in range(self.num_envs)
+            self._renderer.draw(states[i], float(z_ref[i]), float(self._u[i])) for i in range(self.num_envs)
         )
 
     def close_extras(self, **kwargs: Any) -> None:
@@ -382,44 +485,71 @@ class BallBeamVectorEnv(VectorEnv):
 
     # ------------------------------------------------------------------ internals
     def _allocate(self) -> None:
+        """The per-env arrays besides the state block (which :meth:`_init_kernels` made)."""
         n = self.num_envs
-        zeros = np.zeros
-        # Component blocks (rows: the components, columns: the envs) for the kernels, and their
-        # rows as the tuples of components the NumPy functions take (views, shared).
-        self._X, self._Y, self._XH, self._PH = zeros((4, n)), zeros((2, n)), zeros((4, n)), zeros((10, n))
-        self._x, self._y, self._xh, self._Ph = (
-            tuple(self._X),
-            tuple(self._Y),
-            tuple(self._XH),
-            tuple(self._PH),
-        )
-        self._k = zeros(n, dtype=np.int64)
-        self._u = zeros(n)
-        self._T, self._e0 = zeros((2, n)), zeros(n)
-        self._tsum, self._esum = self._T
-        self._unsafe = zeros(n, dtype=bool)
-        self._safe = zeros(n, dtype=bool)
-        self._done = zeros(n, dtype=bool)
-        self._ref = (zeros(n), zeros(n), zeros(n), zeros((n, self.obs_spec.preview_points)))
+        self._k = np.zeros(n, dtype=np.int64)
+        self._unsafe = np.zeros(n, dtype=bool)
+        self._safe = np.zeros(n, dtype=bool)
+        self._done = np.zeros(n, dtype=bool)
+        self._n_done = 0
+        self._ref = (np.zeros(n), np.zeros(n), np.zeros(n), np.zeros((n, self.obs_spec.preview_points)))
+        grid = self._grid
+        given = grid is None
+        dummy_grid = (np.zeros((1, 1, 1)), np.zeros((1, 1, 2)), np.zeros(1, dtype=np.int64))
+        zp, dd, j0 = dummy_grid if given else (grid.zp, grid.dd, grid.j0)
+        self._R = np.zeros((n if given else 1, 3 + self.obs_spec.preview_points))
+        self._kernel_args = (self._C, self._L, zp, dd, j0, self._grid_rows, self._R)
 
     def _init_kernels(self) -> None:
-        """The arrays the kernels read besides the state: the plant table (one column per env;
-        randomised rows are shared with ``self._plant``), the RK4 nodes and the servo's decay,
-        the EKF's and the score's constants and the observation layout."""
+        """The state block the kernels work on (one row per env: columns ``kernels.B_*``; the
+        NumPy path reads its columns as the component arrays ``_x``, ``_y``, ``_xh``, ``_Ph``),
+        with the plant table (randomised columns shared with ``self._plant``) and the servo's decay
+        at the RK4 nodes, and the kernels' constants."""
         cfg, n = self.config, self.num_envs
-        self._table = plant_rows(cfg.plant_params, n)
         nodes, decay = dynamics._servo_nodes(cfg.dt, cfg.substeps, cfg.plant_params.tau)
         self._nodes = np.array(nodes)
-        self._decay = np.repeat(np.array(decay)[:, None], n, axis=1)
+        self._B = B = np.zeros((n, kn.B_DEC + len(nodes)))
+        self._X, self._Y = B[:, kn.B_X : kn.B_Y], B[:, kn.B_Y : kn.B_XH]
+        self._XH, self._PH = B[:, kn.B_XH : kn.B_PH], B[:, kn.B_PH : kn.B_P]
+        self._x, self._y, self._xh, self._Ph = (
+            tuple(self._X.T),
+            tuple(self._Y.T),
+            tuple(self._XH.T),
+            tuple(self._PH.T),
+        )
+        self._table = B[:, kn.B_P : kn.B_E0]
+        self._table[:] = plant_rows(cfg.plant_params, n)
+        self._decay = B[:, kn.B_DEC :]
+        self._decay[:] = np.array(decay)
+        self._e0, self._tsum, self._esum = B[:, kn.B_E0], B[:, kn.B_TS], B[:, kn.B_ES]
+        self._u, self._e_sig = B[:, kn.B_U], B[:, kn.B_SIG]
         if cfg.randomize.active:  # per-env K, tau, mu_s, mu_r in a PlantParams-like record
             fields = dataclasses.asdict(cfg.plant_params)
-            rows = {f: self._table[PLANT_ROWS.index(f)] for f in RANDOMIZED_FIELDS}
-            self._plant = types.SimpleNamespace(**{**fields, **rows})
+            cols = {f: self._table[:, PLANT_ROWS.index(f)] for f in RANDOMIZED_FIELDS}
+            self._plant = types.SimpleNamespace(**{**fields, **cols})
         self._friction = cfg.plant == "friction"
         self._E = ekf_constants(cfg.plant_params, cfg.ekf)
-        self._e_sig = np.zeros(n)
+        self._sigmoid = cfg.ekf.R_model == "sigmoid"
         self._score_row, self._obs_layout = score_row(self.score), observation_layout(self.obs_spec)
         self._obs_size = self.obs_spec.size
+        # The info block's rows are padded so that they are not a multiple of 4 KiB apart.
+        self._info_cols = n + 8 if n >= 64 else n
+        hw = cfg.hardware
+        self._quantum = 2.0 * math.pi / hw.encoder_counts if hw.encoder_counts else 0.0
+        self._noisy = bool(hw.z_std or hw.z_std_servo_end or hw.theta_std)
+        self._next_step = self.autoreset_mode == AutoresetMode.NEXT_STEP
+        self._C = np.concatenate(([cfg.dt, self._quantum, cfg.ekf.P0], self._score_row, self._E, self._nodes))
+        L = np.zeros(15, dtype=np.int64)
+        L[: kn.L_SUB] = self._obs_layout
+        L[kn.L_SUB], L[kn.L_FRICTION] = cfg.substeps, self._friction
+        L[kn.L_PLANT], L[kn.L_EKF] = not self._noisy, 1
+        L[kn.L_GIVEN] = self._grid is None
+        L[kn.L_KCAP] = 2**62 if self._per_env_ref else self.n_steps
+        L[kn.L_MAXSTEPS] = -1 if self.max_episode_steps is None else self.max_episode_steps
+        L[kn.L_NEXT] = self._next_step
+        L[kn.L_POINTS] = self.obs_spec.preview_points
+        L[kn.L_STRIDE] = 1 if self._grid is None else self._grid.stride
+        self._L = L
 
     def _init_references(self) -> None:
         """The envs' references: a random one per env, drawn at each reset, or one shared by all;
@@ -440,6 +570,10 @@ class BallBeamVectorEnv(VectorEnv):
             self._grid = ReferenceGrid(
                 rows, cfg.dt, stride, spec.preview_points, window, aligned=self._per_env_ref
             )
+        self._aligned = self._grid is not None and self._per_env_ref
+        # The random references' limits, when the compiled resets build their tables from the
+        # draws (on the grid; off it, reference objects are evaluated every step).
+        self._limits = random_spec_limits(cfg.reference, cfg.reference_params) if self._random_ref else None
         if not self._random_ref:
             ref = make_reference(cfg.reference, np.random.default_rng(0), self._horizon, cfg.reference_params)
             self._refs = [ref] * n
@@ -456,13 +590,47 @@ class BallBeamVectorEnv(VectorEnv):
             return np.array([draw(self._start_rngs[i]) for i in rows], dtype=float).reshape(len(rows), 4)
         return np.broadcast_to(np.asarray(self.config.x0, dtype=float), (len(rows), 4))
 
-    def _reset_rows(self, rows: NDArray, x0: NDArray | None) -> None:
-        """Start new episodes in ``rows`` from ``x0`` (shape ``(len(rows), 4)``, None: see
-        :meth:`_start`), drawing from each env's generator in the single env's order: the
-        reference, the plant randomisation, then the first measurement's noise."""
+    def _start_rows(
+        self, rows: NDArray, x0: NDArray | None, obs: NDArray, block: NDArray, safe: NDArray
+    ) -> None:
+        """The compiled :meth:`_reset_rows`: new episodes in ``rows`` (their observations and info
+        columns into ``obs`` and ``block``, the score's first ``safe`` flags into ``safe``).
+
+        The random draws stay in NumPy, from each env's generator in the single env's order (the
+        reference, the plant randomisation, the first measurement's noise); everything after them
+        is compiled: the random references' segment tables and windows
+        (:meth:`~ballbeam_env.reference_grid.ReferenceGrid.assign_random`), and the state, EKF,
+        counters and score starts (:func:`~ballbeam_env.kernels.vector_start`)."""
         cfg = self.config
-        rows = np.asarray(rows, dtype=np.intp)
-        x0 = self._start(rows, x0)
+        rows = np.asarray(rows, dtype=np.int64)
+        x0 = np.ascontiguousarray(self._start(rows, x0), dtype=float)
+        rngs = self._rngs
+        if self._limits is not None and self._grid is not None:
+            u, counts = random_segment_draws(
+                [rngs[i] for i in rows.tolist()], self._horizon, *self._limits[2:]
+            )
+            self._grid.assign_random(rows, u, counts, np.array(self._limits))
+        elif self._random_ref or self._per_env_ref:
+            self._assign_references(rows)
+        if cfg.randomize.active:
+            randomize_rows(self._plant, self._nominal, cfg.randomize, rngs, rows)
+            _, decay = dynamics._servo_nodes(self.dt, cfg.substeps, self._plant.tau[rows])
+            self._decay[rows] = np.stack(decay, axis=1)
+        if self._delay.shape[0]:
+            self._delay[:, rows] = 0.0
+        if self._noisy:
+            y = measure_rows(x0[:, 0], x0[:, 2], cfg.hardware, [rngs[i] for i in rows.tolist()])
+            self._Y[rows, 0], self._Y[rows, 1] = y
+        if self._grid is None:
+            self._given_references(np.zeros(len(rows), dtype=np.int64), rows)
+        vector_start(
+            rows, x0, self._noisy, self._B, self._k, self._unsafe, safe, *self._kernel_args, obs, block
+        )
+
+    def _assign_references(self, rows: NDArray) -> None:
+        """New reference objects for ``rows`` (random ones drawn from their generators) and, on
+        the grid with one row per env, their windows."""
+        cfg = self.config
         if self._random_ref:
             refs = make_references(
                 cfg.reference, [self._rngs[i] for i in rows], self._horizon, cfg.reference_params
@@ -471,10 +639,28 @@ class BallBeamVectorEnv(VectorEnv):
                 self._refs[i] = ref
         if self._per_env_ref and self._grid is not None:
             self._grid.assign(rows, [self._refs[i] for i in rows])
+
+    def _given_references(self, k: NDArray, rows: NDArray) -> None:
+        """The references of ``rows`` at samples ``k`` into the kernels' table ``R`` (the
+        preview off the sample grid: the reference objects are evaluated every step)."""
+        k = k if self._per_env_ref else np.minimum(k, self.n_steps)
+        zr, dzr, ddzr, ahead = reference_rows([self._refs[i] for i in rows], k * self.dt, self._times)
+        R = self._R
+        R[rows, 0], R[rows, 1], R[rows, 2] = zr, dzr, ddzr
+        R[rows, 3:] = ahead
+
+    def _reset_rows(self, rows: NDArray, x0: NDArray | None) -> None:
+        """Start new episodes in ``rows`` from ``x0`` (shape ``(len(rows), 4)``, None: see
+        :meth:`_start`), drawing from each env's generator in the single env's order: the
+        reference, the plant randomisation, then the first measurement's noise."""
+        cfg = self.config
+        rows = np.asarray(rows, dtype=np.intp)
+        x0 = self._start(rows, x0)
+        self._assign_references(rows)
         if cfg.randomize.active:
             randomize_rows(self._plant, self._nominal, cfg.randomize, self._rngs, rows)
             _, decay = dynamics._servo_nodes(self.dt, cfg.substeps, self._plant.tau[rows])
-            self._decay[:, rows] = np.stack(decay)
+            self._decay[rows] = np.stack(decay, axis=1)
         for j, comp in enumerate(self._x):
             comp[rows] = x0[:, j]
         self._delay[:, rows] = 0.0
@@ -499,6 +685,7 @@ class BallBeamVectorEnv(VectorEnv):
             self._ref = tuple(np.array(comp) for comp in self._ref)  # (they may be views of the tables)
             for comp, v in zip(self._ref, ref, strict=True):
                 comp[rows] = v
+        self._B[rows, kn.B_ZR] = ref[0]
         z, th = self._x[0][rows], self._x[2][rows]
         self._e0[rows], self._safe[rows] = self.score.start(z, th, ref[0])
 
@@ -543,9 +730,9 @@ class BallBeamVectorEnv(VectorEnv):
                 "time": self._k * self.dt,
                 "reference": self._ref[0].copy(),
                 "voltage": self._u.copy(),
-                "estimate": self._XH.copy().T,
-                "measurement": self._Y.copy().T,
-                "state": self._X.copy().T,
+                "estimate": self._XH.copy(),
+                "measurement": self._Y.copy(),
+                "state": self._X.copy(),
                 "safe": self._safe.copy(),
             }
             for key in INFO_KEYS:
@@ -569,8 +756,4 @@ class BallBeamVectorEnv(VectorEnv):
             info["episode_cost"] = {key: np.where(ended, v, 0.0) for key, v in cost.items()}
             info["_episode_cost"] = ended.copy()
         if terminated.any():
-            reason = np.full(self.num_envs, None, dtype=object)
-            for i in np.flatnonzero(terminated):
-                reason[i] = self.score.stop_reason(self._x[0][i])
-            info["stop_reason"] = reason
-            info["_stop_reason"] = terminated.copy()
+            self._add_stop_reasons(info, terminated)

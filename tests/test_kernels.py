@@ -63,36 +63,36 @@ def test_plant_batch_equals_step_components(plant, p, randomized):
         fields = dataclasses.asdict(p)
         for f in sensors.RANDOMIZED_FIELDS:
             fields[f] = fields[f] * rng.uniform(0.8, 1.2, N)
-            table[kernels.PLANT_ROWS.index(f)] = fields[f]
+            table[:, kernels.PLANT_ROWS.index(f)] = fields[f]
         ref_p = type("Plant", (), fields)
     nodes, decay = dynamics._servo_nodes(DT, 2, ref_p.tau)
-    decay = np.stack(decay) if randomized else np.repeat(np.array(decay)[:, None], N, axis=1)
-    X, Y = X0.copy(), np.zeros((2, N))
+    decay = np.stack(decay, axis=1) if randomized else np.repeat(np.array(decay)[None], N, axis=0)
+    X, Y = X0.T.copy(), np.zeros((N, 2))  # one row per env
     kernels.plant_batch(X, u, table, np.array(nodes), decay, DT, 2, plant == "friction", Y, 0.0)
     ref = dynamics.step_components(*X0, u, DT, ref_p, plant, 2)
     for j in range(4):
-        np.testing.assert_allclose(X[j], ref[j], rtol=0, atol=TOL)
-    np.testing.assert_array_equal(Y, X[[0, 2]])
+        np.testing.assert_allclose(X[:, j], ref[j], rtol=0, atol=TOL)
+    np.testing.assert_array_equal(Y, X[:, [0, 2]])
     if not randomized:  # and the reference's float path of one env
         for i in range(5):
             one = dynamics.step_components(*X0[:, i].tolist(), float(u[i]), DT, p, plant, 2)
-            np.testing.assert_allclose(X[:, i], one, rtol=0, atol=TOL)
+            np.testing.assert_allclose(X[i], one, rtol=0, atol=TOL)
 
 
 def test_plant_batch_quantises_as_the_encoder():
     rng = np.random.default_rng(5)
-    X = _states(rng)
-    Y = np.zeros((2, N))
+    X = _states(rng).T.copy()
+    Y = np.zeros((N, 2))
     p = PlantParams()
     nodes, decay = dynamics._servo_nodes(DT, 2, p.tau)
-    decay = np.repeat(np.array(decay)[:, None], N, axis=1)
+    decay = np.repeat(np.array(decay)[None], N, axis=0)
     hw = HardwareParams(encoder_counts=4096)
     kernels.plant_batch(
         X, np.zeros(N), kernels.plant_rows(p, N), np.array(nodes), decay, DT, 2, False, Y, 2 * math.pi / 4096
     )
-    ref = sensors.measure(X.T, hw, None)
-    np.testing.assert_allclose(Y.T, ref, rtol=0, atol=TOL)
-    assert len(np.unique(np.round(Y[1] / (2 * math.pi / 4096), 6) % 1.0)) == 1  # on the grid
+    ref = sensors.measure(X, hw, None)
+    np.testing.assert_allclose(Y, ref, rtol=0, atol=TOL)
+    assert len(np.unique(np.round(Y[:, 1] / (2 * math.pi / 4096), 6) % 1.0)) == 1  # on the grid
 
 
 @pytest.mark.parametrize("tuning", [EKFParams(), EKFParams(R_model="sigmoid", Q=(0.02, 0.01, 0.03, 0.05))])
@@ -107,11 +107,12 @@ def test_ekf_batch_equals_ekf_step_components(tuning):
     u = rng.uniform(-10.0, 10.0, N)
     ref_x, ref_P = observer.ekf_step_components(tuple(XH), tuple(PH), u, Y[0], Y[1], DT, p, tuning)
     e_sig = observer.sigmoid_terms(XH[0], tuning, np.zeros(N))
-    observer.ekf_batch(XH, PH, u, Y, observer.ekf_constants(p, tuning), e_sig, DT)
+    XH, PH = XH.T.copy(), PH.T.copy()  # one row per env
+    observer.ekf_batch(XH, PH, u, Y.T.copy(), observer.ekf_constants(p, tuning), e_sig, DT)
     for j in range(4):
-        np.testing.assert_allclose(XH[j], ref_x[j], rtol=0, atol=TOL)
+        np.testing.assert_allclose(XH[:, j], ref_x[j], rtol=0, atol=TOL)
     for j in range(10):
-        np.testing.assert_allclose(PH[j], ref_P[j], rtol=0, atol=TOL)
+        np.testing.assert_allclose(PH[:, j], ref_P[j], rtol=0, atol=TOL)
 
 
 def test_observe_batch_equals_fill_observation_and_step_score():
@@ -137,9 +138,9 @@ def test_observe_batch_equals_fill_observation_and_step_score():
         spec = gym.make("BallBeam-v0", observation=kind).unwrapped.obs_spec
         obs = np.empty((N, spec.size))
         reward, flags = np.empty(N), np.empty((3, N), dtype=bool)
-        S, U = sums.copy(), unsafe.copy()
+        S, U = sums.T.copy(), unsafe.copy()
         kernels.observe_batch(
-            XH.copy(), np.ones((10, N)), X, Y, u, k, DT, np.zeros(15), np.zeros(N), False,
+            XH.T.copy(), np.ones((N, 10)), X.T.copy(), Y.T.copy(), u, k, DT, np.zeros(15), np.zeros(N), False,
             zr, dzr, ddzr, preview, kernels.observation_layout(spec), obs, z, th,
             kernels.score_row(score), e0, S, U, reward, flags,
         )  # fmt: skip
@@ -152,7 +153,7 @@ def test_observe_batch_equals_fill_observation_and_step_score():
         np.testing.assert_allclose(reward, ref[0], rtol=0, atol=TOL)
         for j in range(3):
             np.testing.assert_array_equal(flags[j], ref[1 + j])
-        np.testing.assert_allclose(S, np.stack(ref[4:6]), rtol=0, atol=TOL)
+        np.testing.assert_allclose(S.T, np.stack(ref[4:6]), rtol=0, atol=TOL)
         np.testing.assert_array_equal(U, ref[6])
     assert ref[2].any() and not ref[2].all() and ref[3].any()  # stops and truncations among them
 

@@ -59,8 +59,8 @@ class SimBackend(Backend):
         self.hardware = hardware
         self.randomize = randomize
         self.substeps = substeps
-        self._X = np.zeros((4, 1))  # the state, one column
-        self._Y = np.zeros((2, 1))  # its measurement (exact or quantised)
+        self._X = np.zeros((1, 4))  # the state, one row
+        self._Y = np.zeros((1, 2))  # its measurement (exact or quantised)
         self._u = np.zeros(1)
         self._table = plant_rows(params, 1)
         self._nodes, self._decay = _servo_tables(dt, substeps, params.tau)
@@ -74,7 +74,7 @@ class SimBackend(Backend):
 
     @property
     def state(self) -> NDArray:
-        return self._X[:, 0].copy()
+        return self._X[0].copy()
 
     def reset(self, x0: NDArray, rng: np.random.Generator) -> NDArray:
         self._rng = rng
@@ -82,9 +82,9 @@ class SimBackend(Backend):
             randomized_params(self.nominal, self.randomize, rng) if self.randomize.active else self.nominal
         )
         if self.randomize.active:
-            self._table[:, 0] = [getattr(self.params, f) for f in PLANT_ROWS]
+            self._table[0] = [getattr(self.params, f) for f in PLANT_ROWS]
             self._nodes, self._decay = _servo_tables(self.dt, self.substeps, self.params.tau)
-        self._X[:, 0] = np.asarray(x0, dtype=float).reshape(4)
+        self._X[0] = np.asarray(x0, dtype=float).reshape(4)
         self._delay[:] = 0.0
         return self._measure(exact=False)
 
@@ -102,14 +102,14 @@ class SimBackend(Backend):
         """The measurement of the state: the kernel's (exact, or quantised by the encoder) when
         ``exact`` and there is no noise, else :func:`~ballbeam_env.sensors.measure_rows`."""
         if exact and not self._noisy:
-            return self._Y[:, 0].copy()
+            return self._Y[0].copy()
         X = self._X
-        z, th = measure_rows(X[0], X[2], self.hardware, [self._rng])
+        z, th = measure_rows(X[:, 0], X[:, 2], self.hardware, [self._rng])
         return np.array((z[0], th[0]))
 
 
 def _servo_tables(dt: float, substeps: int, tau: float) -> tuple[NDArray, NDArray]:
-    """The RK4 node times and the servo's decay there, one column: the integrator's own
+    """The RK4 node times and the servo's decay there, one row: the integrator's own
     (``dynamics._servo_nodes``, NumPy's ``exp``) as the kernel's arrays."""
     nodes, decay = dynamics._servo_nodes(dt, substeps, tau)
-    return np.array(nodes), np.array(decay).reshape(-1, 1)
+    return np.array(nodes), np.array(decay).reshape(1, -1)
