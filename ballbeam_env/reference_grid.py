@@ -114,6 +114,7 @@ def _fill_segments(zp, dd, rows, bounds, coefs, j0, width, n_deriv, col, dt):
     for a in range(rows.shape[0]):
         r = rows[a]
         seg = 0
+        plane, m = col % stride, col // stride  # column c = col + j is zp[r, plane, m]
         for j in range(width):
             sample = j0[a] + j
             while bounds[r, seg + 1] <= sample:
@@ -123,13 +124,16 @@ def _fill_segments(zp, dd, rows, bounds, coefs, j0, width, n_deriv, col, dt):
             phase = cf[0] * (t - cf[5])
             s = math.sin(phase)
             sign = 1.0 if s > 0.0 else (-1.0 if s < 0.0 else 0.0)
-            c = col + j
-            m = c // stride
             if m < planes:
-                zp[r, c % stride, m] = cf[1] * s + cf[2] * sign + cf[6]
+                zp[r, plane, m] = cf[1] * s + cf[2] * sign + cf[6]
             if j < n_deriv:
+                c = col + j
                 dd[r, c, 0] = cf[3] * math.cos(phase)
                 dd[r, c, 1] = cf[4] * s
+            plane += 1
+            if plane == stride:
+                plane = 0
+                m += 1
 
 
 @njit

@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from ballbeam_env._jit import njit
 from ballbeam_env.params import ConfigError
 
 __all__ = [
@@ -400,22 +401,39 @@ def random_segment_draws(
     """
     if not duration > 0.0:
         raise ConfigError("random.segments must be a non-empty list of segments")
-    saved = [rng.bit_generator.state for rng in rngs]
     n = 3 * (int(duration / period_min) + 2)
     while True:
-        u = np.stack([rng.random(n) for rng in rngs]).reshape(len(rngs), -1, 3)
-        periods = period_min + (period_max - period_min) * u[:, :, 2]
-        covered = np.cumsum(periods, axis=1) >= duration  # sequential sums, as t += period
-        if covered[:, -1].all():
+        saved, blocks = [], []
+        for rng in rngs:
+            saved.append(rng.bit_generator.state)
+            blocks.append(rng.random(n))
+        u = np.stack(blocks).reshape(len(rngs), -1, 3)
+        counts = _segment_counts(u, duration, period_min, period_max)
+        if counts.all():
             break
         for rng, state in zip(rngs, saved, strict=True):
             rng.bit_generator.state = state
         n *= 2
-    counts = np.argmax(covered, axis=1) + 1
     for rng, state, m in zip(rngs, saved, counts.tolist(), strict=True):
         rng.bit_generator.state = state
         rng.random(3 * m)  # consume exactly the draws used
     return u, counts
+
+
+@njit
+def _segment_counts(u, duration, period_min, period_max):
+    """How many segments of the draws ``u`` (per reference, per segment: kind, amplitude,
+    period) the first cover ``duration``: the periods ``low + (high - low) U`` summed in order,
+    as ``t += period`` (and NumPy's ``cumsum``); 0 where all of them do not."""
+    counts = np.zeros(u.shape[0], dtype=np.int64)
+    for r in range(u.shape[0]):
+        t = 0.0
+        for s in range(u.shape[1]):
+            t = t + (period_min + (period_max - period_min) * u[r, s, 2])
+            if t >= duration:
+                counts[r] = s + 1
+                break
+    return counts
 
 
 def make_references(

@@ -259,3 +259,32 @@ def test_compiled_reference_fill_equals_segment_grid():
         np.testing.assert_allclose(grid.zp[r, cols % 5, cols // 5], z[0], rtol=0, atol=TOL)
         np.testing.assert_allclose(grid.dz[r, col:], dz[0], rtol=0, atol=TOL)
         np.testing.assert_allclose(grid.ddz[r, col:], ddz[0], rtol=0, atol=TOL)
+
+
+def test_compiled_random_tables_equal_the_reference_objects():
+    """The random references' tables as the compiled resets build them from the draws
+    (:meth:`ReferenceGrid.assign_random`) against those of the reference objects drawn from the
+    same streams (:func:`random_segments_batch`, then :meth:`ReferenceGrid.assign`), a window
+    joined mid-way included, and the generators left at the same point."""
+    from ballbeam_env.reference_grid import ReferenceGrid
+    from ballbeam_env.references import random_limits, random_segment_draws, random_segments_batch
+
+    limits = random_limits(0.12, 0.08, 3.0, 7.0)
+    grids = [ReferenceGrid(9, DT, 5, 40, 300, aligned=True) for _ in range(2)]
+    for seed, rows, column in ((0, np.arange(9), 0), (20, np.array([1, 4, 8]), 37)):
+        streams = [[np.random.default_rng(seed + i) for i in range(len(rows))] for _ in range(2)]
+        if column:
+            for grid in grids:  # the columns move on; the rows then join the window mid-way
+                grid.lookup(np.full(9, column) + grid.j0)
+        u, counts = random_segment_draws(streams[0], 47.0, *limits[2:])
+        grids[0].assign_random(rows, u, counts, np.array(limits))
+        grids[1].assign(rows, random_segments_batch(streams[1], 47.0, *limits))
+        for a, b in zip(*streams, strict=True):
+            assert a.random() == b.random()
+    fast, ref = grids
+    for name in ("zp", "dd", "j0", "limit"):
+        np.testing.assert_array_equal(getattr(fast, name), getattr(ref, name), err_msg=name)
+    for r in range(9):
+        m = int(np.argmax(ref.bounds[r] == np.int64(2**62)))  # the sentinel after the table
+        np.testing.assert_array_equal(fast.bounds[r, : m + 1], ref.bounds[r, : m + 1])
+        np.testing.assert_array_equal(fast.coefs[r, :m], ref.coefs[r, :m])
