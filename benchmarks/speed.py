@@ -387,7 +387,19 @@ def bench_ppo(sizes: list[int], total: int) -> list[dict[str, Any]]:
 
 
 # ---------------------------------------------------------------------------- 6. profile
-KERNELS = ("plant_batch", "observe_batch", "saturate", "_fill_segments", "ekf_batch")
+KERNELS = (
+    "plant_batch",
+    "observe_batch",
+    "saturate",
+    "_fill_segments",
+    "ekf_batch",
+    "vector_step",
+    "vector_start",
+    "vector_write",
+    "ended_costs",
+    "_random_tables",
+    "_segment_counts",
+)
 _CATEGORIES = (
     ("integration (dynamics.step_components, SimBackend, sensors)", ("dynamics.py", "sim.py", "sensors.py")),
     ("EKF (observer.py)", ("observer.py",)),
