@@ -1,11 +1,11 @@
 """The one simulation path: the pieces of an env's control interval, written once.
 
 ``BallBeamEnv`` (through its simulator backend) and ``BallBeamVectorEnv`` are built from these
-functions and from the model's compiled kernels (:mod:`ballbeam_env.kernels`:
-:func:`~ballbeam_env.kernels.plant_batch` and :func:`~ballbeam_env.kernels.observe_batch`, compiled
-from :func:`~ballbeam_env.dynamics.step_components`, the EKF's
-:func:`~ballbeam_env.observer.ekf_step_components`, :mod:`ballbeam_env.sensors` and
-:class:`~ballbeam_env.scoring.StepScore`): one env runs them on a batch of one, the vector env on
+functions and from the model's compiled kernels (:mod:`ballbeam_env.kernels`, compiled from
+:func:`~ballbeam_env.dynamics.step_scalar`, the EKF's :func:`~ballbeam_env.observer.ekf_step_row`
+and :func:`~ballbeam_env.scoring.score_sample`): one env runs
+:func:`~ballbeam_env.kernels.plant_batch` and :func:`~ballbeam_env.kernels.observe_batch` on a batch
+of one, the vector env the same functions fused into :func:`~ballbeam_env.kernels.vector_step` on
 ``N``, so the two give the same numbers.
 
 One control interval::

@@ -1,18 +1,23 @@
 """``gym.make_vec("BallBeam-v0", num_envs=N)``: N ball-and-beam envs stepped as one compiled batch.
 
 The vector env runs the single env's simulation path (:mod:`ballbeam_env.core`) on ``N`` envs:
-the same voltage parsing, the compiled kernels of :mod:`ballbeam_env.kernels` (one interval of
-plant, measurement, EKF, observation and score over the batch: the integrator of
-:func:`ballbeam_env.dynamics.step_components`, the EKF of
-:func:`~ballbeam_env.observer.ekf_step_components`, the score of
-:class:`ballbeam_env.scoring.StepScore`), the sensors and input delay
-(:mod:`ballbeam_env.sensors`), the EKF start (:func:`~ballbeam_env.observer.ekf_start_components`)
-and the reference tables (:class:`ballbeam_env.reference_grid.ReferenceGrid`, with the envs'
-random segment tables stacked into padded arrays). ``compiled=False`` runs those NumPy functions
-themselves on arrays of shape ``(N,)`` instead: the readable reference the kernels are tested
-against (``tests/test_kernels.py``).
+the same voltage parsing and the model's functions compiled into :mod:`ballbeam_env.kernels`.
+A step is one kernel call, :func:`~ballbeam_env.kernels.vector_step` (plant, measurement, EKF,
+reference lookup, observation, info and score of every env: the integrator
+:func:`ballbeam_env.dynamics.step_scalar`, the EKF :func:`~ballbeam_env.observer.ekf_step_row`,
+the score :func:`~ballbeam_env.scoring.score_sample`), on a state block with one row per env; the
+resets draw from each env's generator in NumPy and run the rest compiled
+(:meth:`~ballbeam_env.reference_grid.ReferenceGrid.assign_random`,
+:func:`~ballbeam_env.kernels.vector_start`). The sensors' noise and the input delay come from
+:mod:`ballbeam_env.sensors`, the references from :class:`ballbeam_env.reference_grid.ReferenceGrid`
+(one row of tables per env in aligned windows, or one row for a reference shared by all).
+``compiled=False`` runs the NumPy functions themselves (:func:`~ballbeam_env.dynamics.step_components`,
+:func:`~ballbeam_env.observer.ekf_step_components`, :class:`~ballbeam_env.scoring.StepScore`, the
+reference objects) on arrays of shape ``(N,)`` instead: the readable reference the kernels are
+tested against (``tests/test_kernels.py``).
 Env ``i`` of ``reset(seed=s)`` is therefore the single env after ``reset(seed=s + i)``:
-``tests/test_vector_env.py`` checks 1e-12; both run the same kernels, so here they agree bit for bit.
+``tests/test_vector_env.py`` checks 1e-12; both run the same model functions, so here they agree
+bit for bit.
 """
 
 from __future__ import annotations
