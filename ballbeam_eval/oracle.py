@@ -110,6 +110,8 @@ __all__ = [
     "main",
 ]
 
+WARM_WALL_GAP = 5e-3  # the warm start tracks a reference held this far inside the unsafe bound, m
+
 DEFAULT_BUDGET = 20.0  # s per problem in an evaluation: the course scenarios' oracles take 3-15 s
 
 ORACLE_VERSION = 2  # bump when the problem or the solver changes the numbers (part of the cache key)
@@ -369,7 +371,13 @@ def _warm_start(env_kwargs: Mapping[str, Any], seed: int, prob: OracleProblem) -
     """States and inputs of the preview tracker in the run's plant, on the true state:
     ``preview_hw`` (designed for the run's delay, friction and deadzone compensated) on a plant
     with friction, a deadzone or a beam offset, the plain ``preview_lqr`` on the ideal plant
-    (each is the closer to the optimum there); both are given the drawn plant."""
+    (each is the closer to the optimum there); both are given the drawn plant. ``preview_hw``
+    sees the reference held within ``z_unsafe - WARM_WALL_GAP`` (:func:`_below_wall`): on the
+    hardware-like safety test (``z_ref = 0.19 m``, the unsafe bound) the plain warm start
+    overshot the bound by 2.5 cm and stuck 1.7 cm short of it, and IPOPT did not converge from
+    it within 2 x 200 iterations; held below, the same schedule converges (``safety_hw``: 241
+    iterations). No other built-in reference comes within 4 cm of the bound, so their warm starts
+    are unchanged."""
     from agents.base import AgentContext
     from agents.preview import PreviewLQRAgent, PreviewLQRConfig
     from agents.preview_hw import PreviewHWAgent, PreviewHWConfig
@@ -388,15 +396,18 @@ def _warm_start(env_kwargs: Mapping[str, Any], seed: int, prob: OracleProblem) -
         )  # pragma: no cover
     ctx = dataclasses.replace(AgentContext.from_env_config(env.config), plant=prob.plant)
     p = prob.plant
+    wall = math.inf
     if prob.plant_kind == "friction" or p.u_deadzone > 0.0 or p.theta_offset != 0.0:
         agent = PreviewHWAgent(PreviewHWConfig(delay_steps=prob.delay), ctx)
+        wall = prob.weights["z_unsafe"] - WARM_WALL_GAP
     else:
         agent = PreviewLQRAgent(PreviewLQRConfig(), ctx)
     agent.reset()
+    spec = ctx.obs
     xs = [np.asarray(env.backend.state)]
     us = []
     for _ in range(prob.n_steps):
-        a, _ = agent.predict(obs, deterministic=True)
+        a, _ = agent.predict(_below_wall(obs, spec, wall), deterministic=True)
         u = float(np.clip(a[0], -prob.u_max, prob.u_max))
         obs, _, terminated, _, _ = env.step(np.array([u]))
         us.append(u)
@@ -410,6 +421,21 @@ def _warm_start(env_kwargs: Mapping[str, Any], seed: int, prob: OracleProblem) -
         U = np.concatenate((U, np.zeros(prob.n_steps - len(U))))
         X = np.concatenate((X, np.repeat(X[-1:], prob.n_steps + 1 - len(X), axis=0)))
     return X, U
+
+
+def _below_wall(obs: NDArray, spec: Any, wall: float) -> NDArray:
+    """The observation with the reference now and ahead held within ``|z_ref| <= wall`` (its
+    velocity and acceleration zeroed where it is held): the warm start of a reference that
+    reaches the unsafe bound (the safety test) tracks a level just inside it instead of
+    overshooting the bound. The same array (no copy) when the reference stays inside."""
+    ref, prev = obs[spec.ref], obs[spec.preview]
+    if abs(ref[0]) <= wall and (prev.size == 0 or float(np.abs(prev).max()) <= wall):
+        return obs
+    out = obs.copy()
+    out[spec.preview] = np.clip(prev, -wall, wall)
+    if abs(ref[0]) > wall:
+        out[spec.ref] = (math.copysign(wall, ref[0]), 0.0, 0.0)
+    return out
 
 
 def _score(prob: OracleProblem, z: NDArray, u: NDArray) -> tuple[float, float]:

@@ -299,11 +299,7 @@ SHIPPED_GROUPS = ("course", "hardware", "robust")
 # fitted 90 s problem takes 15-30 minutes on a busy machine): evaluate.py solves them with its
 # budget. Solve and export them (the command in the test below, --scenarios NAME), then remove
 # them here: a listed run that is shipped fails too, so this list cannot go stale.
-NOT_SHIPPED_YET = {
-    ("safety_hw", 0, 90.0),
-    ("safety_hw", 1, 90.0),
-    ("safety_hw", 2, 90.0),
-}
+NOT_SHIPPED_YET: set[tuple[str, int, float]] = set()
 
 
 def test_shipped_oracles_match_the_current_problems():
@@ -440,3 +436,25 @@ def test_the_replay_is_the_env_score_of_the_same_inputs():
         env.step(np.array([u]))
     assert env.episode_cost()["total"] == pytest.approx(res.replay_total, rel=1e-10)
     assert res.replay_total >= res.total * 0.99  # near the smoothed optimum, not far below it
+
+
+def test_the_warm_start_holds_a_reference_at_the_wall_just_inside_it():
+    """The warm start's tracker sees a reference beyond ``z_unsafe - WARM_WALL_GAP`` held there
+    (with zero velocity and acceleration), and every other observation unchanged (the same
+    array): only the safety tests' warm starts differ from the plain tracker's."""
+    from ballbeam_env.config import ObservationSpec
+
+    spec = ObservationSpec()
+    obs = np.zeros(spec.size)
+    obs[spec.ref] = (0.1, 0.02, 0.0)
+    obs[spec.preview] = np.linspace(0.1, 0.18, spec.preview_points)
+    assert oracle._below_wall(obs, spec, 0.185) is obs
+    obs[spec.ref] = (-0.19, -0.01, 0.3)
+    obs[spec.preview] = np.linspace(-0.19, 0.1, spec.preview_points)
+    held = oracle._below_wall(obs, spec, 0.185)
+    assert held is not obs and obs[spec.ref.start] == -0.19  # (the env's array is not changed)
+    assert list(held[spec.ref]) == [-0.185, 0.0, 0.0]
+    assert held[spec.preview].min() == -0.185 and held[spec.preview].max() == pytest.approx(0.1)
+    rest = np.ones(spec.size, dtype=bool)
+    rest[spec.ref] = rest[spec.preview] = False
+    assert np.array_equal(held[rest], obs[rest])
