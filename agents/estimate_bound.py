@@ -50,11 +50,24 @@ bounded as assumed: exact measurements (no noise, no encoder in the env's contex
 ``noise`` bound. A slab that misses the ellipsoid means the assumptions failed (counted in
 :attr:`ErrorBound.inconsistent`; the cut is then skipped).
 
+*Friction in the centre.* On a plant with friction (eqs. 17-18; the context's ``plant_model``
+``"friction"``, its nominal ``mu_s, mu_r``) the EKF still predicts with eq. (2): a ball held by
+static friction near a wall, on a beam tilted towards it, is a ball accelerating in the EKF's
+model, and its velocity estimate settles at a bias (+2.4 cm/s on the hardware-like safety test,
+the ball at rest). With ``model = "friction"`` the flow that carries the centre is eqs. (17)-(18)
+(:func:`~ballbeam_env.dynamics.step_components`, the same integrator as the env's), so ``o_k``
+holds the friction the model predicts at the centre and the corrected estimate ``x_hat + c`` is
+no longer biased by it; the Jacobian stays that of eq. (1) (friction is not differentiable at
+rest). What this leaves out is friction at the true state against friction at the centre, which
+differ by at most ``2 F`` (``F = max(mu_s, mu_r) a``; a sign of ``dz`` or a stuck/rolling branch
+the centre gets wrong): the remainder covers it when ``accel`` is given (the filter's
+``friction_in_bound`` passes ``2 F``), and otherwise it is not bounded, as friction was not before.
+
 It starts at the first estimate ``[y_z, 0, y_theta, 0]`` with ``S_0`` holding the documented start
 set, ``(dz_0 / V0)^2 + (dtheta_0 / W0)^2 <= 1`` and the first measurement's error. The filter then
 uses ``x_hat_k + c_k`` as its state and ``S_k`` for the margins (:func:`agents.cbf.row_margins`).
 
-What the bound assumes: the plant is eq. (1) up to the acceleration ``|f| <= F``, with the
+What the bound assumes: the plant is the bound's ``model`` up to the acceleration ``|f| <= F``, with the
 parameters the filter knows; the measurement errors stay within ``noise`` (``|n_z| <= n_z``,
 ``|n_theta| <= n_theta``; noise-free measurements with the encoder's quantisation ``q / 2``
 are covered exactly, Gaussian noise only up to the bound given); the filter knows the input delay;
@@ -197,6 +210,11 @@ class ErrorBound:
     measured : bool
         Cut the set by the measurements (module docstring): only when their errors are within
         ``noise``.
+    model : {"ideal", "friction"}
+        The plant model of the flow ``Phi`` that carries the centre (``"friction"``: eqs. 17-18
+        with the plant's nominal friction, so the centre holds the EKF's error from the friction
+        its eq. (2) lacks; module docstring, "Friction in the centre"). The Jacobian is always
+        that of eq. (1), smooth.
 
     Attributes
     ----------
@@ -217,7 +235,11 @@ class ErrorBound:
         delay: int = 0,
         u_max: float = 10.0,
         measured: bool = True,
+        model: str = "ideal",
     ):
+        if model not in dynamics.PLANTS:
+            raise ValueError(f"model = {model!r}; known: {list(dynamics.PLANTS)}")
+        self.model = model
         self.plant, self.tuning, self.dt = plant, tuning, dt
         self.start_speed, self.start_rate = float(start[0]), float(start[1])
         self.noise = (float(noise[0]), float(noise[1]))
@@ -370,10 +392,12 @@ class ErrorBound:
         return c, S, list(P_new), bad
 
     def _flow(self, xp, ua, ops):
-        """The exact flow ``Phi(xp, u~)`` (4 components) and its Jacobian ``J`` (4x4 nested) by
-        forward differences of :func:`~ballbeam_env.dynamics.step_components`."""
+        """The exact flow ``Phi(xp, u~)`` (4 components) of the bound's ``model`` and the
+        Jacobian ``J`` (4x4 nested) of eq. (1)'s flow by forward differences of
+        :func:`~ballbeam_env.dynamics.step_components`."""
         p, dt = self.plant, self.dt
         base = dynamics.step_components(*xp, ua, dt, p)
+        flow = base if self.model == "ideal" else dynamics.step_components(*xp, ua, dt, p, self.model)
         J = [[None] * 4 for _ in _R4]
         for j in _R4:
             h = _FD_STEP * ops.maximum(1.0, abs(xp[j]))
@@ -382,7 +406,7 @@ class ErrorBound:
             out = dynamics.step_components(*pert, ua, dt, p)
             for i in _R4:
                 J[i][j] = (out[i] - base[i]) / h
-        return base, J
+        return flow, J
 
     def _remainder(self, xc, S, ops):
         """Half-widths of ``r_k`` on ``z`` and ``dz`` (module docstring), from the last set

@@ -31,7 +31,10 @@ set (:func:`agents.cbf.start_set_margin`: the cascade non-negative and
 ``(dz_0 / V0)^2 + (dtheta_0 / W0)^2 <= 1``). Where the tightened rows cannot be met, the filter
 scales the margins down to the largest fraction it can meet and counts the step as infeasible. Not covered:
 the zero-order hold (the 1 cm between 0.18 m and 0.19 m absorbs it), input delay, unbounded noise,
-friction unless ``friction_in_bound``, mismatched parameters (``docs/agents.md``).
+friction unless ``friction_in_bound``, mismatched parameters (``docs/agents.md``). On a plant
+with friction the bound carries its centre with the context's friction model, which removes the
+EKF's friction bias from the filter's estimate (:mod:`agents.estimate_bound`, "Friction in the
+centre").
 
 If the estimate is not finite the filter propagates its last finite estimate with the model
 (``dynamics.step``) and filters 0 V against it, with a warning.
@@ -201,16 +204,19 @@ class SafetyFilter(Agent):
         self._who = f"{self.name} (nominal action, safety filter)"
         self._plant = ctx.plant
         # Friction (eqs. 17-18) is a ball acceleration of either sign up to mu a |cos(theta)|.
-        F = max(ctx.plant.mu_s, ctx.plant.mu_r) * ctx.plant.gain if ctx.plant_model == "friction" else 0.0
+        friction = ctx.plant_model == "friction"
+        F = max(ctx.plant.mu_s, ctx.plant.mu_r) * ctx.plant.gain if friction else 0.0
         self._k = cbf.Constants.build(ctx.plant, self.config, ctx.u_max, F)
         self._bound = None
         if self.config.estimate_bound and ctx.obs.kind == "estimate":
             cfg, hw = self.config, ctx.hardware
             exact = not (hw.z_std or hw.z_std_servo_end or hw.theta_std or hw.encoder_counts)
+            # The centre is carried with the context's plant model (friction included), so the
+            # remainder for friction is its mismatch between the state and the centre: 2 F.
             self._bound = ErrorBound(
                 ctx.plant, ctx.ekf, ctx.dt, (cfg.start_speed, cfg.start_rate), cfg.noise,
-                F if cfg.friction_in_bound else 0.0, hw.input_delay_steps, ctx.u_max,
-                exact or any(cfg.noise),
+                2.0 * F if cfg.friction_in_bound else 0.0, hw.input_delay_steps, ctx.u_max,
+                exact or any(cfg.noise), ctx.plant_model,
             )  # fmt: skip
         self._i_u, self._i_t = ctx.obs.u_prev, ctx.obs.time
         self._d = ctx.obs.size

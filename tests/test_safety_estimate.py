@@ -252,3 +252,41 @@ def test_viable_starts_are_named(x0):
 def test_viability_rejects_bad_input():
     with pytest.raises(ValueError, match="x0"):
         start_viability([0.0, math.nan, 0.0, 0.0])
+
+
+def _stuck_ball_velocities(model: str | None) -> np.ndarray:
+    """The filter's corrected ball-velocity estimate ``dz_hat + c_dz`` over 8 s for a ball held at
+    rest by static friction on a beam tilted 3 deg towards the upper wall (friction plant, 2 mm of
+    ball-sensor noise, 0 V); ``model`` overrides the bound's flow model (None: the filter's own)."""
+    env = gym.make(
+        "BallBeam-v0", reference="constant", level=0.0, x0=[0.1, 0.0, math.radians(3.0), 0.0],
+        duration=8.0, plant="friction", plant_params={"mu_s": 0.15, "mu_r": 0.1},
+        hardware={"z_std": 0.002},
+    )  # fmt: skip
+    ctx = AgentContext.from_env_config(env.unwrapped.config)
+    f = SafetyFilter(Volts(lambda o: 0.0), ctx)
+    if model is not None:
+        f._bound.model = model
+    obs, info = env.reset(seed=0)
+    f.reset()
+    out, done = [], False
+    while not done:
+        a, _ = f.predict(obs)
+        out.append((obs[1] + f._bound.centre()[1], info["state"][1]))
+        obs, _, term, trunc, info = env.step(a)
+        done = term or trunc
+    return np.array(out)
+
+
+def test_friction_in_the_centre_removes_the_ekf_friction_bias():
+    """On a friction plant the bound carries its centre with the friction model (the context's
+    plant model), so most of the bias the friction the EKF's eq. (2) lacks puts on the velocity
+    estimate of a ball stuck by static friction is removed (measured: 0.016 against 0.056 m/s;
+    what is left comes from the noisy centre taking the stuck ball for a rolling one)."""
+    own, ideal = _stuck_ball_velocities(None), _stuck_ball_velocities("ideal")
+    assert np.all(own[:, 1] == 0.0)  # the ball never moves
+    late = slice(len(own) // 2, None)  # the last 4 s, after the EKF's transient
+    bias_ideal = abs(ideal[late, 0].mean())
+    bias_own = abs(own[late, 0].mean())
+    assert bias_ideal > 5e-3  # m/s: the EKF sees a ball accelerating at a sin(3 deg)
+    assert bias_own < 0.5 * bias_ideal
