@@ -38,6 +38,9 @@ relative degree 2: ``h_th'' + (m1 + m2) h_th' + m1 m2 h_th >= 0``).
 
 A further bounded acceleration ``|f| <= F`` on the ball (friction, :attr:`Constants.F`) enters
 like ``d`` but with either sign: both walls then carry the margin (``F`` above, ``D + F`` below).
+A beam offset (``PlantParams.theta_offset``: the ball feels ``theta + offset``) enters the
+position walls' chain exactly, ``zeta3 = a sin(theta + offset)``, ``zeta4 = a cos(theta + offset)
+dtheta``; the servo's own rows are on ``theta``.
 
 The filter's input is the closest voltage to the nominal one that meets every row
 ``A_u u + B >= 0`` within ``|u| <= u_max`` (:func:`safe_interval`): a one-dimensional quadratic
@@ -113,11 +116,13 @@ class Constants(NamedTuple):
     u_max: float  # input bound, V
     F: float = 0.0  # bound on a further ball acceleration of either sign (friction), m/s^2
     c1F: float = 0.0  # c1 F
+    offset: float = 0.0  # the ball feels the beam at theta + offset (PlantParams.theta_offset), rad
 
     @classmethod
     def build(cls, p, cfg, u_max: float, F: float = 0.0) -> Constants:
-        """From the plant ``p``, a config with ``z_max, rate_max, rates, theta_rates, rate_gain,
-        theta_max`` (:class:`agents.safety.SafetyConfig`), the input bound and ``F``."""
+        """From the plant ``p`` (its ``theta_offset`` included), a config with ``z_max, rate_max,
+        rates, theta_rates, rate_gain, theta_max`` (:class:`agents.safety.SafetyConfig`), the
+        input bound and ``F``."""
         l1, l2, l3, l4 = cfg.rates
         m1, m2 = cfg.theta_rates
         c1 = l1 + l2
@@ -126,7 +131,7 @@ class Constants(NamedTuple):
         return cls(
             cfg.z_max, l1, c1, l1 * l2, l3, l4, D, c1 * D, p.gain, p.K, p.tau, k_tau,
             cfg.rate_max, cfg.rate_gain, cfg.theta_max, m1 + m2, m1 * m2, float(u_max),
-            float(F), c1 * float(F),
+            float(F), c1 * float(F), float(getattr(p, "theta_offset", 0.0)),
         )  # fmt: skip
 
 
@@ -139,10 +144,12 @@ def barrier_terms(k: Constants, z, dz, th, w, ops):
     servo-angle rows (``s = +1`` then ``-1``): 20 values, each constraint being ``A_u u + B >= 0``
     (module docstring). The walls' expressions are the cascade with ``s`` written out.
     """
-    (z_max, l1, c1, c0, l3, l4, D, c1D, a, K, tau, k_tau, rate_max, rate_gain, theta_max, m_sum, m_prod, _, F, c1F) = k  # fmt: skip
-    # The worse approximation's chain (worse_chain): z'' = zeta3 - d, d zeta4/dt = lf + lg u.
-    ac = a * ops.cos(th)
-    zeta3 = a * ops.sin(th)
+    (z_max, l1, c1, c0, l3, l4, D, c1D, a, K, tau, k_tau, rate_max, rate_gain, theta_max, m_sum, m_prod, _, F, c1F, offset) = k  # fmt: skip
+    # The worse approximation's chain (worse_chain): z'' = zeta3 - d, d zeta4/dt = lf + lg u,
+    # at the angle the ball feels (the servo's plus a beam offset).
+    beam = th + offset if offset else th
+    ac = a * ops.cos(beam)
+    zeta3 = a * ops.sin(beam)
     zeta4 = ac * w
     lf = -zeta3 * w * w - zeta4 / tau
     lg = ac * K / tau
@@ -275,13 +282,14 @@ def row_margins_components(k: Constants, x, S, ops) -> list:
     """:func:`row_margins` on components: ``x`` 4 components, ``S`` 4x4 nested components, each
     a float (one state, ``ops`` = :data:`SCALAR`) or an array (:data:`ARRAY`); returns the 6
     margins as components."""
-    (_, l1, c1, c0, l3, l4, _, _, a, K, tau, k_tau, _, rate_gain, _, m_sum, m_prod, u_max, _, _) = k  # fmt: skip
+    (_, l1, c1, c0, l3, l4, _, _, a, K, tau, k_tau, _, rate_gain, _, m_sum, m_prod, u_max, _, _, offset) = k  # fmt: skip
     q4 = c1 + l3 + l4
     q3 = c0 + l3 * c1 + l4 * (c1 + l3)
     g_v = l3 * c0 + l4 * (c0 + l3 * c1)
     g_z = l3 * l4 * c0
     th, w = x[2], x[3]
-    sn, cs = ops.sin(th), ops.cos(th)
+    beam = th + offset if offset else th  # (the wall rows see the beam's angle)
+    sn, cs = ops.sin(beam), ops.cos(beam)
     q = q4 - 1.0 / tau
     g = (g_z, g_v, a * cs * (q3 - w * w) - a * sn * w * q, -2.0 * a * sn * w + a * cs * q)
     s_t = ops.sqrt(ops.maximum(S[2][2], 0.0))

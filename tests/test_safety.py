@@ -149,6 +149,31 @@ def test_filter_chain_is_the_worse_approximation():
         np.testing.assert_allclose(worse_chain(x[2], x[3], CTX.plant), [float(v) for v in ref], rtol=1e-12)
 
 
+def test_a_beam_offset_shifts_the_wall_rows_and_leaves_the_servo_rows():
+    """With ``theta_offset`` the ball feels ``theta + offset``: the position walls' rows (and
+    their margins) at ``theta`` equal those of the plant without offset at ``theta + offset``,
+    the servo's rate and angle rows stay those at ``theta``; at offset 0 nothing changes."""
+    import dataclasses
+
+    from agents import cbf
+
+    cfg, off = SafetyConfig(), -0.04
+    plain = cbf.Constants.build(CTX.plant, cfg, 10.0, 0.03)
+    shifted = cbf.Constants.build(dataclasses.replace(CTX.plant, theta_offset=off), cfg, 10.0, 0.03)
+    assert plain.offset == 0.0 and shifted.offset == off
+    rng = np.random.default_rng(5)
+    S = np.diag([1e-6, 1e-4, 1e-5, 1e-3])
+    for z, dz, th, w in rng.uniform([-0.18, -0.3, -0.9, -8.0], [0.18, 0.3, 0.9, 8.0], size=(20, 4)):
+        a = cbf.barrier_terms(shifted, z, dz, th, w, cbf.SCALAR)
+        b = cbf.barrier_terms(plain, z, dz, th + off, w, cbf.SCALAR)
+        c = cbf.barrier_terms(plain, z, dz, th, w, cbf.SCALAR)
+        np.testing.assert_allclose(a[:12], b[:12], rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(a[12:], c[12:], rtol=1e-12, atol=1e-12)
+        ma = cbf.row_margins(shifted, np.array([[z, dz, th, w]]), S[None])[0]
+        mb = cbf.row_margins(plain, np.array([[z, dz, th + off, w]]), S[None])[0]
+        np.testing.assert_allclose(ma[:2], mb[:2], rtol=1e-12)
+
+
 # ---------------------------------------------------------------------------- foreign policies
 def test_wraps_a_policy_with_only_predict_and_batches():
     f = SafetyFilter(ConstantPolicy(10.0), CTX)
