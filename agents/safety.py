@@ -67,6 +67,7 @@ from agents.common import check_number, check_vector
 from agents.estimate_bound import ErrorBound
 from ballbeam_env import dynamics
 from ballbeam_env.params import ConfigError
+from ballbeam_env.validation import check_keys
 
 __all__ = [
     "ActionError",
@@ -113,10 +114,7 @@ class SafetyConfig:
 
     @classmethod
     def from_options(cls, options: Mapping[str, Any]) -> SafetyConfig:
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(options) - known)
-        if unknown:
-            raise ConfigError(f"unknown safety option(s) {unknown}; allowed: {sorted(known)}")
+        check_keys("safety", options, (f.name for f in fields(cls)))
         try:
             return cls(**dict(options))
         except TypeError as exc:
