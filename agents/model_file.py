@@ -110,8 +110,10 @@ def _algo_class(algo: str) -> Any:
 
 
 # ---------------------------------------------------------------------------- the record
-def _layers(where: str, v: Any) -> list[int]:
-    if not isinstance(v, list) or not v:
+def _layers(where: str, v: Any, empty: bool = False) -> list[int]:
+    """Hidden layer sizes; ``empty``: no hidden layer is allowed (a linear actor or critic, as the
+    random-search trainer's, :mod:`ballbeam_train.ars`)."""
+    if not isinstance(v, list) or not (v or empty):
         raise ModelFileError(f"{where} must be a non-empty list of layer sizes, got {v!r}")
     for n in v:
         if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= 4096:
@@ -132,7 +134,7 @@ def validate_policy_kwargs(kwargs: Any, algo: str, where: str = "policy_kwargs")
                 keys = {"pi", "vf"} if algo == "ppo" else {"pi", "qf"}
                 if set(v) != keys:
                     raise ModelFileError(f"{where}.net_arch must have exactly the keys {sorted(keys)}")
-                out[k] = {n: _layers(f"{where}.net_arch.{n}", v[n]) for n in sorted(keys)}
+                out[k] = {n: _layers(f"{where}.net_arch.{n}", v[n], empty=True) for n in sorted(keys)}
             else:
                 out[k] = _layers(f"{where}.net_arch", v)
         elif k == "activation_fn":

@@ -3,6 +3,7 @@
     python train.py --algo ppo --config configs/ppo.yaml --seed 0 --out runs/ppo-0
     python train.py --algo ppo --config configs/ppo.yaml --seed 0 --out runs/ppo-0 --resume
     python train.py --algo dagger --config configs/dagger.yaml --seed 0 --out runs/dagger-0
+    python train.py --algo ars --config configs/ars_vc_hw.yaml --seed 0 --out runs/ars-vc-hw-0
 
     python train.py optimize --algo ppo --n-trials 30 --out studies/ppo --n-workers 2
 
@@ -30,9 +31,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--algo",
-        choices=(*ALGOS, "dagger"),
+        choices=(*ALGOS, "dagger", "ars"),
         default="ppo",
-        help="stable-baselines3 algorithm, or dagger: imitation of a classical agent (ballbeam_train.imitation)",
+        help="stable-baselines3 algorithm, or dagger: imitation of a classical agent (ballbeam_train.imitation), "
+        "or ars: random search of a linear residual on a classical agent (ballbeam_train.ars)",
     )
     p.add_argument(
         "--config", type=Path, default=None, help="hyperparameter YAML (default configs/ALGO.yaml)"
@@ -164,6 +166,8 @@ def main(argv: list[str] | None = None) -> int:
 
     if args.algo == "dagger":
         from ballbeam_train.imitation import train_dagger as train
+    elif args.algo == "ars":
+        from ballbeam_train.ars import train_ars as train
     config = args.config or config_path(f"{args.algo}.yaml")
     opts = RunOptions(
         algo=args.algo,
