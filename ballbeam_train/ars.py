@@ -70,7 +70,7 @@ from agents.learned import LearnedAgent, make_base_agent
 from agents.model_file import save_model
 from agents.run_record import NORM_FILE, RUN_FILE
 from ballbeam_env.params import ConfigError
-from ballbeam_env.validation import check_int, check_number
+from ballbeam_env.validation import check_int, check_keys, check_number
 from ballbeam_env.vector_env import BallBeamVectorEnv
 from ballbeam_env.yaml_io import read_yaml
 from ballbeam_train.callbacks import _score_key
@@ -139,10 +139,7 @@ class ARSSettings:
             data = {}
         if not isinstance(data, Mapping):
             raise ConfigError(f"{_OWNER} must be a mapping, got {type(data).__name__}")
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - names)
-        if unknown:
-            raise ConfigError(f"unknown key(s) {unknown} in {_OWNER}; allowed: {sorted(names)}")
+        check_keys(_OWNER, data, {f.name for f in dataclasses.fields(cls)})
         kw: dict[str, Any] = {k: _check_setting(k, v) for k, v in data.items()}
         s = cls(**kw)
         if s.top > s.directions:
