@@ -221,3 +221,22 @@ def test_cli_runs_and_the_leaderboard_finds_a_shipped_copy(tmp_path):
     (spec,) = _shipped_models(tmp_path / "pretrained")
     assert spec.startswith("ppo:") and spec.endswith("ars_tiny")
     assert parse_agent(spec).kind == "ppo"
+
+
+def test_the_shipped_model_loads_and_acts():
+    path = REPO / "pretrained" / "ars_vc_hw"
+    if not (path / "model.json").is_file():
+        pytest.skip("pretrained/ars_vc_hw is not there")
+    agent = agents.load(path, algo="ppo")
+    meta = json.loads((path / "run.json").read_text())
+    assert meta["trainer"] == "ars" and meta["exported"]["model"] == "best"
+    ev = yaml.safe_load((path / "config.yaml").read_text())["BallBeam-v0"]["ballbeam"]["eval"]
+    assert 9000 <= ev["seed"] and ev["seed"] + ev["episodes"] <= 10000  # selected on validation seeds
+    env = gym.make("BallBeam-v0", **{**agent.env_kwargs, "reference": "sine", "duration": 2.0})
+    obs, _ = env.reset(seed=0)
+    done, k = False, 0
+    while not done:
+        act, _ = agent.predict(obs, episode_start=np.array([k == 0]))
+        obs, _, term, trunc, _ = env.step(act)
+        done, k = term or trunc, k + 1
+    assert not term  # survives the course's start
