@@ -80,9 +80,7 @@ def make(
     params = dict(preset.get("params") or {})
     params.update(overrides)
     fields = {f.name for f in dataclasses.fields(cfg_cls)}
-    unknown = sorted(set(params) - fields)
-    if unknown:
-        raise ConfigError(f"unknown field(s) {unknown} for agent {name!r}; allowed: {sorted(fields)}")
+    check_keys(f"the parameters of agent {name!r}", params, fields)
     try:
         cfg = cfg_cls(**params)
     except TypeError as exc:

@@ -27,7 +27,7 @@ from ballbeam_env.params import (
 )
 from ballbeam_env.references import Reference, random_segment_bound, validate_reference_spec
 from ballbeam_env.scoring import StepScore
-from ballbeam_env.validation import check_int, check_number
+from ballbeam_env.validation import check_int, check_keys, check_number
 
 __all__ = [
     "EnvConfig",
@@ -202,9 +202,7 @@ class EnvConfig:
         :data:`MAX_SEGMENTS` segments (``(duration + preview_horizon) / period_min``).
         """
         kw = dict(kw)
-        unknown = sorted(set(kw) - _KNOWN_KEYS)
-        if unknown:
-            raise ConfigError(f"unknown BallBeam-v0 option(s) {unknown}; allowed: {sorted(_KNOWN_KEYS)}")
+        check_keys("the BallBeam-v0 options", kw, _KNOWN_KEYS)
         out: dict[str, Any] = {
             "reference_params": _reference_params(kw),
             "observation": _observation(kw),

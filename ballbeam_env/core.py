@@ -35,6 +35,7 @@ from ballbeam_env.kernels import saturate
 from ballbeam_env.params import ConfigError
 from ballbeam_env.reference_grid import grid_stride
 from ballbeam_env.references import Reference, evaluate_references, reference_is_random
+from ballbeam_env.validation import check_keys
 
 __all__ = [
     "MAX_GRID_SAMPLES",
@@ -169,7 +170,5 @@ def reset_options(options: Any, allowed: Sequence[str]) -> dict[str, Any]:
             f"{type(options).__name__} {options!r}"
         )
     options = dict(options)
-    unknown = sorted(set(options) - set(allowed), key=str)
-    if unknown:
-        raise ConfigError(f"unknown reset option(s) {unknown}; allowed: {list(allowed)}")
+    check_keys("the reset options", options, allowed)
     return options

@@ -34,6 +34,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from ballbeam_env._jit import njit
 from ballbeam_env.params import ConfigError
+from ballbeam_env.validation import check_keys
 
 __all__ = [
     "REFERENCE_NAMES",
@@ -126,9 +127,7 @@ class SegmentReference(Reference):
             w = f"{where}.segments[{n}]"
             if not isinstance(seg, Mapping):
                 raise ConfigError(f"{w} must be a mapping, got {seg!r}")
-            unknown = sorted(set(seg) - allowed)
-            if unknown:
-                raise ConfigError(f"unknown key(s) {unknown} in {w}; allowed: {sorted(allowed)}")
+            check_keys(w, seg, allowed)
             kind = seg.get("kind", "sine")
             if kind not in _KINDS:
                 raise ConfigError(f"{w}.kind = {kind!r}; allowed: {sorted(_KINDS)}")
@@ -465,11 +464,7 @@ def random_spec_limits(spec: Any, params: Mapping[str, Any] | None = None) -> tu
 
 
 def _check_named_params(spec: str, params: Mapping[str, Any]) -> None:
-    unknown = sorted(set(params) - _PARAMS[spec])
-    if unknown:
-        raise ConfigError(
-            f"unknown parameter(s) {unknown} for reference {spec!r}; allowed: {sorted(_PARAMS[spec])}"
-        )
+    check_keys(f"the parameters of reference {spec!r}", params, _PARAMS[spec])
 
 
 _PARAMS = {

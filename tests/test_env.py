@@ -355,7 +355,7 @@ def test_a_windowed_fixed_reference_gives_the_same_observations():
 @pytest.mark.parametrize(
     "kwargs, match",
     [
-        ({"colour": "red"}, r"unknown BallBeam-v0 option\(s\) \['colour'\]"),
+        ({"colour": "red"}, r"unknown key\(s\) \['colour'\] in the BallBeam-v0 options"),
         ({"duration": -1}, r"duration = -1 is out of range"),
         ({"dt": 0}, r"dt = 0 is out of range"),
         ({"duration": 1.005}, "whole number of dt"),
@@ -389,7 +389,7 @@ def test_order_and_reset_errors():
     assert trunc
     with pytest.raises(RuntimeError, match="ended"):
         env.step(np.zeros(1))
-    with pytest.raises(ValueError, match="unknown reset option"):
+    with pytest.raises(ValueError, match=r"unknown key\(s\) .* in the reset options"):
         env.reset(options={"x1": 0})
     with pytest.raises(ConfigError, match="options\\['x0'\\]"):
         env.reset(options={"x0": [1, 2]})

@@ -36,7 +36,9 @@ def test_bad_preset_files_are_clear_errors(preset_dir):
         agents.make("nokind")
     with pytest.raises(ConfigError, match="names agent class 'nonesuch'"):
         agents.make("badkind")
-    with pytest.raises(ConfigError, match=r"unknown field\(s\) \['gain'\] for agent 'badfield'"):
+    with pytest.raises(
+        ConfigError, match=r"unknown key\(s\) \['gain'\] in the parameters of agent 'badfield'"
+    ):
         agents.make("badfield")
     with pytest.raises(ConfigError, match="unknown agent 'missing'"):
         agents.make("missing")

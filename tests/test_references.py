@@ -125,7 +125,7 @@ def test_callable_reference():
         ("sinus", {}, "unknown reference 'sinus'"),
         ("sine", {"amplitude": 0.5}, r"amplitude = 0.5 is out of range; allowed \[0.0, 0.25\]"),
         ("sine", {"period": -1}, "period = -1 is out of range"),
-        ("sine", {"level": 0.1}, r"unknown parameter\(s\) \['level'\] for reference 'sine'"),
+        ("sine", {"level": 0.1}, r"unknown key\(s\) \['level'\] in the parameters of reference 'sine'"),
         ("constant", {"level": 0.3}, "level = 0.3 is out of range"),
         ({"segments": [{"kind": "triangle"}]}, {}, "kind = 'triangle'"),
         ({"segments": [{"kind": "sine", "amp": 1}]}, {}, r"unknown key\(s\) \['amp'\]"),

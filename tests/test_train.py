@@ -102,7 +102,10 @@ def test_shipped_configs_validate():
         ({"policy_kwargs": "dict(net_arch=[64])"}, r"policy_kwargs must be a mapping"),
         ({"policy_kwargs": {"activation_fn": "nn.ReLU"}}, r"activation_fn = 'nn.ReLU'; allowed names"),
         ({"normalize": "{'norm_obs': True}"}, r"normalize must be a mapping"),
-        ({"env_kwargs": {"duration": 1.0, "observaton": "state"}}, r"env_kwargs: unknown BallBeam-v0 option"),
+        (
+            {"env_kwargs": {"duration": 1.0, "observaton": "state"}},
+            r"env_kwargs: unknown key\(s\) \['observaton'\] in the BallBeam-v0 options",
+        ),
         ({"ballbeam": {"start": {"course": 0.8, "tester": 0.5}}}, r"course \+ tester"),
         ({"batch_size": 1000}, r"batch_size = 1000 exceeds"),
     ],
