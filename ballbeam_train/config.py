@@ -57,6 +57,8 @@ __all__ = [
     "parse_config",
     "linear_schedule",
     "TRAINING_ONLY_ENV_KEYS",
+    "hardware_groups",
+    "check_hardware_mix",
 ]
 
 ENV_ID = "BallBeam-v0"
@@ -364,21 +366,28 @@ class FeatureSettings:
 
 @dataclass(frozen=True)
 class ResidualSettings:
-    """A residual policy: ``u = u_agent + scale * a`` with ``a`` in [-1, 1] (``agent`` a preset name)."""
+    """A residual policy: ``u = u_agent + scale * a`` with ``a`` in [-1, 1] (``agent`` a preset name).
+
+    ``zero_init`` zeroes the policy's last layer (and its target's) before training, so that the
+    deterministic correction starts at exactly 0 V: the first policy is the classical agent.
+    """
 
     agent: str
     scale: float = 3.0  # V
+    zero_init: bool = False
 
     @classmethod
     def from_mapping(cls, data: Any) -> ResidualSettings | None:
         if data is None:
             return None
-        m = _mapping("ballbeam", "residual", data, {"agent", "scale"})
+        m = _mapping("ballbeam", "residual", data, {"agent", "scale", "zero_init"})
         if "agent" not in m or not isinstance(m["agent"], str) or not m["agent"]:
             raise ConfigError("ballbeam.residual.agent must be the name of a classical agent preset")
         kw: dict[str, Any] = {"agent": m["agent"]}
         if "scale" in m:
             kw["scale"] = _float("ballbeam.residual", "scale", m["scale"], 0.0, 20.0, lo_open=True)
+        if "zero_init" in m:
+            kw["zero_init"] = _bool("ballbeam.residual", "zero_init", m["zero_init"])
         return cls(**kw)
 
 
@@ -420,6 +429,12 @@ class BallBeamSettings:
     sample's share of the episode score (order 1e-4 per step), so a scale of the number of steps
     per training episode makes the per-step reward the score's instantaneous cost rate
     ``-(1800 e^2 + 5 u^2)`` (order 1). ``checkpoint_freq`` is in timesteps.
+
+    ``hardware_mix`` is a list of ``hardware:`` mappings (sensor noise, encoder, input delay),
+    each laid over ``env_kwargs.hardware``; the training envs are split into that many groups of
+    (nearly) equal size, group ``k`` on the ``k``-th setting, so that one run trains on several
+    sensor and delay levels at once. The trained agent's env (validation, ``agent.env_kwargs``)
+    keeps ``env_kwargs``' own hardware.
     """
 
     reward_scale: float = 1.0
@@ -428,6 +443,8 @@ class BallBeamSettings:
     residual: ResidualSettings | None = None
     eval: EvalSettings = EvalSettings()
     checkpoint_freq: int = 50_000
+    # hardware settings spread over the training envs (see hardware_groups); () = env_kwargs' only
+    hardware_mix: tuple[Mapping[str, Any], ...] = ()
 
     @classmethod
     def from_mapping(cls, data: Any) -> BallBeamSettings:
@@ -445,6 +462,13 @@ class BallBeamSettings:
             kw["eval"] = EvalSettings.from_mapping(m["eval"])
         if "checkpoint_freq" in m:
             kw["checkpoint_freq"] = _int("ballbeam", "checkpoint_freq", m["checkpoint_freq"], 1, 10**10)
+        if m.get("hardware_mix") is not None:
+            mix = m["hardware_mix"]
+            if not isinstance(mix, (list, tuple)) or not mix:
+                raise ConfigError(f"ballbeam.hardware_mix must be a non-empty list of mappings, got {mix!r}")
+            kw["hardware_mix"] = tuple(
+                _mapping("ballbeam", f"hardware_mix[{i}]", h) for i, h in enumerate(mix)
+            )
         return cls(**kw)
 
 
@@ -486,6 +510,12 @@ class TrainConfig:
             del feats["velocity_error"]
         if feats["action_scale"] is None:
             del feats["action_scale"]
+        if bb["residual"] is not None and not bb["residual"]["zero_init"]:
+            del bb["residual"]["zero_init"]
+        if bb["hardware_mix"]:
+            bb["hardware_mix"] = [_plain(h) for h in bb["hardware_mix"]]
+        else:
+            del bb["hardware_mix"]
         body["ballbeam"] = bb
         return {ENV_ID: body}
 
@@ -572,6 +602,7 @@ def parse_config(data: Any, algo: str, source: str = "config") -> TrainConfig:
     if "ballbeam" in body:
         kw["ballbeam"] = BallBeamSettings.from_mapping(body["ballbeam"])
     cfg = TrainConfig(**kw)
+    check_hardware_mix(cfg, source)
     if algo == "ppo":
         n_steps = hp.get("n_steps", 2048)
         batch = hp.get("batch_size", 64)
@@ -580,6 +611,36 @@ def parse_config(data: Any, algo: str, source: str = "config") -> TrainConfig:
                 f"batch_size = {batch} exceeds n_steps * n_envs = {n_steps * cfg.n_envs} (one rollout)"
             )
     return cfg
+
+
+def hardware_groups(cfg: TrainConfig) -> list[tuple[int, dict[str, Any]]]:
+    """The training envs' settings: ``(number of envs, env_kwargs)`` per ``ballbeam.hardware_mix``
+    entry (its mapping laid over ``env_kwargs.hardware``), in env order; one group without a mix."""
+    base = dict(cfg.env_kwargs)
+    mix = cfg.ballbeam.hardware_mix
+    if not mix:
+        return [(cfg.n_envs, base)]
+    k = len(mix)
+    sizes = [cfg.n_envs // k + (1 if i < cfg.n_envs % k else 0) for i in range(k)]
+    hw = dict(base.get("hardware") or {})
+    return [(n, {**base, "hardware": {**hw, **dict(h)}}) for n, h in zip(sizes, mix, strict=True)]
+
+
+def check_hardware_mix(cfg: TrainConfig, source: str = "config") -> None:
+    """Raise :class:`ConfigError` unless every ``hardware_mix`` setting is a valid env and each has an env."""
+    mix = cfg.ballbeam.hardware_mix
+    if not mix:
+        return
+    if len(mix) > cfg.n_envs:
+        raise ConfigError(
+            f"{source}: ballbeam.hardware_mix has {len(mix)} settings for n_envs = {cfg.n_envs}; "
+            "allowed at most one setting per env"
+        )
+    for i, (_, kwargs) in enumerate(hardware_groups(cfg)):
+        try:
+            EnvConfig.from_kwargs(**kwargs)
+        except ConfigError as exc:
+            raise ConfigError(f"{source}: ballbeam.hardware_mix[{i}]: {exc}") from None
 
 
 def load_config(path: str | Path, algo: str) -> TrainConfig:

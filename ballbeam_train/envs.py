@@ -146,11 +146,15 @@ class TrainingWrapper(gym.Wrapper):
         return self._features(obs, False), float(reward) * self.reward_scale, terminated, truncated, info
 
 
-def make_train_env(cfg: TrainConfig, residual: str | None = None) -> Callable[[], gym.Env]:
-    """A picklable thunk building one training env (for SubprocVecEnv / DummyVecEnv)."""
+def make_train_env(
+    cfg: TrainConfig, residual: str | None = None, env_kwargs: dict[str, Any] | None = None
+) -> Callable[[], gym.Env]:
+    """A picklable thunk building one training env (for SubprocVecEnv / DummyVecEnv); ``env_kwargs``
+    (default ``cfg.env_kwargs``) are its env's options, one of :func:`~ballbeam_train.config.hardware_groups`'."""
     iface = make_interface(cfg)
-    kwargs = dict(cfg.env_kwargs)
+    kwargs = dict(cfg.env_kwargs if env_kwargs is None else env_kwargs)
     env_cfg = ballbeam_env.EnvConfig.from_kwargs(**kwargs)
+    nominal = ballbeam_env.EnvConfig.from_kwargs(**cfg.env_kwargs)
     n_steps = env_cfg.n_steps
     start = cfg.ballbeam.start
     scale = cfg.ballbeam.reward_scale
@@ -168,7 +172,9 @@ def make_train_env(cfg: TrainConfig, residual: str | None = None) -> Callable[[]
 
             torch.set_num_threads(1)
         env = gym.make(ENV_ID, max_episode_steps=n_steps, **kwargs)
-        base = make_base_agent(res_name, env.unwrapped.config) if res_name else None
+        # the base agent is the trained agent's: built for the nominal env (cfg.env_kwargs), also
+        # when this env has one of ballbeam.hardware_mix's settings
+        base = make_base_agent(res_name, nominal) if res_name else None
         env = TrainingWrapper(env, iface, start, scale, base)
         return Monitor(env)
 

@@ -62,7 +62,14 @@ from ballbeam_train.checkpoint import (
     restore_vecnormalize,
     write_checkpoint,
 )
-from ballbeam_train.config import EvalSettings, ResidualSettings, TrainConfig, linear_schedule, load_config
+from ballbeam_train.config import (
+    EvalSettings,
+    ResidualSettings,
+    TrainConfig,
+    check_hardware_mix,
+    linear_schedule,
+    load_config,
+)
 from ballbeam_train.envs import agent_env_kwargs, make_interface
 from ballbeam_train.vec import make_vec_env
 
@@ -119,6 +126,7 @@ def size_overrides(cfg: TrainConfig, opts: RunOptions) -> TrainConfig:
         if opts.n_envs < 1:
             raise ConfigError(f"--n-envs {opts.n_envs}; allowed an integer >= 1")
         cfg = cfg.replace(n_envs=opts.n_envs)
+        check_hardware_mix(cfg, f"--n-envs {opts.n_envs}")
     if opts.timesteps is not None:
         if opts.timesteps < 1:
             raise ConfigError(f"--timesteps {opts.timesteps}; allowed an integer >= 1")
@@ -138,6 +146,8 @@ def resolve_config(opts: RunOptions) -> TrainConfig:
         scale = opts.residual_scale if opts.residual_scale is not None else (cur.scale if cur else None)
         if scale is not None:
             data["scale"] = scale
+        if cur is not None:
+            data["zero_init"] = cur.zero_init
         cfg = cfg.with_ballbeam(residual=ResidualSettings.from_mapping(data))
     ev = dataclasses.asdict(cfg.ballbeam.eval)
     for flag, key, value in (
@@ -484,7 +494,28 @@ def _model(plan: RunPlan, env: Any) -> Any:
         restore_checkpoint_model(model, ckpt.folder, opts.device)
         if opts.algo != "ppo":
             restore_replay_buffer(model, ckpt.folder)
+    elif plan.cfg.ballbeam.residual is not None and plan.cfg.ballbeam.residual.zero_init:
+        zero_last_layer(model, opts.algo)
     return model
+
+
+def zero_last_layer(model: Any, algo: str) -> None:
+    """Zero the weights and bias of the layer giving the policy's (mean) action, so that the
+    deterministic action is 0 (tanh-squashed for SAC and TD3); TD3's target actor is synced."""
+    import torch
+    import torch.nn as nn
+
+    if algo == "ppo":
+        layer = model.policy.action_net
+    elif algo == "sac":
+        layer = model.actor.mu
+    else:  # td3: mu is Sequential(..., Linear, Tanh)
+        layer = [m for m in model.actor.mu.modules() if isinstance(m, nn.Linear)][-1]
+    with torch.no_grad():
+        layer.weight.zero_()
+        layer.bias.zero_()
+    if algo == "td3":
+        model.actor_target.load_state_dict(model.actor.state_dict())
 
 
 def start_run(plan: RunPlan, venv: Any) -> RunFiles:

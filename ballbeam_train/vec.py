@@ -9,7 +9,7 @@ from __future__ import annotations
 import multiprocessing
 
 from ballbeam_env.params import ConfigError
-from ballbeam_train.config import TrainConfig
+from ballbeam_train.config import TrainConfig, hardware_groups
 from ballbeam_train.envs import TRAIN_SEED_OFFSET, make_train_env
 
 __all__ = ["make_vec_env", "VEC_KINDS"]
@@ -29,7 +29,7 @@ def make_vec_env(cfg: TrainConfig, seed: int, vec: str = "auto", residual: str |
 
         venv = make_native_vec_env(cfg, residual)
     else:
-        fns = [make_train_env(cfg, residual) for _ in range(n)]
+        fns = [make_train_env(cfg, residual, kw) for m, kw in hardware_groups(cfg) for _ in range(m)]
         if vec == "dummy" or (vec == "auto" and n == 1):
             venv = DummyVecEnv(fns)
         else:
