@@ -370,17 +370,20 @@ class ResidualSettings:
 
     ``zero_init`` zeroes the policy's last layer (and its target's) before training, so that the
     deterministic correction starts at exactly 0 V: the first policy is the classical agent.
+    ``penalty`` subtracts ``penalty * a**2`` from every training reward (after ``reward_scale``;
+    not part of the score), so that the correction moves off zero only where it pays.
     """
 
     agent: str
     scale: float = 3.0  # V
     zero_init: bool = False
+    penalty: float = 0.0  # per step, per unit of a**2
 
     @classmethod
     def from_mapping(cls, data: Any) -> ResidualSettings | None:
         if data is None:
             return None
-        m = _mapping("ballbeam", "residual", data, {"agent", "scale", "zero_init"})
+        m = _mapping("ballbeam", "residual", data, {"agent", "scale", "zero_init", "penalty"})
         if "agent" not in m or not isinstance(m["agent"], str) or not m["agent"]:
             raise ConfigError("ballbeam.residual.agent must be the name of a classical agent preset")
         kw: dict[str, Any] = {"agent": m["agent"]}
@@ -388,6 +391,8 @@ class ResidualSettings:
             kw["scale"] = _float("ballbeam.residual", "scale", m["scale"], 0.0, 20.0, lo_open=True)
         if "zero_init" in m:
             kw["zero_init"] = _bool("ballbeam.residual", "zero_init", m["zero_init"])
+        if "penalty" in m:
+            kw["penalty"] = _float("ballbeam.residual", "penalty", m["penalty"], 0.0, 1e6)
         return cls(**kw)
 
 
@@ -510,8 +515,9 @@ class TrainConfig:
             del feats["velocity_error"]
         if feats["action_scale"] is None:
             del feats["action_scale"]
-        if bb["residual"] is not None and not bb["residual"]["zero_init"]:
-            del bb["residual"]["zero_init"]
+        for key in ("zero_init", "penalty"):
+            if bb["residual"] is not None and not bb["residual"][key]:
+                del bb["residual"][key]
         if bb["hardware_mix"]:
             bb["hardware_mix"] = [_plain(h) for h in bb["hardware_mix"]]
         else:

@@ -96,6 +96,7 @@ class TrainingWrapper(gym.Wrapper):
         start: StartStates | None = None,
         reward_scale: float = 1.0,
         base_agent: Any = None,
+        penalty: float = 0.0,
     ):
         super().__init__(env)
         if iface.residual and base_agent is None:
@@ -105,6 +106,7 @@ class TrainingWrapper(gym.Wrapper):
         self._sampler = start_sampler(start)  # the env layer's, shared with the native vector env
         self.reward_scale = float(reward_scale)
         self.base_agent = base_agent
+        self.penalty = float(penalty)  # reward - penalty * a**2 (a residual's action)
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(iface.size,), dtype=np.float32)
         self.action_space = spaces.Box(-iface.action_bound, iface.action_bound, shape=(1,), dtype=np.float32)
         self._start_rng: np.random.Generator | None = None
@@ -143,7 +145,10 @@ class TrainingWrapper(gym.Wrapper):
         obs, reward, terminated, truncated, info = self.env.step(np.array([u[0]], dtype=np.float32))
         if nonfinite:
             info["nonfinite_action"] = True
-        return self._features(obs, False), float(reward) * self.reward_scale, terminated, truncated, info
+        b = self.iface.action_bound
+        cost = self.penalty * float(np.sum(np.clip(a, -b, b) ** 2))
+        reward = float(reward) * self.reward_scale - cost
+        return self._features(obs, False), reward, terminated, truncated, info
 
 
 def make_train_env(
@@ -158,6 +163,7 @@ def make_train_env(
     n_steps = env_cfg.n_steps
     start = cfg.ballbeam.start
     scale = cfg.ballbeam.reward_scale
+    penalty = cfg.ballbeam.residual.penalty if cfg.ballbeam.residual else 0.0
     res_name = (
         residual if residual is not None else (cfg.ballbeam.residual.agent if cfg.ballbeam.residual else None)
     )
@@ -175,7 +181,7 @@ def make_train_env(
         # the base agent is the trained agent's: built for the nominal env (cfg.env_kwargs), also
         # when this env has one of ballbeam.hardware_mix's settings
         base = make_base_agent(res_name, nominal) if res_name else None
-        env = TrainingWrapper(env, iface, start, scale, base)
+        env = TrainingWrapper(env, iface, start, scale, base, penalty)
         return Monitor(env)
 
     return thunk

@@ -115,7 +115,14 @@ class ConcatVecEnv(VecEnv):
 class PolicyVecWrapper(VecEnvWrapper):
     """Features, action scaling, reward scale and the residual agent, for a whole batch."""
 
-    def __init__(self, venv, iface: PolicyInterface, reward_scale: float = 1.0, base_agent: Any = None):
+    def __init__(
+        self,
+        venv,
+        iface: PolicyInterface,
+        reward_scale: float = 1.0,
+        base_agent: Any = None,
+        penalty: float = 0.0,
+    ):
         obs_space = spaces.Box(-np.inf, np.inf, shape=(iface.size,), dtype=np.float32)
         act_space = spaces.Box(-iface.action_bound, iface.action_bound, shape=(1,), dtype=np.float32)
         super().__init__(venv, observation_space=obs_space, action_space=act_space)
@@ -126,6 +133,8 @@ class PolicyVecWrapper(VecEnvWrapper):
         self.base_agent = base_agent
         self._u_agent: NDArray | None = None
         self._nonfinite = np.zeros(self.num_envs, bool)
+        self.penalty = float(penalty)  # reward - penalty * a**2 (a residual's action)
+        self._cost = np.zeros(self.num_envs)
 
     def _agent(self, obs: NDArray, starts: NDArray) -> NDArray | None:
         if self.base_agent is None:
@@ -144,6 +153,8 @@ class PolicyVecWrapper(VecEnvWrapper):
         a = np.asarray(actions, dtype=np.float64).reshape(self.num_envs, 1)
         self._nonfinite = ~np.all(np.isfinite(a), axis=1)
         a = np.where(np.isfinite(a), a, 0.0)
+        b = self.iface.action_bound
+        self._cost = self.penalty * np.sum(np.clip(a, -b, b) ** 2, axis=1)
         u = self.iface.volts(a, self._u_agent)
         self.venv.step_async(u.reshape(self.num_envs, 1).astype(np.float32))
 
@@ -159,7 +170,8 @@ class PolicyVecWrapper(VecEnvWrapper):
             infos[i]["nonfinite_action"] = True
         self._u_agent = self._agent(obs, np.asarray(dones, bool))
         feats = self.iface.features(obs, self._u_agent)
-        return feats, np.asarray(rewards, dtype=np.float32) * self.reward_scale, dones, infos
+        rewards = np.asarray(rewards, dtype=np.float64) * self.reward_scale - self._cost
+        return feats, rewards.astype(np.float32), dones, infos
 
 
 def make_native_vec_env(cfg: TrainConfig, residual: str | None = None):
@@ -187,5 +199,6 @@ def make_native_vec_env(cfg: TrainConfig, residual: str | None = None):
         residual if residual is not None else (cfg.ballbeam.residual.agent if cfg.ballbeam.residual else None)
     )
     base = make_base_agent(name, env_cfg) if name else None
-    wrapped = PolicyVecWrapper(venv, iface, cfg.ballbeam.reward_scale, base)
+    penalty = cfg.ballbeam.residual.penalty if cfg.ballbeam.residual else 0.0
+    wrapped = PolicyVecWrapper(venv, iface, cfg.ballbeam.reward_scale, base, penalty)
     return VecMonitor(wrapped)

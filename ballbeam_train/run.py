@@ -147,7 +147,7 @@ def resolve_config(opts: RunOptions) -> TrainConfig:
         if scale is not None:
             data["scale"] = scale
         if cur is not None:
-            data["zero_init"] = cur.zero_init
+            data.update(zero_init=cur.zero_init, penalty=cur.penalty)
         cfg = cfg.with_ballbeam(residual=ResidualSettings.from_mapping(data))
     ev = dataclasses.asdict(cfg.ballbeam.eval)
     for flag, key, value in (

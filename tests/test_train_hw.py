@@ -108,6 +108,11 @@ def test_zero_init_is_a_residual_setting():
     )
     assert cfg.ballbeam.residual.zero_init
     assert parse_config(cfg.to_yaml_dict(), "td3").digest() == cfg.digest()
+    assert cfg.ballbeam.residual.penalty == 0.0
+    pen = parse_config(body("td3", residual={"agent": "preview_vc_hw", "penalty": 0.01}), "td3")
+    assert pen.ballbeam.residual.penalty == 0.01 and pen.digest() != cfg.digest()
+    with pytest.raises(ConfigError, match=r"ballbeam.residual.penalty = -1 is out of range"):
+        parse_config(body("td3", residual={"agent": "preview_vc_hw", "penalty": -1}), "td3")
     with pytest.raises(ConfigError, match=r"ballbeam.residual.zero_init must be"):
         parse_config(body("td3", residual={"agent": "preview_vc_hw", "zero_init": "yes"}), "td3")
 
@@ -135,6 +140,27 @@ def test_mixed_native_env_is_the_subprocess_envs():
     finally:
         native.close()
         dummy.close()
+
+
+@pytest.mark.parametrize("vec", ["native", "dummy"])
+def test_residual_penalty_is_taken_off_the_training_reward(vec):
+    """The same plants and actions with and without ``penalty``: the rewards differ by penalty a**2."""
+    res = {"agent": "preview_vc_hw", "scale": 0.5}
+    plain = parse_config(body("ppo", residual=res), "ppo")
+    pen = parse_config(body("ppo", residual={**res, "penalty": 0.25}), "ppo")
+    envs = [make_vec_env(c, 0, vec) for c in (plain, pen)]
+    try:
+        for e in envs:
+            e.reset()
+        rng = np.random.default_rng(1)
+        for _ in range(120):
+            act = rng.uniform(-1.5, 1.5, (3, 1)).astype(np.float32)  # beyond the bound: clipped
+            (_, r0, *_), (_, r1, *_) = (e.step(act) for e in envs)
+            expected = r0 - 0.25 * np.clip(act[:, 0].astype(np.float64), -1, 1) ** 2
+            np.testing.assert_allclose(r1, expected, rtol=1e-5, atol=1e-7)
+    finally:
+        for e in envs:
+            e.close()
 
 
 # ---------------------------------------------------------------------------- training
