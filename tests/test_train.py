@@ -79,8 +79,12 @@ def test_shipped_configs_validate():
         ("ppo", "ppo"),
         ("ppo", "ppo_residual"),
         ("ppo", "ppo_residual_hw"),
+        ("ppo", "ppo_residual_vc_hw"),
+        ("ppo", "ppo_residual_vc_mix_hw"),
         ("sac", "sac"),
+        ("sac", "sac_residual_vc_hw"),
         ("td3", "td3"),
+        ("td3", "td3_residual_vc_hw"),
     )
     for algo, name in shipped:
         cfg = load_config(REPO / "configs" / f"{name}.yaml", algo)
