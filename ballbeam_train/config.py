@@ -39,7 +39,7 @@ from agents.model_file import ACTIVATIONS, POLICY_KWARGS
 from agents.run_record import ALGOS
 from ballbeam_env.config import EnvConfig
 from ballbeam_env.params import ConfigError
-from ballbeam_env.validation import check_bool, check_int, check_number
+from ballbeam_env.validation import check_bool, check_int, check_keys, check_number
 from ballbeam_env.validation import key_name as _where
 from ballbeam_env.yaml_io import read_yaml
 
@@ -118,9 +118,7 @@ def _mapping(owner: str, key: str, v: Any, allowed: set[str] | None = None) -> d
         if not isinstance(k, str):
             raise ConfigError(f"{_where(owner, key)}: keys must be strings, got {k!r}")
     if allowed is not None:
-        unknown = sorted(set(v) - allowed)
-        if unknown:
-            raise ConfigError(f"unknown key(s) {unknown} in {_where(owner, key)}; allowed: {sorted(allowed)}")
+        check_keys(_where(owner, key), v, allowed)
     return dict(v)
 
 
@@ -571,9 +569,7 @@ def parse_config(data: Any, algo: str, source: str = "config") -> TrainConfig:
     body = _mapping("", ENV_ID, data[ENV_ID])
     hp_checks = {k: check for k, check in HYPERPARAMS[algo].items() if k in sb3_keywords(algo)}
     allowed = _ZOO_KEYS | set(hp_checks)
-    unknown = sorted(set(body) - allowed)
-    if unknown:
-        raise ConfigError(f"{source}: unknown key(s) {unknown} for {algo}; allowed: {sorted(allowed)}")
+    check_keys(f"{source} ({algo})", body, allowed)
     kw: dict[str, Any] = {"algo": algo}
     if "n_timesteps" in body:
         kw["n_timesteps"] = _int("", "n_timesteps", body["n_timesteps"], 1, 10**11)
