@@ -70,11 +70,10 @@ from agents.learned import LearnedAgent, make_base_agent
 from agents.model_file import save_model
 from agents.run_record import NORM_FILE, RUN_FILE
 from ballbeam_env.params import ConfigError
-from ballbeam_env.validation import check_int, check_keys, check_number
 from ballbeam_env.vector_env import BallBeamVectorEnv
 from ballbeam_env.yaml_io import read_yaml
 from ballbeam_train.callbacks import _score_key
-from ballbeam_train.config import ENV_ID, TrainConfig, parse_config
+from ballbeam_train.config import ENV_ID, TrainConfig, parse_config, section_mapping, section_number
 from ballbeam_train.envs import TRAIN_SEED_OFFSET, agent_env_kwargs, make_interface, make_train_env
 from ballbeam_train.run import (
     CONFIG_FILE,
@@ -85,9 +84,11 @@ from ballbeam_train.run import (
     _check_options,
     _clear_run,
     _now,
-    _versions,
     _write_json,
     check_out_folder,
+    fresh_record_fields,
+    run_argv,
+    train_command,
 )
 
 __all__ = [
@@ -135,12 +136,7 @@ class ARSSettings:
 
     @classmethod
     def from_mapping(cls, data: Any) -> ARSSettings:
-        if data is None:
-            data = {}
-        if not isinstance(data, Mapping):
-            raise ConfigError(f"{_OWNER} must be a mapping, got {type(data).__name__}")
-        check_keys(_OWNER, data, {f.name for f in dataclasses.fields(cls)})
-        kw: dict[str, Any] = {k: _check_setting(k, v) for k, v in data.items()}
+        kw: dict[str, Any] = {k: _check_setting(k, v) for k, v in section_mapping(_OWNER, data, cls).items()}
         s = cls(**kw)
         if s.top > s.directions:
             raise ConfigError(f"{_OWNER}.top = {s.top} exceeds {_OWNER}.directions = {s.directions}")
@@ -154,7 +150,11 @@ _INT_RANGES = {
     "episodes": (1, 256),
     "eval_every": (1, 100_000),
 }
-_FLOAT_RANGES = {"step_size": (0.0, 100.0), "noise": (0.0, 100.0), "stop_penalty": (0.0, 1e9)}
+_FLOAT_RANGES = {  # (lo, hi, lo_open)
+    "step_size": (0.0, 100.0, True),
+    "noise": (0.0, 100.0, True),
+    "stop_penalty": (0.0, 1e9, True),
+}
 
 
 def _check_setting(key: str, value: Any) -> Any:
@@ -162,18 +162,7 @@ def _check_setting(key: str, value: Any) -> Any:
         if not isinstance(value, list) or not all(isinstance(h, Mapping) for h in value):
             raise ConfigError(f"{_OWNER}.hardware must be a list of hardware mappings, got {value!r}")
         return tuple(dict(h) for h in value)
-    if isinstance(value, str):  # YAML 1.1 reads 1e-3 as a string
-        try:
-            value = float(value)
-        except ValueError:
-            pass
-    if key in _INT_RANGES:
-        if isinstance(value, float) and value.is_integer():
-            value = int(value)
-        lo, hi = _INT_RANGES[key]
-        return check_int(_OWNER, key, value, lo, hi)
-    lo, hi = _FLOAT_RANGES[key]
-    return check_number(_OWNER, key, value, lo, hi, lo_open=True)
+    return section_number(_OWNER, key, value, _INT_RANGES, _FLOAT_RANGES)
 
 
 @dataclass(frozen=True)
@@ -517,14 +506,7 @@ def _csv_row(path: Path, row: Mapping[str, Any]) -> None:
 
 
 def _new_record(opts: RunOptions, cfg: ARSConfig, out: Path, identity: dict[str, Any]) -> dict[str, Any]:
-    import os
-    import platform
-    import shlex
-    import sys
-
-    from ballbeam_env.provenance import git_state
-
-    argv = list(opts.argv) if opts.argv is not None else sys.argv[1:]
+    argv = run_argv(opts)
     train = cfg.train
     res = train.ballbeam.residual
     return {
@@ -532,7 +514,7 @@ def _new_record(opts: RunOptions, cfg: ARSConfig, out: Path, identity: dict[str,
         "algo": "ppo",  # the policy's class (a linear MlpPolicy): agents.load reads it as PPO's
         "trainer": TRAINER,
         "name": f"{TRAINER}:{out.name}",
-        "command": "python train.py " + " ".join(shlex.quote(a) for a in argv),
+        "command": train_command(argv),
         "argv": argv,
         "config_file": str(opts.config),
         "iterations": cfg.ars.iterations,
@@ -543,14 +525,7 @@ def _new_record(opts: RunOptions, cfg: ARSConfig, out: Path, identity: dict[str,
         "train_env_kwargs": cfg.configurations(),
         "residual": res.agent,
         "normalize_obs": True,
-        "versions": _versions(),
-        "git_commit": git_state()[0],
-        "machine": {"platform": platform.platform(), "cpus": os.cpu_count()},
-        "started": _now(),
-        "status": "running",
-        "timesteps": 0,
-        "wall_seconds": 0.0,
-        "best": None,
+        **fresh_record_fields(),
     }
 
 

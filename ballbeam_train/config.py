@@ -59,6 +59,8 @@ __all__ = [
     "TRAINING_ONLY_ENV_KEYS",
     "hardware_groups",
     "check_hardware_mix",
+    "section_mapping",
+    "section_number",
 ]
 
 ENV_ID = "BallBeam-v0"
@@ -107,6 +109,44 @@ def _int(owner: str, key: str, v: Any, lo: int, hi: int) -> int:
 
 def _bool(owner: str, key: str, v: Any) -> bool:
     return check_bool(owner, key, v)
+
+
+def section_mapping(owner: str, data: Any, cls: type) -> Mapping[str, Any]:
+    """A trainer's own config section (``imitation:``, ``ars:``) holding fields of the dataclass
+    ``cls``: ``None`` reads as empty; not a mapping, or a key that is no field, is a :class:`ConfigError`."""
+    if data is None:
+        return {}
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"{owner} must be a mapping, got {type(data).__name__}")
+    check_keys(owner, data, {f.name for f in dataclasses.fields(cls)})
+    return data
+
+
+def section_number(
+    owner: str,
+    key: str,
+    value: Any,
+    int_ranges: Mapping[str, tuple[int, int]],
+    float_ranges: Mapping[str, tuple[float, float, bool]],
+) -> int | float:
+    """A number of a trainer's section, checked against its range.
+
+    ``int_ranges[key] = (lo, hi)`` for integers (an integral float such as ``1e4`` is taken as
+    one), ``float_ranges[key] = (lo, hi, lo_open)`` otherwise; a string that reads as a float is
+    one (YAML 1.1 reads ``1e-3`` as a string).
+    """
+    if isinstance(value, str):
+        try:
+            value = float(value)
+        except ValueError:
+            pass
+    if key in int_ranges:
+        if isinstance(value, float) and value.is_integer():
+            value = int(value)
+        lo, hi = int_ranges[key]
+        return check_int(owner, key, value, lo, hi)
+    lo, hi, lo_open = float_ranges[key]
+    return check_number(owner, key, value, lo, hi, lo_open=lo_open)
 
 
 def _mapping(owner: str, key: str, v: Any, allowed: set[str] | None = None) -> dict[str, Any]:

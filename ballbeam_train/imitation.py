@@ -56,10 +56,16 @@ from agents.learned import LearnedAgent, make_base_agent
 from agents.model_file import save_model
 from agents.run_record import NORM_FILE, RUN_FILE
 from ballbeam_env.params import ConfigError
-from ballbeam_env.validation import check_int, check_keys, check_number
 from ballbeam_env.yaml_io import read_yaml
 from ballbeam_train.callbacks import _score_key, params_finite
-from ballbeam_train.config import ENV_ID, EvalSettings, TrainConfig, parse_config
+from ballbeam_train.config import (
+    ENV_ID,
+    EvalSettings,
+    TrainConfig,
+    parse_config,
+    section_mapping,
+    section_number,
+)
 from ballbeam_train.envs import TRAIN_SEED_OFFSET, agent_env_kwargs, make_interface, make_train_env
 from ballbeam_train.evaluation import course_scores, summarize
 from ballbeam_train.native import StartStateVectorEnv
@@ -73,10 +79,12 @@ from ballbeam_train.run import (
     _clear_run,
     _now,
     _policy_kwargs,
-    _versions,
     _write_json,
     check_out_folder,
+    fresh_record_fields,
+    run_argv,
     size_overrides,
+    train_command,
 )
 
 __all__ = [
@@ -118,16 +126,7 @@ class ImitationSettings:
 
     @classmethod
     def from_mapping(cls, data: Any) -> ImitationSettings:
-        if data is None:
-            data = {}
-        if not isinstance(data, Mapping):
-            raise ConfigError(f"{_OWNER} must be a mapping, got {type(data).__name__}")
-        names = {f.name for f in dataclasses.fields(cls)}
-        check_keys(_OWNER, data, names)
-        kw: dict[str, Any] = {}
-        for key, value in data.items():
-            kw[key] = _check_setting(key, value)
-        return cls(**kw)
+        return cls(**{k: _check_setting(k, v) for k, v in section_mapping(_OWNER, data, cls).items()})
 
 
 _INT_RANGES = {
@@ -150,18 +149,7 @@ def _check_setting(key: str, value: Any) -> Any:
         if not isinstance(value, str) or not value:
             raise ConfigError(f"{_OWNER}.expert must be the name of a classical agent preset, got {value!r}")
         return value
-    if isinstance(value, str):  # YAML 1.1 reads 1e-3 as a string
-        try:
-            value = float(value)
-        except ValueError:
-            pass
-    if key in _INT_RANGES:
-        if isinstance(value, float) and value.is_integer():
-            value = int(value)
-        lo, hi = _INT_RANGES[key]
-        return check_int(_OWNER, key, value, lo, hi)
-    lo, hi, lo_open = _FLOAT_RANGES[key]
-    return check_number(_OWNER, key, value, lo, hi, lo_open=lo_open)
+    return section_number(_OWNER, key, value, _INT_RANGES, _FLOAT_RANGES)
 
 
 @dataclass(frozen=True)
@@ -460,13 +448,7 @@ class DaggerRun:
 
 
 def _new_record(opts: RunOptions, cfg: DaggerConfig, out: Path, identity: dict[str, Any]) -> dict[str, Any]:
-    import platform
-    import shlex
-    import sys
-
-    from ballbeam_env.provenance import git_state
-
-    argv = list(opts.argv) if opts.argv is not None else sys.argv[1:]
+    argv = run_argv(opts)
     train = cfg.train
     return {
         **identity,
@@ -474,7 +456,7 @@ def _new_record(opts: RunOptions, cfg: DaggerConfig, out: Path, identity: dict[s
         "trainer": TRAINER,
         "expert": cfg.imitation.expert,
         "name": f"{TRAINER}:{out.name}",
-        "command": "python train.py " + " ".join(shlex.quote(a) for a in argv),
+        "command": train_command(argv),
         "argv": argv,
         "config_file": str(opts.config),
         "n_timesteps": train.n_timesteps,
@@ -486,14 +468,7 @@ def _new_record(opts: RunOptions, cfg: DaggerConfig, out: Path, identity: dict[s
         "train_env_kwargs": dict(train.env_kwargs),
         "residual": None,
         "normalize_obs": True,
-        "versions": _versions(),
-        "git_commit": git_state()[0],
-        "machine": {"platform": platform.platform(), "cpus": __import__("os").cpu_count()},
-        "started": _now(),
-        "status": "running",
-        "timesteps": 0,
-        "wall_seconds": 0.0,
-        "best": None,
+        **fresh_record_fields(),
     }
 
 

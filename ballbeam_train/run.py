@@ -330,7 +330,7 @@ class RunPlan:
 
     @property
     def command(self) -> str:
-        return "python train.py " + " ".join(shlex.quote(a) for a in self.argv)
+        return train_command(self.argv)
 
 
 def plan_run(opts: RunOptions) -> RunPlan:
@@ -351,12 +351,37 @@ def plan_run(opts: RunOptions) -> RunPlan:
         iface=make_interface(cfg),
         env_kwargs=agent_env_kwargs(dict(cfg.env_kwargs)),
         residual=cfg.ballbeam.residual.agent if cfg.ballbeam.residual else None,
-        argv=list(opts.argv) if opts.argv is not None else sys.argv[1:],
+        argv=run_argv(opts),
     )
 
 
 def _now() -> str:
     return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+
+
+def run_argv(opts: RunOptions) -> list[str]:
+    """The run's command-line arguments: ``opts.argv``, or this process's when ``main`` got none."""
+    return list(opts.argv) if opts.argv is not None else sys.argv[1:]
+
+
+def train_command(argv: list[str]) -> str:
+    """The ``train.py`` command line that repeats a run, shell-quoted."""
+    return "python train.py " + " ".join(shlex.quote(a) for a in argv)
+
+
+def fresh_record_fields() -> dict[str, Any]:
+    """The fields every new ``run.json`` starts with, whatever trains it: versions, git commit,
+    machine, start time and the not-yet-trained status."""
+    return {
+        "versions": _versions(),
+        "git_commit": git_state()[0],
+        "machine": {"platform": platform.platform(), "cpus": os.cpu_count()},
+        "started": _now(),
+        "status": "running",
+        "timesteps": 0,
+        "wall_seconds": 0.0,
+        "best": None,
+    }
 
 
 def _new_record(plan: RunPlan) -> dict[str, Any]:
@@ -377,14 +402,7 @@ def _new_record(plan: RunPlan) -> dict[str, Any]:
         "train_env_kwargs": dict(cfg.env_kwargs),
         "residual": plan.residual,
         "normalize_obs": bool(cfg.normalize.get("norm_obs", True)),
-        "versions": _versions(),
-        "git_commit": git_state()[0],
-        "machine": {"platform": platform.platform(), "cpus": os.cpu_count()},
-        "started": _now(),
-        "status": "running",
-        "timesteps": 0,
-        "wall_seconds": 0.0,
-        "best": None,
+        **fresh_record_fields(),
         "resumed": [],
     }
 
