@@ -71,7 +71,8 @@ def test_leaderboard_of_a_read_only_database_prints_and_says_why_no_md(tmp_path,
     assert not list(tmp_path.glob("*.tmp"))
 
 
-def test_a_finished_run_waits_for_a_lock_instead_of_being_dropped(tmp_path, capsys, monkeypatch):
+def locked_store(tmp_path, monkeypatch) -> tuple[Store, sqlite3.Connection]:
+    """A store whose database another connection holds locked (short lock timeout, 30 s give-up)."""
     db = tmp_path / "lb.sqlite"
     Store(db).close()
     monkeypatch.setattr(store_mod, "LOCK_TIMEOUT", 0.1)
@@ -79,6 +80,11 @@ def test_a_finished_run_waits_for_a_lock_instead_of_being_dropped(tmp_path, caps
     store = Store(db)
     holder = sqlite3.connect(db, isolation_level=None, check_same_thread=False)
     holder.execute("BEGIN EXCLUSIVE")
+    return store, holder
+
+
+def test_a_finished_run_waits_for_a_lock_instead_of_being_dropped(tmp_path, capsys, monkeypatch):
+    store, holder = locked_store(tmp_path, monkeypatch)
     threading.Timer(1.0, lambda: (holder.execute("ROLLBACK"), holder.close())).start()
     t0 = time.monotonic()
     row = store.add_run(record())
@@ -168,13 +174,7 @@ def test_a_signal_while_a_run_is_written_is_delivered_once_it_is_stored(tmp_path
 
 
 def test_a_ctrl_c_while_a_run_waits_for_a_lock_stops_the_wait(tmp_path, monkeypatch):
-    db = tmp_path / "lb.sqlite"
-    Store(db).close()
-    monkeypatch.setattr(store_mod, "LOCK_TIMEOUT", 0.1)
-    monkeypatch.setattr(store_mod, "LOCK_GIVE_UP", 30.0)
-    store = Store(db)
-    holder = sqlite3.connect(db, isolation_level=None, check_same_thread=False)
-    holder.execute("BEGIN EXCLUSIVE")
+    store, holder = locked_store(tmp_path, monkeypatch)
     threading.Timer(0.5, os.kill, (os.getpid(), signal.SIGINT)).start()
     old = signal.signal(signal.SIGINT, signal.default_int_handler)
     t0 = time.monotonic()
