@@ -47,6 +47,12 @@ def base(tmp_path: Path, *extra: str) -> list[str]:
     return ["--db", tmp_path / "lb.sqlite", "--no-progress", "--safety-filter", "off", "--no-oracle", *extra]
 
 
+def quick(capsys, tmp_path: Path, *agents: str, scenarios=("sine",), extra=()) -> tuple[int, str, str]:
+    """One-second runs of ``agents`` on ``scenarios``, no plots, in-process (``--jobs 0``)."""
+    args = ["--agents", *agents, "--scenarios", *scenarios, "--duration", "1", "--no-plots", "--jobs", "0"]
+    return run(capsys, *base(tmp_path), *args, *extra)
+
+
 # ---------------------------------------------------------------------------- runs and store
 def test_runs_land_in_db_json_matches_and_plots_are_written(tmp_path, capsys):
     db = tmp_path / "lb.sqlite"
@@ -186,20 +192,7 @@ def test_presets_run_behind_the_safety_filter(tmp_path, capsys):
 
 
 def test_agent_exception_is_recorded_and_the_evaluation_goes_on(tmp_path, capsys):
-    code, out, err = run(
-        capsys,
-        *base(tmp_path),
-        "--agents",
-        CRASH,
-        LQR,
-        "--scenarios",
-        "sine",
-        "--duration",
-        "1",
-        "--no-plots",
-        "--jobs",
-        "0",
-    )
+    code, out, err = quick(capsys, tmp_path, CRASH, LQR)
     assert code == 1
     assert "this agent is broken" in err and "Traceback" not in err
     by_agent = {r["agent"]: r for r in rows(tmp_path / "lb.sqlite")}
@@ -210,22 +203,19 @@ def test_agent_exception_is_recorded_and_the_evaluation_goes_on(tmp_path, capsys
 
 
 def test_ctrl_c_keeps_finished_runs_and_exits_130(tmp_path, capsys):
-    code, out, err = run(
+    code, out, err = quick(
         capsys,
-        *base(tmp_path),
-        "--agents",
+        tmp_path,
         LQR,
         INTERRUPT,
-        "--scenarios",
-        "sine",
-        "square",
-        "--duration",
-        "1",
-        "--no-plots",
-        "--jobs",
-        "0",
-        "--json",
-        tmp_path / "runs.json",
+        scenarios=(
+            "sine",
+            "square",
+        ),
+        extra=(
+            "--json",
+            tmp_path / "runs.json",
+        ),
     )
     assert code == 130
     stored = rows(tmp_path / "lb.sqlite")
@@ -329,22 +319,19 @@ def test_animate_writes_a_gif(tmp_path, capsys):
 # ---------------------------------------------------------------------------- leaderboard command
 def test_leaderboard_command_formats(tmp_path, capsys):
     db = tmp_path / "lb.sqlite"
-    code, _, err = run(
+    code, _, err = quick(
         capsys,
-        *base(tmp_path),
-        "--agents",
+        tmp_path,
         LQR,
         PUSH,
-        "--scenarios",
-        "sine",
-        "eval_random",
-        "--seeds",
-        "0,1",
-        "--duration",
-        "1",
-        "--no-plots",
-        "--jobs",
-        "0",
+        scenarios=(
+            "sine",
+            "eval_random",
+        ),
+        extra=(
+            "--seeds",
+            "0,1",
+        ),
     )
     assert code == 0, err
     (tmp_path / "lb.md").unlink()
@@ -379,19 +366,7 @@ def test_leaderboard_command_formats(tmp_path, capsys):
 def test_rerunning_a_seed_replaces_it_on_the_leaderboard(tmp_path, capsys):
     db = tmp_path / "lb.sqlite"
     for _ in range(2):
-        code, _, err = run(
-            capsys,
-            *base(tmp_path),
-            "--agents",
-            LQR,
-            "--scenarios",
-            "sine",
-            "--duration",
-            "1",
-            "--no-plots",
-            "--jobs",
-            "0",
-        )
+        code, _, err = quick(capsys, tmp_path, LQR)
         assert code == 0, err
     assert len(rows(db)) == 2
     code, out, _ = run(capsys, "leaderboard", "--db", db, "--format", "json")
@@ -401,20 +376,7 @@ def test_rerunning_a_seed_replaces_it_on_the_leaderboard(tmp_path, capsys):
 
 def test_plot_command_replots_stored_runs(tmp_path, capsys):
     db = tmp_path / "lb.sqlite"
-    code, _, err = run(
-        capsys,
-        *base(tmp_path),
-        "--agents",
-        LQR,
-        PUSH,
-        "--scenarios",
-        "sine",
-        "--duration",
-        "1",
-        "--no-plots",
-        "--jobs",
-        "0",
-    )
+    code, _, err = quick(capsys, tmp_path, LQR, PUSH)
     assert code == 0, err
     code, out, err = run(capsys, "plot", "--db", db, "--out", tmp_path / "again")
     assert code == 0, err
@@ -449,19 +411,7 @@ def test_learned_agent_brings_its_observation_layout(tmp_path, capsys, monkeypat
         return Fake()
 
     monkeypatch.setattr(agents, "load", fake_load)
-    code, _, err = run(
-        capsys,
-        *base(tmp_path),
-        "--agents",
-        f"ppo:{model}",
-        "--scenarios",
-        "sine",
-        "--duration",
-        "1",
-        "--no-plots",
-        "--jobs",
-        "0",
-    )
+    code, _, err = quick(capsys, tmp_path, f"ppo:{model}")
     assert code == 0, err
     assert seen["load"] == (str(model), "ppo")
     assert seen["size"] == (4 + 5 + 5,)  # the state layout with 5 preview points
@@ -506,19 +456,7 @@ def test_bad_agent_files(tmp_path, capsys, spec, message):
 
 
 def test_a_factory_that_returns_no_agent(tmp_path, capsys):
-    code, _, err = run(
-        capsys,
-        *base(tmp_path),
-        "--agents",
-        f"{AGENTS}:not_an_agent",
-        "--scenarios",
-        "sine",
-        "--duration",
-        "1",
-        "--no-plots",
-        "--jobs",
-        "0",
-    )
+    code, _, err = quick(capsys, tmp_path, f"{AGENTS}:not_an_agent")
     assert code == 1 and "has no predict" in err
 
 
@@ -601,38 +539,14 @@ def test_database_from_a_newer_schema_or_not_a_leaderboard(tmp_path, capsys):
 
 def test_database_from_an_older_schema_is_migrated(tmp_path, capsys, monkeypatch):
     db = tmp_path / "lb.sqlite"
-    code, _, err = run(
-        capsys,
-        *base(tmp_path),
-        "--agents",
-        LQR,
-        "--scenarios",
-        "sine",
-        "--duration",
-        "1",
-        "--no-plots",
-        "--jobs",
-        "0",
-    )
+    code, _, err = quick(capsys, tmp_path, LQR)
     assert code == 0, err
     old = store_mod.SCHEMA_VERSION
     monkeypatch.setattr(store_mod, "SCHEMA_VERSION", old + 1)
     monkeypatch.setattr(
         store_mod, "MIGRATIONS", {**store_mod.MIGRATIONS, old: ("ALTER TABLE runs ADD COLUMN note TEXT",)}
     )
-    code, _, err = run(
-        capsys,
-        *base(tmp_path),
-        "--agents",
-        LQR,
-        "--scenarios",
-        "square",
-        "--duration",
-        "1",
-        "--no-plots",
-        "--jobs",
-        "0",
-    )
+    code, _, err = quick(capsys, tmp_path, LQR, scenarios=("square",))
     assert code == 0, err
     assert (tmp_path / f"lb.sqlite.bak-v{old}").exists()
     with Store(db, create=False) as s:
