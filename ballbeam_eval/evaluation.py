@@ -24,7 +24,7 @@ from ballbeam_env.provenance import code_version
 from ballbeam_env.validation import check_keys
 from ballbeam_eval import leaderboard as lb
 from ballbeam_eval.agent_specs import parse_agents
-from ballbeam_eval.runner import RunResult, RunTask, error_result, result_view, run_episode
+from ballbeam_eval.runner import RunResult, RunTask, error_result, outcome, result_view, run_episode
 from ballbeam_eval.scenarios import Scenario, resolve_scenarios
 from ballbeam_eval.store import Location, Store, StoreError, json_record
 from ballbeam_eval.workers import WorkerDied, Workers
@@ -179,13 +179,7 @@ def _record(
         "backend": t.backend,
         "backend_options": dict(t.backend_options),
         "safety_filter": int(result.safety_filter),
-        "status": result.status,
-        "stop_reason": result.stop_reason,
-        "tracking": result.tracking,
-        "energy": result.energy,
-        "safety": result.safety,
-        "total": result.total,
-        "duration": result.duration,
+        **outcome(result),
         "sim_time": result.sim_time,
         "steps": result.steps,
         "wall_time": result.wall_time,

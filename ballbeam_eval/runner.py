@@ -28,6 +28,7 @@ __all__ = [
     "RunInterrupted",
     "Workers",
     "error_result",
+    "outcome",
     "run_episode",
     "run_tasks",
     "TRAJECTORY_KEYS",
@@ -374,15 +375,17 @@ def result_view(result: RunResult) -> dict[str, Any]:
         "seed": t.seed,
         "backend": t.backend,
         "safety_filter": result.safety_filter,
-        "status": result.status,
-        "stop_reason": result.stop_reason,
-        "tracking": result.tracking,
-        "energy": result.energy,
-        "safety": result.safety,
-        "total": result.total,
-        "duration": result.duration,
+        **outcome(result),
         "trajectory": result.trajectory,
     }
+
+
+OUTCOME_FIELDS = ("status", "stop_reason", "tracking", "energy", "safety", "total", "duration")
+
+
+def outcome(result: RunResult) -> dict[str, Any]:
+    """How a run ended and what it scored (:data:`OUTCOME_FIELDS`), as the store and the figures name them."""
+    return {name: getattr(result, name) for name in OUTCOME_FIELDS}
 
 
 # ---------------------------------------------------------------------------- many runs
