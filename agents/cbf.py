@@ -36,11 +36,65 @@ the upper wall (``s = +1``); against the lower wall it is bounded by
 ``|dtheta| <= W`` (exact, relative degree 1). A third keeps ``|theta| <= theta_max`` (exact,
 relative degree 2: ``h_th'' + (m1 + m2) h_th' + m1 m2 h_th >= 0``).
 
-A further bounded acceleration ``|f| <= F`` on the ball (friction, :attr:`Constants.F`) enters
-like ``d`` but with either sign: both walls then carry the margin (``F`` above, ``D + F`` below).
-A beam offset (``PlantParams.theta_offset``: the ball feels ``theta + offset``) enters the
+A further acceleration ``f`` of the ball (friction, bounded by ``|f| <= F``,
+:attr:`Constants.F`) enters like ``d``; section "Friction" below says where a wall is charged for
+it. A beam offset (``PlantParams.theta_offset``: the ball feels ``theta + offset``) enters the
 position walls' chain exactly, ``zeta3 = a sin(theta + offset)``, ``zeta4 = a cos(theta + offset)
 dtheta``; the servo's own rows are on ``theta``.
+
+Friction
+--------
+Eqs. (17)-(18), as :func:`ballbeam_env.dynamics.step` integrates them, add to the frictionless
+acceleration ``a0 = zeta3 - d`` (times ``s``: towards the wall ``s``) a friction term ``f`` with
+``n = (5 g / 7)(r_g / L)|cos(theta)| <= a`` and three cases, written for the upper wall
+(``s = +1``; the lower one is its mirror, ``dz -> -dz``):
+
+(a) rolling towards the wall, ``dz > 0``: ``f = -mu_r n <= 0``;
+(b) at rest, ``dz = 0``: ``z'' = sign(a0) max(0, |a0| - mu_s n)`` lies between 0 and ``a0``, so
+    ``f <= 0`` if ``a0 >= 0``, and if ``a0 < 0`` the ball does not move towards the wall
+    (``z'' <= 0``) although ``f = z'' - a0`` is up to ``mu_s n`` towards it;
+(c) rolling away from it, ``dz < 0``: ``f = +mu_r n <= F`` (a ball whose speed crosses zero stops:
+    friction brings the ball to rest but never reverses it).
+
+So friction pushes a ball towards a wall only while the ball leaves that wall (c), or cancels an
+away push at rest (b). The rows charge ``F`` to a wall only where the ball may be leaving it
+(``s dz < 0``; with the estimation bound, where any speed of the error set is: ``s dz - spread <
+0``, :func:`barrier_terms`) and nothing where it is at rest or approaching. Where it is charged
+the rows are those of the bounded disturbance above (``h'' >= -s zeta3 - F``, exact); in (a) and
+in (b) with ``a0 >= 0`` friction only adds to ``h''`` (``h = z_max - s z``), so the frictionless
+rows hold with the true friction: every level of the cascade is at least what the rows assume.
+
+What this gives up, and the bound. Two gaps are left, both with the ball not moving towards the
+wall: (i) a ball held by static friction against an away push (b, ``a0 < 0``): the rows count on
+the push moving it away, the ball stays; (ii) the instant a ball turns from approaching to leaving,
+where the charge switches on and ``psi_2, psi_3`` drop by ``F`` and ``(l1 + l2 + l3) F``. Neither
+moves the ball towards the wall by itself; each leaves the cascade's levels a bounded negative part
+that decays as for a start outside the safe set. A bound that holds for any friction sequence:
+where ``F`` is charged the row is ``B_F = B_0 - q3 F`` with ``B_0`` the frictionless row, so the
+rows as charged imply the frictionless rows at every state; and the frictionless rows, on a plant
+whose ball acceleration towards the wall exceeds the modelled one by at most ``e_max``, give level
+by level with the comparison lemma (each level obeys ``psi_k' + l_k psi_k >= psi_(k+1)`` minus what
+the excess takes from it; the kernels ``exp(-l t)`` are positive)::
+
+    psi_3 >= -k3 e_max / l4,                  k3 = l1 l2 + l3 (l1 + l2)
+    psi_2 >= -(k3 / l4 + l1 + l2) e_max / l3
+    h     >= -q3 e_max / (l1 l2 l3 l4),       q3 = l1 l2 + l3 (l1 + l2) + l4 (l1 + l2 + l3)
+
+from a start in the safe set (``h, psi_1, psi_2, psi_3 >= 0``), continuous time, true state. With
+``e_max = F`` and the default rates (``q3 / (l1 l2 l3 l4) = 709 / 3600 = 0.197 s^2``) the ball
+passes the wall by at most ``0.197 F``: 6.2 mm on the fitted ``_hw`` plants (``mu_r = 0.0755``,
+``F = 0.032 m/s^2``), inside the 1 cm between the wall and the score's 0.19 m, and 12.4 mm for
+``mu_s = 0.15`` (``F = 0.063 m/s^2``), beyond it. The bounds per event are much smaller. Write
+``m3 = 2.9e-4 s^3`` and ``m2 = 0.0116 s^2`` for the largest ``-h`` that a unit negative part of
+``psi_3`` and of ``psi_2`` cause when they decay (``psi_3' = -l4 psi_3`` down the chain, default
+rates). After (ii) the charged rows are exact again, so it costs at most ``m3 (l1 + l2 + l3) F +
+m2 max(F - mu_s n, 0)``: 0.17 mm and 0.29 mm on the two plants. While (i) lasts the ball does not
+move; it leaves ``psi_3 >= -k3 mu_s n / l4`` and ``psi_2 >= -(k3 / l4 + l1 + l2) mu_s n / l3``,
+which cost ``(1.73 m3 + 0.77 m2) mu_s n = 0.0095 s^2 mu_s n`` once the ball moves towards the wall
+(0.28 mm and 0.59 mm). Repeated events add their decaying parts, up to the uniform bound. With the
+friction margin charged everywhere (before), the rows were exact, and a ball at rest near the wall
+was charged ``F`` on top of its push: it was held where ``h >= (1 + (l1 + l2) / l3)(push + F) /
+(l1 l2)`` (``docs/agents.md``).
 
 The filter's input is the closest voltage to the nominal one that meets every row
 ``A_u u + B >= 0`` within ``|u| <= u_max`` (:func:`safe_interval`): a one-dimensional quadratic
@@ -135,7 +189,7 @@ class Constants(NamedTuple):
         )  # fmt: skip
 
 
-def barrier_terms(k: Constants, z, dz, th, w, ops):
+def barrier_terms(k: Constants, z, dz, th, w, ops, spread=0.0):
     """Every barrier quantity at the state ``(z, dz, th, w)``, elementwise: floats for one state
     (``ops`` = :data:`SCALAR`) or arrays (:data:`ARRAY`).
 
@@ -143,8 +197,19 @@ def barrier_terms(k: Constants, z, dz, th, w, ops):
     wall (``s = -1``, with the margin ``D``), then ``(A_u, B)`` of the servo-rate rows and of the
     servo-angle rows (``s = +1`` then ``-1``): 20 values, each constraint being ``A_u u + B >= 0``
     (module docstring). The walls' expressions are the cascade with ``s`` written out.
+
+    The friction margin ``F`` is charged to a wall only where the ball may be leaving it
+    (``s dz - spread < 0``; ``spread`` >= 0 is the half-width of the ball speed's error set, so
+    every speed the set allows is covered): friction opposes the motion, so a ball at rest or
+    moving towards a wall is not pushed towards it (module docstring, "Friction").
     """
     (z_max, l1, c1, c0, l3, l4, D, c1D, a, K, tau, k_tau, rate_max, rate_gain, theta_max, m_sum, m_prod, _, F, c1F, offset) = k  # fmt: skip
+    F_u = F_l = F
+    c1F_u = c1F_l = c1F
+    if F:  # (a frictionless context keeps the exact expressions of the ideal plant)
+        F_u = ops.where(dz - spread < 0.0, F, 0.0)
+        F_l = ops.where(dz + spread > 0.0, F, 0.0)
+        c1F_u, c1F_l = c1 * F_u, c1 * F_l
     # The worse approximation's chain (worse_chain): z'' = zeta3 - d, d zeta4/dt = lf + lg u,
     # at the angle the ball feels (the servo's plus a beam offset).
     beam = th + offset if offset else th
@@ -153,20 +218,20 @@ def barrier_terms(k: Constants, z, dz, th, w, ops):
     zeta4 = ac * w
     lf = -zeta3 * w * w - zeta4 / tau
     lg = ac * K / tau
-    # Upper wall, h = z_max - z, d at its worst (0), the further term at +F.
+    # Upper wall, h = z_max - z, d at its worst (0), friction at +F where the ball may leave it.
     h_u = z_max - z
     h1_u = -dz
-    psi2_u = -zeta3 + c1 * h1_u + c0 * h_u - F
-    psi3_u = -zeta4 - c1 * zeta3 + c0 * h1_u - c1F + l3 * psi2_u
-    h2_u = -zeta3 - F  # worst-case h''
+    psi2_u = -zeta3 + c1 * h1_u + c0 * h_u - F_u
+    psi3_u = -zeta4 - c1 * zeta3 + c0 * h1_u - c1F_u + l3 * psi2_u
+    h2_u = -zeta3 - F_u  # worst-case h''
     dpsi2_u = -zeta4 + c1 * h2_u + c0 * h1_u
     b_u = -lf - c1 * zeta4 + c0 * h2_u + l3 * dpsi2_u + l4 * psi3_u
-    # Lower wall, h = z_max + z, d at its worst (D), the further term at -F.
+    # Lower wall, h = z_max + z, d at its worst (D), friction at -F where the ball may leave it.
     h_l = z_max + z
     h1_l = dz
-    psi2_l = zeta3 + c1 * h1_l + c0 * h_l - D - F
-    psi3_l = zeta4 + c1 * zeta3 + c0 * h1_l - c1D - c1F + l3 * psi2_l
-    h2_l = zeta3 - D - F
+    psi2_l = zeta3 + c1 * h1_l + c0 * h_l - D - F_l
+    psi3_l = zeta4 + c1 * zeta3 + c0 * h1_l - c1D - c1F_l + l3 * psi2_l
+    h2_l = zeta3 - D - F_l
     dpsi2_l = zeta4 + c1 * h2_l + c0 * h1_l
     b_l = lf + c1 * zeta4 + c0 * h2_l + l3 * dpsi2_l + l4 * psi3_l
     # Servo rate |w| <= W: d/dt (W - s w) + k (W - s w) >= 0 with w' = (K u - w) / tau.

@@ -127,16 +127,17 @@ def centripetal_bound(p, cfg: SafetyConfig) -> float:
     return _centripetal_bound(p, cfg.z_max, cfg.rate_max)
 
 
-def _safe_input(k: cbf.Constants, z, dz, th, w, u_nom, ops, margins=None):
+def _safe_input(k: cbf.Constants, z, dz, th, w, u_nom, ops, margins=None, spread=0.0):
     """The filtered voltage and whether every row was met, for floats (``ops`` =
     :data:`agents.cbf.SCALAR`) or arrays (:data:`agents.cbf.ARRAY`); ``margins`` (6 floats or
-    arrays, :func:`agents.cbf.row_margins`) tighten the rows.
+    arrays, :func:`agents.cbf.row_margins`) tighten the rows; ``spread`` is the half-width of the
+    ball speed's error set (:func:`agents.cbf.barrier_terms`, the friction margin's side).
 
     Where the rows tightened by the whole margins cannot be met, the margins are scaled by the
     largest fraction (to 1/256, by bisection) for which they can, so the input stays as robust as
     the voltage limit allows; ``feasible`` is then False.
     """
-    t = cbf.barrier_terms(k, z, dz, th, w, ops)
+    t = cbf.barrier_terms(k, z, dz, th, w, ops, spread)
     if margins is None:
         lo, hi, feasible = cbf.safe_interval(t, k.u_max, ops)
         return cbf.clip_to(u_nom, lo, hi, ops), feasible
@@ -319,7 +320,9 @@ class SafetyFilter(Agent):
         b.advance([x[:, j] for j in range(4)], obs[:, self._i_u], start)
         self.stats["bound_inconsistent"] += b.inconsistent - before
         xc = x + b.c
-        m = cbf.row_margins_components(self._k, [xc[:, j] for j in range(4)], b.shape_entries(), cbf.ARRAY)
+        S = b.shape_entries()
+        self._spread = np.sqrt(np.maximum(S[1][1], 0.0))  # the ball speed's half-width (friction's side)
+        m = cbf.row_margins_components(self._k, [xc[:, j] for j in range(4)], S, cbf.ARRAY)
         return xc, np.stack(np.broadcast_arrays(*m), axis=-1)
 
     def _bounded_one(self, z: float, dz: float, th: float, w: float, obs: NDArray, restart: bool):
@@ -331,7 +334,9 @@ class SafetyFilter(Agent):
         self.stats["bound_inconsistent"] += b.inconsistent - before
         c = b.centre()
         xc = (z + c[0], dz + c[1], th + c[2], w + c[3])
-        return (*xc, cbf.row_margins_components(self._k, xc, b.shape_entries(), cbf.SCALAR))
+        S = b.shape_entries()
+        self._spread = math.sqrt(max(S[1][1], 0.0))  # the ball speed's half-width (friction's side)
+        return (*xc, cbf.row_margins_components(self._k, xc, S, cbf.SCALAR))
 
     # ------------------------------------------------------------------ the filter
     def safe_input(self, x: NDArray, u_nom: float) -> tuple[float, bool]:
@@ -374,7 +379,8 @@ class SafetyFilter(Agent):
             u_nom = -u_max
         elif u_nom > u_max:
             u_nom = u_max
-        u, feasible = _safe_input(self._k, z, dz, th, w, u_nom, cbf.SCALAR, margins)
+        spread = 0.0 if margins is None else self._spread
+        u, feasible = _safe_input(self._k, z, dz, th, w, u_nom, cbf.SCALAR, margins, spread)
         if abs(u - u_nom) > 1e-6:  # (not float32 rounding at a bound the agent already met)
             st["interventions"] += 1
             st["max_correction"] = max(st["max_correction"], abs(u - u_nom))
@@ -404,7 +410,8 @@ class SafetyFilter(Agent):
             return out
         xs, un = x[use], u_nom[use]
         mg = None if margins is None else margins[:, use]
-        u, feasible = _safe_input(self._k, xs[:, 0], xs[:, 1], xs[:, 2], xs[:, 3], un, cbf.ARRAY, mg)
+        spread = 0.0 if margins is None else self._spread[use]
+        u, feasible = _safe_input(self._k, xs[:, 0], xs[:, 1], xs[:, 2], xs[:, 3], un, cbf.ARRAY, mg, spread)
         corr = np.abs(u - un)
         moved = corr > 1e-6
         if moved.any():

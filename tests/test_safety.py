@@ -174,6 +174,77 @@ def test_a_beam_offset_shifts_the_wall_rows_and_leaves_the_servo_rows():
         np.testing.assert_allclose(ma[:2], mb[:2], rtol=1e-12)
 
 
+FITTED_FRICTION = {"mu_s": 0.0708, "mu_r": 0.0755, "theta_offset": -0.0397}  # the _hw scenarios' plant
+
+
+def test_the_friction_margin_is_charged_only_where_the_ball_may_leave_the_wall():
+    """A wall's rows carry ``F`` only where the ball may be leaving it (``s dz - spread < 0``):
+    elsewhere they are the frictionless rows, there the rows with ``F`` on that wall alone (the
+    row drops by ``q3 F``, the documented premise of the bound); the servo rows never change."""
+    from agents import cbf
+
+    cfg, F = SafetyConfig(), 0.03
+    free = cbf.Constants.build(CTX.plant, cfg, 10.0, 0.0)
+    k = cbf.Constants.build(CTX.plant, cfg, 10.0, F)
+    l1, l2, l3, l4 = cfg.rates
+    q3 = l1 * l2 + l3 * (l1 + l2) + l4 * (l1 + l2 + l3)
+    rng = np.random.default_rng(6)
+    for z, dz, th, w, spread in rng.uniform(
+        [-0.18, -0.2, -0.9, -8.0, 0.0], [0.18, 0.2, 0.9, 8.0, 0.1], (40, 5)
+    ):
+        t = cbf.barrier_terms(k, z, dz, th, w, cbf.SCALAR, spread)
+        t0 = cbf.barrier_terms(free, z, dz, th, w, cbf.SCALAR)
+        for first, charged in ((0, dz - spread < 0.0), (6, dz + spread > 0.0)):  # upper, lower wall
+            drops = np.subtract(t0[first : first + 6], t[first : first + 6])
+            want = [0.0, 0.0, F, (l1 + l2 + l3) * F, 0.0, q3 * F] if charged else [0.0] * 6
+            np.testing.assert_allclose(drops, want, rtol=1e-9, atol=1e-12)
+        assert t[12:] == t0[12:]
+    # a speed of 1 mm/s towards the upper wall is charged there when the error set allows 2 mm/s
+    assert (
+        cbf.barrier_terms(k, 0.1, 0.001, 0.0, 0.0, cbf.SCALAR)[2]
+        == cbf.barrier_terms(free, 0.1, 0.001, 0.0, 0.0, cbf.SCALAR)[2]
+    )
+    assert (
+        cbf.barrier_terms(k, 0.1, 0.001, 0.0, 0.0, cbf.SCALAR, 0.002)[2]
+        < cbf.barrier_terms(free, 0.1, 0.001, 0.0, 0.0, cbf.SCALAR)[2]
+    )
+
+
+def test_a_ball_at_rest_near_the_wall_is_not_charged_friction():
+    """At rest 5 mm from the upper wall on a beam tilted towards it by less than static friction
+    holds (push 0.02 m/s^2 < mu_s n = 0.030), 0 V is safe and passes; charged the friction margin
+    (``F`` = 0.032 m/s^2) the rows would need ``h >= (1 + (l1 + l2) / l3)(push + F) / (l1 l2)`` =
+    9.2 mm and tilted back. Leaving the wall at 1 mm/s, friction does push towards it: charged,
+    the filter tilts back. The lower wall is the mirror."""
+    env = gym.make("BallBeam-v0", plant="friction", plant_params=FITTED_FRICTION, observation="state")
+    ctx = AgentContext.from_env_config(env.unwrapped.config)
+    f = SafetyFilter(ConstantPolicy(0.0), ctx)
+    a = ctx.plant.gain
+    beam = math.asin(0.02 / a)  # the angle the ball feels
+    th = beam - ctx.plant.theta_offset
+    assert a * math.sin(beam) < ctx.plant.mu_s * a * math.cos(beam)  # held by static friction
+    assert f.safe_input(np.array([0.175, 0.0, th, 0.0]), 0.0) == (0.0, True)
+    assert f.safe_input(np.array([0.175, 0.001, th, 0.0]), 0.0) == (0.0, True)  # approaching: friction helps
+    assert f.safe_input(np.array([0.175, -0.001, th, 0.0]), 0.0)[0] < -0.1
+
+
+@pytest.mark.parametrize("u", [10.0, -10.0])
+def test_a_push_on_the_friction_plant_stays_within_the_documented_bound(u):
+    """+-10 V behind the filter on the fitted friction plant, the true state observed: the ball
+    stays within the wall plus the documented bound for uncharged friction (``0.197 s^2 F``,
+    :mod:`agents.cbf`, "Friction"), from rest and from the issue's moving start."""
+    for x0 in ([0.0, 0.0, 0.0, 0.0], [0.1, 0.05, 0.2, 0.0]):
+        env = gym.make(
+            "BallBeam-v0", plant="friction", plant_params=FITTED_FRICTION, observation="state",
+            reference="constant", level=0.0, duration=4.0, x0=[math.copysign(v, u) if i == 0 else v for i, v in enumerate(x0)],
+        )  # fmt: skip
+        ctx = AgentContext.from_env_config(env.unwrapped.config)
+        f = SafetyFilter(ConstantPolicy(u), ctx)
+        ep = run_episode(f, env, seed=0)
+        assert not ep.terminated and f.stats["infeasible"] == 0
+        assert max_z_after(ep, 0.0) <= 0.18 + 0.197 * f._k.F
+
+
 # ---------------------------------------------------------------------------- foreign policies
 def test_wraps_a_policy_with_only_predict_and_batches():
     f = SafetyFilter(ConstantPolicy(10.0), CTX)
