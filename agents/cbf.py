@@ -91,7 +91,8 @@ rates). After (ii) the charged rows are exact again, so it costs at most ``m3 (l
 m2 max(F - mu_s n, 0)``: 0.17 mm and 0.29 mm on the two plants. While (i) lasts the ball does not
 move; it leaves ``psi_3 >= -k3 mu_s n / l4`` and ``psi_2 >= -(k3 / l4 + l1 + l2) mu_s n / l3``,
 which cost ``(1.73 m3 + 0.77 m2) mu_s n = 0.0095 s^2 mu_s n`` once the ball moves towards the wall
-(0.28 mm and 0.59 mm). Repeated events add their decaying parts, up to the uniform bound. With the
+(0.28 mm and 0.59 mm). Repeated events add their decaying parts; the uniform bound holds
+whatever their number. With the
 friction margin charged everywhere (before), the rows were exact, and a ball at rest near the wall
 was charged ``F`` on top of its push: it was held where ``h >= (1 + (l1 + l2) / l3)(push + F) /
 (l1 l2)`` (``docs/agents.md``).

@@ -31,7 +31,10 @@ set (:func:`agents.cbf.start_set_margin`: the cascade non-negative and
 ``(dz_0 / V0)^2 + (dtheta_0 / W0)^2 <= 1``). Where the tightened rows cannot be met, the filter
 scales the margins down to the largest fraction it can meet and counts the step as infeasible. Not covered:
 the zero-order hold (the 1 cm between 0.18 m and 0.19 m absorbs it), input delay, unbounded noise,
-friction unless ``friction_in_bound``, mismatched parameters (``docs/agents.md``). On a plant
+friction unless ``friction_in_bound``, mismatched parameters (``docs/agents.md``). The rows charge
+the friction margin to a wall only where the ball may be leaving it (for every speed of the error
+set): with the true state that is exact where charged and where friction opposes the approach,
+and leaves two gaps with a bounded excursion (:mod:`agents.cbf`, "Friction"). On a plant
 with friction the bound carries its centre with the context's friction model, which removes the
 EKF's friction bias from the filter's estimate (:mod:`agents.estimate_bound`, "Friction in the
 centre").
