@@ -247,7 +247,7 @@ def test_a_signal_to_a_parallel_evaluation(tmp_path, sig):
         "--safety-filter",
         "off",
         "--agents",
-        LQR,
+        f"{AGENTS}:slow",  # 2.5 s of sleep per run: the signal comes long before the end, even under load
         "--scenarios",
         "sine",
         "--seeds",
