@@ -163,6 +163,33 @@ def test_one_env_on_floats_and_a_batch_on_arrays_give_the_same_bound():
     assert batch.stats["steps"] == sum(f.stats["steps"] for f in singles)
 
 
+def test_on_a_friction_plant_one_env_and_a_batch_charge_friction_alike():
+    """The friction margin's side follows each env's speed and error set: a batch on arrays gives
+    the single envs' voltages on the fitted friction plant (noise, encoder, offset), where the
+    charge switches with the sign of the speed."""
+    kw = dict(
+        reference="constant", level=0.19, duration=3.0, plant="friction",
+        plant_params={"mu_s": 0.0708, "mu_r": 0.0755, "theta_offset": -0.0397},
+        hardware={"z_std": 0.00267, "encoder_counts": 4096},
+    )  # fmt: skip
+    starts = [[0.05, 0.0, math.radians(-55.0), 0.0], [0.15, -0.05, 0.1, 0.0], [-0.1, 0.04, -0.1, 0.5]]
+    envs = [gym.make("BallBeam-v0", x0=x0, **kw) for x0 in starts]
+    ctx = AgentContext.from_env_config(envs[0].unwrapped.config)
+    singles = [SafetyFilter(BatchVolts(), ctx) for _ in starts]
+    batch = SafetyFilter(BatchVolts(), ctx)
+    obs = [env.reset(seed=i)[0] for i, env in enumerate(envs)]
+    signs = set()
+    for k in range(150):
+        a_batch, _ = batch.predict(np.stack(obs), episode_start=np.full(3, k == 0))
+        for i, (env, f) in enumerate(zip(envs, singles, strict=True)):
+            a, _ = f.predict(obs[i], episode_start=np.array([k == 0]))
+            np.testing.assert_allclose(a[0], a_batch[i, 0], rtol=1e-6, atol=1e-6)
+            signs.add(bool(obs[i][1] + f._bound.centre()[1] < 0.0))
+            obs[i] = env.step(a)[0]
+    assert signs == {True, False}  # both sides of the charge were met
+    assert batch.stats["interventions"] == sum(f.stats["interventions"] for f in singles) > 0
+
+
 def test_the_bound_replicates_the_ekf_covariance():
     env = gym.make("BallBeam-v0", reference="sine", x0=ISSUE_START, duration=1.0)
     ctx = AgentContext.from_env_config(env.unwrapped.config)
