@@ -21,7 +21,7 @@ from __future__ import annotations
 import json
 import warnings
 import zipfile
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -47,6 +47,7 @@ __all__ = [
     "LearnedAgent",
     "load",
     "make_base_agent",
+    "split_voltage_stage",
     "load_sb3_zip",
     "zip_algo",
     "ModelFileError",
@@ -69,6 +70,31 @@ def make_base_agent(name: str, env_config: EnvConfig) -> Agent:
     if name not in known:
         raise ConfigError(f"residual agent {name!r} is not a classical agent preset; available: {known}")
     return make(name, context=AgentContext.from_env_config(env_config), safety=False)
+
+
+def _command(u: float) -> float:
+    return u
+
+
+def split_voltage_stage(agent: Agent) -> Callable[[NDArray], NDArray]:
+    """Make ``agent.predict`` return its command before its voltage stage; return that stage.
+
+    The hardware trackers (:class:`~agents.preview_hw.PreviewHWAgent` and its subclasses) turn
+    their command into a voltage in ``_voltage`` (the deadzone band, the deadzone's inversion); a
+    command residual (``residual_on = "command"``) adds its correction in between. The agent's own
+    method is used, never a copy of it: ``stage(agent.predict(obs))`` is the agent's voltage.
+    """
+    stage = getattr(type(agent), "_voltage", None)
+    if stage is None:
+        raise ConfigError(
+            f"{getattr(agent, 'name', agent)!r} has no voltage stage to put a command residual before"
+        )
+    agent._voltage = _command  # the instance's (and its batch clones') stage is the identity
+
+    def volts(u: NDArray) -> NDArray:
+        return np.array([stage(agent, x) for x in np.asarray(u, dtype=np.float64).reshape(-1).tolist()])
+
+    return volts
 
 
 class LearnedAgent(Agent):
@@ -112,6 +138,8 @@ class LearnedAgent(Agent):
         self.name = name or algo
         self.meta = dict(meta or {})
         self.obs_spec: ObservationSpec = interface.obs
+        self._stage = split_voltage_stage(base_agent) if interface.residual_on == "command" else None
+        self._history = None  # the history features' memory (agents.features.FeatureHistory)
 
     @property
     def context(self) -> AgentContext:
@@ -119,6 +147,7 @@ class LearnedAgent(Agent):
         return AgentContext.from_env_config(EnvConfig.from_kwargs(**self.env_kwargs))
 
     def reset(self) -> None:
+        self._history = None
         if self.base_agent is not None:
             self.base_agent.reset()
 
@@ -142,13 +171,16 @@ class LearnedAgent(Agent):
             )
             obs = np.where(np.isfinite(obs), obs, 0.0)
         u_agent = None
+        start = None if episode_start is None else np.asarray(episode_start, bool).reshape(n)
         if self.base_agent is not None:
-            start = None if episode_start is None else np.asarray(episode_start, bool).reshape(n)
             base_in = obs[0] if single else obs
             base_start = None if start is None else (start[:1] if single else start)
             act, _ = self.base_agent.predict(base_in, episode_start=base_start, deterministic=True)
             u_agent = np.asarray(act, dtype=np.float64).reshape(n)
-        x = self.interface.features(obs, u_agent)
+        history = self._history
+        if self.interface.history is not None and (history is None or history.n != n):
+            history = self._history = self.interface.new_history(n)  # a new batch: every env starts
+        x = self.interface.features(obs, u_agent, history, start)
         if self.normalizer is not None:
             x = self.normalizer(x)
         a, _ = self.model.predict(x, deterministic=deterministic)
@@ -160,7 +192,7 @@ class LearnedAgent(Agent):
                 stacklevel=2,
             )
             a = np.where(np.isfinite(a), a, 0.0)
-        u = self.interface.volts(a, u_agent)
+        u = self.interface.volts(a, u_agent, self._stage)
         u[~finite] = 0.0
         out = u.astype(np.float32).reshape(n, 1)
         return (out[0] if single else out), state

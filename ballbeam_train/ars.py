@@ -66,7 +66,7 @@ from numpy.typing import NDArray
 
 import ballbeam_env
 from agents.features import Normalizer, PolicyInterface
-from agents.learned import LearnedAgent, make_base_agent
+from agents.learned import LearnedAgent, make_base_agent, split_voltage_stage
 from agents.model_file import save_model
 from agents.run_record import NORM_FILE, RUN_FILE
 from ballbeam_env.params import ConfigError
@@ -351,6 +351,7 @@ class ResidualRollout:
         self.stop_penalty = float(stop_penalty)
         self.venv = BallBeamVectorEnv(num_envs=self.n, max_episode_steps=self.n_steps, **kw)
         self.agent = make_base_agent(agent, cfg)
+        self.stage = split_voltage_stage(self.agent) if iface.residual_on == "command" else None
 
     def run(
         self,
@@ -364,17 +365,18 @@ class ResidualRollout:
         n = self.n
         obs, _ = self.venv.reset(seed=[int(s) for s in seeds])
         self.agent.reset()
+        history = self.iface.new_history(n)
         start = np.ones(n, bool)
         scores = np.full(n, np.nan)
         stopped = np.zeros(n, bool)
         for _ in range(self.n_steps):
             u_agent, _ = self.agent.predict(obs, episode_start=start, deterministic=True)
             u_agent = np.asarray(u_agent, dtype=np.float64).reshape(n)
-            feats = self.iface.features(obs, u_agent)
+            feats = self.iface.features(obs, u_agent, history, start)
             if stats is not None:
                 stats.add(feats[np.isnan(scores)])
             a = linear_actions(normalizer(feats), thetas)
-            u = self.iface.volts(a[:, None], u_agent)
+            u = self.iface.volts(a[:, None], u_agent, self.stage)
             obs, _, term, trunc, info = self.venv.step(u.reshape(n, 1))
             start = np.logical_or(term, trunc)
             ended = start & np.isnan(scores)

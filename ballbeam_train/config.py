@@ -35,6 +35,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from agents.features import RESIDUAL_ON, HistorySpec
 from agents.model_file import ACTIVATIONS, POLICY_KWARGS
 from agents.run_record import ALGOS
 from ballbeam_env.config import EnvConfig
@@ -382,11 +383,15 @@ class FeatureSettings:
     relative: bool = True
     velocity_error: bool = False
     action_scale: float | None = None  # V; None: the env's u_max
+    history: HistorySpec | None = None  # features with memory (agents.features.HistorySpec)
 
     @classmethod
     def from_mapping(cls, data: Any) -> FeatureSettings:
         m = _mapping(
-            "ballbeam", "features", data, {"preview_stride", "relative", "velocity_error", "action_scale"}
+            "ballbeam",
+            "features",
+            data,
+            {"preview_stride", "relative", "velocity_error", "action_scale", "history"},
         )
         kw = {}
         if "preview_stride" in m:
@@ -399,7 +404,27 @@ class FeatureSettings:
             kw["action_scale"] = _float(
                 "ballbeam.features", "action_scale", m["action_scale"], 0.0, 100.0, lo_open=True
             )
+        if m.get("history") is not None:
+            try:
+                kw["history"] = HistorySpec.from_mapping(m["history"], "ballbeam.features.history")
+            except ValueError as exc:
+                raise ConfigError(str(exc)) from None
         return cls(**kw)
+
+
+def refuse_history(cfg: Any, trainer: str) -> None:
+    """:class:`ConfigError` if the config has history features (only ARS keeps their memory in
+    training) or a command residual (only ARS splits its agent's voltage stage)."""
+    if cfg.ballbeam.features.history is not None:
+        raise ConfigError(
+            f"ballbeam.features.history: {trainer} does not keep the history features' memory in its "
+            "training envs; only train.py --algo ars does"
+        )
+    res = cfg.ballbeam.residual
+    if res is not None and res.on != "voltage":
+        raise ConfigError(
+            f"ballbeam.residual.on = {res.on!r}: only train.py --algo ars trains a command residual"
+        )
 
 
 @dataclass(frozen=True)
@@ -416,12 +441,16 @@ class ResidualSettings:
     scale: float = 3.0  # V
     zero_init: bool = False
     penalty: float = 0.0  # per step, per unit of a**2
+    deadband: float = 0.0  # V; a total voltage below this is sent as 0 V (agents.features)
+    on: str = "voltage"  # "command": the correction enters before the agent's voltage stage
 
     @classmethod
     def from_mapping(cls, data: Any) -> ResidualSettings | None:
         if data is None:
             return None
-        m = _mapping("ballbeam", "residual", data, {"agent", "scale", "zero_init", "penalty"})
+        m = _mapping(
+            "ballbeam", "residual", data, {"agent", "scale", "zero_init", "penalty", "deadband", "on"}
+        )
         if "agent" not in m or not isinstance(m["agent"], str) or not m["agent"]:
             raise ConfigError("ballbeam.residual.agent must be the name of a classical agent preset")
         kw: dict[str, Any] = {"agent": m["agent"]}
@@ -431,6 +460,12 @@ class ResidualSettings:
             kw["zero_init"] = _bool("ballbeam.residual", "zero_init", m["zero_init"])
         if "penalty" in m:
             kw["penalty"] = _float("ballbeam.residual", "penalty", m["penalty"], 0.0, 1e6)
+        if "deadband" in m:
+            kw["deadband"] = _float("ballbeam.residual", "deadband", m["deadband"], 0.0, 5.0)
+        if "on" in m:
+            if m["on"] not in RESIDUAL_ON:
+                raise ConfigError(f"ballbeam.residual.on = {m['on']!r}; allowed: {list(RESIDUAL_ON)}")
+            kw["on"] = m["on"]
         return cls(**kw)
 
 
@@ -553,9 +588,15 @@ class TrainConfig:
             del feats["velocity_error"]
         if feats["action_scale"] is None:
             del feats["action_scale"]
-        for key in ("zero_init", "penalty"):
+        if self.ballbeam.features.history is None:
+            del feats["history"]
+        else:
+            feats["history"] = self.ballbeam.features.history.describe()
+        for key in ("zero_init", "penalty", "deadband"):
             if bb["residual"] is not None and not bb["residual"][key]:
                 del bb["residual"][key]
+        if bb["residual"] is not None and bb["residual"]["on"] == "voltage":
+            del bb["residual"]["on"]
         if bb["hardware_mix"]:
             bb["hardware_mix"] = [_plain(h) for h in bb["hardware_mix"]]
         else:

@@ -83,6 +83,9 @@ def make_interface(cfg: TrainConfig) -> PolicyInterface:
         residual_scale=None if res is None else res.scale,
         velocity_error=cfg.ballbeam.features.velocity_error,
         action_scale=cfg.ballbeam.features.action_scale,
+        history=feats.history,
+        residual_deadband=0.0 if res is None else res.deadband,
+        residual_on="voltage" if res is None else res.on,
     )
 
 
@@ -111,6 +114,7 @@ class TrainingWrapper(gym.Wrapper):
         self.action_space = spaces.Box(-iface.action_bound, iface.action_bound, shape=(1,), dtype=np.float32)
         self._start_rng: np.random.Generator | None = None
         self._u_agent = np.zeros(1)
+        self._history = iface.new_history(1)
 
     def _draw_x0(self) -> tuple[float, float, float, float]:
         return self._sampler.draw(self._start_rng)
@@ -122,7 +126,7 @@ class TrainingWrapper(gym.Wrapper):
             act, _ = self.base_agent.predict(obs, episode_start=np.array([start]), deterministic=True)
             u_agent = np.asarray(act, dtype=float).reshape(1)
             self._u_agent = u_agent
-        return self.iface.features(batch, u_agent)[0]
+        return self.iface.features(batch, u_agent, self._history, np.array([start]))[0]
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         options = dict(options or {})

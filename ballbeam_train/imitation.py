@@ -63,6 +63,7 @@ from ballbeam_train.config import (
     EvalSettings,
     TrainConfig,
     parse_config,
+    refuse_history,
     section_mapping,
     section_number,
 )
@@ -177,6 +178,7 @@ def parse_dagger_config(data: Any, source: str = "config") -> DaggerConfig:
     body = dict(data[ENV_ID])
     imitation = ImitationSettings.from_mapping(body.pop("imitation", None))
     train = parse_config({**data, ENV_ID: body}, "ppo", source)
+    refuse_history(train, "--algo dagger")
     if train.hyperparams:
         raise ConfigError(
             f"{source}: {sorted(train.hyperparams)} are PPO's hyperparameters; a DAgger config takes "

@@ -69,6 +69,7 @@ from ballbeam_train.config import (
     check_hardware_mix,
     linear_schedule,
     load_config,
+    refuse_history,
 )
 from ballbeam_train.envs import agent_env_kwargs, make_interface
 from ballbeam_train.vec import make_vec_env
@@ -337,6 +338,7 @@ def plan_run(opts: RunOptions) -> RunPlan:
     """Check the options, the config and ``--out`` (and its checkpoint on ``--resume``); write nothing."""
     _check_options(opts)
     cfg = resolve_config(opts)
+    refuse_history(cfg, f"--algo {opts.algo}")
     out = Path(opts.out)
     identity = _identity(cfg, opts.seed)
     old = check_out_folder(out, identity, opts.resume, opts.force)

@@ -240,3 +240,98 @@ def test_the_shipped_model_loads_and_acts():
         obs, _, term, trunc, _ = env.step(act)
         done, k = term or trunc, k + 1
     assert not term  # survives the course's start
+
+
+# ---------------------------------------------------------------------------- history features
+def tiny_history(on: str = "voltage") -> dict:
+    cfg = tiny()
+    bb = cfg["BallBeam-v0"]["ballbeam"]
+    bb["residual"].update({"deadband": 0.45} if on == "voltage" else {"on": on})
+    cfg["BallBeam-v0"]["env_kwargs"]["plant_params"] = {"u_deadzone": 0.453}  # a voltage stage that matters
+    bb["features"] = {
+        "history": {"signals": ["z", "dtheta", "u_prev", "u_agent"], "lags": [2, 5], "lowpass": [3]}
+    }
+    return cfg
+
+
+@pytest.fixture(scope="module", params=["voltage", "command"])
+def history_run(request, tmp_path_factory):
+    """A tiny run with history features: a voltage residual with a deadband, a command residual."""
+    tmp = tmp_path_factory.mktemp("ars_hist")
+    cfg = write(tmp, tiny_history(request.param))
+    return run_ars(RunOptions(algo="ars", config=cfg, out=tmp / "run", seed=4, progress=False))
+
+
+def test_history_run_saves_reloads_and_acts_identically(history_run):
+    rec = json.loads((history_run.out / "run.json").read_text())
+    assert rec["interface"]["history"]["lags"] == [2, 5]
+    if history_run.iface.residual_on == "voltage":
+        assert rec["interface"]["residual_deadband"] == 0.45
+    else:
+        assert rec["interface"]["residual_on"] == "command"
+    mem = history_run.agent()
+    loaded = agents.load(history_run.out / "model.json")
+    assert loaded.interface == mem.interface and loaded.interface.history is not None
+    env = gym.make("BallBeam-v0", **{**loaded.env_kwargs, "duration": 1.0, "reference": "random"})
+    for seed in (9100, 9101):  # two episodes: the memory is reset at the second one's start
+        obs, _ = env.reset(seed=seed)
+        for k in range(60):
+            a_mem, _ = mem.predict(obs, episode_start=np.array([k == 0]))
+            a_load, _ = loaded.predict(obs, episode_start=np.array([k == 0]))
+            np.testing.assert_allclose(a_load, a_mem, **F32)
+            obs, *_ = env.step(a_mem)
+
+
+def test_history_rollout_scores_as_the_loaded_agent(history_run):
+    """The trainer's numpy rollout and the saved agent run the same policy, memory included."""
+    from ballbeam_train.ars import ResidualRollout
+
+    loaded = agents.load(history_run.out / "model.json")
+    kw = {**loaded.env_kwargs, "duration": 1.0}
+    ro = ResidualRollout(kw, 1, history_run.iface, "preview_vc_hw", 10.0)
+    (score,), _ = ro.run(history_run.theta[None, :], history_run.normalizer, [9300])
+    ro.close()
+    env = gym.make("BallBeam-v0", **kw)
+    obs, _ = env.reset(seed=9300)
+    loaded.reset()
+    done, k = False, 0
+    while not done:
+        act, _ = loaded.predict(obs, episode_start=np.array([k == 0]))
+        obs, _, term, trunc, info = env.step(act)
+        done, k = term or trunc, k + 1
+    assert info["episode_cost"]["total"] == pytest.approx(score, rel=1e-4)
+
+
+def test_history_is_refused_by_the_trainers_that_keep_no_memory(tmp_path, capsys):
+    cfg = tiny_history()["BallBeam-v0"]
+    del cfg["ars"]
+    body = {**cfg, "n_timesteps": 64, "n_envs": 2}
+    path = write(tmp_path, {"BallBeam-v0": body})
+    argv = ["--algo", "ppo", "--config", str(path), "--out", str(tmp_path / "run")]
+    assert train.main(argv) == 2
+    assert "ballbeam.features.history: --algo ppo does not keep" in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()
+
+
+def test_a_zero_command_residual_is_its_agent(history_run):
+    if history_run.iface.residual_on != "command":
+        pytest.skip("a deadband changes the agent's voltages below it")
+    theta = history_run.theta.copy()
+    try:
+        history_run.theta = np.zeros_like(theta)
+        agent = history_run.agent()
+        env = gym.make("BallBeam-v0", **{**agent.env_kwargs, "duration": 1.0, "reference": "random"})
+        base = make_base_agent("preview_vc_hw", env.unwrapped.config)
+        obs, _ = env.reset(seed=9201)
+        agent.reset(), base.reset()
+        pulses = silent = 0
+        for k in range(100):
+            a, _ = agent.predict(obs, episode_start=np.array([k == 0]))
+            b, _ = base.predict(obs, episode_start=np.array([k == 0]))
+            np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6)
+            pulses += int(abs(float(b[0])) > 0.7)
+            silent += int(float(b[0]) == 0.0)
+            obs, *_ = env.step(a)
+        assert pulses > 0 and silent > 0  # the deadzone stage was exercised
+    finally:
+        history_run.theta = theta
