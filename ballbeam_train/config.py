@@ -421,9 +421,9 @@ def refuse_history(cfg: Any, trainer: str) -> None:
             "training envs; only train.py --algo ars does"
         )
     res = cfg.ballbeam.residual
-    if res is not None and res.on != "voltage":
+    if res is not None and res.acts_on != "voltage":
         raise ConfigError(
-            f"ballbeam.residual.on = {res.on!r}: only train.py --algo ars trains a command residual"
+            f"ballbeam.residual.acts_on = {res.acts_on!r}: only train.py --algo ars trains a command residual"
         )
 
 
@@ -442,14 +442,14 @@ class ResidualSettings:
     zero_init: bool = False
     penalty: float = 0.0  # per step, per unit of a**2
     deadband: float = 0.0  # V; a total voltage below this is sent as 0 V (agents.features)
-    on: str = "voltage"  # "command": the correction enters before the agent's voltage stage
+    acts_on: str = "voltage"  # "command": the correction enters before the agent's voltage stage
 
     @classmethod
     def from_mapping(cls, data: Any) -> ResidualSettings | None:
         if data is None:
             return None
         m = _mapping(
-            "ballbeam", "residual", data, {"agent", "scale", "zero_init", "penalty", "deadband", "on"}
+            "ballbeam", "residual", data, {"agent", "scale", "zero_init", "penalty", "deadband", "acts_on"}
         )
         if "agent" not in m or not isinstance(m["agent"], str) or not m["agent"]:
             raise ConfigError("ballbeam.residual.agent must be the name of a classical agent preset")
@@ -462,10 +462,12 @@ class ResidualSettings:
             kw["penalty"] = _float("ballbeam.residual", "penalty", m["penalty"], 0.0, 1e6)
         if "deadband" in m:
             kw["deadband"] = _float("ballbeam.residual", "deadband", m["deadband"], 0.0, 5.0)
-        if "on" in m:
-            if m["on"] not in RESIDUAL_ON:
-                raise ConfigError(f"ballbeam.residual.on = {m['on']!r}; allowed: {list(RESIDUAL_ON)}")
-            kw["on"] = m["on"]
+        if "acts_on" in m:
+            if m["acts_on"] not in RESIDUAL_ON:
+                raise ConfigError(
+                    f"ballbeam.residual.acts_on = {m['acts_on']!r}; allowed: {list(RESIDUAL_ON)}"
+                )
+            kw["acts_on"] = m["acts_on"]
         return cls(**kw)
 
 
@@ -595,8 +597,8 @@ class TrainConfig:
         for key in ("zero_init", "penalty", "deadband"):
             if bb["residual"] is not None and not bb["residual"][key]:
                 del bb["residual"][key]
-        if bb["residual"] is not None and bb["residual"]["on"] == "voltage":
-            del bb["residual"]["on"]
+        if bb["residual"] is not None and bb["residual"]["acts_on"] == "voltage":
+            del bb["residual"]["acts_on"]
         if bb["hardware_mix"]:
             bb["hardware_mix"] = [_plain(h) for h in bb["hardware_mix"]]
         else:

@@ -85,7 +85,7 @@ def make_interface(cfg: TrainConfig) -> PolicyInterface:
         action_scale=cfg.ballbeam.features.action_scale,
         history=feats.history,
         residual_deadband=0.0 if res is None else res.deadband,
-        residual_on="voltage" if res is None else res.on,
+        residual_on="voltage" if res is None else res.acts_on,
     )
 
 

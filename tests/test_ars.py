@@ -246,7 +246,7 @@ def test_the_shipped_model_loads_and_acts():
 def tiny_history(on: str = "voltage") -> dict:
     cfg = tiny()
     bb = cfg["BallBeam-v0"]["ballbeam"]
-    bb["residual"].update({"deadband": 0.45} if on == "voltage" else {"on": on})
+    bb["residual"].update({"deadband": 0.45} if on == "voltage" else {"acts_on": on})
     cfg["BallBeam-v0"]["env_kwargs"]["plant_params"] = {"u_deadzone": 0.453}  # a voltage stage that matters
     bb["features"] = {
         "history": {"signals": ["z", "dtheta", "u_prev", "u_agent"], "lags": [2, 5], "lowpass": [3]}

@@ -118,3 +118,30 @@ def test_interface_refuses_what_has_no_meaning():
         PolicyInterface(obs=OBS, history=HistorySpec(("u_agent",), lags=(1,)))
     with pytest.raises(ValueError, match="residual_deadband"):
         iface(residual_deadband=10.0)
+
+
+def test_bad_acts_on_is_rejected_naming_the_key():
+    with pytest.raises(
+        ConfigError, match=r"ballbeam.residual.acts_on = 'torque'; allowed: \['voltage', 'command'\]"
+    ):
+        ResidualSettings.from_mapping({"agent": "preview_vc_hw", "acts_on": "torque"})
+
+
+def test_old_configs_and_models_are_unchanged():
+    """The new options are written only when set: the shipped ARS config keeps the digest its
+    model was trained under, and the shipped model's interface has none of them."""
+    pytest.importorskip("stable_baselines3")
+    import json
+    from pathlib import Path
+
+    from ballbeam_train.ars import load_ars_config
+
+    repo = Path(__file__).resolve().parent.parent
+    shipped = repo / "pretrained" / "ars_vc_hw"
+    if not (shipped / "run.json").is_file():
+        pytest.skip("pretrained/ars_vc_hw is not there")
+    rec = json.loads((shipped / "run.json").read_text())
+    assert load_ars_config(repo / "configs" / "ars_vc_hw.yaml").digest() == rec["config_digest"]
+    pi = PolicyInterface.from_description(rec["interface"])
+    assert pi.history is None and pi.residual_deadband == 0.0 and pi.residual_on == "voltage"
+    assert pi.describe() == rec["interface"]
