@@ -1,4 +1,4 @@
-"""Augmented Random Search (ARS) of a linear residual on a classical agent.
+"""Augmented Random Search (ARS) of a linear (or small tanh MLP) residual on a classical agent.
 
     python train.py --algo ars --config configs/ars_vc_hw.yaml --seed 0 --out runs/ars-vc-hw-0
 
@@ -10,8 +10,13 @@ The policy is a bounded linear correction of a classical agent (``ballbeam.resid
 
 with ``f`` the residual policies' features (:class:`agents.features.PolicyInterface`: the state
 estimate, the tracking error, the reference's derivatives, the preview, the last voltage and the
-agent's own voltage) and ``(mu, var)`` their running statistics. ``theta = (w, c)`` starts at zero:
-iteration 0 *is* the classical agent. The policy is deterministic throughout; the search explores
+agent's own voltage, and optionally features with memory, ``ballbeam.features.history``) and
+``(mu, var)`` their running statistics. ``theta = (w, c)`` starts at zero: iteration 0 *is* the
+classical agent. With ``ballbeam.residual.acts_on: command`` the correction is added to the
+agent's command before its voltage stage (the hardware trackers' deadzone band and inversion):
+``u = clip(stage(u_cmd + scale * a), -u_max, u_max)``. With ``ars.hidden`` the correction is a
+tanh MLP, ``a = clip(w . h(x) + c, -1, 1)``, its hidden weights drawn ``N(0, 1 / inputs)`` and
+its output layer zero at the start (:class:`PolicyShape`), so that iteration 0 is still the agent. The policy is deterministic throughout; the search explores
 in parameter space (Mania, Guy and Recht 2018, "Simple random search provides a competitive
 approach to reinforcement learning", algorithm V2-t). Each iteration:
 
@@ -32,9 +37,9 @@ validation runs (``ballbeam.eval``: seeds 9000-9999 only, on every configuration
 training start ``x0``); the best (fewest early stops, then lowest mean score) is kept in ``best/``,
 which ``agents.load`` prefers.
 
-The policy is saved as PPO's ``MlpPolicy`` with no hidden layer (``net_arch: {pi: [], vf: []}``),
-whose deterministic action is exactly ``clip(w . x + c, -1, 1)``; the run record says ``algo:
-ppo, trainer: ars``, as DAgger's does, so that ``agents.load`` and ``evaluate.py --agents
+The policy is saved as PPO's ``MlpPolicy`` with no hidden layer (``net_arch: {pi: [], vf: []}``;
+``pi: ars.hidden`` for an MLP), whose deterministic action is exactly the search's; the run
+record says ``algo: ppo, trainer: ars``, as DAgger's does, so that ``agents.load`` and ``evaluate.py --agents
 ppo:RUN`` read it like any other run (the safe format of :mod:`agents.model_file`: JSON and
 tensors loaded with ``weights_only``). The run folder holds ``run.json``, ``config.yaml``,
 ``model.json`` + ``model.pt`` + ``normalization.json`` (the last validated policy, rewritten at
@@ -104,6 +109,7 @@ __all__ = [
     "train_ars",
     "TRAINER",
     "LINEAR_POLICY",
+    "PolicyShape",
     "VALIDATION_SEEDS",
 ]
 
@@ -112,6 +118,7 @@ _OWNER = "ars"
 LINEAR_POLICY = {"net_arch": {"pi": [], "vf": []}}  # PPO's MlpPolicy without hidden layers
 VALIDATION_SEEDS = (9000, 9999)  # model selection uses these seeds only
 VAR_FLOOR = 1e-6  # the normalisation's variance floor (a constant feature stays finite)
+MAX_HIDDEN = 256  # units per hidden layer
 
 
 # ---------------------------------------------------------------------------- the config
@@ -133,6 +140,7 @@ class ARSSettings:
     eval_every: int = 5  # iterations between validations
     stop_penalty: float = 10.0  # the score of an episode that stops early
     hardware: tuple[Mapping[str, Any], ...] = ()
+    hidden: tuple[int, ...] = ()  # tanh hidden layers of the policy; () = linear
 
     @classmethod
     def from_mapping(cls, data: Any) -> ARSSettings:
@@ -158,6 +166,14 @@ _FLOAT_RANGES = {  # (lo, hi, lo_open)
 
 
 def _check_setting(key: str, value: Any) -> Any:
+    if key == "hidden":
+        if not isinstance(value, list) or not all(
+            isinstance(h, int) and not isinstance(h, bool) and 1 <= h <= MAX_HIDDEN for h in value
+        ):
+            raise ConfigError(
+                f"{_OWNER}.hidden must be a list of layer sizes, integers in [1, {MAX_HIDDEN}]; got {value!r}"
+            )
+        return tuple(value)
     if key == "hardware":
         if not isinstance(value, list) or not all(isinstance(h, Mapping) for h in value):
             raise ConfigError(f"{_OWNER}.hardware must be a list of hardware mappings, got {value!r}")
@@ -180,6 +196,10 @@ class ARSConfig:
         body["ballbeam"].pop("start", None)
         s = dataclasses.asdict(self.ars)
         s["hardware"] = [dict(h) for h in self.ars.hardware]
+        if self.ars.hidden:  # written only when set, so that older configs keep their digest
+            s["hidden"] = list(self.ars.hidden)
+        else:
+            del s["hidden"]
         body["ars"] = s
         return out
 
@@ -311,6 +331,60 @@ def ars_step(
     return theta + step_size / (top * sigma) * step, sigma
 
 
+@dataclass(frozen=True)
+class PolicyShape:
+    """The policy's layers: ``size`` features, ``hidden`` tanh layers, one output, clipped to
+    [-1, 1]. ``theta`` holds each layer's weights (row-major, output by input) then its biases."""
+
+    size: int
+    hidden: tuple[int, ...] = ()
+
+    @property
+    def layers(self) -> list[tuple[int, int]]:
+        """(outputs, inputs) of every layer, the output layer last."""
+        dims = [self.size, *self.hidden, 1]
+        return [(dims[i + 1], dims[i]) for i in range(len(dims) - 1)]
+
+    @property
+    def n_params(self) -> int:
+        return sum(o * i + o for o, i in self.layers)
+
+    def unpack(self, thetas: NDArray) -> list[tuple[NDArray, NDArray]]:
+        """The layers' (weights (n, out, in), biases (n, out)) of a batch of parameters (n, p)."""
+        out, k = [], 0
+        for o, i in self.layers:
+            w = thetas[:, k : k + o * i].reshape(-1, o, i)
+            k += o * i
+            out.append((w, thetas[:, k : k + o]))
+            k += o
+        return out
+
+    def initial(self, rng: np.random.Generator) -> NDArray:
+        """Starting parameters: output layer 0 (the policy is its classical agent), hidden weights
+        drawn ``N(0, 1 / inputs)`` so that the output layer's directions see distinct features."""
+        theta = np.zeros(self.n_params)
+        k = 0
+        for o, i in self.layers[:-1]:
+            theta[k : k + o * i] = rng.standard_normal(o * i) / math.sqrt(i)
+            k += o * i + o
+        return theta
+
+    def actions(self, x: NDArray, thetas: NDArray) -> NDArray:
+        """Actions (n,) of features ``x`` (n, size), env ``i`` under ``thetas[i]``."""
+        if not self.hidden:
+            return linear_actions(x, thetas)
+        h = np.asarray(x, dtype=np.float64)
+        layers = self.unpack(thetas)
+        for w, b in layers[:-1]:
+            h = np.tanh(np.einsum("noi,ni->no", w, h) + b)
+        w, b = layers[-1]
+        return np.clip(np.einsum("noi,ni->no", w, h)[:, 0] + b[:, 0], -1.0, 1.0)
+
+    def policy_kwargs(self) -> dict[str, Any]:
+        """PPO's ``MlpPolicy`` of this shape (tanh, PPO's default activation)."""
+        return {"net_arch": {"pi": list(self.hidden), "vf": []}}
+
+
 def linear_actions(x: NDArray, thetas: NDArray) -> NDArray:
     """``clip(w . x + c, -1, 1)`` row by row: features ``x`` (n, d), parameters ``thetas`` (n, d + 1)."""
     a = np.einsum("nd,nd->n", np.asarray(x, dtype=np.float64), thetas[:, :-1]) + thetas[:, -1]
@@ -342,8 +416,10 @@ class ResidualRollout:
         iface: PolicyInterface,
         agent: str,
         stop_penalty: float,
+        shape: PolicyShape | None = None,
     ):
         kw = dict(env_kwargs)
+        self.shape = shape or PolicyShape(iface.size)
         cfg = ballbeam_env.EnvConfig.from_kwargs(**kw)
         self.n = int(n_envs)
         self.n_steps = cfg.n_steps
@@ -375,7 +451,7 @@ class ResidualRollout:
             feats = self.iface.features(obs, u_agent, history, start)
             if stats is not None:
                 stats.add(feats[np.isnan(scores)])
-            a = linear_actions(normalizer(feats), thetas)
+            a = self.shape.actions(normalizer(feats), thetas)
             u = self.iface.volts(a[:, None], u_agent, self.stage)
             obs, _, term, trunc, info = self.venv.step(u.reshape(n, 1))
             start = np.logical_or(term, trunc)
@@ -393,23 +469,27 @@ class ResidualRollout:
 
 
 # ---------------------------------------------------------------------------- the run
-def _model(cfg: TrainConfig, seed: int, device: str) -> Any:
-    """A PPO model whose linear policy holds the search's parameters (built on one training env,
-    for the spaces only)."""
+def _model(cfg: TrainConfig, seed: int, device: str, shape: PolicyShape) -> Any:
+    """A PPO model whose policy holds the search's parameters (built on one training env, for
+    the spaces only)."""
     from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import DummyVecEnv
 
     env = DummyVecEnv([make_train_env(cfg)])
-    return PPO(cfg.policy, env, policy_kwargs=LINEAR_POLICY, seed=seed, device=device, verbose=0)
+    return PPO(cfg.policy, env, policy_kwargs=shape.policy_kwargs(), seed=seed, device=device, verbose=0)
 
 
-def set_policy(policy: Any, theta: NDArray) -> None:
-    """Write ``theta = (w, c)`` into a linear PPO policy's action layer."""
+def set_policy(policy: Any, theta: NDArray, shape: PolicyShape | None = None) -> None:
+    """Write ``theta`` into a PPO policy's layers (hidden layers of its ``mlp_extractor``, then its
+    action layer); without ``shape``, ``theta = (w, c)`` of a linear policy."""
     import torch
 
+    shape = shape or PolicyShape(theta.size - 1)
+    hidden = [m for m in policy.mlp_extractor.policy_net if isinstance(m, torch.nn.Linear)]
     with torch.no_grad():
-        policy.action_net.weight.copy_(torch.as_tensor(theta[:-1], dtype=torch.float32).reshape(1, -1))
-        policy.action_net.bias.copy_(torch.as_tensor(theta[-1:], dtype=torch.float32))
+        for layer, (w, b) in zip([*hidden, policy.action_net], shape.unpack(theta[None, :]), strict=True):
+            layer.weight.copy_(torch.as_tensor(w[0], dtype=torch.float32))
+            layer.bias.copy_(torch.as_tensor(b[0], dtype=torch.float32))
 
 
 @dataclass
@@ -437,9 +517,13 @@ class ARSRun:
     def normalizer(self) -> Normalizer:
         return self.stats.normalizer()
 
+    @property
+    def shape(self) -> PolicyShape:
+        return PolicyShape(self.stats.sum.size, self.cfg.ars.hidden)
+
     def agent(self) -> LearnedAgent:
         """The current policy as an agent (the same one the saved files load as)."""
-        set_policy(self.model.policy, self.theta)
+        set_policy(self.model.policy, self.theta, self.shape)
         env_kwargs = self.meta["env_kwargs"]
         base = make_base_agent(self.meta["residual"], ballbeam_env.EnvConfig.from_kwargs(**env_kwargs))
         return LearnedAgent(
@@ -456,7 +540,7 @@ class ARSRun:
         _write_json(self.out / RUN_FILE, self.meta)
 
     def save_policy(self, folder: Path) -> None:
-        set_policy(self.model.policy, self.theta)
+        set_policy(self.model.policy, self.theta, self.shape)
         save_model(self.model, folder)
         _write_json(folder / NORM_FILE, self.normalizer.to_dict())
 
@@ -561,7 +645,9 @@ def start_ars(opts: RunOptions) -> ARSRun:
         raise RunFolderError(
             str(exc).replace("pass --resume to continue it or --force", "pass --force")
         ) from None
-    model = _model(cfg.train, opts.seed, opts.device)
+    size = make_interface(cfg.train).size
+    shape = PolicyShape(size, cfg.ars.hidden)
+    model = _model(cfg.train, opts.seed, opts.device, shape)
     if opts.force:
         _clear_run(out)
         for name in ("iterations.csv",):
@@ -572,10 +658,9 @@ def start_ars(opts: RunOptions) -> ARSRun:
         f"# resolved config of this run (ars, seed {opts.seed}); the command is in {RUN_FILE}\n"
         + yaml.safe_dump(cfg.to_yaml_dict(), sort_keys=False)
     )
-    size = make_interface(cfg.train).size
-    run = ARSRun(
-        opts, cfg, out, model, _new_record(opts, cfg, out, identity), np.zeros(size + 1), RunningStats(size)
-    )
+    # the hidden layers' draws have a stream of their own (the directions' is the seed's)
+    theta = shape.initial(np.random.default_rng([opts.seed, 1]))
+    run = ARSRun(opts, cfg, out, model, _new_record(opts, cfg, out, identity), theta, RunningStats(size))
     run.update()
     return run
 
@@ -586,9 +671,11 @@ def _rollouts(cfg: ARSConfig, iface: PolicyInterface) -> tuple[list[ResidualRoll
     agent = cfg.train.ballbeam.residual.agent
     train, val = [], []
     for kw in cfg.configurations():
-        train.append(ResidualRollout(kw, 2 * s.directions * s.episodes, iface, agent, s.stop_penalty))
+        shape = PolicyShape(iface.size, s.hidden)
+        n = 2 * s.directions * s.episodes
+        train.append(ResidualRollout(kw, n, iface, agent, s.stop_penalty, shape))
         val.append(
-            ResidualRollout({**kw, "duration": ev.duration}, ev.episodes, iface, agent, s.stop_penalty)
+            ResidualRollout({**kw, "duration": ev.duration}, ev.episodes, iface, agent, s.stop_penalty, shape)
         )
     return train, val
 
@@ -603,7 +690,7 @@ def _iteration(run: ARSRun, rollouts: Sequence[ResidualRollout], rng: np.random.
     dirs = np.repeat(np.arange(N), 2 * m)
     thetas = run.theta[None, :] + s.noise * signs[:, None] * deltas[dirs]
     nz = run.normalizer
-    new_stats = RunningStats(p - 1)
+    new_stats = RunningStats(run.stats.sum.size)
     returns = np.zeros((N, 2))
     stops = 0
     for c, ro in enumerate(rollouts):
@@ -671,7 +758,7 @@ def _iteration_stats_only(run: ARSRun, rollouts: Sequence[ResidualRollout]) -> N
     for c, ro in enumerate(rollouts):
         first = TRAIN_SEED_OFFSET + 100_000 * run.opts.seed + c * m
         seeds = np.resize(first + np.arange(m), ro.n)
-        ro.run(np.zeros((ro.n, run.theta.size)), run.normalizer, seeds, run.stats)
+        ro.run(np.tile(run.theta, (ro.n, 1)), run.normalizer, seeds, run.stats)
 
 
 def run_ars(opts: RunOptions) -> ARSRun:

@@ -254,16 +254,22 @@ def tiny_history(on: str = "voltage") -> dict:
     return cfg
 
 
-@pytest.fixture(scope="module", params=["voltage", "command"])
+@pytest.fixture(scope="module", params=["voltage", "command", "command-mlp"])
 def history_run(request, tmp_path_factory):
-    """A tiny run with history features: a voltage residual with a deadband, a command residual."""
+    """A tiny run with history features: a voltage residual with a deadband, a command residual,
+    a command residual of a tanh MLP."""
     tmp = tmp_path_factory.mktemp("ars_hist")
-    cfg = write(tmp, tiny_history(request.param))
+    data = tiny_history(request.param.split("-")[0])
+    if request.param.endswith("mlp"):
+        data["BallBeam-v0"]["ars"]["hidden"] = [4]
+    cfg = write(tmp, data)
     return run_ars(RunOptions(algo="ars", config=cfg, out=tmp / "run", seed=4, progress=False))
 
 
 def test_history_run_saves_reloads_and_acts_identically(history_run):
     rec = json.loads((history_run.out / "run.json").read_text())
+    model = json.loads((history_run.out / "model.json").read_text())
+    assert model["policy_kwargs"]["net_arch"]["pi"] == list(history_run.cfg.ars.hidden)
     assert rec["interface"]["history"]["lags"] == [2, 5]
     if history_run.iface.residual_on == "voltage":
         assert rec["interface"]["residual_deadband"] == 0.45
@@ -288,7 +294,7 @@ def test_history_rollout_scores_as_the_loaded_agent(history_run):
 
     loaded = agents.load(history_run.out / "model.json")
     kw = {**loaded.env_kwargs, "duration": 1.0}
-    ro = ResidualRollout(kw, 1, history_run.iface, "preview_vc_hw", 10.0)
+    ro = ResidualRollout(kw, 1, history_run.iface, "preview_vc_hw", 10.0, history_run.shape)
     (score,), _ = ro.run(history_run.theta[None, :], history_run.normalizer, [9300])
     ro.close()
     env = gym.make("BallBeam-v0", **kw)
@@ -318,7 +324,7 @@ def test_a_zero_command_residual_is_its_agent(history_run):
         pytest.skip("a deadband changes the agent's voltages below it")
     theta = history_run.theta.copy()
     try:
-        history_run.theta = np.zeros_like(theta)
+        history_run.theta = history_run.shape.initial(np.random.default_rng(5))  # output layer 0
         agent = history_run.agent()
         env = gym.make("BallBeam-v0", **{**agent.env_kwargs, "duration": 1.0, "reference": "random"})
         base = make_base_agent("preview_vc_hw", env.unwrapped.config)
@@ -335,3 +341,35 @@ def test_a_zero_command_residual_is_its_agent(history_run):
         assert pulses > 0 and silent > 0  # the deadzone stage was exercised
     finally:
         history_run.theta = theta
+
+
+def test_policy_shape_matches_the_saved_mlp():
+    """The search's numpy forward pass is the saved PPO policy's deterministic action."""
+    import torch
+    from stable_baselines3.common.policies import ActorCriticPolicy
+
+    from ballbeam_train.ars import PolicyShape, set_policy
+
+    shape = PolicyShape(5, (3, 2))
+    assert shape.n_params == (3 * 5 + 3) + (2 * 3 + 2) + (2 + 1)
+    rng = np.random.default_rng(2)
+    theta = rng.normal(size=shape.n_params)
+    space = gym.spaces.Box(-np.inf, np.inf, (5,), np.float32)
+    policy = ActorCriticPolicy(
+        space, gym.spaces.Box(-1, 1, (1,), np.float32), lambda _: 0.0, **shape.policy_kwargs()
+    )
+    set_policy(policy, theta, shape)
+    x = rng.normal(size=(7, 5)).astype(np.float32)
+    with torch.no_grad():
+        a, _ = policy.predict(x, deterministic=True)
+    np.testing.assert_allclose(a[:, 0], shape.actions(x, np.tile(theta, (7, 1))), **F32)
+    init = shape.initial(np.random.default_rng(0))
+    np.testing.assert_array_equal(shape.actions(x, np.tile(init, (7, 1))), 0.0)  # starts at its agent
+
+
+def test_bad_hidden_is_rejected_naming_the_key():
+    for bad in ([0], [300], [2.5], "8"):
+        with pytest.raises(
+            ConfigError, match=r"ars.hidden must be a list of layer sizes, integers in \[1, 256\]"
+        ):
+            parse_ars_config(tiny(hidden=bad))
