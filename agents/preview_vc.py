@@ -23,6 +23,20 @@ plants (``docs/agents.md``, "Hardware-like plants"); nominal parameters only, as
   ``deadzone_band`` (through the nominal deadzone) :class:`~agents.preview_hw.PreviewHWAgent`
   still sends that voltage: it moves nothing (it is inside the deadzone) but costs energy. Here it
   sends 0 V; above the band it inverts the deadzone as before (band 0.3 V, smoothing 0.1 V).
+- **A ball held short of the filter's wall is parked.** Where the reference is one level at or
+  beyond ``park_limit`` (the safety filter's wall, 0.18 m: the safety test's 0.19 m) the tracker
+  cannot reach it, and near it its proportional action is below static friction: the ball stops
+  about 1 cm short of the wall while the tracker keeps firing small pulses. There, once the ball
+  has been at rest (``rest_speed``, ``rest_time``) within ``park_reach`` of the target (the wall
+  less ``park_gap``), the agent *creeps*: a servo angle loop (``servo_gain``, ``servo_damping``,
+  through the nominal deadzone) leans the beam to ``max(mu_s, mu_r) + park_margin`` (nominal
+  friction; effective angle, the nominal offset added) towards the target, so that the ball
+  breaks away and rolls on at a crawl; within ``park_band`` of the target, or when a creep has
+  brought it no nearer in ``park_check`` seconds of leaning (the filter holds it there), the
+  agent *holds*: that position becomes the target, the loop levels the beam and, settled, sends
+  0 V (static friction holds the ball, as in the oracle's run). A ball moving off (5
+  ``rest_speed``) or a reference that changes hands back to the tracker. References inside the
+  wall are tracked as before: parking them cost more than it gained (``docs/agents.md``).
 
 On a plant declared frictionless (``plant_model = "ideal"``) it does not offset the angle against
 friction (``preview_hw`` does, and pays for it there). The step cost is that of the preview tracker plus a few multiplications.
@@ -30,6 +44,7 @@ friction (``preview_hw`` does, and pays for it there). The step cost is that of 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -51,6 +66,17 @@ class PreviewVCConfig(PreviewHWConfig):
     lead: float = 0.15  # the feedforward acts on the reference this much ahead, s (0: none)
     deadzone_smooth: float = 0.1  # voltage scale of the inverted deadzone's tanh, V
     deadzone_band: float = 0.3  # below this the tracker's input is not sent (0 V), V
+    park: bool = True  # park a ball at rest near a constant reference (module docstring; friction plants)
+    park_limit: float = 0.18  # the park target is the reference clipped to +-this, m (the filter's wall)
+    park_gap: float = 0.002  # ... less this, m
+    park_band: float = 0.003  # parked (0 V) within this of the target; creep beyond it, m
+    park_margin: float = 0.02  # creep at the nominal mu_s plus this (effective beam angle), rad
+    rest_speed: float = 0.02  # the ball is at rest below this (bias-corrected estimate), m/s
+    park_check: float = 2.0  # a creep no nearer its target after this long leaning parks where it is, s
+    rest_time: float = 0.2  # ... for this long, s
+    park_reach: float = 0.03  # the tracker hands over to the creep only this near the target, m
+    servo_gain: float = 20.0  # the park modes' servo angle loop, V/rad
+    servo_damping: float = 0.15  # ... and its gain on the servo rate, V s/rad
 
     owner: ClassVar[str] = "preview_vc"
 
@@ -58,6 +84,17 @@ class PreviewVCConfig(PreviewHWConfig):
         super().__post_init__()
         check_number(self.owner, "bias_time", self.bias_time, 0.0, 1e4)
         check_number(self.owner, "lead", self.lead, 0.0, 1.0)
+        o = self.owner
+        check_number(o, "park_limit", self.park_limit, 0.0, 0.25, lo_open=True)
+        check_number(o, "park_gap", self.park_gap, 0.0, 0.05)
+        check_number(o, "park_band", self.park_band, 0.0, 0.05, lo_open=True)
+        check_number(o, "park_margin", self.park_margin, 0.0, 0.5)
+        check_number(o, "rest_speed", self.rest_speed, 0.0, 1.0, lo_open=True)
+        check_number(o, "park_check", self.park_check, 0.0, 60.0, lo_open=True)
+        check_number(o, "rest_time", self.rest_time, 0.0, 10.0)
+        check_number(o, "park_reach", self.park_reach, 0.0, 0.5)
+        check_number(o, "servo_gain", self.servo_gain, 0.0, 1e3, lo_open=True)
+        check_number(o, "servo_damping", self.servo_damping, 0.0, 1e2)
 
 
 @register_agent("preview_vc")
@@ -72,11 +109,24 @@ class PreviewVCAgent(PreviewHWAgent):
             self._friction = 0.0
         if self.config.lead > 0.0:
             self.ff_weights = self.ff_weights @ lead_matrix(self.obs_spec.preview_offsets, self.config.lead)
+        mu_s = float(getattr(self.context.plant, "mu_s", 0.0))
+        self._parks = self.config.park and self.context.plant_model == "friction" and mu_s > 0.0
+        mu_r = float(getattr(self.context.plant, "mu_r", 0.0))
+        self._lean = max(mu_s, mu_r) + self.config.park_margin  # the creep's effective beam angle, rad
 
     def reset_state(self) -> None:
         super().reset_state()
         self._bias = 0.0  # estimated bias of the EKF's ball velocity, m/s
         self._z_last: float | None = None
+        self._mode = "track"  # "track", "creep" (towards the park target) or "hold" (parked)
+        self._goal = 0.0  # the park target of the current creep or hold, m
+        self._rest = 0  # steps the ball has been at rest
+        self._sent: float | None = None  # the creep's last voltage (the filter may change it)
+        self._z_avg: float | None = None  # the position estimate low-passed over rest_time, m
+        self._creep_steps = 0  # steps of the current creep since its last check
+        self._creep_from = 0.0  # the low-passed position at that check, m
+        self._cap: tuple[float, float] | None = None  # (reference, position) where the filter stopped a creep
+        self.mode_steps = {"track": 0, "creep": 0, "hold": 0}
 
     def act(self, obs: NDArray) -> float:
         z, dz, th, w = obs[0:4].tolist()
@@ -88,7 +138,74 @@ class PreviewVCAgent(PreviewHWAgent):
                 self._bias += (dt / t_b) * ((dz - self._bias) - slope)
             self._z_last = z
             dz -= self._bias
-        return self._track(obs, z, dz, th, w)
+        u_track = self._track(obs, z, dz, th, w)  # always run: it keeps the delay line and integral
+        if not self._parks:
+            return u_track
+        mode = self._park_mode(obs, z, dz, th)
+        self.mode_steps[mode] += 1
+        if mode == "track":
+            return u_track
+        e = self._goal - z
+        angle = -self._offset + (math.copysign(self._lean, e) if mode == "creep" else 0.0)
+        u = self.config.servo_gain * (angle - th) - self.config.servo_damping * w
+        if self.config.delay_steps:
+            self._past[-1] = u
+        if mode == "hold":
+            return self._voltage(u)
+        if abs(u) < self.config.servo_gain * 0.002:  # within 2 mrad of the lean: no voltage
+            u = 0.0
+        else:
+            u += math.copysign(self._deadzone, u)
+        self._sent = u
+        return u
+
+    def _park_mode(self, obs: NDArray, z: float, dz: float, th: float) -> str:
+        """The mode for this step: park only while the reference and its whole preview are one level."""
+        c, spec, dt = self.config, self.obs_spec, self.context.dt
+        z_ref = obs.item(spec.ref.start)
+        preview = obs[spec.preview]
+        self._z_avg = (
+            z if self._z_avg is None else self._z_avg + (dt / max(c.rest_time, dt)) * (z - self._z_avg)
+        )
+        flat = abs(obs.item(spec.ref.start + 1)) < 1e-9 and (preview.size == 0 or np.ptp(preview) < 1e-9)
+        beyond = abs(z_ref) >= c.park_limit  # the filter's wall stops the tracker short of it anyway
+        if not (flat and beyond) or (preview.size and abs(preview[0] - z_ref) > 1e-9):
+            self._mode, self._cap = "track", None
+            return self._mode
+        goal = math.copysign(c.park_limit - c.park_gap, z_ref)
+        if self._cap is not None and self._cap[0] == z_ref:  # where a creep towards this level stopped
+            goal = self._cap[1]
+        e = goal - self._z_avg  # low-passed: the estimate's noise is as wide as the band
+        self._rest = self._rest + 1 if abs(dz) < c.rest_speed else 0
+        at_rest = self._rest * dt >= c.rest_time
+        moving = abs(dz) > 5.0 * c.rest_speed
+        mode = self._mode
+        if mode == "creep":  # park_check s leaning (or cut by the filter), no nearer the goal: park
+            leaning = (
+                abs(th + self._offset - math.copysign(self._lean, self._goal - self._creep_from)) < 0.005
+            )
+            cut = self._sent is not None and abs(obs.item(spec.u_prev) - self._sent) > 1e-3
+            self._creep_steps += leaning or cut
+            if self._creep_steps * dt >= c.park_check:
+                if (self._z_avg - self._creep_from) * math.copysign(1.0, e) < 0.001:
+                    self._cap = (z_ref, self._z_avg)
+                    mode = "hold"
+                self._creep_steps, self._creep_from = 0, self._z_avg
+            if moving or e * math.copysign(1.0, self._goal - self._creep_from) < 0.0:
+                mode = "track"
+            elif abs(e) <= c.park_band:
+                mode = "hold"
+        elif mode == "hold":
+            if moving:
+                mode = "track"
+            elif at_rest and abs(e) > 2.0 * c.park_band:
+                mode = "creep"
+        elif at_rest and abs(e) <= c.park_reach:
+            mode = "hold" if abs(e) <= c.park_band else "creep"
+        if mode == "creep" and self._mode != "creep":
+            self._creep_steps, self._creep_from = 0, self._z_avg
+        self._mode, self._goal, self._sent = mode, goal, None
+        return mode
 
     def _voltage(self, u: float) -> float:
         if self._deadzone and abs(u) <= self.config.deadzone_band:

@@ -19,7 +19,16 @@ from ballbeam_eval.scenarios import resolve_scenarios
 
 @pytest.mark.parametrize(
     "key, value",
-    [("bias_time", -1.0), ("bias_time", "3"), ("lead", 1.5), ("deadzone_band", -0.1), ("delay_steps", 2.5)],
+    [
+        ("bias_time", -1.0),
+        ("bias_time", "3"),
+        ("lead", 1.5),
+        ("deadzone_band", -0.1),
+        ("delay_steps", 2.5),
+        ("park_band", 0.0),
+        ("park_limit", 0.3),
+        ("servo_gain", -1.0),
+    ],
 )
 def test_bad_config_names_the_agent_and_the_key(key, value):
     with pytest.raises(ConfigError, match=f"preview_vc.*{key}|{key}.*preview_vc"):
@@ -133,3 +142,82 @@ def test_it_gets_only_the_nominal_parameters():
         ub, _ = b.predict(obs)
         assert ua[0] == ub[0]
         obs, *_ = env_b.step(ua)
+
+
+def _at_rest_obs(ctx: AgentContext, z: float, z_ref: float) -> np.ndarray:
+    """A ball at rest at ``z`` on a level beam (the nominal offset undone), the reference one level."""
+    obs = np.zeros(ctx.obs.size)
+    obs[0], obs[2] = z, -ctx.plant.theta_offset
+    obs[ctx.obs.ref] = (z_ref, 0.0, 0.0)
+    obs[ctx.obs.preview] = z_ref
+    return obs
+
+
+def _safety_hw_context(plant_model: str = "friction") -> AgentContext:
+    env = gym.make("BallBeam-v0", disable_env_checker=True, **resolve_scenarios(["safety_hw"])[0].env)
+    return dataclasses.replace(AgentContext.from_env_config(env.unwrapped.config), plant_model=plant_model)
+
+
+def _actions(agent, obs: np.ndarray, n: int) -> list[float]:
+    agent.reset()
+    return [float(agent.predict(obs)[0][0]) for _ in range(n)]
+
+
+def test_a_ball_at_rest_short_of_the_wall_is_leaned_past_static_friction():
+    # Reference at the unsafe bound, ball at rest 1 cm short of the wall: the tracker alone asks
+    # for less than static friction; parking leans the beam towards the wall past it.
+    ctx = _safety_hw_context()
+    obs = _at_rest_obs(ctx, 0.168, 0.19)
+    park = PreviewVCAgent(PreviewVCConfig(), ctx)
+    plain = PreviewVCAgent(PreviewVCConfig(park=False), ctx)
+    u_park, u_plain = _actions(park, obs, 60), _actions(plain, obs, 60)
+    assert park.mode_steps["creep"] > 0
+    assert u_park[-1] > 0.0  # towards the wall, through the deadzone
+    assert u_park[-1] - ctx.plant.u_deadzone == pytest.approx(
+        park.config.servo_gain * (max(ctx.plant.mu_s, ctx.plant.mu_r) + park.config.park_margin), rel=1e-6
+    )
+    assert u_park != u_plain
+
+
+def test_a_ball_at_rest_at_the_park_target_gets_no_voltage():
+    ctx = _safety_hw_context()
+    agent = PreviewVCAgent(PreviewVCConfig(), ctx)
+    target = agent.config.park_limit - agent.config.park_gap
+    u = _actions(agent, _at_rest_obs(ctx, target, 0.19), 100)
+    assert agent.mode_steps["hold"] > 0 and agent.mode_steps["creep"] == 0
+    assert u[-50:] == [0.0] * 50
+
+
+@pytest.mark.parametrize("z_ref, plant_model", [(0.05, "friction"), (0.17, "friction"), (0.19, "ideal")])
+def test_references_inside_the_wall_and_the_ideal_plant_are_tracked_as_before(z_ref, plant_model):
+    ctx = _safety_hw_context(plant_model)
+    obs = _at_rest_obs(ctx, z_ref - 0.01, z_ref)
+    park = PreviewVCAgent(PreviewVCConfig(), ctx)
+    assert _actions(park, obs, 100) == _actions(PreviewVCAgent(PreviewVCConfig(park=False), ctx), obs, 100)
+    assert park.mode_steps["creep"] == park.mode_steps["hold"] == 0
+
+
+def test_on_the_safety_test_the_ball_is_parked_nearer_the_wall_and_safely():
+    # Seed 9000 (a tuning seed): parked, the ball ends nearer the reference than tracked, at
+    # rest with 0 V for the last seconds, never unsafe.
+    env_kw = dict(resolve_scenarios(["safety_hw"])[0].env, duration=15.0)
+    ends = {}
+    for park in (True, False):
+        env = gym.make("BallBeam-v0", disable_env_checker=True, **env_kw)
+        agent = agents.make(
+            "preview_vc_hw", context=AgentContext.from_env_config(env.unwrapped.config), park=park
+        )
+        obs, _ = env.reset(seed=9000)
+        agent.reset()
+        volts = []
+        while True:
+            a, _ = agent.predict(obs)
+            obs, _, terminated, truncated, info = env.step(a)
+            volts.append(float(a[0]))
+            assert info["safe"] and abs(info["state"][0]) < 0.19
+            if terminated or truncated:
+                break
+        ends[park] = (float(info["state"][0]), volts[-200:])
+    (z_park, v_park), (z_plain, v_plain) = ends[True], ends[False]
+    assert z_park > z_plain + 0.0005
+    assert sum(v * v for v in v_park) < 0.1 * sum(v * v for v in v_plain)  # the filter's rare touches only
