@@ -121,6 +121,7 @@ class PreviewVCAgent(PreviewHWAgent):
         self._mode = "track"  # "track", "creep" (towards the park target) or "hold" (parked)
         self._goal = 0.0  # the park target of the current creep or hold, m
         self._rest = 0  # steps the ball has been at rest
+        self._creeping = False  # this step's voltage stage is the creep's
         self._sent: float | None = None  # the creep's last voltage (the filter may change it)
         self._z_avg: float | None = None  # the position estimate low-passed over rest_time, m
         self._creep_steps = 0  # steps of the current creep since its last check
@@ -138,6 +139,7 @@ class PreviewVCAgent(PreviewHWAgent):
                 self._bias += (dt / t_b) * ((dz - self._bias) - slope)
             self._z_last = z
             dz -= self._bias
+        self._creeping = False  # the voltage stage of this step: the tracker's (or the hold's)
         u_track = self._track(obs, z, dz, th, w)  # always run: it keeps the delay line and integral
         if not self._parks:
             return u_track
@@ -150,13 +152,9 @@ class PreviewVCAgent(PreviewHWAgent):
         u = self.config.servo_gain * (angle - th) - self.config.servo_damping * w
         if self.config.delay_steps:
             self._past[-1] = u
-        if mode == "hold":
-            return self._voltage(u)
-        if abs(u) < self.config.servo_gain * 0.002:  # within 2 mrad of the lean: no voltage
-            u = 0.0
-        else:
-            u += math.copysign(self._deadzone, u)
-        self._sent = u
+        self._creeping = mode == "creep"
+        u = self._voltage(u)
+        self._sent = u if self._creeping else None
         return u
 
     def _park_mode(self, obs: NDArray, z: float, dz: float, th: float) -> str:
@@ -208,6 +206,8 @@ class PreviewVCAgent(PreviewHWAgent):
         return mode
 
     def _voltage(self, u: float) -> float:
+        if self._creeping:  # the creep's servo loop: past the deadzone, but nothing within 2 mrad
+            return 0.0 if abs(u) < self.config.servo_gain * 0.002 else u + math.copysign(self._deadzone, u)
         if self._deadzone and abs(u) <= self.config.deadzone_band:
             return 0.0
         return super()._voltage(u)

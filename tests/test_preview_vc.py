@@ -221,3 +221,19 @@ def test_on_the_safety_test_the_ball_is_parked_nearer_the_wall_and_safely():
     (z_park, v_park), (z_plain, v_plain) = ends[True], ends[False]
     assert z_park > z_plain + 0.0005
     assert sum(v * v for v in v_park) < 0.1 * sum(v * v for v in v_plain)  # the filter's rare touches only
+
+
+def test_the_creep_has_its_own_voltage_stage_a_command_residual_can_split():
+    # A command residual (agents.learned.split_voltage_stage) goes in before the agent's voltage
+    # stage; the creep's command must come out of that stage as the agent's own voltage.
+    from agents.learned import split_voltage_stage
+
+    ctx = _safety_hw_context()
+    obs = _at_rest_obs(ctx, 0.168, 0.19)
+    plain, split = PreviewVCAgent(PreviewVCConfig(), ctx), PreviewVCAgent(PreviewVCConfig(), ctx)
+    stage = split_voltage_stage(split)
+    want = _actions(plain, obs, 60)
+    split.reset()
+    got = [float(stage(split.predict(obs)[0])[0]) for _ in range(60)]
+    assert split.mode_steps["creep"] > 0
+    assert got == pytest.approx(want, abs=1e-6)
