@@ -223,10 +223,11 @@ def test_cli_runs_and_the_leaderboard_finds_a_shipped_copy(tmp_path):
     assert parse_agent(spec).kind == "ppo"
 
 
-def test_the_shipped_model_loads_and_acts():
-    path = REPO / "pretrained" / "ars_vc_hw"
+@pytest.mark.parametrize("name", ["ars_vc_hw", "ars_vc_hist_hw"])
+def test_the_shipped_model_loads_and_acts(name):
+    path = REPO / "pretrained" / name
     if not (path / "model.json").is_file():
-        pytest.skip("pretrained/ars_vc_hw is not there")
+        pytest.skip(f"pretrained/{name} is not there")
     agent = agents.load(path, algo="ppo")
     meta = json.loads((path / "run.json").read_text())
     assert meta["trainer"] == "ars" and meta["exported"]["model"] == "best"
