@@ -56,7 +56,6 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import hashlib
 import json
 import math
 import time
@@ -78,7 +77,14 @@ from ballbeam_env.params import ConfigError
 from ballbeam_env.vector_env import BallBeamVectorEnv
 from ballbeam_env.yaml_io import read_yaml
 from ballbeam_train.callbacks import _score_key
-from ballbeam_train.config import ENV_ID, TrainConfig, parse_config, section_mapping, section_number
+from ballbeam_train.config import (
+    ENV_ID,
+    TrainConfig,
+    config_digest,
+    parse_config,
+    section_mapping,
+    section_number,
+)
 from ballbeam_train.envs import TRAIN_SEED_OFFSET, agent_env_kwargs, make_interface, make_train_env
 from ballbeam_train.run import (
     CONFIG_FILE,
@@ -204,8 +210,7 @@ class ARSConfig:
         return out
 
     def digest(self) -> str:
-        text = json.dumps({"algo": TRAINER, **self.to_yaml_dict()}, sort_keys=True, default=str)
-        return hashlib.sha256(text.encode()).hexdigest()[:16]
+        return config_digest(TRAINER, self.to_yaml_dict())
 
     def configurations(self) -> list[dict[str, Any]]:
         """The env settings of each hardware configuration (``env_kwargs`` with its ``hardware``)."""

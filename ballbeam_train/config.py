@@ -62,6 +62,7 @@ __all__ = [
     "check_hardware_mix",
     "section_mapping",
     "section_number",
+    "config_digest",
 ]
 
 ENV_ID = "BallBeam-v0"
@@ -608,8 +609,7 @@ class TrainConfig:
 
     def digest(self) -> str:
         """A short hash of the resolved config (to recognise a run's folder)."""
-        text = json.dumps({"algo": self.algo, **self.to_yaml_dict()}, sort_keys=True, default=str)
-        return hashlib.sha256(text.encode()).hexdigest()[:16]
+        return config_digest(self.algo, self.to_yaml_dict())
 
     def replace(self, **changes: Any) -> TrainConfig:
         return dataclasses.replace(self, **changes)
@@ -732,3 +732,13 @@ def load_config(path: str | Path, algo: str) -> TrainConfig:
     """Read and validate a YAML config file for ``algo`` (strict ``safe_load``, never ``eval``):
     a file that is not UTF-8 or gives a key twice is a :class:`ConfigError` naming the key."""
     return parse_config(read_yaml(path), algo, str(path))
+
+
+def config_digest(algo: str, document: Mapping[str, Any]) -> str:
+    """The short hash that names a trainer's resolved config (``algo`` and its YAML document).
+
+    PPO's, DAgger's and ARS's configs all digest through here, so that one run folder's hash
+    is computed the same way whichever trainer wrote it.
+    """
+    text = json.dumps({"algo": algo, **document}, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]

@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import hashlib
 import json
 import math
 import time
@@ -62,6 +61,7 @@ from ballbeam_train.config import (
     ENV_ID,
     EvalSettings,
     TrainConfig,
+    config_digest,
     parse_config,
     refuse_history,
     section_mapping,
@@ -167,8 +167,7 @@ class DaggerConfig:
 
     def digest(self, budget: bool = True) -> str:
         cfg = self if budget else dataclasses.replace(self, train=self.train.replace(n_timesteps=1))
-        text = json.dumps({"algo": TRAINER, **cfg.to_yaml_dict()}, sort_keys=True, default=str)
-        return hashlib.sha256(text.encode()).hexdigest()[:16]
+        return config_digest(TRAINER, cfg.to_yaml_dict())
 
 
 def parse_dagger_config(data: Any, source: str = "config") -> DaggerConfig:
