@@ -285,12 +285,12 @@ class SafetyFilter(Agent):
                     check_action(action, None, self._who)  # raises ActionError
             else:
                 u_nom = float(check_action(action, None, self._who, skip=None if known else True)[0])
-            margins = None
+            margins, spread = None, 0.0
             if self._bound is not None and known:
-                z, dz, th, w, margins = self._bounded_one(z, dz, th, w, obs.reshape(d), restart)
+                z, dz, th, w, margins, spread = self._bounded_one(z, dz, th, w, obs.reshape(d), restart)
             elif self._bound is not None:
                 self._bound.started[:] = False  # restarted at the next finite estimate
-            u = self._filter_one(z, dz, th, w, u_nom, margins)
+            u = self._filter_one(z, dz, th, w, u_nom, margins, spread)
             return np.array([u] if obs.ndim == 1 else [[u]], dtype=np.float32), state
         restart = np.zeros(n, dtype=bool)
         if episode_start is not None:
@@ -304,19 +304,20 @@ class SafetyFilter(Agent):
         x = obs[:, 0:4].copy()
         known = np.isfinite(x).all(axis=1)
         u_nom = check_action(action, n, self._who, skip=None if known.all() else ~known).copy()
-        margins = None
+        margins, spread = None, 0.0
         if self._bound is not None:
             self._bound.started[~known] = False  # restarted at the next finite estimate
             xs = np.where(known[:, None], x, 0.0)
-            xc, m = self._bounded(xs, obs, restart)
+            xc, m, spread = self._bounded(xs, obs, restart)
             x = np.where(known[:, None], xc, x)
             margins = m.T
-        return self._filter_batch(x, u_nom, margins), state
+        return self._filter_batch(x, u_nom, margins, spread), state
 
-    def _bounded(self, x: NDArray, obs: NDArray, restart: NDArray) -> tuple[NDArray, NDArray]:
+    def _bounded(self, x: NDArray, obs: NDArray, restart: NDArray) -> tuple[NDArray, NDArray, NDArray]:
         """Advance the error bound to the estimates ``x`` (n, 4) of ``obs`` (n, d); rows in
         ``restart``, never started or at time 0 start again. Returns the corrected estimates
-        ``x + c`` and the rows' margins (n, 6)."""
+        ``x + c``, the rows' margins (n, 6) and the half-width of the ball speed's error set (n,),
+        which decides the friction margin's side (:func:`agents.cbf.barrier_terms`)."""
         b = self._bound
         start = restart | ~b.started | (obs[:, self._i_t] <= 0.5 * self.context.dt)
         before = b.inconsistent
@@ -324,12 +325,12 @@ class SafetyFilter(Agent):
         self.stats["bound_inconsistent"] += b.inconsistent - before
         xc = x + b.c
         S = b.shape_entries()
-        self._spread = np.sqrt(np.maximum(S[1][1], 0.0))  # the ball speed's half-width (friction's side)
         m = cbf.row_margins_components(self._k, [xc[:, j] for j in range(4)], S, cbf.ARRAY)
-        return xc, np.stack(np.broadcast_arrays(*m), axis=-1)
+        return xc, np.stack(np.broadcast_arrays(*m), axis=-1), np.sqrt(np.maximum(S[1][1], 0.0))
 
     def _bounded_one(self, z: float, dz: float, th: float, w: float, obs: NDArray, restart: bool):
-        """:meth:`_bounded` for one env on floats: the corrected estimate and its 6 margins."""
+        """:meth:`_bounded` for one env on floats: the corrected estimate, its 6 margins and the
+        ball speed's half-width."""
         b = self._bound
         t, u_prev = obs[self._i_t].item(), obs[self._i_u].item()
         before = b.inconsistent
@@ -338,8 +339,7 @@ class SafetyFilter(Agent):
         c = b.centre()
         xc = (z + c[0], dz + c[1], th + c[2], w + c[3])
         S = b.shape_entries()
-        self._spread = math.sqrt(max(S[1][1], 0.0))  # the ball speed's half-width (friction's side)
-        return (*xc, cbf.row_margins_components(self._k, xc, S, cbf.SCALAR))
+        return (*xc, cbf.row_margins_components(self._k, xc, S, cbf.SCALAR), math.sqrt(max(S[1][1], 0.0)))
 
     # ------------------------------------------------------------------ the filter
     def safe_input(self, x: NDArray, u_nom: float) -> tuple[float, bool]:
@@ -365,7 +365,9 @@ class SafetyFilter(Agent):
             stacklevel=4,
         )
 
-    def _filter_one(self, z: float, dz: float, th: float, w: float, u_nom: float, margins=None) -> float:
+    def _filter_one(
+        self, z: float, dz: float, th: float, w: float, u_nom: float, margins=None, spread: float = 0.0
+    ) -> float:
         st = self.stats
         st["steps"] += 1
         isfinite = math.isfinite
@@ -382,7 +384,6 @@ class SafetyFilter(Agent):
             u_nom = -u_max
         elif u_nom > u_max:
             u_nom = u_max
-        spread = 0.0 if margins is None else self._spread
         u, feasible = _safe_input(self._k, z, dz, th, w, u_nom, cbf.SCALAR, margins, spread)
         if abs(u - u_nom) > 1e-6:  # (not float32 rounding at a bound the agent already met)
             st["interventions"] += 1
@@ -392,7 +393,9 @@ class SafetyFilter(Agent):
         self._last1 = (z, dz, th, w, u)
         return u
 
-    def _filter_batch(self, x: NDArray, u_nom: NDArray, margins: NDArray | None = None) -> NDArray:
+    def _filter_batch(
+        self, x: NDArray, u_nom: NDArray, margins: NDArray | None = None, spread: NDArray | float = 0.0
+    ) -> NDArray:
         n = x.shape[0]
         st = self.stats
         st["steps"] += n
@@ -413,8 +416,8 @@ class SafetyFilter(Agent):
             return out
         xs, un = x[use], u_nom[use]
         mg = None if margins is None else margins[:, use]
-        spread = 0.0 if margins is None else self._spread[use]
-        u, feasible = _safe_input(self._k, xs[:, 0], xs[:, 1], xs[:, 2], xs[:, 3], un, cbf.ARRAY, mg, spread)
+        sp = spread[use] if np.ndim(spread) else spread
+        u, feasible = _safe_input(self._k, xs[:, 0], xs[:, 1], xs[:, 2], xs[:, 3], un, cbf.ARRAY, mg, sp)
         corr = np.abs(u - un)
         moved = corr > 1e-6
         if moved.any():
