@@ -34,7 +34,7 @@ from agents.common import ServoAngleLimit, check_number, discrete_model, dlqr
 from agents.lqr import score_lqr
 from ballbeam_env.params import ConfigError
 
-__all__ = ["PreviewLQRAgent", "PreviewLQRConfig", "integral_model", "preview_gains"]
+__all__ = ["PreviewLQRAgent", "PreviewLQRConfig", "integral_model", "preview_gains", "preview_weights"]
 
 
 def preview_gains(
@@ -107,6 +107,31 @@ class PreviewLQRConfig:
         check_number(o, "theta_limit", self.theta_limit, 0.0, math.pi / 2, lo_open=True, hi_open=True)
 
 
+def preview_weights(f: NDArray, tail: float, now: float, n: int, dt: float, offsets: NDArray) -> NDArray:
+    """Weights on ``[z_ref(t), preview points...]`` of the feedforward ``f`` on r_{k+1..k+n}
+    (linear interpolation between the points), its tail and its weight on r_k.
+
+    The reference at steps 1..n is interpolated linearly in ``[z_ref(t), preview points]`` (whose
+    time offsets are ``offsets``, s): ``r = W p``; the weights are ``f W``, plus ``tail`` on the
+    last step's row and ``now`` on ``z_ref(t)``.
+    """
+    knots = np.concatenate(([0.0], offsets))
+    W = np.zeros((n, knots.size))
+    for j in range(n):
+        t = (j + 1) * dt
+        i = min(int(np.searchsorted(knots, t, side="right")) - 1, knots.size - 2)
+        lam = min(max((t - knots[i]) / (knots[i + 1] - knots[i]), 0.0), 1.0)
+        W[j, i] += 1.0 - lam
+        W[j, i + 1] += lam
+    w = f @ W if n else np.zeros(knots.size)
+    if n:
+        w = w + tail * W[-1]
+    else:
+        w[0] += tail
+    w[0] += now
+    return w
+
+
 def check_tracker_fields(owner: str, config) -> None:
     """Range checks of the fields every LQ preview tracker's config has (weights and horizon)."""
     if config.q_tracking is not None:
@@ -155,23 +180,8 @@ class PreviewLQRAgent(ClassicalAgent):
         else:
             self.K, P, Ad, Bd = score_lqr(ctx.plant, ctx.dt, q, rho)
             f, tail, now = preview_gains(Ad, Bd, self.K, P, q, rho, n)
-        # Reference at steps 1..n by linear interpolation of [z_ref(t), preview points]: r = W p.
-        knots = np.concatenate(([0.0], spec.preview_offsets))
-        W = np.zeros((n, knots.size))
-        for j in range(n):
-            t = (j + 1) * ctx.dt
-            i = min(int(np.searchsorted(knots, t, side="right")) - 1, knots.size - 2)
-            lam = (t - knots[i]) / (knots[i + 1] - knots[i])
-            lam = min(max(lam, 0.0), 1.0)
-            W[j, i] += 1.0 - lam
-            W[j, i + 1] += lam
-        w = f @ W if n else np.zeros(knots.size)
-        if n:
-            w = w + tail * W[-1]
-        else:
-            w[0] += tail
-        w[0] += now
-        self.ff_weights = w  # on [z_ref(t), z_ref(t + h/n_p), ..., z_ref(t + h)]
+        # the feedforward's weights on [z_ref(t), z_ref(t + h/n_p), ..., z_ref(t + h)]
+        self.ff_weights = preview_weights(f, tail, now, n, ctx.dt, spec.preview_offsets)
         s = spec.ref.start
         self._idx = np.concatenate(([s], np.arange(spec.preview.start, spec.preview.stop)))
         self._x = np.zeros(self.K.size)

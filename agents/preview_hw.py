@@ -42,7 +42,7 @@ from numpy.typing import NDArray
 
 from agents.base import ClassicalAgent, register_agent
 from agents.common import ServoAngleLimit, check_number, discrete_model, dlqr
-from agents.preview import check_tracker_fields, preview_gains, tracker_weights_and_horizon
+from agents.preview import check_tracker_fields, preview_gains, preview_weights, tracker_weights_and_horizon
 from ballbeam_env.dynamics import deadzone, ops_for
 from ballbeam_env.params import ConfigError
 from ballbeam_env.validation import check_int
@@ -134,7 +134,7 @@ class PreviewHWAgent(ClassicalAgent):
         self.K = K.reshape(-1)
         n = int(round(horizon / ctx.dt)) if spec.preview_points else 0
         f, tail, now = preview_gains(A, B, self.K, P, q, rho, n, E)
-        self.ff_weights = _preview_weights(f, tail, now, n, ctx.dt, spec.preview_offsets)
+        self.ff_weights = preview_weights(f, tail, now, n, ctx.dt, spec.preview_offsets)
         s = spec.ref.start
         self._idx = np.concatenate(([s], np.arange(spec.preview.start, spec.preview.stop)))
         self._s = np.zeros(self.K.size)
@@ -185,23 +185,3 @@ class PreviewHWAgent(ClassicalAgent):
         if self._deadzone and abs(u) > c.deadzone_band:  # the voltage whose output through the deadzone is u
             u += self._deadzone * math.tanh(u / c.deadzone_smooth)
         return u
-
-
-def _preview_weights(f: NDArray, tail: float, now: float, n: int, dt: float, offsets: NDArray) -> NDArray:
-    """Weights on ``[z_ref(t), preview points...]`` of the feedforward ``f`` on r_{k+1..k+n}
-    (linear interpolation between the points), its tail and its weight on r_k."""
-    knots = np.concatenate(([0.0], offsets))
-    W = np.zeros((n, knots.size))
-    for j in range(n):
-        t = (j + 1) * dt
-        i = min(int(np.searchsorted(knots, t, side="right")) - 1, knots.size - 2)
-        lam = min(max((t - knots[i]) / (knots[i + 1] - knots[i]), 0.0), 1.0)
-        W[j, i] += 1.0 - lam
-        W[j, i + 1] += lam
-    w = f @ W if n else np.zeros(knots.size)
-    if n:
-        w = w + tail * W[-1]
-    else:
-        w[0] += tail
-    w[0] += now
-    return w
