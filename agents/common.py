@@ -120,6 +120,16 @@ class ServoAngleLimit:
         lo = -b_lo / k_tau
         return (lo if lo > -math.inf else -math.inf), (hi if hi < math.inf else math.inf)
 
+    def clip(self, u: float, theta: float, dtheta: float) -> float:
+        """``u`` clipped into the interval at ``(theta, dtheta)``; where the bounds cross, the
+        upper one wins (a NaN ``u`` stays NaN)."""
+        lo, hi = self(theta, dtheta)
+        if lo > u:
+            u = lo
+        if hi < u:
+            u = hi
+        return u
+
 
 class ReferenceDerivatives:
     """Third and fourth derivatives of z_ref by backward differences of the observed ``ddz_ref``.
@@ -170,3 +180,4 @@ class VoltageRamp:
             return u
         lim = min(self.initial + self.rate * t, self.maximum)
         return min(max(u, -lim), lim)
+

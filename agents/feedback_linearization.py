@@ -199,9 +199,5 @@ class FLAgent(ClassicalAgent):
             return 0.0
         u = (v - lf4) / lg4
         # Keep the servo inside +-theta_limit (the linearisation degrades towards 90 deg).
-        lo, hi = self._angle_limit(th, w)
-        if lo > u:
-            u = lo
-        if hi < u:
-            u = hi
+        u = self._angle_limit.clip(u, th, w)
         return self._ramp(u, o[self._time])

@@ -90,9 +90,4 @@ class LQRAgent(ClassicalAgent):
             e[0], e[1], e[2], e[3] = z - r, dz, th, w
             u_ff = 0.0
         u = u_ff - float(self.K.dot(e))
-        lo, hi = self._angle_limit(th, w)
-        if lo > u:
-            u = lo
-        if hi < u:
-            u = hi
-        return u
+        return self._angle_limit.clip(u, th, w)

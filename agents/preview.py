@@ -204,9 +204,4 @@ class PreviewLQRAgent(ClassicalAgent):
         else:
             kx = self.K.dot(obs[0:4])
         u = float(self.ff_weights.dot(obs[self._idx]) - kx)
-        lo, hi = self._angle_limit(th, w)
-        if lo > u:
-            u = lo
-        if hi < u:
-            u = hi
-        return u
+        return self._angle_limit.clip(u, th, w)

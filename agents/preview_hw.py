@@ -172,8 +172,7 @@ class PreviewHWAgent(ClassicalAgent):
         xi = self._xi + self.context.dt * (z - z_ref)
         self._xi = -lim if xi < -lim else (lim if xi > lim else xi)
         u = float(self.ff_weights.dot(obs[self._idx]) - self.K.dot(s))
-        lo, hi = self._angle_limit(th, w)
-        u = min(max(u, lo), hi)
+        u = self._angle_limit.clip(u, th, w)
         if d:
             self._past.popleft()
             self._past.append(u)

@@ -179,6 +179,17 @@ def test_servo_angle_limit_equals_the_interval():
             assert limit(th, w) == servo_angle_interval(th, w, CTX.plant, theta_max, rates)
 
 
+def test_servo_angle_limit_clips_into_the_interval():
+    rng = np.random.default_rng(8)
+    limit = ServoAngleLimit(CTX.plant, math.radians(56.0))
+    for th, w, u in rng.uniform([-1.5, -20.0, -12.0], [1.5, 20.0, 12.0], size=(2000, 3)):
+        lo, hi = limit(th, w)
+        got = limit.clip(u, th, w)
+        assert got == min(max(u, lo), hi)
+        assert (lo <= got <= hi) or (lo > hi and got == hi)
+    assert math.isnan(limit.clip(math.nan, 0.0, 0.0))
+
+
 @pytest.mark.parametrize("name", ["pid_lqr", "fl_hw", "lqr", "preview_lqr_hw"])
 def test_every_non_finite_entry_is_caught_and_large_finite_ones_pass(name):
     agent = agents.make(name, safety=False)
