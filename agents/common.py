@@ -29,6 +29,7 @@ __all__ = [
     "servo_angle_rows",
     "ServoAngleLimit",
     "VoltageRamp",
+    "check_ramp_fields",
 ]
 
 
@@ -181,3 +182,11 @@ class VoltageRamp:
         lim = min(self.initial + self.rate * t, self.maximum)
         return min(max(u, -lim), lim)
 
+
+def check_ramp_fields(owner: str, config) -> None:
+    """Range checks of the fields of an agent config's :class:`VoltageRamp` (``v_sat_initial``,
+    ``v_sat_rate``, ``v_sat_max``; ``v_sat_max = None`` is no ramp)."""
+    check_number(owner, "v_sat_initial", config.v_sat_initial, 0.0, 1e3)
+    check_number(owner, "v_sat_rate", config.v_sat_rate, 0.0, 1e6)
+    if config.v_sat_max is not None:
+        check_number(owner, "v_sat_max", config.v_sat_max, 0.0, 1e3, lo_open=True)

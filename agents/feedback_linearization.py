@@ -26,7 +26,14 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from agents.base import ClassicalAgent, register_agent
-from agents.common import ReferenceDerivatives, ServoAngleLimit, VoltageRamp, check_number, check_vector
+from agents.common import (
+    ReferenceDerivatives,
+    ServoAngleLimit,
+    VoltageRamp,
+    check_number,
+    check_ramp_fields,
+    check_vector,
+)
 from ballbeam_env import dynamics
 from ballbeam_env.params import ConfigError, PlantParams
 
@@ -140,10 +147,7 @@ class FLConfig:
         check_number(o, "v_rest", self.v_rest, 0.0, 1.0)
         check_number(o, "theta_limit", self.theta_limit, 0.0, math.pi / 2, lo_open=True, hi_open=True)
         check_number(o, "jerk_max", self.jerk_max, 0.0, 1e6, lo_open=True)
-        check_number(o, "v_sat_initial", self.v_sat_initial, 0.0, 1e3)
-        check_number(o, "v_sat_rate", self.v_sat_rate, 0.0, 1e6)
-        if self.v_sat_max is not None:
-            check_number(o, "v_sat_max", self.v_sat_max, 0.0, 1e3, lo_open=True)
+        check_ramp_fields(o, self)
 
 
 @register_agent("fl")

@@ -9,7 +9,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agents.base import ClassicalAgent, register_agent
-from agents.common import VoltageRamp, check_number, check_vector, discrete_model, dlqr
+from agents.common import VoltageRamp, check_number, check_ramp_fields, check_vector, discrete_model, dlqr
 
 __all__ = ["PIDLQRAgent", "PIDLQRConfig", "servo_lqr_gain"]
 
@@ -56,10 +56,7 @@ class PIDLQRConfig:
         object.__setattr__(self, "Q", check_vector(o, "Q", self.Q, 2, 0.0, 1e9))
         object.__setattr__(self, "R", check_number(o, "R", self.R, 0.0, 1e9, lo_open=True))
         check_number(o, "theta_limit", self.theta_limit, 0.0, math.pi / 2, lo_open=True)
-        check_number(o, "v_sat_initial", self.v_sat_initial, 0.0, 1e3)
-        check_number(o, "v_sat_rate", self.v_sat_rate, 0.0, 1e6)
-        if self.v_sat_max is not None:
-            check_number(o, "v_sat_max", self.v_sat_max, 0.0, 1e3, lo_open=True)
+        check_ramp_fields(o, self)
 
 
 @register_agent("pid_lqr")

@@ -284,9 +284,11 @@ def test_unknown_agent_lists_available():
     [
         ("pid_lqr", "kp1", -1.0, ["pid_lqr.kp1", "[0.0, 10000.0]"]),
         ("pid_lqr", "Q", [1.0], ["pid_lqr.Q", "2 entries"]),
+        ("pid_lqr", "v_sat_max", 0.0, ["pid_lqr.v_sat_max", "(0.0, 1000.0]"]),
         ("fl", "poles", [-1.0, -2.0, -3.0, 4.0], ["fl.poles[3]", "allowed"]),
         ("fl", "approximation", "best", ["fl.approximation", "better"]),
         ("fl", "mu_s", 0.8, ["fl.mu_s", "allowed"]),
+        ("fl", "v_sat_rate", -1.0, ["fl.v_sat_rate", "[0.0, 1000000.0]"]),
         ("lqr", "r_energy", 0.0, ["lqr.r_energy", "(0.0"]),
         ("preview_lqr", "horizon", 5.0, ["preview_lqr.horizon", "[0, 2.0]"]),
     ],
