@@ -14,6 +14,8 @@ import yaml
 pytest.importorskip("stable_baselines3")
 pytest.importorskip("torch")
 
+from train_cli import REPO, shipped_model, stops_in_the_first_seconds  # noqa: E402
+
 import agents  # noqa: E402
 import ballbeam_env  # noqa: E402
 from agents.learned import LearnedAgent, make_base_agent  # noqa: E402
@@ -30,7 +32,6 @@ from ballbeam_train.ars import (  # noqa: E402
 )
 from ballbeam_train.run import RunOptions  # noqa: E402
 
-REPO = Path(__file__).resolve().parent.parent
 F32 = {"rtol": 1e-5, "atol": 1e-5}  # float32 inference
 
 
@@ -225,22 +226,11 @@ def test_cli_runs_and_the_leaderboard_finds_a_shipped_copy(tmp_path):
 
 @pytest.mark.parametrize("name", ["ars_vc_hw", "ars_vc_hist_hw"])
 def test_the_shipped_model_loads_and_acts(name):
-    path = REPO / "pretrained" / name
-    if not (path / "model.json").is_file():
-        pytest.skip(f"pretrained/{name} is not there")
-    agent = agents.load(path, algo="ppo")
-    meta = json.loads((path / "run.json").read_text())
+    agent, meta, path = shipped_model(name)
     assert meta["trainer"] == "ars" and meta["exported"]["model"] == "best"
     ev = yaml.safe_load((path / "config.yaml").read_text())["BallBeam-v0"]["ballbeam"]["eval"]
     assert 9000 <= ev["seed"] and ev["seed"] + ev["episodes"] <= 10000  # selected on validation seeds
-    env = gym.make("BallBeam-v0", **{**agent.env_kwargs, "reference": "sine", "duration": 2.0})
-    obs, _ = env.reset(seed=0)
-    done, k = False, 0
-    while not done:
-        act, _ = agent.predict(obs, episode_start=np.array([k == 0]))
-        obs, _, term, trunc, _ = env.step(act)
-        done, k = term or trunc, k + 1
-    assert not term  # survives the course's start
+    assert not stops_in_the_first_seconds(agent)  # survives the course's start
 
 
 # ---------------------------------------------------------------------------- history features

@@ -24,6 +24,8 @@ import yaml
 pytest.importorskip("stable_baselines3")
 pytest.importorskip("torch")
 
+from train_cli import train_argv  # noqa: E402
+
 import agents  # noqa: E402
 from agents.learned import LearnedAgent, ModelFileError  # noqa: E402
 from agents.model_file import ModelRecord, load_policy, read_model_record, save_model  # noqa: E402
@@ -85,21 +87,6 @@ def poison_zip(path: Path, markers: Path) -> list[str]:
 def poison_pickle(path: Path, markers: Path) -> str:
     path.write_bytes(pickle.dumps(_Payload(path.read_bytes(), markers / f"pkl-{path.stem}")))
     return path.stem
-
-
-def train_argv(cfg: Path, out: Path, *extra: str) -> list[str]:
-    return [
-        "--algo",
-        "ppo",
-        "--config",
-        str(cfg),
-        "--out",
-        str(out),
-        "--vec",
-        "dummy",
-        "--no-progress",
-        *extra,
-    ]
 
 
 @pytest.fixture(scope="module")

@@ -16,6 +16,8 @@ import yaml
 pytest.importorskip("stable_baselines3")
 pytest.importorskip("torch")
 
+from train_cli import REPO, shipped_model, stops_in_the_first_seconds, train_argv  # noqa: E402
+
 import agents  # noqa: E402
 import ballbeam_env  # noqa: E402, F401
 from agents.features import LayoutError  # noqa: E402
@@ -26,7 +28,6 @@ from ballbeam_train.config import load_config, parse_config  # noqa: E402
 from ballbeam_train.envs import TrainingWrapper, make_interface  # noqa: E402
 from ballbeam_train.evaluation import course_scores  # noqa: E402
 
-REPO = Path(__file__).resolve().parent.parent
 EVAL = {"freq": 10**9, "episodes": 1, "seed": 9000, "duration": 2.0}  # smoke tests: one short run
 # What float32 inference can promise: a batch and a single observation (or a saved and an
 # in-memory policy) may run different BLAS kernels, whose sums differ in the last bits (1.9e-7
@@ -58,19 +59,7 @@ def write(tmp_path: Path, name: str, data) -> Path:
 
 def run(tmp_path, algo="ppo", out="run", *extra, cfg=None):
     path = write(tmp_path, f"{algo}.yaml", cfg if cfg is not None else tiny(algo))
-    argv = [
-        "--algo",
-        algo,
-        "--config",
-        str(path),
-        "--out",
-        str(tmp_path / out),
-        "--vec",
-        "dummy",
-        "--no-progress",
-        *extra,
-    ]
-    return train.main(argv)
+    return train.main(train_argv(path, tmp_path / out, *extra, algo=algo))
 
 
 # ---------------------------------------------------------------------------- configs
@@ -366,18 +355,7 @@ def test_native_vector_env_training(tmp_path):
     cfg["BallBeam-v0"]["n_envs"] = 4
     cfg["BallBeam-v0"]["n_steps"] = 32
     path = write(tmp_path, "ppo.yaml", cfg)
-    argv = [
-        "--algo",
-        "ppo",
-        "--config",
-        str(path),
-        "--out",
-        str(tmp_path / "n"),
-        "--vec",
-        "native",
-        "--no-progress",
-    ]
-    assert train.main(argv) == 0
+    assert train.main(train_argv(path, tmp_path / "n", vec="native")) == 0
     agent = agents.load(tmp_path / "n")
     assert agent.algo == "ppo" and agent.interface.size == make_interface(parse_config(cfg, "ppo")).size
     # the start-state distribution reaches the native env's resets
@@ -411,20 +389,9 @@ def test_export_makes_a_small_loadable_folder(tmp_path):
 
 @pytest.mark.parametrize("name", ["ppo", "ppo_residual", "dagger", "ppo_residual_hw"])
 def test_pretrained_models_load_and_act(name):
-    path = REPO / "pretrained" / name
-    if not (path / "model.json").is_file():
-        pytest.skip(f"pretrained/{name} is not there")
-    agent = agents.load(path, algo="ppo")
-    meta = json.loads((path / "run.json").read_text())
+    agent, meta, _ = shipped_model(name)
     assert meta["status"] == "finished" and meta["exported"]["model"] == "best"
-    env = gym.make("BallBeam-v0", **{**agent.env_kwargs, "reference": "sine", "duration": 2.0})
-    obs, _ = env.reset(seed=0)
-    done = False
-    while not done:
-        act, _ = agent.predict(obs)
-        obs, _, term, trunc, info = env.step(act)
-        done = term or trunc
-    assert not term  # survives the course's start
+    assert not stops_in_the_first_seconds(agent, episode_start=False)  # survives the course's start
 
 
 def test_residual_policy_on_a_classical_agent(tmp_path, capsys):
@@ -465,18 +432,7 @@ def test_velocity_error_and_action_scale(tmp_path):
         make_interface(parse_config(bad, "ppo"))
     # trained and reloaded: the run records both, the loaded agent applies them
     path = write(tmp_path, "ppo.yaml", cfg)
-    argv = [
-        "--algo",
-        "ppo",
-        "--config",
-        str(path),
-        "--out",
-        str(tmp_path / "v"),
-        "--vec",
-        "native",
-        "--no-progress",
-    ]
-    assert train.main(argv) == 0
+    assert train.main(train_argv(path, tmp_path / "v", vec="native")) == 0
     desc = json.loads((tmp_path / "v" / "run.json").read_text())["interface"]
     assert desc["velocity_error"] is True and desc["action_scale"] == 2.0
     agent = agents.load(tmp_path / "v")
@@ -536,8 +492,8 @@ def _copy_run(finished_run, tmp_path) -> Path:
 
 
 def _resume(tmp_path, *extra) -> int:
-    argv = ["--algo", "ppo", "--config", str(tmp_path / "ppo.yaml"), "--out", str(tmp_path / "r")]
-    return train.main([*argv, "--vec", "dummy", "--no-progress", "--resume", "--timesteps", "384", *extra])
+    argv = train_argv(tmp_path / "ppo.yaml", tmp_path / "r", "--resume", "--timesteps", "384", *extra)
+    return train.main(argv)
 
 
 @pytest.mark.parametrize(
@@ -605,18 +561,7 @@ def test_randomised_run_trains_reloads_and_evaluates(tmp_path, vec):
         randomize={"K_rel": 0.2, "tau_rel": 0.2, "mu_s_rel": 0.5, "mu_r_rel": 0.5},
     )
     path = write(tmp_path, "ppo.yaml", cfg)
-    argv = [
-        "--algo",
-        "ppo",
-        "--config",
-        str(path),
-        "--out",
-        str(tmp_path / "r"),
-        "--vec",
-        vec,
-        "--no-progress",
-    ]
-    assert train.main(argv) == 0
+    assert train.main(train_argv(path, tmp_path / "r", vec=vec)) == 0
     agent = agents.load(tmp_path / "r")
     assert agent.env_kwargs["randomize"]["K_rel"] == 0.2 and agent.env_kwargs["plant"] == "friction"
     res = course_scores(agent, agent.env_kwargs, [5, 6], duration=1.0)

@@ -13,6 +13,8 @@ import yaml
 pytest.importorskip("stable_baselines3")
 pytest.importorskip("torch")
 
+from train_cli import train_argv  # noqa: E402
+
 import agents  # noqa: E402
 from ballbeam_env.params import ConfigError  # noqa: E402
 from ballbeam_train import cli as train  # noqa: E402
@@ -48,18 +50,7 @@ def body(algo: str, n_envs: int = 3, **ballbeam) -> dict:
 def train_run(tmp_path: Path, algo: str, data: dict, vec: str, out: str = "r") -> Path:
     path = tmp_path / f"{out}.yaml"
     path.write_text(yaml.safe_dump(data))
-    argv = [
-        "--algo",
-        algo,
-        "--config",
-        str(path),
-        "--out",
-        str(tmp_path / out),
-        "--vec",
-        vec,
-        "--no-progress",
-    ]
-    assert train.main(argv) == 0
+    assert train.main(train_argv(path, tmp_path / out, algo=algo, vec=vec)) == 0
     return tmp_path / out
 
 
