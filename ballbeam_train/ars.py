@@ -65,7 +65,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
 from numpy.typing import NDArray
 
 import ballbeam_env
@@ -85,21 +84,21 @@ from ballbeam_train.config import (
     section_mapping,
     section_number,
 )
-from ballbeam_train.envs import TRAIN_SEED_OFFSET, agent_env_kwargs, make_interface, make_train_env
+from ballbeam_train.envs import TRAIN_SEED_OFFSET, agent_env_kwargs, make_interface
 from ballbeam_train.run import (
-    CONFIG_FILE,
     EXIT_INTERRUPTED,
     EXIT_OK,
-    RunFolderError,
     RunOptions,
     _check_options,
     _clear_run,
     _now,
     _write_json,
-    check_out_folder,
+    check_fresh_folder,
     fresh_record_fields,
+    policy_holder,
     run_argv,
     train_command,
+    write_run_config,
 )
 
 __all__ = [
@@ -474,16 +473,6 @@ class ResidualRollout:
 
 
 # ---------------------------------------------------------------------------- the run
-def _model(cfg: TrainConfig, seed: int, device: str, shape: PolicyShape) -> Any:
-    """A PPO model whose policy holds the search's parameters (built on one training env, for
-    the spaces only)."""
-    from stable_baselines3 import PPO
-    from stable_baselines3.common.vec_env import DummyVecEnv
-
-    env = DummyVecEnv([make_train_env(cfg)])
-    return PPO(cfg.policy, env, policy_kwargs=shape.policy_kwargs(), seed=seed, device=device, verbose=0)
-
-
 def set_policy(policy: Any, theta: NDArray, shape: PolicyShape | None = None) -> None:
     """Write ``theta`` into a PPO policy's layers (hidden layers of its ``mlp_extractor``, then its
     action layer); without ``shape``, ``theta = (w, c)`` of a linear policy."""
@@ -644,25 +633,17 @@ def start_ars(opts: RunOptions) -> ARSRun:
     cfg = load_ars_config(opts.config)
     out = Path(opts.out)
     identity = {"trainer": TRAINER, "seed": opts.seed, "config_digest": cfg.digest()}
-    try:
-        check_out_folder(out, identity, False, opts.force)
-    except RunFolderError as exc:  # not resumable: only --force is an option
-        raise RunFolderError(
-            str(exc).replace("pass --resume to continue it or --force", "pass --force")
-        ) from None
+    check_fresh_folder(out, identity, opts.force)
     size = make_interface(cfg.train).size
     shape = PolicyShape(size, cfg.ars.hidden)
-    model = _model(cfg.train, opts.seed, opts.device, shape)
+    model = policy_holder(cfg.train, opts.seed, opts.device, shape.policy_kwargs())  # the search's parameters
     if opts.force:
         _clear_run(out)
         for name in ("iterations.csv",):
             if (out / name).is_file():
                 (out / name).unlink()
     out.mkdir(parents=True, exist_ok=True)
-    (out / CONFIG_FILE).write_text(
-        f"# resolved config of this run (ars, seed {opts.seed}); the command is in {RUN_FILE}\n"
-        + yaml.safe_dump(cfg.to_yaml_dict(), sort_keys=False)
-    )
+    write_run_config(out, "ars", opts.seed, cfg.to_yaml_dict())
     # the hidden layers' draws have a stream of their own (the directions' is the seed's)
     theta = shape.initial(np.random.default_rng([opts.seed, 1]))
     run = ARSRun(opts, cfg, out, model, _new_record(opts, cfg, out, identity), theta, RunningStats(size))

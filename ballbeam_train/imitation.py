@@ -45,7 +45,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
 from gymnasium.vector import AutoresetMode
 from numpy.typing import NDArray
 
@@ -67,25 +66,25 @@ from ballbeam_train.config import (
     section_mapping,
     section_number,
 )
-from ballbeam_train.envs import TRAIN_SEED_OFFSET, agent_env_kwargs, make_interface, make_train_env
+from ballbeam_train.envs import TRAIN_SEED_OFFSET, agent_env_kwargs, make_interface
 from ballbeam_train.evaluation import course_scores, summarize
 from ballbeam_train.native import StartStateVectorEnv
 from ballbeam_train.run import (
-    CONFIG_FILE,
     EXIT_INTERRUPTED,
     EXIT_OK,
-    RunFolderError,
     RunOptions,
     _check_options,
     _clear_run,
     _now,
     _policy_kwargs,
     _write_json,
-    check_out_folder,
+    check_fresh_folder,
     fresh_record_fields,
+    policy_holder,
     run_argv,
     size_overrides,
     train_command,
+    write_run_config,
 )
 
 __all__ = [
@@ -367,15 +366,6 @@ def resolve_dagger_config(opts: RunOptions) -> DaggerConfig:
     return dataclasses.replace(cfg, train=train)
 
 
-def _model(cfg: TrainConfig, seed: int, device: str) -> Any:
-    """A PPO model whose policy is the learner (built on one training env, for the spaces only)."""
-    from stable_baselines3 import PPO
-    from stable_baselines3.common.vec_env import DummyVecEnv
-
-    env = DummyVecEnv([make_train_env(cfg)])
-    return PPO(cfg.policy, env, policy_kwargs=_policy_kwargs(cfg), seed=seed, device=device, verbose=0)
-
-
 @dataclass
 class DaggerRun:
     """One DAgger run's folder, model and bookkeeping."""
@@ -481,20 +471,12 @@ def start_dagger(opts: RunOptions) -> DaggerRun:
         raise ConfigError("normalize.norm_obs: false; DAgger always normalises the features")
     out = Path(opts.out)
     identity = {"trainer": TRAINER, "seed": opts.seed, "config_digest": cfg.digest(budget=False)}
-    try:
-        check_out_folder(out, identity, False, opts.force)
-    except RunFolderError as exc:  # a DAgger run cannot be resumed: only --force is an option
-        raise RunFolderError(
-            str(exc).replace("pass --resume to continue it or --force", "pass --force")
-        ) from None
-    model = _model(cfg.train, opts.seed, opts.device)
+    check_fresh_folder(out, identity, opts.force)
+    model = policy_holder(cfg.train, opts.seed, opts.device, _policy_kwargs(cfg.train))  # the learner
     if opts.force:
         _clear_run(out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / CONFIG_FILE).write_text(
-        f"# resolved config of this run (dagger, seed {opts.seed}); the command is in {RUN_FILE}\n"
-        + yaml.safe_dump(cfg.to_yaml_dict(), sort_keys=False)
-    )
+    write_run_config(out, "dagger", opts.seed, cfg.to_yaml_dict())
     run = DaggerRun(opts, cfg, out, model, _new_record(opts, cfg, out, identity))
     run.update()
     return run

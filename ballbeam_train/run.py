@@ -71,7 +71,7 @@ from ballbeam_train.config import (
     load_config,
     refuse_history,
 )
-from ballbeam_train.envs import agent_env_kwargs, make_interface
+from ballbeam_train.envs import agent_env_kwargs, make_interface, make_train_env
 from ballbeam_train.vec import make_vec_env
 
 __all__ = [
@@ -243,6 +243,35 @@ def check_out_folder(out: Path, identity: dict[str, Any], resume: bool, force: b
             "to start over"
         )
     return old
+
+
+def check_fresh_folder(out: Path, identity: dict[str, Any], force: bool) -> None:
+    """:func:`check_out_folder` for a trainer whose runs cannot be resumed (ARS, DAgger): over a
+    run already in ``out``, only ``--force`` is offered."""
+    try:
+        check_out_folder(out, identity, False, force)
+    except RunFolderError as exc:
+        raise RunFolderError(
+            str(exc).replace("pass --resume to continue it or --force", "pass --force")
+        ) from None
+
+
+def write_run_config(out: Path, algo: str, seed: int, config: dict[str, Any]) -> None:
+    """Write ``config`` (a resolved config's YAML form) as the run's ``config.yaml``."""
+    (out / CONFIG_FILE).write_text(
+        f"# resolved config of this run ({algo}, seed {seed}); the command is in {RUN_FILE}\n"
+        + yaml.safe_dump(config, sort_keys=False)
+    )
+
+
+def policy_holder(cfg: TrainConfig, seed: int, device: str, policy_kwargs: dict[str, Any]) -> Any:
+    """A PPO model whose policy a trainer of its own fills (ARS, DAgger): built on one training
+    env, for the spaces only."""
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    env = DummyVecEnv([make_train_env(cfg)])
+    return PPO(cfg.policy, env, policy_kwargs=policy_kwargs, seed=seed, device=device, verbose=0)
 
 
 def _clear_run(out: Path) -> None:
@@ -547,10 +576,7 @@ def start_run(plan: RunPlan, venv: Any) -> RunFiles:
     model = _model(plan, env)
     if plan.old is None:
         plan.out.mkdir(parents=True, exist_ok=True)
-        (plan.out / CONFIG_FILE).write_text(
-            f"# resolved config of this run ({plan.opts.algo}, seed {plan.opts.seed}); the command is in {RUN_FILE}\n"
-            + yaml.safe_dump(plan.cfg.to_yaml_dict(), sort_keys=False)
-        )
+        write_run_config(plan.out, plan.opts.algo, plan.opts.seed, plan.cfg.to_yaml_dict())
     files = RunFiles(plan, model, vecnorm, _run_record(plan))
     _write_json(plan.out / RUN_FILE, files.meta)
     return files

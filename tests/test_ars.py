@@ -208,11 +208,16 @@ def test_iteration_zero_is_the_classical_agent(tiny_run):
         tiny_run.theta = tiny_run_theta
 
 
-def test_cli_runs_and_the_leaderboard_finds_a_shipped_copy(tmp_path):
+def test_cli_runs_and_the_leaderboard_finds_a_shipped_copy(tmp_path, capsys):
     cfg = write(tmp_path, tiny(iterations=1))
     argv = ["--algo", "ars", "--config", str(cfg), "--out", str(tmp_path / "run"), "--seed", "1"]
     assert train.main(argv) == 0
+    head = (tmp_path / "run" / "config.yaml").read_text().splitlines()[0]
+    assert head == "# resolved config of this run (ars, seed 1); the command is in run.json"
+    capsys.readouterr()
     assert train.main(argv) == 2  # the folder holds this run: refused without --force
+    err = capsys.readouterr().err
+    assert "pass --force" in err and "--resume" not in err  # an ARS run is not resumable
     assert train.main([*argv, "--timesteps", "10", "--force"]) == 2  # not an ARS option
     shipped = tmp_path / "pretrained" / "ars_tiny"
     shipped.mkdir(parents=True)
