@@ -14,10 +14,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from eval_cli import run, stored_runs
 
 from agents.rollout import BadAction, run_episode
 from ballbeam_eval import cli as evaluate
-from ballbeam_eval.store import Store
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
@@ -26,17 +26,6 @@ AGENTS = HERE / "eval_agents.py"
 
 def agent(name: str) -> str:
     return f"{AGENTS}:{name}"
-
-
-def run(capsys, *args) -> tuple[int, str, str]:
-    code = evaluate.main([*map(str, args)])
-    out, err = capsys.readouterr()
-    return code, out, err
-
-
-def rows(db: Path) -> list[dict]:
-    with Store(db, create=False) as s:
-        return s.runs()
 
 
 def common(tmp_path: Path, *extra) -> list:
@@ -54,7 +43,7 @@ def test_a_bad_action_ends_its_run_as_an_error_with_the_step_and_value(tmp_path,
     code, out, err = run(capsys, *common(tmp_path, "--safety-filter", safety, "--jobs", "0"),
                          "--agents", *names, agent("lqr"))  # fmt: skip
     assert code == 1 and "Traceback" not in err
-    got = {r["agent"]: r for r in rows(tmp_path / "lb.sqlite")}
+    got = {r["agent"]: r for r in stored_runs(tmp_path / "lb.sqlite")}
     assert got[agent("lqr")]["status"] == "completed"  # the evaluation went on
     shown = ("nan", "inf", "None", "'1'", "0., 0., 0.")
     for name, value in zip(names, shown, strict=True):
@@ -108,7 +97,7 @@ def test_sys_exit_in_predict_is_an_error_of_that_run(tmp_path, capsys, jobs):
     code, _, err = run(capsys, *common(tmp_path, "--safety-filter", "off", "--jobs", jobs),
                        "--agents", agent("exits"), agent("lqr"), "--seeds", "0,1")  # fmt: skip
     assert code == 1, err  # not 0: some runs errored
-    got = rows(tmp_path / "lb.sqlite")
+    got = stored_runs(tmp_path / "lb.sqlite")
     assert len(got) == 4
     for r in got:
         if r["agent"] == agent("exits"):
@@ -123,7 +112,7 @@ def test_a_killed_worker_costs_its_run_and_is_replaced(tmp_path, capsys):
     code, _, err = run(capsys, *common(tmp_path, "--safety-filter", "off", "--jobs", "2"),
                        "--agents", agent("sigkill"), agent("sigterm"), agent("lqr"), "--seeds", "0,1")  # fmt: skip
     assert code == 1 and "Traceback" not in err
-    got = rows(tmp_path / "lb.sqlite")
+    got = stored_runs(tmp_path / "lb.sqlite")
     assert len(got) == 6
     for r in got:
         if r["agent"] == agent("lqr"):
@@ -141,7 +130,7 @@ def test_with_one_job_an_agent_that_ends_its_process_costs_only_its_run(tmp_path
     code, out, err = run(capsys, *common(tmp_path, "--safety-filter", "off", "--jobs", "1", "--no-oracle"),
                          "--agents", *map(agent, bad), agent("lqr"), "--seeds", "0,1")  # fmt: skip
     assert code == 1 and "Traceback" not in err
-    got = rows(tmp_path / "lb.sqlite")
+    got = stored_runs(tmp_path / "lb.sqlite")
     assert len(got) == 8
     for r in got:
         name = r["agent"].rpartition(":")[2]
@@ -162,7 +151,7 @@ def test_in_process_runs_share_the_process_and_match_the_worker(tmp_path, capsys
         code, out, err = run(capsys, *common(tmp_path, "--safety-filter", "off", "--no-oracle", "--jobs", jobs, "--db", db),
                              "--agents", agent("pid"), agent("lqr"))  # fmt: skip
         assert code == 0, err
-        pids[jobs] = {r["agent"]: r for r in rows(db)}
+        pids[jobs] = {r["agent"]: r for r in stored_runs(db)}
         assert ("in this process" if jobs == "0" else "with 1 job ") in out
     ran_in = {j: pids[j][agent("pid")]["extra"]["safety_filter_stats"]["pid"] for j in pids}
     assert ran_in["0"] == os.getpid() and ran_in["1"] != os.getpid()
@@ -262,7 +251,7 @@ def test_a_signal_during_a_sim_run_stores_it_as_interrupted(tmp_path, capsys, na
     code, out, err = run(capsys, *common(tmp_path, "--safety-filter", "off", "--jobs", "0"),
                          "--agents", agent("lqr"), agent(name))  # fmt: skip
     assert code == 130, err
-    got = rows(tmp_path / "lb.sqlite")
+    got = stored_runs(tmp_path / "lb.sqlite")
     assert [(r["agent"], r["status"]) for r in got] == [
         (agent("lqr"), "completed"),
         (agent(name), "interrupted"),
@@ -285,7 +274,7 @@ def test_a_signal_during_a_rig_run_writes_0V_keeps_the_log_and_stores_interrupte
                          "--backend", "rig", "--rig", "emulator", "--scenarios", "sine_hw", "--seeds", "0",
                          "--duration", "2", "--safety-filter", "off", "--agents", agent(name))  # fmt: skip
     assert code == 130, out + err
-    (r,) = rows(tmp_path / "lb.sqlite")
+    (r,) = stored_runs(tmp_path / "lb.sqlite")
     assert r["status"] == "interrupted" and r["backend"] == "rig", r
     assert name.upper() in r["stop_reason"] and "0 V" in r["stop_reason"]
     (log,) = sorted((tmp_path / "runs" / "rig").glob("rig_*.csv"))

@@ -14,9 +14,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from eval_cli import run, stored_runs
 
 from ballbeam_env.scoring import episode_cost
-from ballbeam_eval import cli as evaluate
 from ballbeam_eval import store as store_mod
 from ballbeam_eval.store import Store
 
@@ -24,17 +24,6 @@ HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 AGENTS = HERE / "eval_agents.py"
 LQR, PUSH, CRASH, INTERRUPT = (f"{AGENTS}:{n}" for n in ("lqr", "push", "crash", "interrupt"))
-
-
-def run(capsys, *args: str) -> tuple[int, str, str]:
-    code = evaluate.main([*map(str, args)])
-    out, err = capsys.readouterr()
-    return code, out, err
-
-
-def rows(db: Path) -> list[dict]:
-    with Store(db, create=False) as s:
-        return s.runs()
 
 
 def trajectory(db: Path, run: dict) -> dict[str, np.ndarray]:
@@ -77,7 +66,7 @@ def test_runs_land_in_db_json_matches_and_plots_are_written(tmp_path, capsys):
         "0",
     )
     assert code == 0, err
-    stored = rows(db)
+    stored = stored_runs(db)
     assert len(stored) == 2 * 2
     assert {(r["agent"], r["scenario"], r["seed"]) for r in stored} == {
         (a, s, 3) for a in (LQR, PUSH) for s in ("sine", "eval_random")
@@ -148,7 +137,7 @@ def test_in_process_one_worker_and_two_workers_give_the_same_numbers(tmp_path, c
         db = tmp_path / f"j{jobs}.sqlite"
         code, _, err = run(capsys, *common, "--db", db, "--jobs", jobs, "--json", tmp_path / f"j{jobs}.json")
         assert code == 0, err
-        out[jobs] = {(r["agent"], r["scenario"], r["seed"]): r for r in rows(db)}
+        out[jobs] = {(r["agent"], r["scenario"], r["seed"]): r for r in stored_runs(db)}
     assert out[0].keys() == out[1].keys() == out[2].keys() and len(out[1]) == 8
     for key, r1 in out[1].items():
         for jobs in (0, 2):
@@ -183,7 +172,7 @@ def test_presets_run_behind_the_safety_filter(tmp_path, capsys):
         "0",
     )
     assert code == 0, err
-    r, z = rows(tmp_path / "lb.sqlite")
+    r, z = stored_runs(tmp_path / "lb.sqlite")
     assert r["agent"] == "lqr" and r["agent_kind"] == "preset" and r["safety_filter"] == 1
     assert r["agent_config"]["preset"]["agent"] == "lqr"
     assert "safety_filter_stats" in r["extra"] and r["status"] == "completed"
@@ -195,7 +184,7 @@ def test_agent_exception_is_recorded_and_the_evaluation_goes_on(tmp_path, capsys
     code, out, err = quick(capsys, tmp_path, CRASH, LQR)
     assert code == 1
     assert "this agent is broken" in err and "Traceback" not in err
-    by_agent = {r["agent"]: r for r in rows(tmp_path / "lb.sqlite")}
+    by_agent = {r["agent"]: r for r in stored_runs(tmp_path / "lb.sqlite")}
     assert by_agent[CRASH]["status"] == "error" and by_agent[CRASH]["total"] == math.inf
     assert "RuntimeError: this agent is broken" in by_agent[CRASH]["stop_reason"]
     assert by_agent[LQR]["status"] == "completed"
@@ -218,7 +207,7 @@ def test_ctrl_c_keeps_finished_runs_and_exits_130(tmp_path, capsys):
         ),
     )
     assert code == 130
-    stored = rows(tmp_path / "lb.sqlite")
+    stored = stored_runs(tmp_path / "lb.sqlite")
     assert [(r["agent"], r["scenario"], r["status"]) for r in stored] == [
         (LQR, "sine", "completed"),
         (LQR, "square", "completed"),
@@ -284,7 +273,7 @@ def test_a_signal_to_a_parallel_evaluation(tmp_path, sig):
             proc.wait()
     assert proc.returncode == 130, err
     assert "Traceback" not in err
-    stored = rows(db)
+    stored = stored_runs(db)
     assert 2 <= len(stored) < 40
     assert all(r["status"] == "completed" and r["steps"] == 500 for r in stored)
     assert "interrupted" in out
@@ -347,7 +336,7 @@ def test_leaderboard_command_formats(tmp_path, capsys):
     assert {(e["agent"], e["scenario"]) for e in entries} == {
         (a, s) for a in (LQR, PUSH) for s in ("sine", "eval_random")
     }
-    stored = rows(db)
+    stored = stored_runs(db)
     for e in entries:
         totals = [r["total"] for r in stored if r["agent"] == e["agent"] and r["scenario"] == e["scenario"]]
         assert e["n"] == 2
@@ -368,7 +357,7 @@ def test_rerunning_a_seed_replaces_it_on_the_leaderboard(tmp_path, capsys):
     for _ in range(2):
         code, _, err = quick(capsys, tmp_path, LQR)
         assert code == 0, err
-    assert len(rows(db)) == 2
+    assert len(stored_runs(db)) == 2
     code, out, _ = run(capsys, "leaderboard", "--db", db, "--format", "json")
     (entry,) = json.loads(out)
     assert entry["n"] == 1 and len(entry["run_ids"]) == 1
@@ -415,7 +404,7 @@ def test_learned_agent_brings_its_observation_layout(tmp_path, capsys, monkeypat
     assert code == 0, err
     assert seen["load"] == (str(model), "ppo")
     assert seen["size"] == (4 + 5 + 5,)  # the state layout with 5 preview points
-    (r,) = rows(tmp_path / "lb.sqlite")
+    (r,) = stored_runs(tmp_path / "lb.sqlite")
     assert r["agent"] == f"ppo:{model}" and r["agent_kind"] == "ppo" and len(r["agent_hash"]) == 12
     assert r["duration"] == 1.0 and r["agent_config"]["sha256"]
     assert r["scenario_config"]["env"]["plant"] == "ideal"  # the scenario's plant, not the training one
@@ -565,7 +554,7 @@ def test_rig_emulator_backend(tmp_path, capsys):
         "--seeds", "0", "--duration", "2", "--no-plots", "--jobs", "2",
     )  # fmt: skip
     assert code == 0, err
-    (r,) = rows(tmp_path / "lb.sqlite")
+    (r,) = stored_runs(tmp_path / "lb.sqlite")
     assert r["backend"] == "rig" and r["backend_options"] == {"rig": "emulator,u_max=4"}
     assert r["status"] == "completed" and r["steps"] == 200 and r["extra"]["u_max"] == 4.0
     with Store(tmp_path / "lb.sqlite", create=False) as s:
@@ -591,7 +580,7 @@ def test_module_callable_from_the_current_folder(tmp_path, capsys, monkeypatch):
     code, out, err = run(capsys, *base(tmp_path), "--agents", "my_controller:lqr", "--scenarios", "sine",
                          "--duration", "1", "--no-plots", "--jobs", "0")  # fmt: skip
     assert code == 0, err
-    (r,) = rows(tmp_path / "lb.sqlite")
+    (r,) = stored_runs(tmp_path / "lb.sqlite")
     assert r["agent"] == "my_controller:lqr" and r["agent_kind"] == "callable" and r["status"] == "completed"
     assert len(r["agent_config"]["source_sha256"]) == 64
 
@@ -600,7 +589,7 @@ def test_no_trajectories(tmp_path, capsys):
     code, _, err = run(capsys, *base(tmp_path), "--agents", LQR, "--scenarios", "sine", "--duration", "1",
                        "--no-plots", "--jobs", "0", "--no-trajectories")  # fmt: skip
     assert code == 0, err
-    (r,) = rows(tmp_path / "lb.sqlite")
+    (r,) = stored_runs(tmp_path / "lb.sqlite")
     assert r["trajectory"] is None and not (tmp_path / "lb_runs").exists()
     code, _, err = run(capsys, "plot", "--db", tmp_path / "lb.sqlite")
     assert code == 2 and "no stored run with a trajectory" in err
@@ -613,7 +602,7 @@ def test_a_worker_that_dies_costs_its_run_only(tmp_path, capsys):
                          "--duration", "1", "--no-plots", "--jobs", "2")  # fmt: skip
     assert code == 1, err
     assert "Traceback" not in err and "worker process died" in err and "exit code 3" in err
-    got = {(r["agent"], r["scenario"]): r for r in rows(tmp_path / "lb.sqlite")}
+    got = {(r["agent"], r["scenario"]): r for r in stored_runs(tmp_path / "lb.sqlite")}
     assert len(got) == 4
     for scenario in ("sine", "square"):
         assert got[(die, scenario)]["status"] == "error" and got[(die, scenario)]["total"] == math.inf
