@@ -3,10 +3,28 @@
 from __future__ import annotations
 
 import pytest
+from eval_cli import stored_runs
 
 from ballbeam_env.backends.rig import read_log
 from ballbeam_eval import cli as evaluate
-from ballbeam_eval.store import Store
+
+
+def rig_argv(spec: str, seeds: str, duration: str, db) -> list[str]:
+    """``evaluate.py``'s arguments for pid_lqr_hw on sine_hw on the rig ``spec``, into ``db``."""
+    return ["--backend", "rig", "--rig", spec, "--agents", "pid_lqr_hw", "--scenarios", "sine_hw",
+            "--seeds", seeds, "--duration", duration, "--db", str(db), "--no-progress", "--no-plots"]  # fmt: skip
+
+
+def use_fake_card(monkeypatch, card, clock) -> None:
+    """Make the quanser driver open ``card`` (a :class:`fake_hil.FakeCard`) on ``clock``'s time,
+    with no encoder zeros left from another session."""
+    from fake_hil import FakeHIL
+
+    from ballbeam_env.backends import quanser, rig_realtime
+
+    monkeypatch.setattr(quanser, "_default_hil", lambda: FakeHIL(card))
+    monkeypatch.setattr(rig_realtime, "SYSTEM_CLOCK", clock)
+    quanser.forget_session_zeros()
 
 
 @pytest.mark.realtime
@@ -14,30 +32,10 @@ from ballbeam_eval.store import Store
 def test_evaluate_runs_an_agent_on_the_emulator_and_stores_it_as_rig(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)  # the rig's run logs go to ./runs/rig
     db = tmp_path / "lb.sqlite"
-    code = evaluate.main(
-        [
-            "--backend",
-            "rig",
-            "--rig",
-            "emulator",
-            "--agents",
-            "pid_lqr_hw",
-            "--scenarios",
-            "sine_hw",
-            "--seeds",
-            "0",
-            "--duration",
-            "2",
-            "--db",
-            str(db),
-            "--no-progress",
-            "--no-plots",
-        ]
-    )
+    code = evaluate.main(rig_argv("emulator", "0", "2", db))
     out, err = capsys.readouterr()
     assert code == 0, out + err
-    with Store(db, create=False) as store:
-        runs = store.runs()
+    runs = stored_runs(db)
     assert len(runs) == 1
     run = runs[0]
     assert run["backend"] == "rig" and run["status"] == "completed", run
@@ -56,9 +54,9 @@ def test_evaluate_on_a_quanser_card_finishes_every_episode_with_zero_volts_at_ev
     stricter fake card (simulated time), each episode a new backend on the same card."""
     import math
 
-    from fake_hil import FakeCard, FakeHIL, SimClock
+    from fake_hil import FakeCard, SimClock
 
-    from ballbeam_env.backends import quanser, rig_realtime
+    from ballbeam_env.backends import quanser
 
     clock = SimClock()
     card = FakeCard(clock.now, theta=math.radians(-20.0), z=0.0)  # powered on mid-travel, counts 0 there
@@ -77,40 +75,19 @@ def test_evaluate_on_a_quanser_card_finishes_every_episode_with_zero_volts_at_ev
         return z_start if s < 1.6 else None
 
     card.hand = hand
-    monkeypatch.setattr(quanser, "_default_hil", lambda: FakeHIL(card))
-    monkeypatch.setattr(rig_realtime, "SYSTEM_CLOCK", clock)
-    quanser.forget_session_zeros()
+    use_fake_card(monkeypatch, card, clock)
     monkeypatch.chdir(tmp_path)
     db = tmp_path / "lb.sqlite"
     spec = (
         "quanser:q2_usb,quanser.motor_sign=1,quanser.encoder_sign=-1,u_max=3,ball_wait=5,realtime_priority=0"
     )
-    argv = [
-        "--backend",
-        "rig",
-        "--rig",
-        spec,
-        "--agents",
-        "pid_lqr_hw",
-        "--scenarios",
-        "sine_hw",
-        "--seeds",
-        "0,1,2",
-        "--duration",
-        "2",
-        "--db",
-        str(db),
-        "--no-progress",
-        "--no-plots",
-    ]
     try:
-        code = evaluate.main(argv)
+        code = evaluate.main(rig_argv(spec, "0,1,2", "2", db))
     finally:
         quanser.forget_session_zeros()
     out, err = capsys.readouterr()
     assert code == 0, out + err
-    with Store(db, create=False) as store:
-        runs = store.runs()
+    runs = stored_runs(db)
     assert len(runs) == 3 and {r["status"] for r in runs} == {"completed"}, [
         (r["status"], r["stop_reason"]) for r in runs
     ]
@@ -143,9 +120,9 @@ def test_ctrl_c_during_a_rig_run_is_stored_as_interrupted_after_zero_volts(tmp_p
     import os
     import signal
 
-    from fake_hil import FakeCard, FakeHIL, SimClock
+    from fake_hil import FakeCard, SimClock
 
-    from ballbeam_env.backends import quanser, rig_realtime
+    from ballbeam_env.backends import quanser
 
     clock = SimClock()
     card = FakeCard(clock.now, theta=math.radians(-55.0), z=0.0)
@@ -159,9 +136,7 @@ def test_ctrl_c_during_a_rig_run_is_stored_as_interrupted_after_zero_volts(tmp_p
 
     t_start = clock.t
     card.hand = hand
-    monkeypatch.setattr(quanser, "_default_hil", lambda: FakeHIL(card))
-    monkeypatch.setattr(rig_realtime, "SYSTEM_CLOCK", clock)
-    quanser.forget_session_zeros()
+    use_fake_card(monkeypatch, card, clock)
     monkeypatch.chdir(tmp_path)
     db = tmp_path / "lb.sqlite"
     spec = (
@@ -169,31 +144,10 @@ def test_ctrl_c_during_a_rig_run_is_stored_as_interrupted_after_zero_volts(tmp_p
         "reset_mode=none,realtime_priority=0"
     )
     try:
-        code = evaluate.main(
-            [
-                "--backend",
-                "rig",
-                "--rig",
-                spec,
-                "--agents",
-                "pid_lqr_hw",
-                "--scenarios",
-                "sine_hw",
-                "--seeds",
-                "0,1",
-                "--duration",
-                "5",
-                "--db",
-                str(db),
-                "--no-progress",
-                "--no-plots",
-            ]
-        )
+        code = evaluate.main(rig_argv(spec, "0,1", "5", db))
     finally:
         quanser.forget_session_zeros()
     capsys.readouterr()
     assert sent and code == 130
     assert card.out == 0.0 and not card.started and not card.is_open
-    with Store(db, create=False) as store:
-        runs = store.runs()
-    assert [r["status"] for r in runs] == ["interrupted"]
+    assert [r["status"] for r in stored_runs(db)] == ["interrupted"]
