@@ -36,7 +36,9 @@ plants (``docs/agents.md``, "Hardware-like plants"); nominal parameters only, as
   agent *holds*: that position becomes the target, the loop levels the beam and, settled, sends
   0 V (static friction holds the ball, as in the oracle's run). A ball moving off (5
   ``rest_speed``) or a reference that changes hands back to the tracker. References inside the
-  wall are tracked as before: parking them cost more than it gained (``docs/agents.md``).
+  wall are tracked as before: parking them cost more than it gained (``docs/agents.md``). The
+  three modes (track, creep, hold) are the state machine :class:`Parking`, which the agent steps
+  after its tracker (``mode_steps`` counts the steps in each).
 
 On a plant declared frictionless (``plant_model = "ideal"``) it does not offset the angle against
 friction (``preview_hw`` does, and pays for it there). The step cost is that of the preview tracker plus a few multiplications.
@@ -46,7 +48,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import ClassVar
+from typing import ClassVar, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -54,8 +56,11 @@ from numpy.typing import NDArray
 from agents.base import register_agent
 from agents.common import check_number
 from agents.preview_hw import PreviewHWAgent, PreviewHWConfig
+from ballbeam_env.config import ObservationSpec
 
-__all__ = ["PreviewVCAgent", "PreviewVCConfig", "lead_matrix"]
+__all__ = ["ParkMode", "Parking", "PreviewVCAgent", "PreviewVCConfig", "lead_matrix"]
+
+ParkMode = Literal["track", "creep", "hold"]  # the modes of Parking
 
 
 @dataclass(frozen=True)
@@ -97,6 +102,160 @@ class PreviewVCConfig(PreviewHWConfig):
         check_number(o, "servo_damping", self.servo_damping, 0.0, 1e2)
 
 
+class Parking:
+    """The parking of a ball the filter's wall holds short of a level reference (module docstring).
+
+    A state machine of three modes: ``"track"`` (the tracker's voltage), ``"creep"`` (the servo
+    loop leans the beam towards :attr:`goal` past static friction) and ``"hold"`` (the loop levels
+    the beam at :attr:`goal`). :meth:`step` takes one observation and returns this step's mode;
+    the agent then drives its servo loop to :meth:`angle` and reports the creep's voltage with
+    :meth:`sent`.
+
+    Parameters
+    ----------
+    config : PreviewVCConfig
+        The ``park_*``, ``rest_*`` and ``park_check`` settings.
+    obs : ObservationSpec
+        Where the reference, its preview and the previous input are in the observation.
+    dt : float
+        The control period, s.
+    lean : float
+        The creep's effective beam angle (the nominal ``max(mu_s, mu_r) + park_margin``), rad.
+    offset : float
+        The nominal beam offset (the ball feels ``theta + offset``), rad.
+
+    Attributes
+    ----------
+    mode : ParkMode
+        The mode of the last step.
+    goal : float
+        The park target of the current creep or hold, m.
+    mode_steps : dict of ParkMode to int
+        The steps spent in each mode since :meth:`reset`.
+    """
+
+    def __init__(self, config: PreviewVCConfig, obs: ObservationSpec, dt: float, lean: float, offset: float):
+        self.config, self.obs, self.dt, self.lean, self.offset = config, obs, dt, lean, offset
+        self._avg_gain = dt / max(config.rest_time, dt)  # the low-pass of the position over rest_time
+        self.reset()
+
+    def reset(self) -> None:
+        """Start an episode: tracking, nothing at rest, no cap."""
+        self.mode: ParkMode = "track"
+        self.goal = 0.0
+        self.mode_steps: dict[ParkMode, int] = {"track": 0, "creep": 0, "hold": 0}
+        self._rest = 0  # steps the ball has been at rest
+        self._sent: float | None = None  # the creep's last voltage (the filter may change it)
+        self._z_avg: float | None = None  # the position estimate low-passed over rest_time, m
+        self._creep_steps = 0  # steps of the current creep since its last check
+        self._creep_from = 0.0  # the low-passed position at that check, m
+        self._cap: tuple[float, float] | None = None  # (reference, position) where the filter stopped a creep
+
+    def step(self, obs: NDArray, z: float, dz: float, th: float) -> ParkMode:
+        """The mode for this step: park only while the reference and its whole preview are one level.
+
+        Parameters
+        ----------
+        obs : ndarray
+            The observation (its reference, preview and previous input are read).
+        z, dz, th : float
+            The ball position (m), its bias-corrected velocity (m/s) and the beam angle (rad).
+
+        Returns
+        -------
+        ParkMode
+            ``"track"``, ``"creep"`` or ``"hold"`` (also :attr:`mode`; counted in :attr:`mode_steps`).
+        """
+        c, spec = self.config, self.obs
+        z_ref = obs.item(spec.ref.start)
+        preview = obs[spec.preview]
+        z_avg = z if self._z_avg is None else self._z_avg + self._avg_gain * (z - self._z_avg)
+        self._z_avg = z_avg
+        flat = abs(obs.item(spec.ref.start + 1)) < 1e-9 and (preview.size == 0 or np.ptp(preview) < 1e-9)
+        beyond = abs(z_ref) >= c.park_limit  # the filter's wall stops the tracker short of it anyway
+        if not (flat and beyond) or (preview.size and abs(preview[0] - z_ref) > 1e-9):
+            self.mode, self._cap = "track", None
+            self.mode_steps["track"] += 1
+            return self.mode
+        goal = math.copysign(c.park_limit - c.park_gap, z_ref)
+        if self._cap is not None and self._cap[0] == z_ref:  # where a creep towards this level stopped
+            goal = self._cap[1]
+        e = goal - z_avg  # low-passed: the estimate's noise is as wide as the band
+        self._rest = self._rest + 1 if abs(dz) < c.rest_speed else 0
+        at_rest = self._rest * self.dt >= c.rest_time
+        moving = abs(dz) > 5.0 * c.rest_speed
+        if self.mode == "creep":
+            mode = self._creep(e, z_avg, z_ref, th, obs.item(spec.u_prev), moving)
+        elif self.mode == "hold":
+            mode = self._hold(e, at_rest, moving)
+        else:
+            mode = self._track(e, at_rest)
+        if mode == "creep" and self.mode != "creep":
+            self._creep_steps, self._creep_from = 0, z_avg
+        self.mode, self.goal, self._sent = mode, goal, None
+        self.mode_steps[mode] += 1
+        return mode
+
+    def _track(self, e: float, at_rest: bool) -> ParkMode:
+        """From tracking: a ball at rest within ``park_reach`` of the goal is held or crept to it."""
+        c = self.config
+        if at_rest and abs(e) <= c.park_reach:
+            return "hold" if abs(e) <= c.park_band else "creep"
+        return "track"
+
+    def _creep(
+        self, e: float, z_avg: float, z_ref: float, th: float, u_prev: float, moving: bool
+    ) -> ParkMode:
+        """From a creep: ``park_check`` s leaning (or cut by the filter) no nearer the goal holds there."""
+        c = self.config
+        mode: ParkMode = "creep"
+        leaning = abs(th + self.offset - math.copysign(self.lean, self.goal - self._creep_from)) < 0.005
+        cut = self._sent is not None and abs(u_prev - self._sent) > 1e-3
+        self._creep_steps += leaning or cut
+        if self._creep_steps * self.dt >= c.park_check:
+            if (z_avg - self._creep_from) * math.copysign(1.0, e) < 0.001:
+                self._cap = (z_ref, z_avg)
+                mode = "hold"
+            self._creep_steps, self._creep_from = 0, z_avg
+        if moving or e * math.copysign(1.0, self.goal - self._creep_from) < 0.0:  # off, or past the goal
+            return "track"
+        if abs(e) <= c.park_band:
+            return "hold"
+        return mode
+
+    def _hold(self, e: float, at_rest: bool, moving: bool) -> ParkMode:
+        """From a hold: a ball moving off is tracked, one at rest beyond twice the band crept again."""
+        if moving:
+            return "track"
+        if at_rest and abs(e) > 2.0 * self.config.park_band:
+            return "creep"
+        return "hold"
+
+    def angle(self, z: float) -> float:
+        """The beam angle the servo loop aims at in this step's (park) mode, rad.
+
+        Parameters
+        ----------
+        z : float
+            The ball position estimate, m.
+
+        Returns
+        -------
+        float
+            Level for a hold, :attr:`lean` towards :attr:`goal` for a creep (the nominal offset removed).
+        """
+        lean = math.copysign(self.lean, self.goal - z) if self.mode == "creep" else 0.0
+        return -self.offset + lean
+
+    def sent(self, u: float | None) -> None:
+        """Record this step's creep voltage, V (``None``: not a creep).
+
+        The next :meth:`step` compares it with the input the filter let through (a creep the filter
+        cuts counts towards ``park_check``).
+        """
+        self._sent = u
+
+
 @register_agent("preview_vc")
 class PreviewVCAgent(PreviewHWAgent):
     """The hardware preview tracker on a bias-corrected velocity, silent in the deadzone band."""
@@ -112,22 +271,21 @@ class PreviewVCAgent(PreviewHWAgent):
         mu_s = float(getattr(self.context.plant, "mu_s", 0.0))
         self._parks = self.config.park and self.context.plant_model == "friction" and mu_s > 0.0
         mu_r = float(getattr(self.context.plant, "mu_r", 0.0))
-        self._lean = max(mu_s, mu_r) + self.config.park_margin  # the creep's effective beam angle, rad
+        lean = max(mu_s, mu_r) + self.config.park_margin  # the creep's effective beam angle, rad
+        self.parking = Parking(self.config, self.obs_spec, self.context.dt, lean, self._offset)
+
+    @property
+    def mode_steps(self) -> dict[ParkMode, int]:
+        """The steps spent in each parking mode (``"track"``, ``"creep"``, ``"hold"``) this episode."""
+        return self.parking.mode_steps
 
     def reset_state(self) -> None:
         super().reset_state()
         self._bias = 0.0  # estimated bias of the EKF's ball velocity, m/s
         self._z_last: float | None = None
-        self._mode = "track"  # "track", "creep" (towards the park target) or "hold" (parked)
-        self._goal = 0.0  # the park target of the current creep or hold, m
-        self._rest = 0  # steps the ball has been at rest
         self._creeping = False  # this step's voltage stage is the creep's
-        self._sent: float | None = None  # the creep's last voltage (the filter may change it)
-        self._z_avg: float | None = None  # the position estimate low-passed over rest_time, m
-        self._creep_steps = 0  # steps of the current creep since its last check
-        self._creep_from = 0.0  # the low-passed position at that check, m
-        self._cap: tuple[float, float] | None = None  # (reference, position) where the filter stopped a creep
-        self.mode_steps = {"track": 0, "creep": 0, "hold": 0}
+        if hasattr(self, "parking"):  # (not yet built when the base class's __init__ resets)
+            self.parking.reset()
 
     def act(self, obs: NDArray) -> float:
         z, dz, th, w = obs[0:4].tolist()
@@ -143,67 +301,16 @@ class PreviewVCAgent(PreviewHWAgent):
         u_track = self._track(obs, z, dz, th, w)  # always run: it keeps the delay line and integral
         if not self._parks:
             return u_track
-        mode = self._park_mode(obs, z, dz, th)
-        self.mode_steps[mode] += 1
+        mode = self.parking.step(obs, z, dz, th)
         if mode == "track":
             return u_track
-        e = self._goal - z
-        angle = -self._offset + (math.copysign(self._lean, e) if mode == "creep" else 0.0)
-        u = self.config.servo_gain * (angle - th) - self.config.servo_damping * w
+        u = self.config.servo_gain * (self.parking.angle(z) - th) - self.config.servo_damping * w
         if self.config.delay_steps:
             self._past[-1] = u
         self._creeping = mode == "creep"
         u = self._voltage(u)
-        self._sent = u if self._creeping else None
+        self.parking.sent(u if self._creeping else None)
         return u
-
-    def _park_mode(self, obs: NDArray, z: float, dz: float, th: float) -> str:
-        """The mode for this step: park only while the reference and its whole preview are one level."""
-        c, spec, dt = self.config, self.obs_spec, self.context.dt
-        z_ref = obs.item(spec.ref.start)
-        preview = obs[spec.preview]
-        self._z_avg = (
-            z if self._z_avg is None else self._z_avg + (dt / max(c.rest_time, dt)) * (z - self._z_avg)
-        )
-        flat = abs(obs.item(spec.ref.start + 1)) < 1e-9 and (preview.size == 0 or np.ptp(preview) < 1e-9)
-        beyond = abs(z_ref) >= c.park_limit  # the filter's wall stops the tracker short of it anyway
-        if not (flat and beyond) or (preview.size and abs(preview[0] - z_ref) > 1e-9):
-            self._mode, self._cap = "track", None
-            return self._mode
-        goal = math.copysign(c.park_limit - c.park_gap, z_ref)
-        if self._cap is not None and self._cap[0] == z_ref:  # where a creep towards this level stopped
-            goal = self._cap[1]
-        e = goal - self._z_avg  # low-passed: the estimate's noise is as wide as the band
-        self._rest = self._rest + 1 if abs(dz) < c.rest_speed else 0
-        at_rest = self._rest * dt >= c.rest_time
-        moving = abs(dz) > 5.0 * c.rest_speed
-        mode = self._mode
-        if mode == "creep":  # park_check s leaning (or cut by the filter), no nearer the goal: park
-            leaning = (
-                abs(th + self._offset - math.copysign(self._lean, self._goal - self._creep_from)) < 0.005
-            )
-            cut = self._sent is not None and abs(obs.item(spec.u_prev) - self._sent) > 1e-3
-            self._creep_steps += leaning or cut
-            if self._creep_steps * dt >= c.park_check:
-                if (self._z_avg - self._creep_from) * math.copysign(1.0, e) < 0.001:
-                    self._cap = (z_ref, self._z_avg)
-                    mode = "hold"
-                self._creep_steps, self._creep_from = 0, self._z_avg
-            if moving or e * math.copysign(1.0, self._goal - self._creep_from) < 0.0:
-                mode = "track"
-            elif abs(e) <= c.park_band:
-                mode = "hold"
-        elif mode == "hold":
-            if moving:
-                mode = "track"
-            elif at_rest and abs(e) > 2.0 * c.park_band:
-                mode = "creep"
-        elif at_rest and abs(e) <= c.park_reach:
-            mode = "hold" if abs(e) <= c.park_band else "creep"
-        if mode == "creep" and self._mode != "creep":
-            self._creep_steps, self._creep_from = 0, self._z_avg
-        self._mode, self._goal, self._sent = mode, goal, None
-        return mode
 
     def _voltage(self, u: float) -> float:
         if self._creeping:  # the creep's servo loop: past the deadzone, but nothing within 2 mrad

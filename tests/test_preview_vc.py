@@ -12,7 +12,7 @@ import agents
 import ballbeam_env  # noqa: F401 - registers BallBeam-v0
 from agents.base import AgentContext
 from agents.preview_hw import PreviewHWAgent, PreviewHWConfig
-from agents.preview_vc import PreviewVCAgent, PreviewVCConfig, lead_matrix
+from agents.preview_vc import Parking, PreviewVCAgent, PreviewVCConfig, lead_matrix
 from ballbeam_env.params import ConfigError, PlantParams
 from ballbeam_eval.scenarios import resolve_scenarios
 
@@ -161,6 +161,69 @@ def _safety_hw_context(plant_model: str = "friction") -> AgentContext:
 def _actions(agent, obs: np.ndarray, n: int) -> list[float]:
     agent.reset()
     return [float(agent.predict(obs)[0][0]) for _ in range(n)]
+
+
+def _parking(ctx: AgentContext) -> Parking:
+    return Parking(PreviewVCConfig(), ctx.obs, ctx.dt, 0.05, ctx.plant.theta_offset)
+
+
+def _steps(
+    parking: Parking, obs: np.ndarray, n: int, dz: float = 0.0, sent: float | None = None
+) -> list[str]:
+    """``n`` steps of a ball at ``obs`` (level beam) with speed ``dz``, reporting ``sent`` volts after each."""
+    modes = []
+    for _ in range(n):
+        modes.append(parking.step(obs, obs[0], dz, obs[2]))
+        parking.sent(sent)
+    return modes
+
+
+def test_parking_holds_a_ball_at_rest_at_the_target_and_creeps_one_short_of_it():
+    ctx = _safety_hw_context()
+    parking, c = _parking(ctx), PreviewVCConfig()
+    target = c.park_limit - c.park_gap
+    rest = round(c.rest_time / ctx.dt)
+    # At rest at the target: tracked until it has been at rest for rest_time, then held there.
+    modes = _steps(parking, _at_rest_obs(ctx, target, 0.19), rest + 10)
+    assert modes == ["track"] * (rest - 1) + ["hold"] * 11  # straight to the hold, no creep
+    assert parking.goal == pytest.approx(target) and parking.angle(target) == -ctx.plant.theta_offset
+    # At rest 1 cm short (within park_reach, beyond park_band): crept towards it, leaning by `lean`.
+    parking.reset()
+    assert _steps(parking, _at_rest_obs(ctx, target - 0.01, 0.19), rest + 10)[-11:] == ["creep"] * 11
+    assert parking.angle(target - 0.01) == pytest.approx(0.05 - ctx.plant.theta_offset)
+    assert parking.mode_steps == {"track": rest - 1, "creep": 11, "hold": 0}
+    # Beyond park_reach, or with the reference inside the wall: tracked.
+    for z, z_ref in ((target - 2 * c.park_reach, 0.19), (0.16, 0.17)):
+        parking.reset()
+        assert set(_steps(parking, _at_rest_obs(ctx, z, z_ref), rest + 10)) == {"track"}
+
+
+@pytest.mark.parametrize("start", [0.0, 0.01])  # a hold, a creep
+def test_parking_hands_a_ball_moving_off_back_to_the_tracker(start):
+    ctx = _safety_hw_context()
+    parking, c = _parking(ctx), PreviewVCConfig()
+    obs = _at_rest_obs(ctx, c.park_limit - c.park_gap - start, 0.19)
+    assert _steps(parking, obs, 30)[-1] == ("hold" if start == 0.0 else "creep")
+    assert _steps(parking, obs, 1, dz=4.0 * c.rest_speed) != ["track"]  # slow: still parked
+    assert _steps(parking, obs, 1, dz=6.0 * c.rest_speed) == ["track"]
+
+
+def test_a_creep_the_filter_cuts_for_park_check_seconds_is_held_where_it_stopped():
+    ctx = _safety_hw_context()
+    c = PreviewVCConfig()
+    z = c.park_limit - c.park_gap - 0.01  # never nearer: the filter stops it here
+    obs = _at_rest_obs(ctx, z, 0.19)  # u_prev = 0 V: what the filter let through
+    check = round(c.park_check / ctx.dt)
+    passed, cut = _parking(ctx), _parking(ctx)
+    for parking, sent in ((passed, 0.0), (cut, 3.0)):
+        assert _steps(parking, obs, 30, sent=sent)[-1] == "creep"
+    # The beam never leans (level in obs); a creep the filter lets through never counts ...
+    assert set(_steps(passed, obs, 2 * check, sent=0.0)) == {"creep"}
+    # ... a cut one does: after park_check seconds of cuts, no nearer, it holds at the cap.
+    modes = _steps(cut, obs, check, sent=3.0)
+    assert modes[: check - 30] == ["creep"] * (check - 30) and modes[-1] == "hold"
+    assert _steps(cut, obs, 5) == ["hold"] * 5 and cut.goal == z
+    assert cut.angle(z) == -ctx.plant.theta_offset
 
 
 def test_a_ball_at_rest_short_of_the_wall_is_leaned_past_static_friction():
