@@ -6,6 +6,7 @@
     python evaluate.py leaderboard [--db PATH] [--format md|csv|json]
     python evaluate.py plot --agents pid_lqr --scenarios sine [--animate]
     python evaluate.py list
+    python evaluate.py oracle --scenario sine_hw --agents preview_vc_hw --duration 24 --window 16 24
 
 The same command is installed as ``ballbeam-evaluate``; ``evaluate.py`` at the top of the repo is a
 thin wrapper of :func:`main`. See docs/evaluation.md. The work is done by the ``ballbeam_eval`` package.
@@ -21,7 +22,7 @@ import threading
 from pathlib import Path
 from typing import Any
 
-COMMANDS = ("run", "leaderboard", "plot", "list")
+COMMANDS = ("run", "leaderboard", "plot", "list", "oracle")
 
 
 def _cores() -> int:
@@ -71,7 +72,7 @@ def _run_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="evaluate.py",
         description="Run agents on scenarios, store the runs, print the leaderboard, write plots. "
-        "Subcommands: leaderboard, plot, list (see `evaluate.py COMMAND --help`).",
+        "Subcommands: leaderboard, plot, list, oracle (see `evaluate.py COMMAND --help`).",
         epilog="exit codes: " + "; ".join(f"{k} {v}" for k, v in EXIT_CODES.items()) + ".",
     )
     p.add_argument(
@@ -202,6 +203,30 @@ def _plot_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _oracle_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="evaluate.py oracle",
+        description="Where agents lose to the oracle: solve the oracle of one run, run agents on the "
+        "same scenario and seed, and write a figure (voltage, servo angle, tracking error) and a "
+        "table of each run's score and servo travel in time windows (ballbeam_eval.oracle_compare). "
+        "Needs CasADi.",
+    )
+    p.add_argument("--scenario", required=True, metavar="SCENARIO", help="one scenario name or YAML file")
+    p.add_argument("--agents", nargs="+", required=True, metavar="AGENT", help="as for evaluate.py")
+    p.add_argument("--seed", type=int, default=None, help="default: the scenario's first seed")
+    p.add_argument("--duration", type=_duration, default=None, metavar="SECONDS", help="the horizon")
+    p.add_argument("--window", nargs=2, type=float, metavar=("T0", "T1"), help="the figure's time span, s")
+    p.add_argument(
+        "--edges", nargs="+", type=float, metavar="T", help="the table's window edges, s (default: 6 equal)"
+    )
+    p.add_argument(
+        "--budget", type=float, default=600.0, metavar="SECONDS", help="the oracle's CPU time (default 600)"
+    )
+    p.add_argument("--safety-filter", choices=("on", "off"), default="on")
+    p.add_argument("--out", type=Path, default=Path("plots"), metavar="DIR", help="default: plots/")
+    return p
+
+
 def _list() -> None:
     import agents
     from agents.presets import load_preset
@@ -280,6 +305,29 @@ def _plot(argv: list[str]) -> int:
     return 0
 
 
+def _oracle(argv: list[str]) -> int:
+    from ballbeam_eval.agent_specs import AgentError
+    from ballbeam_eval.evaluation import UserError
+    from ballbeam_eval.oracle import OracleUnavailable
+    from ballbeam_eval.oracle_compare import compare
+    from ballbeam_eval.scenarios import resolve_scenarios
+
+    a = _parse(_oracle_parser(), argv)
+    if a.budget <= 0:
+        raise UserError("--budget must be > 0 seconds")
+    scenarios = resolve_scenarios([a.scenario])
+    if len(scenarios) != 1:
+        raise UserError(f"--scenario names one scenario; {a.scenario!r} is a group of {len(scenarios)}")
+    try:
+        compare(
+            scenarios[0], _names(a.agents), a.seed, a.duration, tuple(a.window) if a.window else None,
+            a.edges, a.budget, a.safety_filter == "on", a.out,
+        )  # fmt: skip
+    except (AgentError, OracleUnavailable, ValueError) as exc:
+        raise UserError(str(exc)) from None
+    return 0
+
+
 def _evaluate(argv: list[str]) -> int:
     from ballbeam_eval.evaluation import DEFAULT_DB, EvalOptions, UserError, evaluate, store_home
 
@@ -323,7 +371,13 @@ def _list_command(argv: list[str]) -> int:
     return 0
 
 
-_COMMANDS = {"run": _evaluate, "leaderboard": _leaderboard, "plot": _plot, "list": _list_command}
+_COMMANDS = {
+    "run": _evaluate,
+    "leaderboard": _leaderboard,
+    "plot": _plot,
+    "list": _list_command,
+    "oracle": _oracle,
+}
 
 
 def main(argv: list[str] | None = None) -> int:

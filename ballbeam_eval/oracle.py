@@ -99,6 +99,7 @@ __all__ = [
     "solve",
     "solve_task",
     "replay",
+    "replay_states",
     "reference_total",
     "plan",
     "store_result",
@@ -653,8 +654,23 @@ def _bounds(prob: OracleProblem, settings: OracleSettings) -> tuple[NDArray, NDA
 def replay(prob: OracleProblem, u: NDArray) -> tuple[float, str]:
     """The score of the inputs ``u`` applied open-loop in the true plant (the NumPy model, the
     run's delay), and the run's status."""
+    from ballbeam_env.params import ScoreParams
     from ballbeam_env.scoring import episode_cost
 
+    X, status = replay_states(prob, u)
+    if status != "completed":
+        return math.inf, status
+    weights = ScoreParams(**dict(prob.weights))
+    t = np.arange(prob.n_steps + 1) * prob.dt
+    uu = np.concatenate((u, u[-1:]))
+    cost = episode_cost(t, X[:, 0], prob.r, X[:, 2], uu, weights)
+    return float(cost["total"]), status
+
+
+def replay_states(prob: OracleProblem, u: NDArray) -> tuple[NDArray, str]:
+    """The true plant's states ``x_0..x_N`` (shape (N + 1, 4); fewer rows if the run stops early)
+    under the inputs ``u`` applied open-loop with the run's delay, and the run's status
+    (``"completed"`` or ``"failed"``: the ball or the servo past the env's stops)."""
     n, d = prob.n_steps, prob.delay
     applied = np.concatenate((np.zeros(d), u[: n - d])) if d else u
     x = tuple(prob.x0)
@@ -669,16 +685,7 @@ def replay(prob: OracleProblem, u: NDArray) -> tuple[float, str]:
         if abs(x[0]) > lim.get("z_stop", 0.25) or abs(x[2]) > lim.get("theta_stop", 1.56):
             status = "failed"
             break
-    X = np.array(xs)
-    if status != "completed":
-        return math.inf, status
-    from ballbeam_env.params import ScoreParams
-
-    weights = ScoreParams(**dict(prob.weights))
-    t = np.arange(n + 1) * prob.dt
-    uu = np.concatenate((u, u[-1:]))
-    cost = episode_cost(t, X[:, 0], prob.r, X[:, 2], uu, weights)
-    return float(cost["total"]), status
+    return np.array(xs), status
 
 
 # ---------------------------------------------------------------------------- one task (a worker's job)

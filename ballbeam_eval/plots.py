@@ -23,7 +23,7 @@ import numpy as np
 
 from ballbeam_env.params import ScoreParams
 
-__all__ = ["plot_run", "plot_comparison", "animate_run", "run_stem"]
+__all__ = ["plot_run", "plot_comparison", "plot_oracle_comparison", "animate_run", "run_stem"]
 
 _WEIGHTS = ScoreParams()  # the course's safe region, drawn on every figure
 Z_UNSAFE_CM = 100.0 * _WEIGHTS.z_unsafe
@@ -219,6 +219,63 @@ def plot_comparison(
         fontsize=11,
     )
     fig.subplots_adjust(left=0.065, right=0.8, top=0.94, bottom=0.07, hspace=0.1)
+    out = Path(out_path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
+def plot_oracle_comparison(
+    traces: Sequence[Any],
+    out_path: str | Path,
+    title: str | None = None,
+    window: tuple[float, float] | None = None,
+) -> Path:
+    """The oracle's run beside agents' runs (:mod:`ballbeam_eval.oracle_compare`): the voltage,
+    the servo angle and the tracking error ``z - z_ref`` (mm, signed), the first trace (the
+    oracle) in black. ``traces`` have ``name, t, z, z_ref, theta, u, total``; ``window = (t0, t1)``
+    shows only that span, s."""
+    plt = _plt()
+    if not traces:
+        raise ValueError("no run to draw")
+    fig, axes = plt.subplots(3, 1, figsize=(13, 8.5), sharex=True, gridspec_kw={"height_ratios": [1, 1, 1]})
+    t_end = max(float(tr.t[-1]) for tr in traces)
+    t0, t1 = (0.0, t_end) if window is None else (float(window[0]), float(window[1]))
+    for i, tr in enumerate(traces):
+        color = "k" if i == 0 else f"C{(i - 1) % 10}"
+        lw = 1.3 if i == 0 else 1.0
+        label = f"{tr.name}: {tr.total:.3f}" if math.isfinite(tr.total) else f"{tr.name}: {tr.status}"
+        axes[0].step(tr.t, tr.u, where="post", color=color, lw=lw * 0.8, label=label)
+        axes[1].plot(tr.t, np.degrees(tr.theta), color=color, lw=lw)
+        axes[2].plot(tr.t, 1000.0 * (tr.z - tr.z_ref), color=color, lw=lw)
+    axes[0].set_ylabel("voltage u (V)")
+    axes[1].set_ylabel("servo angle (deg)")
+    axes[2].set_ylabel("z - z_ref (mm)")
+    axes[2].axhline(0.0, color="0.5", lw=0.8)
+    axes[2].set_xlabel("time (s)")
+    axes[0].legend(
+        loc="lower left", bbox_to_anchor=(0.0, 1.01), ncol=min(len(traces), 3), fontsize=8.5, frameon=False
+    )
+    for ax in axes:
+        ax.grid(True, alpha=0.3)
+    axes[2].set_xlim(t0, t1)
+    for ax, key in zip(axes, ("u", "theta", "error"), strict=True):  # the y axes fit the span shown
+        lo, hi = math.inf, -math.inf
+        for tr in traces:
+            m = (tr.t >= t0) & (tr.t <= t1)
+            v = {"u": tr.u, "theta": np.degrees(tr.theta), "error": 1000.0 * (tr.z - tr.z_ref)}[key][m]
+            v = v[np.isfinite(v)]
+            if v.size:
+                lo, hi = min(lo, float(v.min())), max(hi, float(v.max()))
+        if key != "theta":  # symmetric about 0
+            lo, hi = -max(abs(lo), abs(hi)), max(abs(lo), abs(hi))
+        if math.isfinite(lo) and hi > lo:
+            pad = 0.08 * (hi - lo)
+            ax.set_ylim(lo - pad, hi + pad)
+    rows = math.ceil(len(traces) / 3)
+    fig.suptitle(title or "the oracle and agents", fontsize=11)
+    fig.subplots_adjust(left=0.065, right=0.985, top=0.93 - 0.025 * rows, bottom=0.07, hspace=0.1)
     out = Path(out_path)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110)

@@ -28,6 +28,7 @@ __all__ = [
     "RunInterrupted",
     "Workers",
     "error_result",
+    "make_env",
     "outcome",
     "run_episode",
     "run_tasks",
@@ -83,7 +84,9 @@ class RunResult:
     safety_filter: bool = True  # the agent ran behind the CBF safety filter (a preset may refuse it)
 
 
-def _make_env(kwargs: dict[str, Any], backend_name: str, options: Mapping[str, Any]):
+def make_env(kwargs: dict[str, Any], backend_name: str, options: Mapping[str, Any]):
+    """``BallBeam-v0`` with the settings ``kwargs`` on the backend ``backend_name`` (``"sim"`` or
+    ``"rig"`` with its ``options``), as every run of the evaluation gets it."""
     import gymnasium as gym
 
     import ballbeam_env  # noqa: F401 - registers BallBeam-v0
@@ -187,7 +190,7 @@ def _play(run: _Recording) -> None:
         kwargs = _rig_limits(kwargs, task.backend_options)
         run.extra["u_max"] = kwargs["limits"]["u_max"]
     run.kwargs = kwargs
-    run.env = _make_env(kwargs, task.backend, task.backend_options)
+    run.env = make_env(kwargs, task.backend, task.backend_options)
     agent = build_agent(task.agent, run.env.unwrapped.config, task.safety, loaded)
     run.filtered = _is_filtered(agent)
     episode = play_episode(agent, run.env, seed=task.seed, on_sample=run.record)
