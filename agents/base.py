@@ -48,13 +48,14 @@ class AgentContext:
     ekf: EKFParams = EKFParams()  # the env's EKF tuning (the safety filter replicates its covariance)
     plant_model: str = "ideal"  # the env's plant: "ideal" (eq. 1) or "friction" (eqs. 17-18)
     hardware: HardwareParams = HardwareParams()  # the env's sensor noise, encoder and input delay
+    z_stop: float = 0.25  # the run stops when |z| exceeds this (LimitParams.z_stop), m
 
     @classmethod
     def from_env_config(cls, cfg: EnvConfig) -> AgentContext:
         """The context matching an env's configuration (``env.unwrapped.config``)."""
         return cls(
             cfg.plant_params, cfg.observation, cfg.dt, cfg.limits.u_max, cfg.weights, cfg.duration,
-            cfg.ekf, cfg.plant, cfg.hardware,
+            cfg.ekf, cfg.plant, cfg.hardware, cfg.limits.z_stop,
         )  # fmt: skip
 
 

@@ -215,6 +215,9 @@ class ErrorBound:
         with the plant's nominal friction, so the centre holds the EKF's error from the friction
         its eq. (2) lacks; module docstring, "Friction in the centre"). The Jacobian is always
         that of eq. (1), smooth.
+    z_stop : float
+        The largest ``|z|`` of a run (``LimitParams.z_stop``: beyond it the run stops), m; it
+        bounds the centripetal term's arm ``L/2 - z`` in the remainder.
 
     Attributes
     ----------
@@ -236,6 +239,7 @@ class ErrorBound:
         u_max: float = 10.0,
         measured: bool = True,
         model: str = "ideal",
+        z_stop: float = 0.25,
     ):
         if model not in dynamics.PLANTS:
             raise ValueError(f"model = {model!r}; known: {list(dynamics.PLANTS)}")
@@ -247,6 +251,7 @@ class ErrorBound:
         self.delay = int(delay)
         self.u_max = float(u_max)
         self.measured = bool(measured)
+        self.z_stop = float(z_stop)
         self.resize(0)
 
     def resize(self, n: int) -> None:
@@ -415,7 +420,7 @@ class ErrorBound:
         s_z, s_t, s_w = (ops.sqrt(ops.maximum(S[i][i], 0.0)) for i in (0, 2, 3))
         w_b = ops.maximum(abs(xc[3]) + s_w, p.K * self.u_max)
         cr = (5.0 / 7.0) * (p.r_g / p.L) ** 2
-        arm = 0.5 * p.L + 0.25  # (the ball is on the beam)
+        arm = 0.5 * p.L + self.z_stop  # the largest |L/2 - z| of a running ball
         a = p.gain
         H_tt = a + 2.0 * cr * arm * w_b * w_b
         H_ww = 2.0 * cr * arm

@@ -218,7 +218,7 @@ class SafetyFilter(Agent):
             self._bound = ErrorBound(
                 ctx.plant, ctx.ekf, ctx.dt, (cfg.start_speed, cfg.start_rate), cfg.noise,
                 2.0 * F if cfg.friction_in_bound else 0.0, hw.input_delay_steps, ctx.u_max,
-                exact or any(cfg.noise), ctx.plant_model,
+                exact or any(cfg.noise), ctx.plant_model, ctx.z_stop,
             )  # fmt: skip
         self._i_u, self._i_t = ctx.obs.u_prev, ctx.obs.time
         self._d = ctx.obs.size

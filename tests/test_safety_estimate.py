@@ -317,3 +317,21 @@ def test_friction_in_the_centre_removes_the_ekf_friction_bias():
     bias_own = abs(own[late, 0].mean())
     assert bias_ideal > 5e-3  # m/s: the EKF sees a ball accelerating at a sin(3 deg)
     assert bias_own < 0.5 * bias_ideal
+
+
+def test_the_bound_takes_the_run_s_off_beam_limit_from_the_context():
+    """The remainder's centripetal arm is L/2 + z_stop: a scenario that lets the ball run further
+    (``limits: {z_stop: ...}``) gets a wider remainder, never the default's."""
+    env = gym.make("BallBeam-v0", reference="sine", limits={"z_stop": 0.3})
+    ctx = AgentContext.from_env_config(env.unwrapped.config)
+    assert ctx.z_stop == 0.3
+    f = SafetyFilter(Volts(lambda o: 0.0), ctx)
+    assert f._bound.z_stop == 0.3
+    plain = AgentContext.from_env_config(gym.make("BallBeam-v0").unwrapped.config)
+    default = SafetyFilter(Volts(lambda o: 0.0), plain)
+    assert default._bound.z_stop == 0.25
+    x = [0.1, 0.2, 0.3, 5.0]
+    S = [[1e-6 if i == j else 0.0 for j in range(4)] for i in range(4)]
+    wide = f._bound._remainder(x, S, dynamics.ops_for(0.0))
+    narrow = default._bound._remainder(x, S, dynamics.ops_for(0.0))
+    assert wide[0] > narrow[0] and wide[1] > narrow[1]
