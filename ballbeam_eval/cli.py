@@ -15,6 +15,7 @@ thin wrapper of :func:`main`. See docs/evaluation.md. The work is done by the ``
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import signal
 import sys
@@ -313,8 +314,10 @@ def _oracle(argv: list[str]) -> int:
     from ballbeam_eval.scenarios import resolve_scenarios
 
     a = _parse(_oracle_parser(), argv)
-    if a.budget <= 0:
-        raise UserError("--budget must be > 0 seconds")
+    if not (math.isfinite(a.budget) and a.budget > 0):
+        raise UserError(f"--budget must be a finite number of seconds > 0, got {a.budget}")
+    if a.seed is not None and not 0 <= a.seed < 2**32:
+        raise UserError(f"--seed must be in 0..{2**32 - 1}, got {a.seed}")
     scenarios = resolve_scenarios([a.scenario])
     if len(scenarios) != 1:
         raise UserError(f"--scenario names one scenario; {a.scenario!r} is a group of {len(scenarios)}")

@@ -65,6 +65,8 @@ def test_window_table_shares_and_servo_travel():
         (["--scenario", "sine", "--agents", "pid_lqr", "--duration", 1, "--edges", 0, 3], "within 0-1 s"),
         (["--scenario", "sine", "--agents", "pid_lqr", "--duration", 1, "--edges", 1, 0], "must increase"),
         (["--scenario", "sine", "--agents", "pid_lqr", "--budget", 0], "--budget"),
+        (["--scenario", "sine", "--agents", "pid_lqr", "--budget", "nan"], "--budget"),
+        (["--scenario", "sine", "--agents", "pid_lqr", "--seed", -1], "--seed"),
     ],
 )
 def test_bad_input_is_a_usage_error(capsys, tmp_path, args, message):
