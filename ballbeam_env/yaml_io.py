@@ -4,7 +4,9 @@
 key given twice by keeping the last value, silently, and a file in another encoding fails with a
 ``UnicodeDecodeError`` traceback. :func:`read_yaml` and :func:`load_yaml` are ``safe_load`` with
 both turned into a :class:`~ballbeam_env.params.ConfigError` naming the file, the line and the
-key::
+key. They also read the numbers YAML 1.2 writes without a dot or an exponent sign (``3e-4``,
+``1e-2``, ``1e0``, ``1.5e3``) as floats, where PyYAML's YAML 1.1 rules make them strings;
+every other scalar resolves as with ``safe_load``::
 
     from ballbeam_env.yaml_io import read_yaml
     data = read_yaml("configs/ppo.yaml")   # ConfigError: ...: duplicate key 'n_steps' (line 9; first on line 4)
@@ -12,6 +14,7 @@ key::
 
 from __future__ import annotations
 
+import re
 from collections.abc import Hashable
 from pathlib import Path
 from typing import Any
@@ -23,9 +26,17 @@ from ballbeam_env.params import ConfigError
 __all__ = ["read_yaml", "load_yaml", "StrictLoader"]
 
 
+# The YAML 1.2 (core schema) floats with an exponent: ``1e-2``, ``3e-4``, ``1e0``, ``1.5e3``, ``.5E+3``.
+# PyYAML resolves floats by YAML 1.1, which needs a dot and a signed exponent (``1.0e-2``), and
+# reads the rest as strings. The 1.1 float and int resolvers come first, so this one only sees
+# what they leave: numbers without an exponent (``09``, ``1``) are not matched and stay as before.
+_YAML12_EXP_FLOAT = re.compile(r"^[-+]?(?:\.[0-9]+|[0-9]+(?:\.[0-9]*)?)[eE][-+]?[0-9]+$")
+
+
 class StrictLoader(yaml.SafeLoader):
     """``yaml.SafeLoader`` that rejects a key given twice in one mapping (merge keys ``<<`` may
-    still be overridden, as YAML defines)."""
+    still be overridden, as YAML defines) and reads YAML 1.2 floats with an exponent
+    (``3e-4``) as floats."""
 
     def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict[Any, Any]:
         seen: dict[Any, int] = {}
@@ -44,6 +55,9 @@ class StrictLoader(yaml.SafeLoader):
                 )
             seen[key] = key_node.start_mark.line
         return super().construct_mapping(node, deep)
+
+
+StrictLoader.add_implicit_resolver("tag:yaml.org,2002:float", _YAML12_EXP_FLOAT, list("-+0123456789."))
 
 
 def load_yaml(text: str | bytes, source: str = "YAML") -> Any:

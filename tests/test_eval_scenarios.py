@@ -68,6 +68,15 @@ def test_scenario_keys_duplicates_and_paths(tmp_path):
         parse_scenario("- 1\n- 2\n", "bad", "bad.yaml")
 
 
+def test_yaml_1_2_exponents_are_numbers_in_a_scenario():
+    """``dt: 1e-2`` is 0.01 (PyYAML alone reads a string and the scenario was refused)."""
+    text = "reference: sine\nduration: {d}\ndt: {dt}\nplant_params: {{K: {k}}}\n"
+    plain = parse_scenario(text.format(d="2.0", dt="0.01", k="1.5"), "x")
+    written = parse_scenario(text.format(d="2e0", dt="1e-2", k="15e-1"), "x")
+    assert written.env["dt"] == 0.01 and written.duration == 2.0
+    assert written.config_hash == plain.config_hash
+
+
 def test_parse_seeds():
     assert parse_seeds("0,2,5-7") == (0, 2, 5, 6, 7)
     assert parse_seeds([3, 3, 1]) == (3, 1)
