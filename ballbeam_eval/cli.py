@@ -249,7 +249,8 @@ def _list() -> None:
 EXIT_CODES = {
     0: "every run completed (or stopped early: a scored failure); the command did what was asked",
     1: "some runs ended in an error (stored with status 'error'), or the evaluation stopped early "
-    "(a rig that stopped answering, the JSON file not written)",
+    "(a rig that stopped answering, the JSON file not written); for plot: some stored runs were "
+    "skipped (their trajectory files unreadable), the other figures written",
     2: "a usage or input error (bad option, agent, scenario, file or database): nothing was run",
     130: "interrupted by Ctrl-C (SIGINT) or SIGTERM: the finished runs are stored, the run in progress "
     "as 'interrupted'",
@@ -291,7 +292,7 @@ def _plot(argv: list[str]) -> int:
 
     a = _parse(_plot_parser(), argv)
     db = a.db or DEFAULT_DB
-    replot(
+    figures = replot(
         db,
         a.out or store_home(db) / "plots",
         _names(a.agents),
@@ -303,7 +304,7 @@ def _plot(argv: list[str]) -> int:
         a.compare_only,
         trajectory_dir=a.trajectory_dir,
     )
-    return 0
+    return 1 if figures.skipped else 0
 
 
 def _oracle(argv: list[str]) -> int:

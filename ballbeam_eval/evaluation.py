@@ -35,6 +35,7 @@ __all__ = [
     "evaluate",
     "show_leaderboard",
     "replot",
+    "Figures",
     "UserError",
     "code_version",
 ]
@@ -608,6 +609,15 @@ def show_leaderboard(
     return path
 
 
+class Figures(list):
+    """The paths of the figures :func:`replot` wrote (a list), and ``skipped``: one line for each
+    stored run left out because its trajectory file could not be read."""
+
+    def __init__(self, paths: Sequence[str] = (), skipped: Sequence[str] = ()):
+        super().__init__(paths)
+        self.skipped = list(skipped)
+
+
 def replot(
     db: str | Path,
     out_dir: Path,
@@ -620,11 +630,18 @@ def replot(
     compare_only: bool = False,
     out: TextIO | None = None,
     trajectory_dir: Path | None = None,
-) -> list[str]:
+) -> Figures:
     """Plot stored runs again from their trajectories (the latest run of each agent, scenario, seed).
 
     Writes each run's figure (unless ``compare_only``), its GIF if ``animate``, and a comparison
-    per scenario and seed where several agents ran; ``window = (t0, t1)`` zooms in.
+    per scenario and seed where several agents ran; ``window = (t0, t1)`` zooms in. A run whose
+    trajectory file cannot be read (missing, truncated, corrupt) is left out with a one-line
+    warning on stderr naming it (``Figures.skipped``); the other figures are written.
+
+    Raises
+    ------
+    UserError
+        For a bad ``window``, an unusable database, or no stored run with a readable trajectory.
     """
     from ballbeam_eval import plots
 
@@ -641,16 +658,22 @@ def replot(
                 latest[
                     (r["agent"], r["safety_filter"], r["backend"], r["scenario"], r["seed"], r["duration"])
                 ] = r
-            runs = []
+            runs, skipped = [], []
             for r in latest.values():
                 r = dict(r)
-                r["trajectory"] = store.trajectory(r)
+                try:
+                    r["trajectory"] = store.trajectory(r)
+                except StoreError as exc:  # one unreadable file costs only its run's figures
+                    skipped.append(f"skipped {r['agent']} on {r['scenario']} (seed {r['seed']}): {exc}")
+                    print(f"warning: {skipped[-1]}", file=sys.stderr)
+                    continue
                 if r["trajectory"]:
                     runs.append(r)
     except StoreError as exc:
         raise UserError(str(exc)) from None
     if not runs:
-        raise UserError(f"no stored run with a trajectory matches in {store_label(db)}")
+        unreadable = f" ({len(skipped)} unreadable, see above)" if skipped else ""
+        raise UserError(f"no stored run with a trajectory matches in {store_label(db)}{unreadable}")
     if agents:  # in the order asked
         runs.sort(key=lambda r: list(agents).index(r["agent"]))
     written = []
@@ -663,5 +686,13 @@ def replot(
             written.append(str(plots.animate_run(r, out_dir, env)))
     for group, path in _comparison_groups(runs, out_dir):
         written.append(str(plots.plot_comparison(group, path, window=window)))
-    print(f"{len(written)} figures written to {out_dir}", file=out)
-    return written
+    print(
+        f"{len(written)} figures written to {out_dir}"
+        + (
+            f"; {len(skipped)} run{'s' if len(skipped) > 1 else ''} skipped (unreadable trajectory)"
+            if skipped
+            else ""
+        ),
+        file=out,
+    )
+    return Figures(written, skipped)

@@ -44,6 +44,8 @@ import sys
 import tempfile
 import threading
 import time
+import zipfile
+import zlib
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -766,7 +768,9 @@ class Store:
         return self._read("SELECT * FROM oracles WHERE key_hash IN :keys" + order, {"keys": keys}, "keys")
 
     def trajectory(self, run: Mapping[str, Any]) -> dict[str, np.ndarray]:
-        """The saved trajectory of a run (a row of :meth:`runs`); empty if it has none."""
+        """The saved trajectory of a run (a row of :meth:`runs`); empty if it has none.
+
+        Raises :class:`StoreError` naming the run and the file if it is missing, truncated or corrupt."""
         rel = run.get("trajectory")
         if not rel:
             return {}
@@ -774,7 +778,13 @@ class Store:
         try:
             with np.load(path) as data:
                 return {k: data[k] for k in data.files}
-        except (OSError, ValueError) as exc:
+        except (
+            OSError,
+            ValueError,
+            EOFError,
+            zipfile.BadZipFile,
+            zlib.error,
+        ) as exc:  # missing, truncated, corrupt
             where = "" if self.is_sqlite else f"; it was written on {run.get('host')} (see --trajectory-dir)"
             raise StoreError(
                 f"cannot read the trajectory of run {run.get('id')} ({path}): {exc}{where}"

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import json
 import math
 import os
@@ -18,6 +19,7 @@ from eval_cli import run, stored_runs
 
 from ballbeam_env.scoring import episode_cost
 from ballbeam_eval import store as store_mod
+from ballbeam_eval.evaluation import replot
 from ballbeam_eval.store import Store
 
 HERE = Path(__file__).resolve().parent
@@ -371,6 +373,36 @@ def test_plot_command_replots_stored_runs(tmp_path, capsys):
     assert code == 0, err
     names = sorted(p.name for p in (tmp_path / "again").glob("*.png"))
     assert len(names) == 3 and "compare__sine__s0.png" in names
+
+
+@pytest.mark.parametrize("damage", ["truncate", "garble", "delete"])
+def test_plot_skips_a_run_whose_trajectory_is_unreadable(tmp_path, capsys, damage):
+    """One truncated, garbled or missing .npz costs its run's figure only: a one-line warning
+    naming the run, the other figures written, exit code 1 (EXIT_CODES)."""
+    db = tmp_path / "lb.sqlite"
+    code, _, err = quick(capsys, tmp_path, LQR, PUSH)
+    assert code == 0, err
+    bad = next(r for r in stored_runs(db) if r["agent"] == PUSH)
+    path = tmp_path / bad["trajectory"]
+    if damage == "truncate":
+        os.truncate(path, 60)
+    elif damage == "garble":
+        path.write_bytes(path.read_bytes()[:200] + b"x" * 5000)
+    else:
+        path.unlink()
+    code, out, err = run(capsys, "plot", "--db", db, "--out", tmp_path / "again")
+    assert code == 1, err
+    assert "Traceback" not in err
+    (warning,) = [ln for ln in err.splitlines() if "skipped" in ln]
+    assert warning.startswith(f"warning: skipped {PUSH} on sine (seed 0): ") and path.name in warning
+    names = sorted(p.name for p in (tmp_path / "again").glob("*.png"))
+    assert len(names) == 1 and "1 figures written" in out and "1 run skipped" in out
+    figures = replot(db, tmp_path / "lib", out=io.StringIO())  # the library: the figures, the runs left out
+    assert len(figures) == 1 and len(figures.skipped) == 1 and PUSH in figures.skipped[0]
+    for other in stored_runs(db):
+        (tmp_path / other["trajectory"]).unlink(missing_ok=True)
+    code, _, err = run(capsys, "plot", "--db", db, "--out", tmp_path / "none")
+    assert code == 2 and "no stored run with a trajectory matches" in err and "unreadable" in err
 
 
 def test_learned_agent_brings_its_observation_layout(tmp_path, capsys, monkeypatch):
