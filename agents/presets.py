@@ -20,7 +20,7 @@ from ballbeam_env.params import ConfigError
 from ballbeam_env.validation import check_keys
 from ballbeam_env.yaml_io import read_yaml
 
-__all__ = ["agent_classes", "available", "config_dir", "load_preset", "make"]
+__all__ = ["agent_classes", "available", "config_dir", "load_preset", "make", "preset_config"]
 
 
 def agent_classes() -> dict[str, type[ClassicalAgent]]:
@@ -52,6 +52,46 @@ def load_preset(name: str) -> dict[str, Any]:
     return dict(data)
 
 
+def preset_config(name: str, **overrides: Any) -> tuple[dict[str, Any], type[ClassicalAgent], Any]:
+    """Read preset ``name`` and validate its parameters, without building the agent.
+
+    Parameters
+    ----------
+    name : str
+        A preset of :func:`available`.
+    **overrides
+        Fields of the agent's config, over the preset's ``params``.
+
+    Returns
+    -------
+    tuple
+        The preset (:func:`load_preset`), its registered agent class, and the agent's config:
+        the class's config dataclass built from the parameters (what :func:`make` builds the
+        agent from).
+
+    Raises
+    ------
+    ConfigError
+        An unknown agent class or parameter, or a parameter of the wrong type or out of range
+        (the message names the key).
+    """
+    preset = load_preset(name)
+    kind = preset["agent"]
+    registry = registered()
+    if kind not in registry:
+        raise ConfigError(f"preset {name!r} names agent class {kind!r}; known: {sorted(registry)}")
+    cls, cfg_cls = registry[kind]
+    params = dict(preset.get("params") or {})
+    params.update(overrides)
+    fields = {f.name for f in dataclasses.fields(cfg_cls)}
+    check_keys(f"the parameters of agent {name!r}", params, fields)
+    try:
+        cfg = cfg_cls(**params)
+    except TypeError as exc:
+        raise ConfigError(f"agent {name!r}: {exc}") from None
+    return preset, cls, cfg
+
+
 def make(
     name: str,
     context: AgentContext | None = None,
@@ -71,20 +111,7 @@ def make(
     **overrides
         Fields of the agent's config; unknown fields are an error.
     """
-    preset = load_preset(name)
-    kind = preset["agent"]
-    registry = registered()
-    if kind not in registry:
-        raise ConfigError(f"preset {name!r} names agent class {kind!r}; known: {sorted(registry)}")
-    cls, cfg_cls = registry[kind]
-    params = dict(preset.get("params") or {})
-    params.update(overrides)
-    fields = {f.name for f in dataclasses.fields(cfg_cls)}
-    check_keys(f"the parameters of agent {name!r}", params, fields)
-    try:
-        cfg = cfg_cls(**params)
-    except TypeError as exc:
-        raise ConfigError(f"agent {name!r}: {exc}") from None
+    preset, cls, cfg = preset_config(name, **overrides)
     ctx = context if context is not None else AgentContext()
     agent: Agent = cls(cfg, ctx)
     agent.name = name

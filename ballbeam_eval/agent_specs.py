@@ -187,6 +187,27 @@ def _import_callable(target: str) -> Any:
     return fn
 
 
+def _check_preset(name: str) -> dict[str, Any]:
+    """The content of preset ``name``, its parameters and safety settings validated as
+    ``agents.make`` builds them (without building the agent): a bad preset is an error before
+    any run, naming the file and the key."""
+    from agents.presets import config_dir, preset_config
+    from agents.safety import SafetyConfig
+
+    try:
+        preset, _, _ = preset_config(name)
+        safety = preset.get("safety", {})
+        if safety is not False:
+            if not isinstance(safety, Mapping) and safety is not None:
+                raise ConfigError(f"safety must be a mapping of filter settings or false, got {safety!r}")
+            SafetyConfig.from_options(dict(safety or {}))
+    except ConfigError as exc:
+        where = config_dir() / f"{name}.yaml"
+        message = str(exc)
+        raise AgentError(message if message.startswith(str(where)) else f"{where}: {message}") from None
+    return preset
+
+
 def parse_agent(spec: str, known: list[str] | None = None, trusted: bool = False) -> AgentSpec:
     """Validate one ``--agents`` entry (see the module docstring); raise :class:`AgentError`."""
     spec = spec.strip()
@@ -220,13 +241,11 @@ def parse_agent(spec: str, known: list[str] | None = None, trusted: bool = False
             config["source_sha256"] = hashlib.sha256(Path(src).read_bytes()).hexdigest()
         return AgentSpec(name=spec, kind="callable", target=spec, config=config)
     if spec in known:
-        from agents.presets import load_preset
-
         return AgentSpec(
             name=spec,
             kind="preset",
             target=spec,
-            config={"kind": "preset", "preset": _jsonable(load_preset(spec))},
+            config={"kind": "preset", "preset": _jsonable(_check_preset(spec))},
         )
     raise AgentError(
         f"unknown agent {spec!r}; available presets: {known}; or a trained model as ppo:PATH / sac:PATH, "

@@ -42,3 +42,21 @@ def test_bad_preset_files_are_clear_errors(preset_dir):
         agents.make("badfield")
     with pytest.raises(ConfigError, match="unknown agent 'missing'"):
         agents.make("missing")
+
+
+def test_preset_config_validates_the_parameters_without_building_the_agent(preset_dir, monkeypatch):
+    from agents.base import registered
+    from agents.presets import preset_config
+
+    (preset_dir / "mine.yaml").write_text("agent: pid_lqr\nparams: {kp1: 2.5}\n")
+    (preset_dir / "low.yaml").write_text("agent: pid_lqr\nparams: {kp1: -5}\n")
+    (preset_dir / "typo.yaml").write_text("agent: pid_lqr\nparams: {kp1: 1, bogus: 1}\n")
+    cls, cfg_cls = registered()["pid_lqr"]
+    monkeypatch.setattr(cls, "__init__", lambda *a, **k: pytest.fail("preset_config built the agent"))
+    preset, got_cls, cfg = preset_config("mine", kp2=4.0)
+    assert preset["params"] == {"kp1": 2.5} and got_cls is cls
+    assert isinstance(cfg, cfg_cls) and (cfg.kp1, cfg.kp2) == (2.5, 4.0)
+    with pytest.raises(ConfigError, match=r"kp1 = -5 is out of range"):
+        preset_config("low")
+    with pytest.raises(ConfigError, match=r"unknown key\(s\) \['bogus'\] in the parameters of agent 'typo'"):
+        preset_config("typo")

@@ -1,0 +1,53 @@
+"""evaluate.py refuses bad input before any run: exit code 2, a message naming what is wrong,
+nothing stored (the database is not even created)."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import pytest
+from eval_cli import run
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def refused(capsys, tmp_path: Path, *args: str) -> str:
+    """``evaluate.py ARGS`` must exit 2 with a message, no traceback, and no database written."""
+    db = tmp_path / "lb.sqlite"
+    code, out, err = run(capsys, "--db", db, "--no-progress", "--no-oracle", "--jobs", "0", *args)
+    assert code == 2, (out, err)
+    assert "Traceback" not in err and err.startswith("evaluate.py: error: ")
+    assert not db.exists()
+    return err
+
+
+@pytest.fixture
+def configs(tmp_path, monkeypatch) -> Path:
+    """A ``$BALLBEAM_CONFIGS`` copy of the shipped configs."""
+    copy = tmp_path / "configs"
+    shutil.copytree(ROOT / "configs", copy, ignore=shutil.ignore_patterns("__pycache__", "*.py"))
+    monkeypatch.setenv("BALLBEAM_CONFIGS", str(copy))
+    return copy
+
+
+@pytest.mark.parametrize(
+    "params, message",
+    [
+        ("{kp1: -5, bogus: 1}", "unknown key(s) ['bogus'] in the parameters of agent 'mine2'"),
+        ("{kp1: -5}", "pid_lqr.kp1 = -5 is out of range"),
+        ("{Q: [1, 2, 3]}", "pid_lqr.Q must have 2 entries, got 3"),
+    ],
+)
+def test_a_preset_with_bad_parameters_is_refused_before_any_run(tmp_path, capsys, configs, params, message):
+    (configs / "agents" / "mine2.yaml").write_text(f"agent: pid_lqr\nparams: {params}\n")
+    err = refused(
+        capsys, tmp_path, "--agents", "mine2", "--scenarios", "sine", "--seeds", "0-2", "--duration", "0.2"
+    )
+    assert message in err and "mine2.yaml" in err
+
+
+def test_a_preset_with_bad_safety_settings_is_refused_before_any_run(tmp_path, capsys, configs):
+    (configs / "agents" / "mine2.yaml").write_text("agent: pid_lqr\nsafety: {colour: red}\n")
+    err = refused(capsys, tmp_path, "--agents", "mine2", "--scenarios", "sine", "--duration", "0.2")
+    assert "unknown key(s) ['colour'] in safety" in err and "mine2.yaml" in err
