@@ -113,6 +113,19 @@ def _file_digest(path: Path) -> str:
     return h.hexdigest()
 
 
+RL_INSTALL = "pip install torch==2.13.0 && pip install -e '.[rl]'"  # the CPU torch build first
+
+
+def rl_stack_missing() -> str | None:
+    """Why the RL stack (torch, stable-baselines3) cannot be imported, or None if it can."""
+    try:
+        import stable_baselines3  # noqa: F401
+        import torch  # noqa: F401
+    except ImportError as exc:
+        return f"the RL stack is not installed ({exc})"
+    return None
+
+
 def _load_learned(kind: str, path: str, trusted: bool = False) -> Any:
     """``agents.load(path)``, with the errors a user can act on turned into :class:`AgentError`.
 
@@ -141,6 +154,13 @@ def _load_learned(kind: str, path: str, trusted: bool = False) -> Any:
         return loader(path, **kwargs)
     except (ConfigError, FileNotFoundError) as exc:
         raise AgentError(f"cannot load {kind}:{path}: {exc}") from None
+    except ImportError as exc:  # not the file's fault: a missing package, said as such
+        missing = rl_stack_missing()
+        if missing is not None:
+            raise AgentError(
+                f"cannot load {kind}:{path}: learned agents need the RL extra: {missing}; {RL_INSTALL}"
+            ) from None
+        raise AgentError(f"cannot load {kind}:{path}: an import failed: {exc}") from None
     except Exception as exc:  # noqa: BLE001 - a corrupt model raises anything (zip, pickle, torch)
         raise AgentError(
             f"cannot load {kind}:{path}: the model file is unreadable or corrupt "
@@ -313,14 +333,9 @@ def default_agents() -> tuple[list[str], str | None]:
         else:
             why = "no pretrained/ folder (a wheel ships none; run from a clone of the repository)"
         return specs, f"note: no learned agents on this leaderboard: {why}"
-    try:
-        import stable_baselines3  # noqa: F401
-        import torch  # noqa: F401
-    except ImportError as exc:
-        return specs, (
-            f"note: the learned agents ({', '.join(learned)}) are left out: the RL stack is not "
-            f"installed ({exc}); pip install torch==2.13.0 && pip install -e '.[rl]'"
-        )
+    missing = rl_stack_missing()
+    if missing is not None:
+        return specs, f"note: the learned agents ({', '.join(learned)}) are left out: {missing}; {RL_INSTALL}"
     return specs + learned, None
 
 

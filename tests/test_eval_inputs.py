@@ -4,6 +4,8 @@ nothing stored (the database is not even created)."""
 from __future__ import annotations
 
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -51,3 +53,21 @@ def test_a_preset_with_bad_safety_settings_is_refused_before_any_run(tmp_path, c
     (configs / "agents" / "mine2.yaml").write_text("agent: pid_lqr\nsafety: {colour: red}\n")
     err = refused(capsys, tmp_path, "--agents", "mine2", "--scenarios", "sine", "--duration", "0.2")
     assert "unknown key(s) ['colour'] in safety" in err and "mine2.yaml" in err
+
+
+def test_a_learned_agent_without_the_rl_stack_says_so(tmp_path):
+    """torch and stable-baselines3 blocked (as without the RL extra): a missing package is named
+    as such, not taken for a corrupt model file."""
+    from test_default_leaderboard import BLOCKER  # the import hook of the no-RL tests
+
+    argv = ["--agents", "ppo:pretrained/ppo", "--scenarios", "sine", "--duration", "0.2", "--jobs", "0"]
+    argv += ["--no-oracle", "--no-progress", "--db", str(tmp_path / "lb.sqlite")]
+    proc = subprocess.run(
+        [sys.executable, "-c", BLOCKER, *argv], cwd=ROOT, capture_output=True, text=True, timeout=300
+    )
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    assert "Traceback" not in proc.stderr and "corrupt" not in proc.stderr
+    assert "cannot load ppo:pretrained/ppo: learned agents need the RL extra: " in proc.stderr
+    assert "No module named 'torch'" in proc.stderr or "stable_baselines3" in proc.stderr
+    assert "pip install" in proc.stderr
+    assert not (tmp_path / "lb.sqlite").exists()
