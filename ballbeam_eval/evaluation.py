@@ -115,6 +115,14 @@ def _check_backend(opts: EvalOptions) -> dict[str, Any]:
                 f"--backend rig needs --rig SPEC, one of {list(RIG_SPECS)} (options may follow: "
                 f"emulator,u_max=3); got {opts.rig!r}"
             )
+        kind, _, arg = rig.partition(":")
+        if kind == "emulator" and arg:
+            raise UserError(f"--rig {opts.rig!r}: the emulator takes no argument; use --rig emulator")
+        if kind != "emulator" and not arg.strip():
+            what, example = (
+                ("port", "serial:/dev/ttyACM0") if kind == "serial" else ("card", "quanser:q2_usb")
+            )
+            raise UserError(f"--rig {opts.rig!r}: give the {what} after '{kind}:', e.g. --rig {example}")
         _check_rig_options(opts.rig)
     return {"rig": opts.rig} if opts.rig is not None else {}
 

@@ -71,3 +71,20 @@ def test_a_learned_agent_without_the_rl_stack_says_so(tmp_path):
     assert "No module named 'torch'" in proc.stderr or "stable_baselines3" in proc.stderr
     assert "pip install" in proc.stderr
     assert not (tmp_path / "lb.sqlite").exists()
+
+
+@pytest.mark.parametrize(
+    "rig, message",
+    [
+        ("serial:", "--rig 'serial:': give the port after 'serial:'"),
+        ("serial: ,u_max=3", "give the port after 'serial:'"),
+        ("quanser:", "--rig 'quanser:': give the card after 'quanser:'"),
+        ("quanser:,quanser.x=1", "give the card after 'quanser:'"),
+        ("emulator:3", "the emulator takes no argument"),
+    ],
+)
+def test_a_rig_spec_without_its_port_or_card_is_a_usage_error(tmp_path, capsys, rig, message):
+    err = refused(
+        capsys, tmp_path, "--agents", "zero", "--scenarios", "sine", "--backend", "rig", "--rig", rig
+    )
+    assert message in err
