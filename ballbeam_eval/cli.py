@@ -233,8 +233,9 @@ def _list() -> None:
     from agents.presets import load_preset
     from ballbeam_eval.scenarios import resolve_scenarios
 
+    names = agents.available()  # (a wrong $BALLBEAM_CONFIGS fails here, before any output)
     print("agents (presets in configs/agents/):")
-    for name in agents.available():
+    for name in names:
         desc = " ".join(str(load_preset(name).get("description", "")).split())
         print(f"  {name:<20} {desc[:88] + '...' if len(desc) > 90 else desc}")
     print("  ppo:PATH, sac:PATH    a trained model (train.py --out PATH)")
@@ -406,6 +407,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def _main(command: str, argv: list[str]) -> int:
     try:
+        from ballbeam_configs import ConfigFolderError
         from ballbeam_env.params import ConfigError
         from ballbeam_eval.evaluation import UserError
     except KeyboardInterrupt:
@@ -414,7 +416,7 @@ def _main(command: str, argv: list[str]) -> int:
         return _COMMANDS[command](argv)
     except _ArgparseExit as exc:  # --help (0) or a usage error (2), already printed
         return exc.code
-    except (UserError, ConfigError) as exc:
+    except (UserError, ConfigError, ConfigFolderError) as exc:
         print(f"evaluate.py: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

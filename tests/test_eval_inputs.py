@@ -88,3 +88,18 @@ def test_a_rig_spec_without_its_port_or_card_is_a_usage_error(tmp_path, capsys, 
         capsys, tmp_path, "--agents", "zero", "--scenarios", "sine", "--backend", "rig", "--rig", rig
     )
     assert message in err
+
+
+@pytest.mark.parametrize("command", [[], ["list"]])
+def test_a_wrong_configs_folder_is_a_usage_error(tmp_path, capsys, monkeypatch, command):
+    """Not an empty list of presets and scenarios: the variable and the path named, exit 2."""
+    missing = tmp_path / "nonexistent"
+    monkeypatch.setenv("BALLBEAM_CONFIGS", str(missing))
+    if command:
+        code, out, err = run(capsys, *command)
+        assert code == 2 and "Traceback" not in err and out == "", (out, err)
+    else:
+        err = refused(capsys, tmp_path, "--scenarios", "sine")  # the default agents: every preset
+    assert f"$BALLBEAM_CONFIGS={missing} is not a folder" in err
+    err = refused(capsys, tmp_path, "--agents", "zero", "--scenarios", "sine")
+    assert f"$BALLBEAM_CONFIGS={missing} is not a folder" in err
