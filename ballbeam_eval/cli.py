@@ -69,6 +69,19 @@ def _duration(text: str) -> float:
     return d
 
 
+def _budget(text: str) -> float:
+    """``--oracle-budget``: a finite number of seconds >= 0 (0: no oracle)."""
+    try:
+        b = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected seconds, got {text!r}") from None
+    if not (math.isfinite(b) and b >= 0):
+        raise argparse.ArgumentTypeError(
+            f"expected a finite number of seconds >= 0 (0: no oracle), got {text}"
+        )
+    return b
+
+
 def _run_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="evaluate.py",
@@ -156,7 +169,7 @@ def _run_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--oracle-budget",
-        type=float,
+        type=_budget,
         default=20.0,
         metavar="SECONDS",
         help="time for each oracle problem not in the cache (default 20; 0 = no oracle); one not "
@@ -221,7 +234,11 @@ def _oracle_parser() -> argparse.ArgumentParser:
         "--edges", nargs="+", type=float, metavar="T", help="the table's window edges, s (default: 6 equal)"
     )
     p.add_argument(
-        "--budget", type=float, default=600.0, metavar="SECONDS", help="the oracle's CPU time (default 600)"
+        "--budget",
+        type=_duration,
+        default=600.0,
+        metavar="SECONDS",
+        help="the oracle's CPU time (default 600)",
     )
     p.add_argument("--safety-filter", choices=("on", "off"), default="on")
     p.add_argument("--out", type=Path, default=Path("plots"), metavar="DIR", help="default: plots/")
@@ -316,8 +333,6 @@ def _oracle(argv: list[str]) -> int:
     from ballbeam_eval.scenarios import resolve_scenarios
 
     a = _parse(_oracle_parser(), argv)
-    if not (math.isfinite(a.budget) and a.budget > 0):
-        raise UserError(f"--budget must be a finite number of seconds > 0, got {a.budget}")
     if a.seed is not None and not 0 <= a.seed < 2**32:
         raise UserError(f"--seed must be in 0..{2**32 - 1}, got {a.seed}")
     scenarios = resolve_scenarios([a.scenario])

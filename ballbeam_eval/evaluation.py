@@ -308,6 +308,10 @@ def _plan(opts: EvalOptions, out: TextIO) -> tuple[list[RunTask], int]:
         raise UserError(str(exc)) from None
     backend_options = _check_backend(opts)
     _check_durations(scenarios, opts.duration)
+    if not (math.isfinite(opts.oracle_budget) and opts.oracle_budget >= 0):
+        raise UserError(
+            f"oracle_budget = {opts.oracle_budget!r}: a finite number of seconds >= 0 (0: no oracle)"
+        )
     jobs = max(0, int(opts.jobs))
     if opts.backend != "sim":  # one at a time, in this process: the backend handles Ctrl-C itself
         if jobs > 1:

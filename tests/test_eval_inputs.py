@@ -3,6 +3,7 @@ nothing stored (the database is not even created)."""
 
 from __future__ import annotations
 
+import math
 import shutil
 import subprocess
 import sys
@@ -103,3 +104,41 @@ def test_a_wrong_configs_folder_is_a_usage_error(tmp_path, capsys, monkeypatch, 
     assert f"$BALLBEAM_CONFIGS={missing} is not a folder" in err
     err = refused(capsys, tmp_path, "--agents", "zero", "--scenarios", "sine")
     assert f"$BALLBEAM_CONFIGS={missing} is not a folder" in err
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--oracle-budget", "nan"], "argument --oracle-budget: expected a finite number of seconds >= 0"),
+        (["--oracle-budget", "-5"], "argument --oracle-budget: expected a finite number of seconds >= 0"),
+        (["--oracle-budget", "inf"], "argument --oracle-budget: expected a finite number of seconds >= 0"),
+        (["--oracle-budget", "x"], "argument --oracle-budget: expected seconds, got 'x'"),
+    ],
+)
+def test_a_bad_oracle_budget_is_a_usage_error(tmp_path, capsys, args, message):
+    code, _, err = run(
+        capsys, "--db", tmp_path / "lb.sqlite", "--agents", "zero", "--scenarios", "sine", *args
+    )
+    assert code == 2 and message in err and "Traceback" not in err
+    assert not (tmp_path / "lb.sqlite").exists()
+
+
+@pytest.mark.parametrize("budget", [math.nan, -5.0, math.inf])
+def test_the_library_refuses_a_bad_oracle_budget_too(tmp_path, budget):
+    from ballbeam_eval.evaluation import EvalOptions, UserError, evaluate
+
+    opts = EvalOptions(
+        agents=["zero"], scenarios=["sine"], db=tmp_path / "lb.sqlite", oracle_budget=budget, jobs=0
+    )
+    with pytest.raises(UserError, match="oracle_budget"):
+        evaluate(opts)
+    assert not (tmp_path / "lb.sqlite").exists()
+
+
+@pytest.mark.parametrize("budget", ["nan", "-1", "0"])
+def test_the_oracle_command_wants_a_positive_budget(tmp_path, capsys, budget):
+    code, _, err = run(
+        capsys, "oracle", "--scenario", "sine", "--agents", "zero", "--budget", budget, "--out", tmp_path
+    )
+    assert code == 2 and "argument --budget: expected a positive number of seconds" in err
+    assert not list(tmp_path.iterdir())
