@@ -82,6 +82,21 @@ def _budget(text: str) -> float:
     return b
 
 
+class _Groups:
+    """The scenario groups, as the help of ``--scenarios`` shows them (``%(groups)s``): the tags
+    of the scenario files, read when the help is formatted, not each time the parser is built."""
+
+    def __str__(self) -> str:
+        from ballbeam_configs import ConfigFolderError
+        from ballbeam_env.params import ConfigError
+        from ballbeam_eval.scenarios import scenario_groups
+
+        try:
+            return ", ".join(scenario_groups())
+        except (ConfigError, ConfigFolderError, OSError):  # a bad file: `evaluate.py list` says which
+            return "see `evaluate.py list`"
+
+
 def _run_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="evaluate.py",
@@ -97,12 +112,13 @@ def _run_parser() -> argparse.ArgumentParser:
         "module:callable for your own factory; comma or space separated (default: every preset and "
         "the learned agents in pretrained/ when the RL stack is installed)",
     )
-    p.add_argument(
+    scenarios = p.add_argument(
         "--scenarios",
         nargs="+",
         metavar="SCENARIO",
-        help="scenario names, groups (course, hardware, all) or YAML files (default: course)",
+        help="scenario names, groups (%(groups)s) or YAML files (default: course)",
     )
+    scenarios.groups = _Groups()  # read from the scenarios' tags only when the help is printed
     p.add_argument(
         "--seeds",
         nargs="+",
@@ -248,7 +264,7 @@ def _oracle_parser() -> argparse.ArgumentParser:
 def _list() -> None:
     import agents
     from agents.presets import load_preset
-    from ballbeam_eval.scenarios import resolve_scenarios
+    from ballbeam_eval.scenarios import DEFAULT_SUITE, resolve_scenarios, scenario_groups
 
     names = agents.available()  # (a wrong $BALLBEAM_CONFIGS fails here, before any output)
     print("agents (presets in configs/agents/):")
@@ -261,7 +277,10 @@ def _list() -> None:
     for s in resolve_scenarios(["all"]):
         tags = f" [{', '.join(s.tags)}]" if s.tags else ""
         print(f"  {s.name:<16} {s.duration:>5g} s, seeds {list(s.seeds)}{tags}")
-    print("groups: course (the default leaderboard), hardware, all")
+    print("groups (the scenarios' tags; --scenarios GROUP runs them in this order):")
+    for group, names in scenario_groups().items():
+        what = " (the default leaderboard)" if group == DEFAULT_SUITE else ""
+        print(f"  {group:<16} {', '.join(names)}{what}")
 
 
 EXIT_CODES = {

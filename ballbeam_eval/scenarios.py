@@ -64,6 +64,7 @@ __all__ = [
     "load_scenario",
     "parse_scenario",
     "resolve_scenarios",
+    "scenario_groups",
     "DEFAULT_SUITE",
     "MAX_SEEDS",
 ]
@@ -402,8 +403,36 @@ def _seed_ranges(value: str) -> list[int]:
     return [s for lo, hi in parts for s in range(lo, hi + 1)]
 
 
+ALL = "all"  # the group of every scenario in scenario_dir()
+
+
+def _groups(known: Sequence[str], named: Any) -> dict[str, list[str]]:
+    """Each tag of the scenarios ``known`` (loaded by ``named``) -> their names, in their
+    ``order``; and :data:`ALL` -> every name."""
+    tags: dict[str, list[str]] = {}
+    for n in sorted(known, key=lambda n: (named(n).order, n)):  # the groups in their first scenario's order
+        for t in named(n).tags:
+            tags.setdefault(t, []).append(n)
+    tags[ALL] = list(known)
+    return {t: sorted(names, key=lambda n: (named(n).order, n)) for t, names in tags.items()}
+
+
+def scenario_groups() -> dict[str, list[str]]:
+    """The groups ``--scenarios`` accepts: every tag of the scenarios in :func:`scenario_dir`
+    (``course``, ``hardware``, ``robust``, ...) -> its scenarios in order, then ``all``."""
+    loaded: dict[str, Scenario] = {}
+
+    def named(n: str) -> Scenario:
+        if n not in loaded:
+            loaded[n] = load_scenario(scenario_dir() / f"{n}.yaml", n)
+        return loaded[n]
+
+    return _groups(available_scenarios(), named)
+
+
 def resolve_scenarios(specs: Sequence[str] | None) -> list[Scenario]:
-    """Scenarios from names, tags (``course``, ``hardware``, ``all``) or YAML paths, in order.
+    """Scenarios from names, groups (their tags, see :func:`scenario_groups`; ``all``) or YAML
+    paths, in order.
 
     Raises
     ------
@@ -438,11 +467,7 @@ def resolve_scenarios(specs: Sequence[str] | None) -> list[Scenario]:
             add(named(spec))
         else:
             if tags is None:
-                tags = {}
-                for n in known:
-                    for t in named(n).tags:
-                        tags.setdefault(t, []).append(n)
-                tags["all"] = list(known)
+                tags = _groups(known, named)
             if spec not in tags:
                 raise ScenarioError(
                     f"unknown scenario {spec!r}; known scenarios: {known}; groups: {sorted(tags)}; "

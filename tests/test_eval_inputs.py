@@ -142,3 +142,26 @@ def test_the_oracle_command_wants_a_positive_budget(tmp_path, capsys, budget):
     )
     assert code == 2 and "argument --budget: expected a positive number of seconds" in err
     assert not list(tmp_path.iterdir())
+
+
+def test_help_and_list_name_the_groups_from_the_scenarios_tags(tmp_path, capsys, configs):
+    """Every tag of the scenario files is a group (robust included), none hard-coded."""
+    code, out, _ = run(capsys, "--help")
+    assert code == 0 and "groups (course, hardware, robust, all)" in " ".join(out.split())
+    (configs / "scenarios" / "mine.yaml").write_text("reference: sine\ntags: [course, night]\norder: 5\n")
+    code, out, _ = run(capsys, "--help")
+    assert code == 0 and "groups (course, night, hardware, robust, all)" in " ".join(out.split())
+    code, out, _ = run(capsys, "list")
+    assert code == 0
+    groups = out.split("groups (")[1].splitlines()[1:]
+    assert [g.split()[0] for g in groups] == ["course", "night", "hardware", "robust", "all"]
+    assert (
+        groups[0].split(None, 1)[1]
+        == "mine, sine, square, tester, eval_random, safety (the default leaderboard)"
+    )
+    assert groups[3].split() == ["robust", "robust_hw"]
+    (configs / "scenarios" / "mine.yaml").write_text(
+        "reference: sine\ntags: 3\n"
+    )  # a bad file: help still works
+    code, out, _ = run(capsys, "--help")
+    assert code == 0 and "groups (see `evaluate.py list`)" in " ".join(out.split())

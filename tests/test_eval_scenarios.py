@@ -197,3 +197,13 @@ def test_a_changed_scenario_gets_its_own_column():
     rows = [row(1, "a", "sine", 0, 0.5), {**row(2, "a", "sine", 0, 0.1), "scenario_hash": "s2"}]
     columns = sorted(e.column for e in aggregate(rows))
     assert columns == ["sine #s1", "sine #s2"]
+
+
+def test_scenario_groups_are_the_tags_in_order():
+    from ballbeam_eval.scenarios import scenario_groups
+
+    groups = scenario_groups()
+    assert list(groups)[:3] == ["course", "hardware", "robust"] and list(groups)[-1] == "all"
+    for group, names in groups.items():
+        assert [s.name for s in resolve_scenarios([group])] == names
+    assert sorted(groups["all"]) == available_scenarios()
