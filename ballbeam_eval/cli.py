@@ -28,10 +28,9 @@ COMMANDS = ("run", "leaderboard", "plot", "list", "oracle")
 
 def _cores() -> int:
     """The cores this process may use (its CPU affinity where the OS tells it)."""
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except (AttributeError, OSError):
-        return os.cpu_count() or 1
+    from ballbeam_eval.workers import usable_cores
+
+    return usable_cores()
 
 
 def _names(values: list[str] | None) -> list[str] | None:
@@ -174,7 +173,8 @@ def _run_parser() -> argparse.ArgumentParser:
         help="worker processes running the runs in parallel (default: the number of cores); every "
         "run is isolated in a worker, so an agent that exits or crashes costs only its run. 0: run "
         "in this process, one after the other (for a debugger; an agent that ends the process ends "
-        "the evaluation; Ctrl-C stores the run in progress). Results are the same for every N",
+        "the evaluation; Ctrl-C stores the run in progress). At most 4x the cores and one per run "
+        "are started. Results are the same for every N",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument(

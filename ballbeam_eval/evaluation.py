@@ -27,7 +27,7 @@ from ballbeam_eval.agent_specs import parse_agents
 from ballbeam_eval.runner import RunResult, RunTask, error_result, outcome, result_view, run_episode
 from ballbeam_eval.scenarios import Scenario, resolve_scenarios
 from ballbeam_eval.store import Location, Store, StoreError, json_record
-from ballbeam_eval.workers import WorkerDied, Workers
+from ballbeam_eval.workers import WorkerDied, Workers, usable_cores
 
 __all__ = [
     "EvalOptions",
@@ -41,6 +41,7 @@ __all__ = [
 ]
 
 DEFAULT_DB = Path("results") / "leaderboard.sqlite"
+JOBS_PER_CORE = 4  # --jobs is capped at this many worker processes per usable core
 
 
 class UserError(Exception):
@@ -64,7 +65,9 @@ class EvalOptions:
     plots: Path | None = None  # figures folder (comparisons of agents); None: no figures
     run_plots: bool = False  # also one figure per run (in ``plots``)
     animate: bool = False  # also one GIF per run (in ``plots``)
-    jobs: int = 1  # worker processes (each run isolated); 0: in this process (debugging, patched tests)
+    jobs: int = (
+        1  # worker processes (each run isolated; at most JOBS_PER_CORE x the cores); 0: in this process
+    )
     progress: bool = True
     trajectories: bool = True  # save each run's trajectory beside the database
     oracle: bool = True  # the oracle of every simulated run, cached in the store (ratios)
@@ -85,6 +88,7 @@ class EvalSummary:
     kept_partial: bool = False  # the run Ctrl-C stopped is stored with status "interrupted"
     stopped: str | None = None  # why the evaluation stopped before its last run
     wall_time: float = 0.0
+    workers: int = 0  # the worker processes that ran the runs at once (0: in this process)
     table: str = ""
     plots: list[str] = field(default_factory=list)
 
@@ -270,7 +274,7 @@ def evaluate(opts: EvalOptions, out: TextIO | None = None) -> EvalSummary:
     if session.summary.interrupted:
         _report_interrupt(session, out)
     else:
-        _report(session, jobs, out, oracle_map, oracles.note if oracles is not None else "")
+        _report(session, out, oracle_map, oracles.note if oracles is not None else "")
     return session.summary
 
 
@@ -313,6 +317,14 @@ def _plan(opts: EvalOptions, out: TextIO) -> tuple[list[RunTask], int]:
             f"oracle_budget = {opts.oracle_budget!r}: a finite number of seconds >= 0 (0: no oracle)"
         )
     jobs = max(0, int(opts.jobs))
+    cores = usable_cores()
+    if jobs > JOBS_PER_CORE * cores:
+        cap = JOBS_PER_CORE * cores
+        print(
+            f"note: --jobs {jobs} capped at {cap} ({JOBS_PER_CORE}x the {cores} cores this process may use)",
+            file=out,
+        )
+        jobs = cap
     if opts.backend != "sim":  # one at a time, in this process: the backend handles Ctrl-C itself
         if jobs > 1:
             print(f"note: --backend {opts.backend} runs one run at a time (--jobs {jobs} ignored)", file=out)
@@ -398,6 +410,7 @@ class _Session:
         with Workers(jobs) as workers:
             try:
                 for result in workers.imap_unordered(run_episode, tasks, on_death=error_result):
+                    summary.workers = workers.peak
                     self.keep(result)
                     if result.fatal:
                         t = result.task
@@ -482,11 +495,9 @@ def _report_interrupt(session: _Session, out: TextIO) -> None:
     )
 
 
-def _report(
-    session: _Session, jobs: int, out: TextIO, oracle_map: dict | None = None, oracle_note: str = ""
-) -> None:
+def _report(session: _Session, out: TextIO, oracle_map: dict | None = None, oracle_note: str = "") -> None:
     """Print the table (with the ratios to ``oracle_map``), draw the leaderboard figure, rewrite
-    ``<db>.md``, print the totals."""
+    ``<db>.md``, print the totals (with the worker processes that really ran the runs)."""
     summary, opts = session.summary, session.opts
     entries = lb.aggregate(summary.rows, oracle_map)
     summary.table = lb.pivot_markdown(entries)
@@ -502,7 +513,7 @@ def _report(
     cpu = sum(float(r["extra"].get("cpu_time", 0.0)) for r in summary.rows)
     print(
         f"\n{len(session.index_of)} runs ({summary.failed} stopped early, {summary.errors} errors) in "
-        f"{summary.wall_time:.1f} s {_jobs_label(jobs)} (the runs took {cpu:.1f} CPU s); "
+        f"{summary.wall_time:.1f} s {_jobs_label(summary.workers)} (the runs took {cpu:.1f} CPU s); "
         f"stored in {store_label(opts.db)}" + (f"; {n_plots} figures in {opts.plots}" if n_plots else ""),
         file=out,
     )

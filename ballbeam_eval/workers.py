@@ -31,7 +31,7 @@ from collections.abc import Callable, Iterator, Sequence
 from multiprocessing.connection import Connection, wait
 from typing import Any
 
-__all__ = ["WorkerDied", "Workers", "die_with_parent", "sigint_ignored"]
+__all__ = ["WorkerDied", "Workers", "die_with_parent", "sigint_ignored", "usable_cores"]
 
 # Imported once by the fork server (a missing one is skipped); torch is left out on purpose.
 PRELOAD = [
@@ -46,6 +46,14 @@ PRELOAD = [
     "matplotlib.pyplot",
 ]
 _PR_SET_PDEATHSIG = 1  # linux/prctl.h
+
+
+def usable_cores() -> int:
+    """The cores this process may use (its CPU affinity where the OS tells it)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
 
 
 @contextlib.contextmanager
@@ -204,6 +212,7 @@ class Workers:
         self._lifeline: tuple[Connection, Connection] | None = None
         self._pool: list[_Worker] = []
         self.replaced = 0  # workers started again after one died
+        self.peak = 0  # the most worker processes that ran at once (at most jobs, and the items)
 
     def __enter__(self) -> Workers:
         return self
@@ -236,6 +245,7 @@ class Workers:
         todo = deque(enumerate(items))
         while len(self._pool) < min(self.jobs, len(items)):
             self._pool.append(self._spawn())
+        self.peak = max(self.peak, len(self._pool))
         for w in self._pool:
             w.give(fn, todo)
         idle_deaths = 0

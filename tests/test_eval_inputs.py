@@ -165,3 +165,17 @@ def test_help_and_list_name_the_groups_from_the_scenarios_tags(tmp_path, capsys,
     )  # a bad file: help still works
     code, out, _ = run(capsys, "--help")
     assert code == 0 and "groups (see `evaluate.py list`)" in " ".join(out.split())
+
+
+def test_jobs_are_capped_and_the_summary_counts_the_workers_that_ran(tmp_path, capsys):
+    """--jobs 1000 for two runs: a note on the cap (4x the cores), and the totals say 2 jobs, the
+    worker processes that really ran (one per run at most), not the 1000 asked for."""
+    from ballbeam_eval.workers import usable_cores
+
+    code, out, err = run(capsys, "--db", tmp_path / "lb.sqlite", "--no-progress", "--no-oracle", "--no-plots",
+                         "--agents", "zero", "lqr", "--scenarios", "sine", "--duration", "0.2", "--jobs", "1000")  # fmt: skip
+    assert code == 0, err
+    cap = 4 * usable_cores()
+    assert f"note: --jobs 1000 capped at {cap} (4x the {usable_cores()} cores this process may use)" in out
+    (totals,) = [ln for ln in out.splitlines() if ln.startswith("2 runs")]
+    assert " with 2 jobs " in totals, totals
