@@ -448,7 +448,9 @@ class Normalizer:
             var = np.asarray(d["var"], dtype=np.float64)
             clip = float(d.get("clip", 10.0))
             eps = float(d.get("epsilon", 1e-8))
-        except (KeyError, TypeError, ValueError) as exc:
+        except KeyError as exc:
+            raise LayoutError(f"{where}: malformed normalisation statistics: no {exc} entry") from None
+        except (TypeError, ValueError) as exc:
             raise LayoutError(f"{where}: malformed normalisation statistics ({exc})") from None
         if mean.shape != (size,) or var.shape != (size,):
             raise LayoutError(

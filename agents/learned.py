@@ -315,8 +315,8 @@ def _normalizer(folder: Path, record: RunRecord) -> Normalizer | None:
         return Normalizer.from_dict(
             read_json(norm_file, "normalisation file"), record.interface.size, str(norm_file)
         )
-    except LayoutError as exc:
-        raise ModelFileError(f"{norm_file}: {exc}") from None
+    except LayoutError as exc:  # (its message starts with the file's path)
+        raise ModelFileError(str(exc)) from None
 
 
 def _require_rl_stack() -> None:
