@@ -157,6 +157,23 @@ def optimize_main(argv: list[str]) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """``train.py``'s entry point; returns the exit code (0, 2 bad input, 3 diverged, 130
+    interrupted).
+
+    SIGTERM is handled as Ctrl-C while the command runs: a run in progress is checkpointed (and
+    continues with ``--resume``), a study's workers are stopped and its finished trials kept.
+    """
+    from ballbeam_train.processes import sigterm_as_interrupt
+
+    with sigterm_as_interrupt():
+        try:
+            return _main(argv)
+        except KeyboardInterrupt:  # before a run started (imports, checks, building the envs)
+            print("\ninterrupted", file=sys.stderr)
+            return 130
+
+
+def _main(argv: list[str] | None) -> int:
     rest = list(argv) if argv is not None else sys.argv[1:]
     if rest[:1] == ["optimize"]:
         return optimize_main(rest[1:])

@@ -72,7 +72,7 @@ from ballbeam_train.config import (
     refuse_history,
 )
 from ballbeam_train.envs import agent_env_kwargs, make_interface, make_train_env
-from ballbeam_train.vec import make_vec_env
+from ballbeam_train.vec import close_vec_env, make_vec_env
 
 __all__ = [
     "RunOptions",
@@ -687,4 +687,4 @@ def train(opts: RunOptions) -> int:
     try:
         return run_training(start_run(plan, venv))
     finally:
-        venv.close()
+        close_vec_env(venv)

@@ -11,8 +11,9 @@ import multiprocessing
 from ballbeam_env.params import ConfigError
 from ballbeam_train.config import TrainConfig, hardware_groups
 from ballbeam_train.envs import TRAIN_SEED_OFFSET, make_train_env
+from ballbeam_train.processes import sigint_ignored
 
-__all__ = ["make_vec_env", "VEC_KINDS"]
+__all__ = ["make_vec_env", "close_vec_env", "VEC_KINDS"]
 
 VEC_KINDS = ("auto", "subproc", "dummy", "native")
 
@@ -33,10 +34,34 @@ def make_vec_env(cfg: TrainConfig, seed: int, vec: str = "auto", residual: str |
         if vec == "dummy" or (vec == "auto" and n == 1):
             venv = DummyVecEnv(fns)
         else:
-            venv = SubprocVecEnv(fns, start_method="forkserver" if _has_forkserver() else "spawn")
+            # the workers ignore SIGINT: on Ctrl-C to the process group the run checkpoints and
+            # then closes them (a worker that stopped on its own would leave the run's envs broken)
+            with sigint_ignored():
+                venv = SubprocVecEnv(fns, start_method="forkserver" if _has_forkserver() else "spawn")
     venv.seed(TRAIN_SEED_OFFSET + 1000 * seed)
     return venv
 
 
 def _has_forkserver() -> bool:
     return "forkserver" in multiprocessing.get_all_start_methods()
+
+
+def close_vec_env(venv) -> None:
+    """Close ``venv``, also after training stopped anywhere in a step (Ctrl-C, SIGTERM).
+
+    SB3's ``SubprocVecEnv.close`` first reads every worker's reply to a step still awaited; after
+    an interrupt some replies were read already and it would wait forever, so pending replies
+    are dropped (each worker sends its reply, then reads "close" and exits). Workers that are
+    already gone (killed with the process group) are reaped instead of raising ``EOFError`` or
+    ``BrokenPipeError`` over the run's own report.
+    """
+    if getattr(venv, "waiting", False):
+        venv.waiting = False
+    try:
+        venv.close()
+    except (EOFError, OSError):
+        for proc in getattr(venv, "processes", ()):
+            proc.join(timeout=5)
+            if proc.is_alive():
+                proc.kill()
+                proc.join()
