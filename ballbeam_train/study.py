@@ -37,9 +37,11 @@ trial by trial.
 from __future__ import annotations
 
 import copy
+import logging
 import math
 import multiprocessing
 import os
+import signal
 import socket
 import sys
 import warnings
@@ -55,6 +57,7 @@ from ballbeam_env.params import ConfigError
 from ballbeam_env.validation import check_bool, check_int, check_keys, check_number
 from ballbeam_env.yaml_io import read_yaml
 from ballbeam_train.config import ENV_ID, TrainConfig, load_config, parse_config
+from ballbeam_train.processes import InterruptGate
 
 __all__ = [
     "SearchSpace",
@@ -407,13 +410,14 @@ def trial_config(space: SearchSpace, opts: StudyOptions, values: Mapping[str, An
 class Objective:
     """Train one run folder per trial; report its validations to the trial; prune on request."""
 
-    def __init__(self, space: SearchSpace, opts: StudyOptions):
+    def __init__(self, space: SearchSpace, opts: StudyOptions, gate: InterruptGate | None = None):
         self.space, self.opts = space, opts
+        self.gate = gate or InterruptGate()  # Ctrl-C / SIGTERM interrupt the training only
 
     def __call__(self, trial: Any) -> float:
         import optuna
 
-        from ballbeam_train.run import RunOptions, train
+        from ballbeam_train.run import EXIT_INTERRUPTED, RunOptions, train
 
         values = {p.name: p.suggest(trial) for p in self.space.params}
         out = Path(self.opts.out)
@@ -433,22 +437,26 @@ class Objective:
         def report(summary: dict[str, Any]) -> str | None:
             value = objective_value(summary)
             best.append(value)
-            trial.report(value, int(summary["timesteps"]))
-            return "pruned" if trial.should_prune() else None
+            with self.gate.held():  # a database write: an interrupt waits until it is done
+                trial.report(value, int(summary["timesteps"]))
+                return "pruned" if trial.should_prune() else None
 
-        code = train(
-            RunOptions(
-                algo=self.opts.algo,
-                config=cfg_file,
-                out=run_dir,
-                seed=trial_seed(self.opts.seed, trial.number),
-                vec=self.opts.vec,
-                threads=self.opts.threads,
-                progress=False,
-                argv=["--algo", self.opts.algo, "--config", str(cfg_file), "--out", str(run_dir)],
-                on_evaluation=report,
+        with self.gate.open():
+            code = train(
+                RunOptions(
+                    algo=self.opts.algo,
+                    config=cfg_file,
+                    out=run_dir,
+                    seed=trial_seed(self.opts.seed, trial.number),
+                    vec=self.opts.vec,
+                    threads=self.opts.threads,
+                    progress=False,
+                    argv=["--algo", self.opts.algo, "--config", str(cfg_file), "--out", str(run_dir)],
+                    on_evaluation=report,
+                )
             )
-        )
+        if code == EXIT_INTERRUPTED:  # Ctrl-C or SIGTERM: the trial fails, the worker stops
+            raise KeyboardInterrupt(f"trial {trial.number} interrupted ({run_dir})")
         if code != 0:
             raise RuntimeError(f"trial {trial.number}: train.py ended with exit code {code} ({run_dir})")
         from agents.run_record import RUN_FILE, read_json
@@ -490,8 +498,22 @@ def load_study(opts: StudyOptions, space: SearchSpace) -> Any:
     )
 
 
-def run_worker(opts: StudyOptions, space: SearchSpace) -> None:
-    """One worker: trials until the study has ``opts.n_trials`` finished (complete or pruned) ones."""
+def run_worker(
+    opts: StudyOptions, space: SearchSpace, signals: tuple[int, ...] = (signal.SIGINT, signal.SIGTERM)
+) -> None:
+    """One worker: trials until the study has ``opts.n_trials`` finished (complete or pruned) ones.
+
+    ``signals`` end it: in a trial's training at once (the run is checkpointed, the trial
+    fails), in the study's bookkeeping after the write in progress; :class:`KeyboardInterrupt`
+    is raised then.
+    """
+    with InterruptGate().installed(signals) as gate:
+        _run_trials(opts, space, gate)
+        if gate.requested:
+            raise KeyboardInterrupt("interrupted")
+
+
+def _run_trials(opts: StudyOptions, space: SearchSpace, gate: InterruptGate) -> None:
     import optuna
     import torch
     from optuna.study import MaxTrialsCallback
@@ -506,13 +528,78 @@ def run_worker(opts: StudyOptions, space: SearchSpace) -> None:
     ]
     if len(finished) >= opts.n_trials:
         return
+
+    def interrupted(study: Any, trial: Any) -> None:
+        if gate.requested:
+            study.stop()
+
+    logging.getLogger("optuna.study._optimize").addFilter(_no_interrupt_traceback)
     study.optimize(
-        Objective(space, opts), n_trials=opts.n_trials, callbacks=[stop, _progress], catch=(ConfigError,)
+        Objective(space, opts, gate),
+        n_trials=opts.n_trials,
+        callbacks=[stop, _progress, interrupted],
+        catch=(ConfigError,),
     )
 
 
-def _worker_main(opts: StudyOptions, space: SearchSpace) -> None:
-    run_worker(opts, space)
+def _no_interrupt_traceback(record: logging.LogRecord) -> bool:
+    """Optuna's warning on a trial failed by Ctrl-C or SIGTERM, without its traceback."""
+    if record.exc_info and isinstance(record.exc_info[1], KeyboardInterrupt):
+        record.exc_info, record.exc_text = None, None
+    return True
+
+
+def _worker_main(opts: StudyOptions, space: SearchSpace, parent_pid: int) -> None:
+    """A worker process of :func:`optimize`: it dies with the parent (even a SIGKILLed one) and
+    ignores SIGINT (the parent decides: on Ctrl-C or SIGTERM it sends each worker SIGTERM, which
+    here ends the trial in progress as Ctrl-C ends a run: checkpointed, the trial failed)."""
+    from ballbeam_train.processes import die_with_parent
+    from ballbeam_train.run import EXIT_INTERRUPTED
+
+    die_with_parent(parent_pid)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        run_worker(opts, space, signals=(signal.SIGTERM,))
+    except KeyboardInterrupt:
+        sys.exit(EXIT_INTERRUPTED)
+
+
+def _run_workers(opts: StudyOptions, space: SearchSpace) -> bool:
+    """Run ``opts.n_workers`` worker processes to their end; False if interrupted (Ctrl-C or
+    SIGTERM here: SIGTERM is forwarded to every worker, which checkpoints its trial, and they
+    are joined; a second interrupt kills them)."""
+    from ballbeam_train.processes import sigint_ignored
+
+    ctx = multiprocessing.get_context("spawn")
+    procs = [ctx.Process(target=_worker_main, args=(opts, space, os.getpid())) for _ in range(opts.n_workers)]
+    interrupted = False
+    try:
+        with sigint_ignored():  # a Ctrl-C while they import reaches only this process
+            for p in procs:
+                p.start()
+        for p in procs:
+            p.join()
+    except KeyboardInterrupt:
+        interrupted = True
+        print(
+            "\ninterrupted: stopping the workers (their trials in progress are checkpointed)", file=sys.stderr
+        )
+        for p in procs:
+            if p.pid is not None and p.exitcode is None:
+                os.kill(p.pid, signal.SIGTERM)
+        try:
+            for p in procs:
+                if p.pid is not None:
+                    p.join()
+        except KeyboardInterrupt:
+            for p in procs:
+                if p.pid is not None and p.exitcode is None:
+                    p.kill()
+                    p.join()
+    bad = [p.exitcode for p in procs if p.exitcode not in (0, None)]
+    if bad and not interrupted:
+        print(f"train.py optimize: {len(bad)} worker(s) ended with exit codes {bad}", file=sys.stderr)
+    return not interrupted
 
 
 def export_best(study: Any, out: Path) -> Path | None:
@@ -550,19 +637,30 @@ def optimize(opts: StudyOptions) -> int:
     out.mkdir(parents=True, exist_ok=True)
     load_study(opts, space)  # creates the study (and fails on a bad storage) before any worker
     if opts.n_workers == 1:
-        run_worker(opts, space)
+        try:
+            run_worker(opts, space)
+            completed = True
+        except KeyboardInterrupt:
+            completed = False
     else:
-        ctx = multiprocessing.get_context("spawn")
-        procs = [ctx.Process(target=_worker_main, args=(opts, space)) for _ in range(opts.n_workers)]
-        for p in procs:
-            p.start()
-        for p in procs:
-            p.join()
-        bad = [p.exitcode for p in procs if p.exitcode != 0]
-        if bad:
-            print(f"train.py optimize: {len(bad)} worker(s) ended with exit codes {bad}", file=sys.stderr)
+        completed = _run_workers(opts, space)
     study = load_study(opts, space)
     dest = export_best(study, out)
+    if not completed:
+        from optuna.trial import TrialState
+
+        from ballbeam_train.run import EXIT_INTERRUPTED
+
+        done = [
+            t for t in study.get_trials(deepcopy=False) if t.state in (TrialState.COMPLETE, TrialState.PRUNED)
+        ]
+        print(
+            f"study {study.study_name}: interrupted; its {len(done)} finished trial(s) stay in the study"
+            + (f" (best config so far in {dest})" if dest is not None else "")
+            + "; run the same command to continue it",
+            file=sys.stderr,
+        )
+        return EXIT_INTERRUPTED
     if dest is None:
         print(f"study {study.study_name}: no trial finished; nothing exported", file=sys.stderr)
         return 1
