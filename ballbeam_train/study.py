@@ -307,6 +307,7 @@ def open_storage(url: str | None, out: Path, heartbeat: int = HEARTBEAT_SECONDS,
     import optuna
     from optuna.storages import JournalStorage, RDBStorage, RetryHeartbeatStaleTrialCallback
     from optuna.storages.journal import JournalFileBackend
+    from sqlalchemy.exc import SQLAlchemyError
 
     if url is None:
         url = f"sqlite:///{(out / 'study.db').resolve()}"
@@ -328,8 +329,20 @@ def open_storage(url: str | None, out: Path, heartbeat: int = HEARTBEAT_SECONDS,
             heartbeat_stale_trial_callback=RetryHeartbeatStaleTrialCallback(max_retry=max_retry),
             engine_kwargs={"pool_pre_ping": True} if url.startswith("postgresql") else None,
         )
-    except (ImportError, ValueError, optuna.exceptions.StorageInternalError) as exc:
-        raise ConfigError(f"--storage: cannot open {_hide_password(url)}: {exc}") from None
+    except (ImportError, ValueError, optuna.exceptions.StorageInternalError, SQLAlchemyError) as exc:
+        raise ConfigError(f"--storage: cannot open {_hide_password(url)}: {_db_reason(exc)}") from None
+
+
+def _db_reason(exc: BaseException) -> str:
+    """The database's own words for ``exc``: the driver's message of a SQLAlchemy error (without
+    the SQL and the link), else the message (Optuna wraps SQLAlchemy's errors in its own)."""
+    from sqlalchemy.exc import SQLAlchemyError
+
+    cause = exc
+    while not isinstance(cause, SQLAlchemyError) and cause.__cause__ is not None:
+        cause = cause.__cause__
+    orig = getattr(cause, "orig", None)
+    return str(orig) if orig is not None else str(exc).split("\n")[0]
 
 
 def _hide_password(url: str) -> str:
@@ -486,16 +499,22 @@ def _progress(study: Any, trial: Any) -> None:
 
 def load_study(opts: StudyOptions, space: SearchSpace) -> Any:
     import optuna
+    from sqlalchemy.exc import SQLAlchemyError
 
     sampler, pruner = _sampler_pruner(space, opts.seed)
-    return optuna.create_study(
-        study_name=opts.study_name or f"{opts.algo}-study",
-        storage=open_storage(opts.storage, Path(opts.out), opts.heartbeat, opts.max_retry),
-        sampler=sampler,
-        pruner=pruner,
-        direction="minimize",
-        load_if_exists=True,
-    )
+    storage = open_storage(opts.storage, Path(opts.out), opts.heartbeat, opts.max_retry)
+    try:
+        return optuna.create_study(
+            study_name=opts.study_name or f"{opts.algo}-study",
+            storage=storage,
+            sampler=sampler,
+            pruner=pruner,
+            direction="minimize",
+            load_if_exists=True,
+        )
+    except (optuna.exceptions.StorageInternalError, SQLAlchemyError) as exc:
+        url = opts.storage or f"sqlite:///{(Path(opts.out) / 'study.db').resolve()}"
+        raise ConfigError(f"--storage: cannot open {_hide_password(url)}: {_db_reason(exc)}") from None
 
 
 def run_worker(

@@ -321,3 +321,41 @@ def test_killed_worker_does_not_block_the_study(tmp_path, pg_server):
     finished = [t for t in trials if t.state != optuna.trial.TrialState.FAIL]
     assert len(finished) == 3 and all(t.state.is_finished() for t in finished)
     assert (out / "best.yaml").is_file()
+
+
+def _sqlite_study(path: Path) -> None:
+    optuna.logging.set_verbosity(optuna.logging.ERROR)
+    study = optuna.create_study(storage=f"sqlite:///{path}", study_name="x")
+    study.optimize(lambda t: t.suggest_float("a", 0.0, 1.0), n_trials=3)
+
+
+def test_corrupt_sqlite_storage_is_a_usage_error(tmp_path, capsys, monkeypatch):
+    """A damaged SQLite file: exit 2 with SQLite's own words, not SQLAlchemy's traceback; the same
+    for a database error when the study is created (a locked or damaged table)."""
+    import sqlite3
+
+    import sqlalchemy.exc
+
+    space = write_space(tmp_path, tiny_space())
+    db = tmp_path / "t.sqlite"
+    _sqlite_study(db)
+    with db.open("r+b") as fh:
+        fh.truncate(3000)
+    argv = ["optimize", "--algo", "ppo", "--search", str(space), "--out", str(tmp_path / "s")]
+    assert train.main([*argv, "--storage", f"sqlite:///{db}"]) == 2
+    err = capsys.readouterr().err
+    assert (
+        f"train.py optimize: error: --storage: cannot open sqlite:///{db}: database disk image is malformed"
+        in err
+    )
+    assert "Traceback" not in err and "[SQL:" not in err
+
+    def locked(**kwargs):
+        raise sqlalchemy.exc.OperationalError("INSERT", {}, sqlite3.OperationalError("database is locked"))
+
+    monkeypatch.setattr(optuna, "create_study", locked)
+    assert train.main(argv) == 2
+    assert (
+        f"cannot open sqlite:///{(tmp_path / 's' / 'study.db').resolve()}: database is locked"
+        in capsys.readouterr().err
+    )
