@@ -89,11 +89,11 @@ from ballbeam_train.run import (
     EXIT_INTERRUPTED,
     EXIT_OK,
     RunOptions,
-    _check_options,
     _clear_run,
     _now,
     _write_json,
     check_fresh_folder,
+    check_options,
     fresh_record_fields,
     policy_holder,
     run_argv,
@@ -628,7 +628,7 @@ def _refuse_options(opts: RunOptions) -> None:
 
 def start_ars(opts: RunOptions) -> ARSRun:
     """Check everything, then create the run folder and the model (nothing is written on bad input)."""
-    _check_options(opts)
+    check_options(opts)
     _refuse_options(opts)
     cfg = load_ars_config(opts.config)
     out = Path(opts.out)

@@ -73,12 +73,12 @@ from ballbeam_train.run import (
     EXIT_INTERRUPTED,
     EXIT_OK,
     RunOptions,
-    _check_options,
     _clear_run,
     _now,
     _policy_kwargs,
     _write_json,
     check_fresh_folder,
+    check_options,
     fresh_record_fields,
     policy_holder,
     run_argv,
@@ -465,7 +465,7 @@ def _new_record(opts: RunOptions, cfg: DaggerConfig, out: Path, identity: dict[s
 
 def start_dagger(opts: RunOptions) -> DaggerRun:
     """Check everything, then create the run folder and the model (nothing is written on bad input)."""
-    _check_options(opts)
+    check_options(opts)
     cfg = resolve_dagger_config(opts)
     if not cfg.train.normalize.get("norm_obs", True):
         raise ConfigError("normalize.norm_obs: false; DAgger always normalises the features")

@@ -137,7 +137,13 @@ def size_overrides(cfg: TrainConfig, opts: RunOptions) -> TrainConfig:
 
 def resolve_config(opts: RunOptions) -> TrainConfig:
     """The config file with the command line's overrides applied (and validated)."""
-    cfg = size_overrides(load_config(opts.config, opts.algo), opts)
+    return apply_options(load_config(opts.config, opts.algo), opts)
+
+
+def apply_options(cfg: TrainConfig, opts: RunOptions) -> TrainConfig:
+    """``cfg`` with the command line's overrides applied, and the checks across them (PPO's batch
+    within ``n_steps * n_envs``, the residual's agent); :class:`ConfigError` otherwise."""
+    cfg = size_overrides(cfg, opts)
     if opts.residual is not None or opts.residual_scale is not None:
         cur = cfg.ballbeam.residual
         name = opts.residual if opts.residual is not None else (cur.agent if cur else None)
@@ -333,7 +339,7 @@ def _check_device(device: str) -> None:
         raise ConfigError(f"--device {device!r}: this machine has no such device; use cpu")
 
 
-def _check_options(opts: RunOptions) -> None:
+def check_options(opts: RunOptions) -> None:
     """The command-line values the config does not check."""
     seed = opts.seed
     if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= MAX_SEED:
@@ -365,7 +371,7 @@ class RunPlan:
 
 def plan_run(opts: RunOptions) -> RunPlan:
     """Check the options, the config and ``--out`` (and its checkpoint on ``--resume``); write nothing."""
-    _check_options(opts)
+    check_options(opts)
     cfg = resolve_config(opts)
     refuse_history(cfg, f"--algo {opts.algo}")
     out = Path(opts.out)

@@ -420,6 +420,28 @@ def trial_config(space: SearchSpace, opts: StudyOptions, values: Mapping[str, An
     return doc
 
 
+def check_trial_options(space: SearchSpace, opts: StudyOptions) -> None:
+    """Check the study's options on the base config as each trial's run would check them
+    (``--timesteps``, ``--threads``, ``--seed``, ``--vec`` and the sizes they imply), so that bad
+    options are one :class:`ConfigError` before any trial rather than a failure of every trial."""
+    from ballbeam_train.config import refuse_history
+    from ballbeam_train.run import RunOptions, apply_options, check_options
+    from ballbeam_train.vec import VEC_KINDS
+
+    t = opts.timesteps
+    if t is not None and (isinstance(t, bool) or not isinstance(t, int) or t < 1):
+        raise ConfigError(f"--timesteps {t}; allowed an integer >= 1")
+    if opts.vec not in VEC_KINDS:
+        raise ConfigError(f"--vec {opts.vec!r}; allowed: {list(VEC_KINDS)}")
+    base = opts.config if opts.config is not None else space.base
+    run = RunOptions(
+        algo=opts.algo, config=base, out=Path(opts.out), seed=opts.seed, vec=opts.vec, threads=opts.threads
+    )
+    check_options(run)
+    cfg = parse_config(trial_config(space, opts, {}), opts.algo, f"{base} with the study's options")
+    refuse_history(apply_options(cfg, run), f"train.py optimize --algo {opts.algo}")
+
+
 class Objective:
     """Train one run folder per trial; report its validations to the trial; prune on request."""
 
@@ -652,6 +674,7 @@ def optimize(opts: StudyOptions) -> int:
     ):
         if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= hi:
             raise ConfigError(f"{flag} {value}; allowed integers in [1, {hi}]")
+    check_trial_options(space, opts)
     out = Path(opts.out)
     out.mkdir(parents=True, exist_ok=True)
     load_study(opts, space)  # creates the study (and fails on a bad storage) before any worker

@@ -359,3 +359,35 @@ def test_corrupt_sqlite_storage_is_a_usage_error(tmp_path, capsys, monkeypatch):
         f"cannot open sqlite:///{(tmp_path / 's' / 'study.db').resolve()}: database is locked"
         in capsys.readouterr().err
     )
+
+
+@pytest.mark.parametrize(
+    "flags, match",
+    [
+        (["--timesteps", "-1"], "--timesteps -1; allowed an integer >= 1"),
+        (["--timesteps", "0"], "--timesteps 0"),
+        (["--threads", "0"], "--threads 0; allowed an integer >= 1"),
+        (["--seed", "-1"], "--seed -1"),
+        (["--config", "small_rollout.yaml"], "batch_size = 64 exceeds n_steps * n_envs = 32"),
+    ],
+)
+def test_bad_trial_options_are_one_error_before_any_trial(tmp_path, capsys, flags, match):
+    """Options every trial's run would reject: exit 2 before the study (or its folder) exists."""
+    space = write_space(tmp_path, tiny_space())
+    small = tiny_config()
+    small["BallBeam-v0"]["n_steps"] = 16  # 16 steps * 2 envs < the batch of 64
+    (tmp_path / "small_rollout.yaml").write_text(yaml.safe_dump(small))
+    flags = [str(tmp_path / f) if f.endswith(".yaml") else f for f in flags]
+    out = tmp_path / "s"
+    assert train.main(["optimize", "--algo", "ppo", "--search", str(space), "--out", str(out), *flags]) == 2
+    err = capsys.readouterr().err
+    assert match in err and "Traceback" not in err
+    assert not out.exists()
+
+
+def test_shipped_search_spaces_pass_the_trial_checks(tmp_path):
+    from ballbeam_train.study import check_trial_options
+
+    for algo in ("ppo", "sac", "td3"):
+        space = load_search_space(REPO / "configs" / "search" / f"{algo}.yaml", algo)
+        check_trial_options(space, StudyOptions(algo=algo, out=tmp_path / algo, timesteps=1000))
