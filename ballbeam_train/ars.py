@@ -56,7 +56,6 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import json
 import math
 import time
 from collections.abc import Mapping, Sequence
@@ -75,6 +74,7 @@ from agents.run_record import NORM_FILE, RUN_FILE
 from ballbeam_env.params import ConfigError
 from ballbeam_env.vector_env import BallBeamVectorEnv
 from ballbeam_env.yaml_io import read_yaml
+from ballbeam_train import jsonio
 from ballbeam_train.callbacks import _score_key
 from ballbeam_train.config import (
     ENV_ID,
@@ -571,7 +571,7 @@ class ARSRun:
             _write_json(self.out / "best" / "score.json", self.best)
             self.meta["best"] = self.best
         self.save_policy(self.out)  # the latest validated policy: what an interrupted run keeps
-        _csv_row(self.out / "evaluations.csv", {**s, "best": int(new_best), "totals": json.dumps(totals)})
+        _csv_row(self.out / "evaluations.csv", {**s, "best": int(new_best), "totals": jsonio.dumps(totals)})
         return s
 
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import csv
-import json
 import math
 import time
 from collections.abc import Callable
@@ -14,6 +13,7 @@ import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 
 from agents.features import Normalizer
+from ballbeam_train import jsonio
 from ballbeam_train.config import EvalSettings
 from ballbeam_train.evaluation import course_scores, summarize
 
@@ -152,7 +152,7 @@ class CourseEvalCallback(BaseCallback):
                     s["tracking"],
                     s["energy"],
                     int(new_best),
-                    json.dumps(s["totals"]),
+                    jsonio.dumps(s["totals"]),
                 ]
             )
 

@@ -17,7 +17,6 @@ Checkpoints written before this format (``model.zip``, ``vecnormalize.pkl``,
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import shutil
@@ -30,6 +29,7 @@ import numpy as np
 
 from agents.model_file import MODEL_JSON, UNSAFE_ZIP, read_model_record, restore_model, save_model
 from agents.run_record import ModelFileError, read_json
+from ballbeam_train import jsonio
 
 __all__ = [
     "CKPT",
@@ -142,10 +142,10 @@ def write_checkpoint(out: Path, model: Any, vecnorm: Any, state: Mapping[str, An
         shutil.rmtree(tmp)
     save_model(model, tmp, optimizers=True)
     if vecnorm is not None:
-        (tmp / VECNORM_JSON).write_text(json.dumps(_vecnormalize_state(vecnorm)) + "\n")
+        (tmp / VECNORM_JSON).write_text(jsonio.dumps(_vecnormalize_state(vecnorm)) + "\n")
     if replay:
         _save_replay_buffer(model, tmp / REPLAY_NPZ)
-    (tmp / STATE_JSON).write_text(json.dumps(dict(state), indent=2, default=float) + "\n")
+    (tmp / STATE_JSON).write_text(jsonio.dumps(dict(state), indent=2) + "\n")
     if ckpt.exists():
         shutil.rmtree(ckpt)
     os.replace(tmp, ckpt)

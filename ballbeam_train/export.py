@@ -15,7 +15,6 @@ the safe format, after which nothing needs to be trusted again.
 from __future__ import annotations
 
 import argparse
-import json
 import shutil
 import sys
 from pathlib import Path
@@ -23,6 +22,7 @@ from pathlib import Path
 from agents.learned import MODEL_FILE, NORM_FILE, RUN_FILE, load_sb3_zip, zip_algo
 from agents.model_file import MODEL_JSON, MODEL_PT, UNSAFE_ZIP, save_model
 from agents.run_record import ModelFileError, read_json
+from ballbeam_train import jsonio
 
 __all__ = ["export_run", "main"]
 
@@ -66,10 +66,10 @@ def export_run(
     meta = read_json(meta_path, "run record")
     score = read_json(src / "score.json", "score") if (src / "score.json").is_file() else meta.get("best")
     if score is not None:
-        (dest / "score.json").write_text(json.dumps(score, indent=2) + "\n")
+        (dest / "score.json").write_text(jsonio.dumps(score, indent=2) + "\n")
     if "exported" not in meta or run.resolve() != dest.resolve():
         meta["exported"] = {"model": "final" if final else "best", "from": run.name, "validation": score}
-    (dest / RUN_FILE).write_text(json.dumps(meta, indent=2, default=float) + "\n")
+    (dest / RUN_FILE).write_text(jsonio.dumps(meta, indent=2) + "\n")
     return dest
 
 

@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import json
 import math
 import time
 from collections.abc import Callable, Mapping
@@ -55,6 +54,7 @@ from agents.model_file import save_model
 from agents.run_record import NORM_FILE, RUN_FILE
 from ballbeam_env.params import ConfigError
 from ballbeam_env.yaml_io import read_yaml
+from ballbeam_train import jsonio
 from ballbeam_train.callbacks import _score_key, params_finite
 from ballbeam_train.config import (
     ENV_ID,
@@ -435,7 +435,7 @@ class DaggerRun:
                 w.writerow(["iteration", "timesteps", "beta", "loss", "mean_total", "runs_stopped",
                             "mean_total_finite", "best", "totals"])  # fmt: skip
             w.writerow([s["iteration"], s["timesteps"], s["beta"], s["loss"], s["mean"], s["failed"],
-                        s["finite_mean"], int(new_best), json.dumps(s["totals"])])  # fmt: skip
+                        s["finite_mean"], int(new_best), jsonio.dumps(s["totals"])])  # fmt: skip
 
 
 def _new_record(opts: RunOptions, cfg: DaggerConfig, out: Path, identity: dict[str, Any]) -> dict[str, Any]:

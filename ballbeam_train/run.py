@@ -20,7 +20,6 @@ it ended. Nothing in a run folder is unpickled (``--trust-model`` resumes an old
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import os
 import platform
@@ -42,6 +41,7 @@ from agents.model_file import MODEL_JSON, MODEL_PT, save_model
 from agents.run_record import NORM_FILE, RUN_FILE, ModelFileError, read_json
 from ballbeam_env.params import ConfigError
 from ballbeam_env.provenance import git_state
+from ballbeam_train import jsonio
 from ballbeam_train.callbacks import (
     CheckpointCallback,
     CourseEvalCallback,
@@ -199,7 +199,7 @@ def _versions() -> dict[str, str]:
 
 def _write_json(path: Path, data: Any) -> None:
     tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2, default=float) + "\n")
+    tmp.write_text(jsonio.dumps(data, indent=2) + "\n")
     os.replace(tmp, path)
 
 
@@ -599,7 +599,9 @@ def _callbacks(files: RunFiles) -> list[Any]:
         plan.cfg.ballbeam.eval,
         plan.out,
         files.save_best,
-        best=ckpt.best if ckpt is not None and ckpt.best is not None else files.meta.get("best"),
+        best=jsonio.summary_from_json(
+            ckpt.best if ckpt is not None and ckpt.best is not None else files.meta.get("best")
+        ),
         last_eval=ckpt.last_eval if ckpt is not None else 0,
         on_evaluation=plan.opts.on_evaluation,
     )
