@@ -172,6 +172,16 @@ def restore_vecnormalize(vn: Any, folder: Path) -> None:
     where = str(path)
     if not isinstance(data, Mapping):
         raise ModelFileError(f"{where} must hold a JSON object, got {type(data).__name__}")
+    missing = [
+        f"{name}.{key}" if isinstance(data.get(name), Mapping) else name
+        for name in ("obs_rms", "ret_rms")
+        for key in (("mean", "var", "count") if isinstance(data.get(name), Mapping) else ("",))
+        if not isinstance(data.get(name), Mapping) or key not in data[name]
+    ]
+    if missing:
+        raise ModelFileError(
+            f"{where}: malformed normalisation state: missing {', '.join(dict.fromkeys(missing))}"
+        )
     try:
         for name in ("obs_rms", "ret_rms"):
             rms, saved = getattr(vn, name), data[name]

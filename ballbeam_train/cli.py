@@ -23,11 +23,21 @@ from agents.run_record import ALGOS
 from ballbeam_configs import config_path
 
 
+class _DefaultsHelp(argparse.ArgumentDefaultsHelpFormatter):
+    """Each option's default in its help, except where there is none to show (``None``: the
+    help says what applies) or the help already says it."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        if action.default is None or "default" in (action.help or ""):
+            return action.help
+        return super()._get_help_string(action)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="train.py",
         description=__doc__.split("\n\n")[0],
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=_DefaultsHelp,
     )
     p.add_argument(
         "--algo",
@@ -83,7 +93,7 @@ def build_optimize_parser() -> argparse.ArgumentParser:
         prog="train.py optimize",
         description="Tune an algorithm's hyperparameters with Optuna (ballbeam_train.study): one run "
         "folder per trial in --out, the best config written to OUT/best.yaml",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=_DefaultsHelp,
     )
     p.add_argument("--algo", choices=ALGOS, default="ppo", help="stable-baselines3 algorithm")
     p.add_argument(

@@ -50,6 +50,11 @@ def export_run(
     if not meta_path.is_file():
         raise FileNotFoundError(f"{run} is not a train.py run folder (no {RUN_FILE})")
     src = run if final else run / "best"
+    if not final and not src.is_dir():
+        raise FileNotFoundError(
+            f"{run} has no best/ folder (no validation saved a best model); use --final to export "
+            "the final model"
+        )
     if not ((src / MODEL_JSON).is_file() or (src / MODEL_FILE).is_file()):
         raise FileNotFoundError(f"{src} holds no model ({MODEL_JSON} or {MODEL_FILE})")
     if dest.exists() and any(dest.iterdir()) and not force:

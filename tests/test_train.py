@@ -387,6 +387,29 @@ def test_export_makes_a_small_loadable_folder(tmp_path):
     assert export_main([str(tmp_path / "r"), str(dest)]) == 2  # not empty: refused without --force
 
 
+def test_export_of_a_run_without_best_points_to_final(tmp_path, capsys):
+    from ballbeam_train.export import main as export_main
+
+    assert run(tmp_path, "ppo", "r") == 0
+    shutil.rmtree(tmp_path / "r" / "best")  # no validation saved a best model (e.g. all diverged)
+    assert export_main([str(tmp_path / "r"), str(tmp_path / "pre")]) == 2
+    err = capsys.readouterr().err
+    assert f"{tmp_path / 'r'} has no best/ folder" in err and "use --final" in err
+    assert not (tmp_path / "pre").exists()
+    assert export_main([str(tmp_path / "r"), str(tmp_path / "pre"), "--final"]) == 0
+
+
+@pytest.mark.parametrize("argv", [["--help"], ["optimize", "--help"]])
+def test_help_shows_only_real_defaults(capsys, argv):
+    with pytest.raises(SystemExit) as exc:
+        train.main(argv)
+    out = " ".join(capsys.readouterr().out.split())  # argparse wraps lines
+    assert exc.value.code == 0 and "(default: None)" not in out
+    assert "(default: 0)" in out  # --seed: a default that is a value is still shown
+    if argv == ["--help"]:
+        assert "hyperparameter YAML (default configs/ALGO.yaml) --seed" in out
+
+
 @pytest.mark.parametrize("name", ["ppo", "ppo_residual", "dagger", "ppo_residual_hw"])
 def test_pretrained_models_load_and_act(name):
     agent, meta, _ = shipped_model(name)
@@ -496,6 +519,14 @@ def _resume(tmp_path, *extra) -> int:
     return train.main(argv)
 
 
+def _drop_stat(path: Path, *keys: str) -> None:
+    """Remove ``keys`` from the observation statistics of a checkpoint's ``vecnormalize.json``."""
+    data = json.loads(path.read_text())
+    for key in keys:
+        del data["obs_rms"][key]
+    path.write_text(json.dumps(data))
+
+
 @pytest.mark.parametrize(
     "damage, match",
     [
@@ -509,7 +540,11 @@ def _resume(tmp_path, *extra) -> int:
         (lambda r: (r / "checkpoint" / "state.json").write_text('{"timesteps": -5}'), r"timesteps must be"),
         (
             lambda r: (r / "checkpoint" / "vecnormalize.json").write_text('{"obs_rms": 1}'),
-            r"vecnormalize.json",
+            r"vecnormalize.json: malformed normalisation state: missing obs_rms, ret_rms$",
+        ),
+        (
+            lambda r: _drop_stat(r / "checkpoint" / "vecnormalize.json", "var", "count"),
+            r"vecnormalize.json: malformed normalisation state: missing obs_rms.var, obs_rms.count$",
         ),
         (lambda r: (r / "run.json").write_text("[1, 2, 3]"), r"run.json is not a run record \(a JSON list"),
         (lambda r: (r / "run.json").write_bytes(b"\xff{}"), r"run.json is not UTF-8"),
@@ -521,8 +556,9 @@ def test_corrupt_resume_is_a_clear_error_and_keeps_the_record(finished_run, tmp_
     before = (out / "run.json").read_bytes()
     assert _resume(tmp_path) == 2
     err = capsys.readouterr().err
-    assert re.search(match, err), err
+    assert re.search(match, err, re.MULTILINE), err
     assert "Traceback" not in err
+    assert err.count("vecnormalize.json") <= 1  # a file is named once
     assert (out / "run.json").read_bytes() == before  # a failed resume leaves "finished" as it was
 
 
