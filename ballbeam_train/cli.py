@@ -173,11 +173,15 @@ def main(argv: list[str] | None = None) -> int:
     SIGTERM is handled as Ctrl-C while the command runs: a run in progress is checkpointed (and
     continues with ``--resume``), a study's workers are stopped and its finished trials kept.
     """
+    from ballbeam_configs import ConfigFolderError
     from ballbeam_train.processes import sigterm_as_interrupt
 
     with sigterm_as_interrupt():
         try:
             return _main(argv)
+        except ConfigFolderError as exc:  # $BALLBEAM_CONFIGS is not a folder
+            print(f"train.py: error: {exc}", file=sys.stderr)
+            return 2
         except KeyboardInterrupt:  # before a run started (imports, checks, building the envs)
             print("\ninterrupted", file=sys.stderr)
             return 130

@@ -602,3 +602,15 @@ def test_randomised_run_trains_reloads_and_evaluates(tmp_path, vec):
     assert agent.env_kwargs["randomize"]["K_rel"] == 0.2 and agent.env_kwargs["plant"] == "friction"
     res = course_scores(agent, agent.env_kwargs, [5, 6], duration=1.0)
     assert len(res) == 2 and all(set(r) >= {"tracking", "energy", "total"} for r in res)
+
+
+def test_a_wrong_configs_folder_is_a_usage_error(tmp_path, monkeypatch, capsys):
+    """`$BALLBEAM_CONFIGS` pointing nowhere: train.py says so (exit 2), no traceback."""
+    from ballbeam_train import cli as train_cli
+
+    monkeypatch.setenv("BALLBEAM_CONFIGS", str(tmp_path / "nowhere"))
+    code = train_cli.main(["--algo", "ppo", "--out", str(tmp_path / "run"), "--timesteps", "10"])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert "BALLBEAM_CONFIGS" in err and "nowhere" in err
+    assert not (tmp_path / "run").exists()
