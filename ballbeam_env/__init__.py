@@ -41,5 +41,7 @@ if "BallBeam-v0" not in registry:
         id="BallBeam-v0",
         entry_point="ballbeam_env.env:make_env",
         vector_entry_point="ballbeam_env.vector_env:BallBeamVectorEnv",
-        max_episode_steps=9000,
+        # No TimeLimit: the env truncates itself at its horizon, duration / dt steps, with the
+        # episode's score (a fixed 9000 cut a longer horizon short, without a score).
+        max_episode_steps=None,
     )

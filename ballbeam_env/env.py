@@ -102,7 +102,9 @@ class BallBeamEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
     ``estimate`` (EKF state), ``measurement`` (``[z, theta]``) and ``safe`` (the sample is inside
     |z| < 0.19 m and |theta| < 60 deg). At reset also ``viability``: ``"viable"``, ``"unviable"``
     (no input within the voltage limit keeps |z| < 0.19 m after 1 s from this start, proved for
-    eq. 1) or ``"undetermined"`` (:func:`ballbeam_env.viability.start_viability`).
+    eq. 1) or ``"undetermined"`` (:func:`ballbeam_env.viability.start_viability`). At the step that
+    terminates an episode, ``stop_reason`` (``"ball off the beam"`` or ``"servo past its range"``);
+    at the end of an episode (terminated, or truncated at the horizon) ``episode_cost``.
 
     ## Arguments
 
@@ -128,7 +130,11 @@ class BallBeamEnv(gym.Env[NDArray[np.float64], NDArray[np.float32]]):
 
     ## Version History
 
-    - v0: initial release.
+    - v0: initial release. The registration sets no ``max_episode_steps``: the env truncates
+      itself at its horizon (it first set 9000, whose ``TimeLimit`` cut a horizon longer than 90 s
+      short, without ``info["episode_cost"]``; the default 90 s episode is the same either way).
+      ``gym.make(..., max_episode_steps=N)`` still adds a ``TimeLimit`` that truncates at ``N``
+      steps, without a score if that is before the horizon.
     """
 
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 50}

@@ -98,6 +98,8 @@ def measure_rows(
     if not (hw.z_std or hw.z_std_servo_end or hw.theta_std):  # encoder quantisation only: no draws
         y = measure(np.stack((z, np.zeros_like(z), th, np.zeros_like(th)), axis=-1), hw, None)
         return y[:, 0], y[:, 1]
+    if not len(rngs):  # no env to measure (every one of a batch is being reset)
+        return np.asarray(z, dtype=float)[:0], np.asarray(th, dtype=float)[:0]
     y = np.array([measure(np.array([z[a], 0.0, th[a], 0.0]), hw, rng) for a, rng in enumerate(rngs)])
     return y[:, 0], y[:, 1]
 

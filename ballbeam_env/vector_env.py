@@ -82,7 +82,7 @@ class BallBeamVectorEnv(VectorEnv):
     :class:`~ballbeam_env.config.EnvConfig` field) except ``backend``: a rig is one plant.
 
     Like Gymnasium's ``CartPoleVectorEnv``, each env has its own step counter, is truncated at
-    ``max_episode_steps`` (9000 from the registration) or at the end of its horizon, and is
+    ``max_episode_steps`` (if given; the registration sets none) or at the end of its horizon, and is
     reset automatically:
 
     - ``autoreset_mode=AutoresetMode.NEXT_STEP`` (Gymnasium's default): the step that ends an
@@ -455,8 +455,8 @@ class BallBeamVectorEnv(VectorEnv):
         if resetting is not None and resetting.any():
             live = np.flatnonzero(~resetting)
             Y[:, 0], Y[:, 1] = self._x[0], self._x[2]
-            y_live = self._measure(live)
-            Y[live, 0], Y[live, 1] = y_live
+            if live.size:  # (all of them may be resetting: the common end at a fixed horizon)
+                Y[live, 0], Y[live, 1] = self._measure(live)
         else:
             Y[:, 0], Y[:, 1] = self._measure(self._rows)
 

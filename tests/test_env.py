@@ -54,7 +54,7 @@ def run_episode(env, policy=lqr_action, seed=0):
 def test_registered_under_both_ids():
     env = gym.make("BallBeam-v0")
     assert isinstance(env.unwrapped, BallBeamEnv)
-    assert env.spec.max_episode_steps == 9000
+    assert env.spec.max_episode_steps is None  # the env truncates itself at its horizon
     env2 = gym.make("ballbeam_env:BallBeam-v0")
     assert isinstance(env2.unwrapped, BallBeamEnv)
     assert env.observation_space.shape == (49,)
@@ -475,3 +475,20 @@ def test_env_config_built_directly_validates_its_mappings():
     assert cfg.observation.kind == "state"
     with pytest.raises(ConfigError, match=r"unknown key\(s\) \['volts'\] in limits"):
         ballbeam_env.EnvConfig(limits={"volts": 5})
+
+
+@pytest.mark.parametrize(
+    "kwargs, steps", [({"duration": 120.0}, 12000), ({"duration": 1.0, "dt": 0.005}, 200)]
+)
+def test_gym_make_truncates_at_the_horizon_with_the_score(kwargs, steps):
+    """No TimeLimit from the registration: a horizon longer than 90 s (or a finer dt) runs to its
+    end and reports its score (a fixed 9000-step limit cut it short, without one)."""
+    env = gym.make("BallBeam-v0", reference="constant", level=0.0, x0=[0.0, 0.0, 0.0, 0.0], **kwargs)
+    env.reset(seed=0)
+    n, done = 0, False
+    while not done:
+        _, _, term, trunc, info = env.step(np.zeros(1, dtype=np.float32))
+        n += 1
+        done = term or trunc
+    assert trunc and not term and n == steps
+    assert math.isfinite(info["episode_cost"]["total"])

@@ -137,7 +137,7 @@ def test_vector_env_equals_single_envs_with_options(kwargs):
 def test_make_vec_uses_the_native_vector_env():
     venv = gym.make_vec("BallBeam-v0", num_envs=4)
     assert isinstance(venv.unwrapped, BallBeamVectorEnv)
-    assert venv.max_episode_steps == 9000
+    assert venv.max_episode_steps is None  # each env truncates at its own horizon
     assert venv.metadata["autoreset_mode"] == AutoresetMode.NEXT_STEP
     obs, info = venv.reset(seed=0)
     assert obs.shape == (4, 49) and venv.observation_space.contains(obs)
@@ -368,3 +368,20 @@ def test_preview_is_the_reference_of_the_future_samples():
     now = history[:, spec.ref.start]
     for k in range(0, 400, 7):
         np.testing.assert_array_equal(history[k, spec.preview], now[k + stride : k + 201 : stride])
+
+
+@pytest.mark.parametrize("n", [1, 3])
+def test_noisy_sensors_through_an_autoreset_of_every_env(n):
+    """Next-step autoreset with sensor noise when every env ends on the same step (a fixed
+    horizon): the resetting step measures no env, and the run goes on into the next episode."""
+    kw = {"duration": 0.05, "reference": "sine", "hardware": {"z_std": 0.001, "z_std_servo_end": 0.002}}
+    venv = BallBeamVectorEnv(num_envs=n, **kw)
+    venv.reset(seed=0)
+    for _ in range(4):
+        venv.step(np.zeros((n, 1)))
+    _, _, term, trunc, _ = venv.step(np.zeros((n, 1)))
+    assert trunc.all() and not term.any()
+    obs, rew, term, trunc, _ = venv.step(np.zeros((n, 1)))  # every env resets here
+    assert (rew == 0).all() and not (term | trunc).any() and (obs[:, -1] == 0).all()
+    obs, *_ = venv.step(np.zeros((n, 1)))
+    assert np.isfinite(obs).all()
