@@ -228,6 +228,17 @@ def _check_preset(name: str) -> dict[str, Any]:
     return preset
 
 
+def _model_path_text(path: str) -> str:
+    """A model path written one way: relative to the working folder when inside it, else
+    absolute; no trailing separator (``ppo:runs/x/``, ``ppo:./runs/x`` and ``ppo:/abs/runs/x`` run
+    from the folder above ``runs`` are all ``runs/x``)."""
+    full = Path(os.path.abspath(os.path.expanduser(path)))
+    try:
+        return full.relative_to(Path.cwd()).as_posix() or "."
+    except ValueError:
+        return str(full)
+
+
 def parse_agent(spec: str, known: list[str] | None = None, trusted: bool = False) -> AgentSpec:
     """Validate one ``--agents`` entry (see the module docstring); raise :class:`AgentError`."""
     spec = spec.strip()
@@ -239,6 +250,8 @@ def parse_agent(spec: str, known: list[str] | None = None, trusted: bool = False
     if sep and kind in LEARNED:
         if not rest:
             raise AgentError(f"agent {spec!r}: give the model path, e.g. {kind}:runs/{kind}-0")
+        rest = _model_path_text(rest)
+        spec = f"{kind}:{rest}"  # one name (and row) however the path was spelled
         agent = _load_learned(kind, rest, trusted)
         env_kwargs = dict(getattr(agent, "env_kwargs", None) or {})
         config = {

@@ -303,12 +303,13 @@ def pivot_markdown(entries: Sequence[Entry], bold_best: bool = True) -> str:
         return "(no runs)\n"
     labels, columns = _order(entries)
     cells = {(e.label, e.column): e for e in entries}
+    agents = {e.label for e in entries if not e.reference}  # (the oracle row is no agent)
     best: dict[str, float] = {}
     for c in columns:
         means = [
             e.total_mean for e in entries if e.column == c and math.isfinite(e.total_mean) and not e.reference
         ]
-        if bold_best and len(labels) > 1 and means:
+        if bold_best and len(agents) > 1 and means:
             best[c] = min(means)
     header = "| agent | " + " | ".join(columns) + " |"
     sep = "|---|" + "---:|" * len(columns)

@@ -47,6 +47,7 @@ class Trace:
     status: str  # "completed", or why the run stopped early
     tracking: float
     energy: float
+    safety: float  # the safety cost (10 if the run entered the unsafe zone after 1 s, else 0)
     total: float
 
 
@@ -83,8 +84,9 @@ def oracle_trace(scenario_kwargs: dict[str, Any], seed: int, budget: float) -> t
     cost = _costs(t, X[:, 0], prob.r[:n], X[:, 2], u, weights, status == "completed")
     name = "oracle" if res.status == "solved" else f"oracle ({res.status})"
     trace = Trace(
-        name, t, X[:, 0], prob.r[:n], X[:, 2], u, status, cost["tracking"], cost["energy"], cost["total"]
-    )
+        name, t, X[:, 0], prob.r[:n], X[:, 2], u, status,
+        cost["tracking"], cost["energy"], cost["safety"], cost["total"],
+    )  # fmt: skip
     return trace, res
 
 
@@ -95,7 +97,7 @@ def agent_trace(spec: Any, scenario_kwargs: dict[str, Any], seed: int, safety: b
     unknown or unloadable agent."""
     from agents.rollout import run_episode
     from ballbeam_eval.agent_specs import build_agent, env_kwargs_for, parse_agent
-    from ballbeam_eval.runner import make_env
+    from ballbeam_eval.runner import is_filtered, make_env
 
     if isinstance(spec, str):
         spec = parse_agent(spec)
@@ -109,21 +111,24 @@ def agent_trace(spec: Any, scenario_kwargs: dict[str, Any], seed: int, safety: b
         env.close()
     X = np.asarray(states, dtype=float)
     status = "completed" if not ep.terminated else str(ep.info.get("stop_reason") or "stopped early")
-    name = spec.name if safety else f"{spec.name} [no filter]"
+    name = spec.name if is_filtered(agent) else f"{spec.name} [no filter]"  # (a preset may refuse it)
     c = ep.cost
     return Trace(
         name, np.asarray(ep.t), X[:, 0], np.asarray(ep.z_ref), X[:, 2], np.asarray(ep.u, dtype=float),
-        status, float(c["tracking"]), float(c["energy"]), float(c["total"]),
+        status, float(c["tracking"]), float(c["energy"]), float(c["safety"]), float(c["total"]),
     )  # fmt: skip
 
 
-def window_table(traces: Sequence[Trace], edges: Sequence[float], horizon: float) -> list[dict[str, Any]]:
+def window_table(
+    traces: Sequence[Trace], edges: Sequence[float], horizon: float, weights: Any = None
+) -> list[dict[str, Any]]:
     """Each run's share of its score, and its servo travel, in the windows ``[edges[i], edges[i+1])``
     (the last window includes its end): rows ``{"run", "t0", "t1", "tracking", "energy",
-    "travel"}``, shares of the run's score over ``horizon`` seconds, travel in rad."""
+    "travel"}``, shares of the run's score over ``horizon`` seconds with the score's ``weights``
+    (a :class:`~ballbeam_env.params.ScoreParams`; the course's by default), travel in rad."""
     from ballbeam_env.params import ScoreParams
 
-    w = ScoreParams()
+    w = ScoreParams() if weights is None else weights
     rows = []
     for tr in traces:
         dt = float(tr.t[1] - tr.t[0]) if tr.t.size > 1 else 0.0
@@ -157,8 +162,12 @@ def _markdown(traces: Sequence[Trace], rows: Sequence[dict[str, Any]]) -> str:
             for n in names
         ]
         lines.append(f"| {a:g}-{b:g} | " + " | ".join(cells) + " |")
-    totals = [f"**{tr.total:.4f}** = {tr.tracking:.4f} + {tr.energy:.4f}" for tr in traces]
-    lines.append("| run: total = tracking + energy | " + " | ".join(totals) + " |")
+    totals = [
+        f"**{tr.total:.4f}** = {tr.tracking:.4f} + {tr.energy:.4f}"
+        + (f" + {tr.safety:g} (safety)" if tr.safety else "")
+        for tr in traces
+    ]
+    lines.append("| run: total = tracking + energy (+ safety) | " + " | ".join(totals) + " |")
     return "\n".join(lines)
 
 
@@ -205,12 +214,19 @@ def compare(
     kwargs = scenario.env_kwargs(duration)
     horizon = float(kwargs.get("duration", 90.0))
     edges = [float(e) for e in (edges if edges else np.linspace(0.0, horizon, 7))]
+    if not all(math.isfinite(e) for e in edges):
+        raise ValueError(f"window edges must be finite numbers of seconds: {edges}")
     if len(edges) < 2 or any(b <= a for a, b in zip(edges[:-1], edges[1:], strict=True)):
         raise ValueError(f"window edges must increase: {edges}")
     if edges[0] < 0.0 or edges[-1] > horizon + 1e-9:
         raise ValueError(f"window edges must lie within 0-{horizon:g} s: {edges}")
-    if window is not None and not 0.0 <= window[0] < window[1]:
-        raise ValueError(f"--window T0 T1 needs 0 <= T0 < T1, got {window[0]:g} {window[1]:g}")
+    if window is not None:
+        t0, t1 = (float(v) for v in window)
+        if not (math.isfinite(t0) and math.isfinite(t1) and 0.0 <= t0 < t1):
+            raise ValueError(f"--window T0 T1 needs finite 0 <= T0 < T1, got {t0:g} {t1:g}")
+        if t0 >= horizon:
+            raise ValueError(f"--window starts at {t0:g} s, after the run's end ({horizon:g} s)")
+        window = (t0, min(t1, horizon))
     print(
         f"oracle of {scenario.name} seed {seed}, {horizon:g} s (budget {budget:g} s) ...",
         file=out,
@@ -228,7 +244,9 @@ def compare(
         print(f"{spec.name} ...", file=out, flush=True)
         traces.append(agent_trace(spec, kwargs, seed, safety))
         print(f"  {traces[-1].status}: {traces[-1].total:.4f}", file=out, flush=True)
-    rows = window_table(traces, edges, horizon)
+    from ballbeam_env.config import EnvConfig
+
+    rows = window_table(traces, edges, horizon, EnvConfig.from_kwargs(**kwargs).weights)
     print(_markdown(traces, rows), file=out, flush=True)
     folder = Path(out_dir)
     folder.mkdir(parents=True, exist_ok=True)
@@ -244,15 +262,23 @@ def compare(
         "seed": seed,
         "duration": horizon,
         "safety_filter": safety,
-        "oracle": {"status": res.status, "model_total": res.total, "solve_time": res.solve_time},
+        "oracle": {
+            "status": res.status,
+            "model_total": res.total if math.isfinite(res.total) else None,
+            "solve_time": res.solve_time if math.isfinite(res.solve_time) else None,
+        },
         "runs": [
-            {k: v for k, v in asdict(tr).items() if k in ("name", "status", "tracking", "energy", "total")}
+            {
+                k: (v if not isinstance(v, float) or math.isfinite(v) else None)  # strict JSON
+                for k, v in asdict(tr).items()
+                if k in ("name", "status", "tracking", "energy", "safety", "total")
+            }
             for tr in traces
         ],
         "windows": rows,
         "figure": str(fig),
     }
-    (folder / f"{stem}.json").write_text(json.dumps(data, indent=1, allow_nan=True) + "\n")
+    (folder / f"{stem}.json").write_text(json.dumps(data, indent=1, allow_nan=False) + "\n")
     print(f"figure {fig}, table {folder / (stem + '.json')}", file=out, flush=True)
     if not all(math.isfinite(tr.total) for tr in traces):
         print("(a run that stopped early scores infinity)", file=out)

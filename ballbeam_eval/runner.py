@@ -28,6 +28,7 @@ __all__ = [
     "RunInterrupted",
     "Workers",
     "error_result",
+    "is_filtered",
     "make_env",
     "outcome",
     "run_episode",
@@ -192,7 +193,7 @@ def _play(run: _Recording) -> None:
     run.kwargs = kwargs
     run.env = make_env(kwargs, task.backend, task.backend_options)
     agent = build_agent(task.agent, run.env.unwrapped.config, task.safety, loaded)
-    run.filtered = _is_filtered(agent)
+    run.filtered = is_filtered(agent)
     episode = play_episode(agent, run.env, seed=task.seed, on_sample=run.record)
     run.cost = dict(episode.cost)
     if episode.terminated:
@@ -312,7 +313,8 @@ def error_result(task: RunTask, message: str) -> RunResult:
     )
 
 
-def _is_filtered(agent: Any) -> bool:
+def is_filtered(agent: Any) -> bool:
+    """Whether ``agent`` runs behind the CBF safety filter (a preset may refuse it)."""
     try:
         from agents.safety import SafetyFilter
     except ImportError:

@@ -3,6 +3,7 @@ nothing stored (the database is not even created)."""
 
 from __future__ import annotations
 
+import json
 import math
 import shutil
 import subprocess
@@ -179,3 +180,18 @@ def test_jobs_are_capped_and_the_summary_counts_the_workers_that_ran(tmp_path, c
     assert f"note: --jobs 1000 capped at {cap} (4x the {usable_cores()} cores this process may use)" in out
     (totals,) = [ln for ln in out.splitlines() if ln.startswith("2 runs")]
     assert " with 2 jobs " in totals, totals
+
+
+def test_one_model_spelled_three_ways_is_one_agent(tmp_path, monkeypatch):
+    """``ppo:DIR``, ``ppo:DIR/`` and ``ppo:./x/../DIR`` name one agent (one leaderboard row)."""
+    pytest.importorskip("stable_baselines3")
+    from ballbeam_eval.agent_specs import parse_agent
+
+    shipped = Path(__file__).resolve().parents[1] / "pretrained" / "ppo"
+    monkeypatch.chdir(shipped.parents[1])
+    specs = [
+        parse_agent(s) for s in ("ppo:pretrained/ppo", "ppo:pretrained/ppo/", "ppo:./x/../pretrained/ppo")
+    ]
+    specs.append(parse_agent(f"ppo:{shipped}"))
+    assert {s.name for s in specs} == {"ppo:pretrained/ppo"}
+    assert len({json.dumps(s.config, sort_keys=True) for s in specs}) == 1

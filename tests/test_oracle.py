@@ -167,6 +167,9 @@ def test_leaderboard_ratios_and_reference_row():
     assert "(2.50x)" in md and "**2.250 ± 0.750 (1.50x)**" in md
     failed = aggregate(rows[:1] + [_row("a", 1, math.inf, status="failed", i=9)], oracles)
     assert math.isinf(next(e for e in failed if not e.reference).ratio)
+    # one agent beside the oracle row: nothing to compare, nothing in bold
+    alone = pivot_markdown(aggregate(rows[:2], oracles))
+    assert "**" not in alone and ORACLE_LABEL in alone
 
 
 @pytest.mark.slow
