@@ -6,7 +6,7 @@ drawn for the run, the true state), replays its inputs open-loop in the true pla
 agent on the same scenario and seed exactly as ``evaluate.py`` does (behind the safety filter
 unless told otherwise), and writes
 
-- a figure (``oracle_<scenario>_s<seed>.png``): the voltage, the servo angle and the tracking
+- a figure (``oracle_<scenario>_<hash>_s<seed>.png``, the hash of the scenario's settings): the voltage, the servo angle and the tracking
   error of every run over a time span, the oracle in black;
 - a table (printed as Markdown and written as JSON beside the figure): each run's share of its
   score in consecutive time windows, ``1800 sum (z - z_ref)^2 dt / T`` and ``5 sum u^2 dt / T``
@@ -209,7 +209,11 @@ def compare(
     from ballbeam_eval.plots import plot_oracle_comparison
 
     out = sys.stdout if out is None else out
-    specs = [parse_agent(a) for a in agents]  # every agent checked before the solve
+    specs = []  # every agent checked before the solve; each once
+    for a in agents:
+        spec = parse_agent(a)
+        if spec.name not in [o.name for o in specs]:
+            specs.append(spec)
     seed = int(scenario.seeds[0] if seed is None else seed)
     kwargs = scenario.env_kwargs(duration)
     horizon = float(kwargs.get("duration", 90.0))
@@ -250,7 +254,7 @@ def compare(
     print(_markdown(traces, rows), file=out, flush=True)
     folder = Path(out_dir)
     folder.mkdir(parents=True, exist_ok=True)
-    stem = f"oracle_{scenario.name}_s{seed}"
+    stem = f"oracle_{scenario.name}_{scenario.config_hash[:8]}_s{seed}"  # (a user's sine.yaml is not the built-in's)
     fig = plot_oracle_comparison(
         traces,
         folder / f"{stem}.png",

@@ -28,7 +28,8 @@ class _DefaultsHelp(argparse.ArgumentDefaultsHelpFormatter):
     help says what applies) or the help already says it."""
 
     def _get_help_string(self, action: argparse.Action) -> str | None:
-        if action.default is None or "default" in (action.help or ""):
+        flag = action.nargs == 0  # an on/off flag: its default (off) needs no word
+        if action.default is None or flag or "default" in (action.help or ""):
             return action.help
         return super()._get_help_string(action)
 

@@ -16,12 +16,13 @@ from ballbeam_eval.oracle_compare import Trace, window_table  # noqa: E402
 
 def test_the_oracle_beside_two_agents_on_two_seconds_of_sine(capsys, tmp_path):
     code, out, err = run(
-        capsys, "oracle", "--scenario", "sine", "--agents", "pid_lqr", "zero", "--duration", 2,
+        capsys, "oracle", "--scenario", "sine", "--agents", "pid_lqr", "zero", "pid_lqr", "--duration", 2,
         "--edges", 0, 1, 2, "--window", 0.5, 2, "--budget", 120, "--out", tmp_path,
     )  # fmt: skip
     assert code == 0, err
-    data = json.loads((tmp_path / "oracle_sine_s0.json").read_text())
-    assert (tmp_path / "oracle_sine_s0.png").stat().st_size > 10_000
+    (js,) = tmp_path.glob("oracle_sine_*_s0.json")  # named after the scenario and its settings' hash
+    data = json.loads(js.read_text())
+    assert js.with_suffix(".png").stat().st_size > 10_000
     runs = {r["name"]: r for r in data["runs"]}
     assert set(runs) == {"oracle", "pid_lqr", "zero [no filter]"}  # (the zero preset refuses the filter)
     assert data["oracle"]["status"] == "solved"

@@ -405,6 +405,7 @@ def test_help_shows_only_real_defaults(capsys, argv):
         train.main(argv)
     out = " ".join(capsys.readouterr().out.split())  # argparse wraps lines
     assert exc.value.code == 0 and "(default: None)" not in out
+    assert "(default: False)" not in out  # an on/off flag says nothing of its default
     assert "(default: 0)" in out  # --seed: a default that is a value is still shown
     if argv == ["--help"]:
         assert "hyperparameter YAML (default configs/ALGO.yaml) --seed" in out
