@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
+import json
 import os
 import signal
+import sqlite3
 import subprocess
 import sys
 import time
@@ -85,11 +88,20 @@ def test_workers_die_with_the_parent_and_finished_trials_stay(tmp_path, sig):
     workers: set[int] = set()
 
     def both_workers_finished_a_trial() -> bool:
-        try:
-            trials = optuna.load_study(study_name="s", storage=storage).get_trials(states=done_states)
-        except Exception:  # noqa: BLE001 - not created yet, or busy
+        # Read-only SQL, not optuna.load_study: opening the storage creates its tables, and doing
+        # that while train.py creates them races it ("table ... already exists").
+        db = out / "study.db"
+        if not db.is_file():
             return False
-        workers.update(int(t.user_attrs["worker"].rpartition(":")[2]) for t in trials)
+        try:
+            with contextlib.closing(sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=1.0)) as con:
+                rows = con.execute(
+                    "SELECT a.value_json FROM trial_user_attributes a JOIN trials t USING (trial_id)"
+                    " WHERE t.state = 'COMPLETE' AND a.key = 'worker'"
+                ).fetchall()
+        except sqlite3.Error:  # not created yet, or busy
+            return False
+        workers.update(int(json.loads(v).rpartition(":")[2]) for (v,) in rows)
         return len(workers) == 2
 
     try:
