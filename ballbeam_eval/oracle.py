@@ -1133,9 +1133,19 @@ class OracleJobs:
         ex, self._executor = self._executor, None
         if ex is not None:
             ex.shutdown(wait=False, cancel_futures=True)
-            for p in list((getattr(ex, "_processes", None) or {}).values()):
+            procs = list((getattr(ex, "_processes", None) or {}).values())
+            for p in procs:
                 if p.is_alive():
                     p.terminate()
+            for p in procs:
+                p.join(5.0)
+                if p.is_alive():
+                    p.kill()
+                    p.join(5.0)
+            # The solver is gone: let the pool's manager thread finish now, so that its wake-up pipe
+            # is not left to the interpreter's exit (a closed pipe there printed "Exception
+            # ignored ... Bad file descriptor" after Ctrl-C).
+            ex.shutdown(wait=True)
 
 
 def _stopped(task: OracleTask, budget: float) -> OracleResult:
