@@ -17,11 +17,8 @@ from __future__ import annotations
 import argparse
 import math
 import os
-import signal
 import sys
-import threading
 from pathlib import Path
-from typing import Any
 
 COMMANDS = ("run", "leaderboard", "plot", "list", "oracle")
 
@@ -310,10 +307,6 @@ def _parse(parser: argparse.ArgumentParser, argv: list[str]) -> argparse.Namespa
         raise _ArgparseExit(exc.code if isinstance(exc.code, int) else 2) from None
 
 
-def _on_sigterm(signum: int, frame: Any) -> None:
-    raise KeyboardInterrupt("SIGTERM")
-
-
 def _leaderboard(argv: list[str]) -> int:
     from ballbeam_eval.evaluation import DEFAULT_DB, show_leaderboard
 
@@ -429,14 +422,10 @@ def main(argv: list[str] | None = None) -> int:
     """
     argv = list(sys.argv[1:] if argv is None else argv)
     command = argv.pop(0) if argv and argv[0] in COMMANDS else "run"
-    old_term = None
-    if threading.current_thread() is threading.main_thread():
-        old_term = signal.signal(signal.SIGTERM, _on_sigterm)
-    try:
+    from ballbeam_env.processes import sigterm_as_interrupt
+
+    with sigterm_as_interrupt():
         return _main(command, argv)
-    finally:
-        if old_term is not None:
-            signal.signal(signal.SIGTERM, old_term)
 
 
 def _main(command: str, argv: list[str]) -> int:

@@ -19,7 +19,6 @@ process with ``jobs == 0`` (for a debugger, or for tests that patch this process
 
 from __future__ import annotations
 
-import contextlib
 import ctypes
 import os
 import signal
@@ -30,6 +29,8 @@ from collections import deque
 from collections.abc import Callable, Iterator, Sequence
 from multiprocessing.connection import Connection, wait
 from typing import Any
+
+from ballbeam_env.processes import sigint_ignored
 
 __all__ = ["WorkerDied", "Workers", "die_with_parent", "sigint_ignored", "usable_cores"]
 
@@ -54,22 +55,6 @@ def usable_cores() -> int:
         return max(1, len(os.sched_getaffinity(0)))
     except (AttributeError, OSError):
         return os.cpu_count() or 1
-
-
-@contextlib.contextmanager
-def sigint_ignored() -> Iterator[None]:
-    """Ignore SIGINT in this process while child processes are started, so that they start
-    with it ignored (an ignored signal stays ignored across ``exec``): a Ctrl-C to the process
-    group while a child is still importing must not print its traceback. The parent's own
-    handler is back as soon as the children exist."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    old = signal.signal(signal.SIGINT, signal.SIG_IGN)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGINT, old)
 
 
 class WorkerDied(RuntimeError):

@@ -1,9 +1,9 @@
 """Signals and child processes of ``train.py``: SIGTERM as Ctrl-C, and workers that die with their parent.
 
-- :func:`sigterm_as_interrupt`: while a command runs, SIGTERM raises :class:`KeyboardInterrupt`
+- :func:`sigterm_as_interrupt` (from :mod:`ballbeam_env.processes`, shared with the evaluation): while a command runs, SIGTERM raises :class:`KeyboardInterrupt`
   in the main thread, so that ``kill PID`` (a job scheduler's stop, ``timeout``) checkpoints a
   run as Ctrl-C does instead of losing it;
-- :func:`sigint_ignored`: child processes started inside it begin with SIGINT ignored (an
+- :func:`sigint_ignored` (from the same module): child processes started inside it begin with SIGINT ignored (an
   ignored signal stays ignored across ``exec``), so that a Ctrl-C to the process group reaches
   only the parent, which stops its children in order;
 - :class:`InterruptGate`: signals that interrupt only inside :meth:`InterruptGate.open` blocks
@@ -28,45 +28,12 @@ import time
 from collections.abc import Iterator
 from typing import Any
 
+from ballbeam_env.processes import sigint_ignored, sigterm_as_interrupt
+
 __all__ = ["sigterm_as_interrupt", "sigint_ignored", "die_with_parent", "InterruptGate", "EXIT_PARENT_GONE"]
 
 EXIT_PARENT_GONE = 70  # a worker's exit code when it ends because its parent is gone
 _PR_SET_PDEATHSIG = 1  # linux/prctl.h
-
-
-def _on_sigterm(signum: int, frame: Any) -> None:
-    raise KeyboardInterrupt("SIGTERM")
-
-
-@contextlib.contextmanager
-def sigterm_as_interrupt() -> Iterator[None]:
-    """Handle SIGTERM as Ctrl-C (raise :class:`KeyboardInterrupt`) inside the block.
-
-    Only the main thread can set signal handlers; elsewhere the block runs unchanged. The
-    previous handler is back on leaving.
-    """
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    old = signal.signal(signal.SIGTERM, _on_sigterm)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, old)
-
-
-@contextlib.contextmanager
-def sigint_ignored() -> Iterator[None]:
-    """Ignore SIGINT in this process while child processes are started inside the block: they
-    start with it ignored, and this process's own handler is back as soon as they exist."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    old = signal.signal(signal.SIGINT, signal.SIG_IGN)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGINT, old)
 
 
 def die_with_parent(parent_pid: int, poll: float = 0.5) -> None:

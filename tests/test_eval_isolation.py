@@ -248,6 +248,7 @@ def ctrl_c_handled():
 
 @pytest.mark.parametrize("name", ["sigint", "sigterm"])
 def test_a_signal_during_a_sim_run_stores_it_as_interrupted(tmp_path, capsys, name, ctrl_c_handled):
+    before = signal.getsignal(signal.SIGTERM)
     code, out, err = run(capsys, *common(tmp_path, "--safety-filter", "off", "--jobs", "0"),
                          "--agents", agent("lqr"), agent(name))  # fmt: skip
     assert code == 130, err
@@ -258,7 +259,7 @@ def test_a_signal_during_a_sim_run_stores_it_as_interrupted(tmp_path, capsys, na
     ]
     assert got[1]["steps"] == 20
     assert not list((tmp_path / "lb_runs").glob("*.tmp"))
-    assert signal.getsignal(signal.SIGTERM) is not evaluate._on_sigterm  # restored
+    assert signal.getsignal(signal.SIGTERM) is before  # restored
 
 
 @pytest.mark.realtime  # the emulator in real time; the default suite's rig case: test_rig_evaluate.py's fake card
