@@ -1021,7 +1021,7 @@ def _copy_rows(store: Any, key_hash: str, runs: list[tuple[str, str, int, float]
 def _ignore_sigint(parent_pid: int | None = None) -> None:
     import signal
 
-    from ballbeam_eval.workers import die_with_parent
+    from ballbeam_env.processes import die_with_parent
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides (it stops the solver on Ctrl-C)
     die_with_parent(parent_pid=parent_pid)  # and never outlives it (issue 14 item 4)
@@ -1086,7 +1086,7 @@ class OracleJobs:
                 initializer=_ignore_sigint,
                 initargs=(os.getpid(),),
             )
-            from ballbeam_eval.workers import sigint_ignored
+            from ballbeam_env.processes import sigint_ignored
 
             with sigint_ignored():  # the solver process starts with Ctrl-C ignored (the parent decides)
                 self._futures = [self._executor.submit(solve_task, t) for t, _ in self.tasks]

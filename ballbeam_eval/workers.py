@@ -10,7 +10,8 @@ process with ``jobs == 0`` (for a debugger, or for tests that patch this process
 - workers die with the parent, always: each holds the read end of a *lifeline* pipe whose only
   write end is the parent's, and a watchdog thread ends the worker when it reads EOF (the
   parent exited, was killed or ran out of memory); on Linux ``PR_SET_PDEATHSIG`` also kills the
-  worker when the process that forked it (the fork server) dies. The fork server exits when
+  worker when the process that forked it (the fork server) dies
+  (:func:`ballbeam_env.processes.die_with_parent`). The fork server exits when
   the parent does, and the resource tracker once nobody holds its pipe, so nothing lingers
   holding the caller's stdout;
 - workers ignore SIGINT: the parent decides, and leaving the context manager (on any
@@ -19,20 +20,16 @@ process with ``jobs == 0`` (for a debugger, or for tests that patch this process
 
 from __future__ import annotations
 
-import ctypes
 import os
 import signal
-import sys
-import threading
-import time
 from collections import deque
 from collections.abc import Callable, Iterator, Sequence
 from multiprocessing.connection import Connection, wait
 from typing import Any
 
-from ballbeam_env.processes import sigint_ignored
+from ballbeam_env.processes import die_with_parent, sigint_ignored
 
-__all__ = ["WorkerDied", "Workers", "die_with_parent", "sigint_ignored", "usable_cores"]
+__all__ = ["WorkerDied", "Workers", "usable_cores"]
 
 # Imported once by the fork server (a missing one is skipped); torch is left out on purpose.
 PRELOAD = [
@@ -46,7 +43,6 @@ PRELOAD = [
     "ballbeam_eval.plots",
     "matplotlib.pyplot",
 ]
-_PR_SET_PDEATHSIG = 1  # linux/prctl.h
 
 
 def usable_cores() -> int:
@@ -73,46 +69,9 @@ def _pool_context():
     return ctx
 
 
-def die_with_parent(lifeline: Connection | None = None, parent_pid: int | None = None) -> None:
-    """End this process when its parent is gone (see the module docstring).
-
-    ``lifeline``: the read end of a pipe whose write end only the parent holds (EOF: the parent
-    is gone). ``parent_pid``: for a process the parent started itself (``spawn``), a watchdog
-    polls ``os.getppid()``, which changes when the parent dies. On Linux ``PR_SET_PDEATHSIG``
-    is set as well.
-    """
-    if sys.platform.startswith("linux"):
-        try:
-            libc = ctypes.CDLL(None, use_errno=True)
-            libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
-        except (OSError, AttributeError):  # no prctl: the watchdogs alone
-            pass
-    if parent_pid is not None:
-        if os.getppid() != parent_pid:  # the parent died before the signal was set
-            os._exit(70)
-
-        def poll() -> None:
-            while os.getppid() == parent_pid:
-                time.sleep(0.5)
-            os._exit(70)
-
-        threading.Thread(target=poll, name="ballbeam-parent-watch", daemon=True).start()
-    if lifeline is None:
-        return
-
-    def watch() -> None:
-        try:
-            lifeline.recv()  # nothing is ever sent: returns (EOFError) when the parent is gone
-        except BaseException:  # noqa: BLE001 - EOF or a broken pipe: the same news
-            pass
-        os._exit(70)
-
-    threading.Thread(target=watch, name="ballbeam-lifeline", daemon=True).start()
-
-
 def _worker_main(conn: Connection, lifeline: Connection) -> None:
     """A worker: receive ``(fn, item)``, send back ``("ok", result)`` or ``("raised", exc)``."""
-    die_with_parent(lifeline)
+    die_with_parent(lifeline=lifeline)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C
     os.environ.setdefault("OMP_NUM_THREADS", "1")  # one thread per worker for torch policies
     while True:

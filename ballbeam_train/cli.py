@@ -175,7 +175,7 @@ def main(argv: list[str] | None = None) -> int:
     continues with ``--resume``), a study's workers are stopped and its finished trials kept.
     """
     from ballbeam_configs import ConfigFolderError
-    from ballbeam_train.processes import sigterm_as_interrupt
+    from ballbeam_env.processes import sigterm_as_interrupt
 
     with sigterm_as_interrupt():
         try:

@@ -1,64 +1,21 @@
-"""Signals and child processes of ``train.py``: SIGTERM as Ctrl-C, and workers that die with their parent.
+"""Signals of ``train.py``'s studies: :class:`InterruptGate`, signals that interrupt only inside
+:meth:`InterruptGate.open` blocks (a study's training), and are otherwise noted for the caller to
+stop at its next clean point (never inside a database commit).
 
-- :func:`sigterm_as_interrupt` (from :mod:`ballbeam_env.processes`, shared with the evaluation): while a command runs, SIGTERM raises :class:`KeyboardInterrupt`
-  in the main thread, so that ``kill PID`` (a job scheduler's stop, ``timeout``) checkpoints a
-  run as Ctrl-C does instead of losing it;
-- :func:`sigint_ignored` (from the same module): child processes started inside it begin with SIGINT ignored (an
-  ignored signal stays ignored across ``exec``), so that a Ctrl-C to the process group reaches
-  only the parent, which stops its children in order;
-- :class:`InterruptGate`: signals that interrupt only inside :meth:`InterruptGate.open` blocks
-  (a study's training), and are otherwise noted for the caller to stop at its next clean point
-  (never inside a database commit);
-- :func:`die_with_parent`: a worker process ends when its parent is gone, even when the parent
-  was killed with SIGKILL (``PR_SET_PDEATHSIG`` on Linux, and a thread that watches the parent's
-  pid everywhere).
-
-The evaluation side has its own pool with a lifeline; this package does not import it (layers).
+SIGTERM as Ctrl-C, child processes started with SIGINT ignored and workers that die with their
+parent are :mod:`ballbeam_env.processes`', shared with the evaluation (this package does not
+import ``ballbeam_eval``: layers).
 """
 
 from __future__ import annotations
 
 import contextlib
-import ctypes
-import os
 import signal
-import sys
 import threading
-import time
 from collections.abc import Iterator
 from typing import Any
 
-from ballbeam_env.processes import sigint_ignored, sigterm_as_interrupt
-
-__all__ = ["sigterm_as_interrupt", "sigint_ignored", "die_with_parent", "InterruptGate", "EXIT_PARENT_GONE"]
-
-EXIT_PARENT_GONE = 70  # a worker's exit code when it ends because its parent is gone
-_PR_SET_PDEATHSIG = 1  # linux/prctl.h
-
-
-def die_with_parent(parent_pid: int, poll: float = 0.5) -> None:
-    """End this process (exit code :data:`EXIT_PARENT_GONE`) when the process ``parent_pid`` that
-    started it is gone.
-
-    On Linux ``PR_SET_PDEATHSIG`` has the kernel send SIGKILL when the parent ends; a daemon
-    thread also polls ``os.getppid()`` (which changes when the parent dies) every ``poll``
-    seconds, for other systems and for a parent that died before the signal was set.
-    """
-    if sys.platform.startswith("linux"):
-        try:
-            libc = ctypes.CDLL(None, use_errno=True)
-            libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
-        except (OSError, AttributeError):  # no prctl: the watch thread alone
-            pass
-    if os.getppid() != parent_pid:  # the parent died before this process got here
-        os._exit(EXIT_PARENT_GONE)
-
-    def watch() -> None:
-        while os.getppid() == parent_pid:
-            time.sleep(poll)
-        os._exit(EXIT_PARENT_GONE)
-
-    threading.Thread(target=watch, name="ballbeam-train-parent-watch", daemon=True).start()
+__all__ = ["InterruptGate"]
 
 
 class InterruptGate:

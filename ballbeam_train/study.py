@@ -594,7 +594,7 @@ def _worker_main(opts: StudyOptions, space: SearchSpace, parent_pid: int) -> Non
     """A worker process of :func:`optimize`: it dies with the parent (even a SIGKILLed one) and
     ignores SIGINT (the parent decides: on Ctrl-C or SIGTERM it sends each worker SIGTERM, which
     here ends the trial in progress as Ctrl-C ends a run: checkpointed, the trial failed)."""
-    from ballbeam_train.processes import die_with_parent
+    from ballbeam_env.processes import die_with_parent
     from ballbeam_train.run import EXIT_INTERRUPTED
 
     die_with_parent(parent_pid)
@@ -609,7 +609,7 @@ def _run_workers(opts: StudyOptions, space: SearchSpace) -> bool:
     """Run ``opts.n_workers`` worker processes to their end; False if interrupted (Ctrl-C or
     SIGTERM here: SIGTERM is forwarded to every worker, which checkpoints its trial, and they
     are joined; a second interrupt kills them)."""
-    from ballbeam_train.processes import sigint_ignored
+    from ballbeam_env.processes import sigint_ignored
 
     ctx = multiprocessing.get_context("spawn")
     procs = [ctx.Process(target=_worker_main, args=(opts, space, os.getpid())) for _ in range(opts.n_workers)]

@@ -9,9 +9,9 @@ from __future__ import annotations
 import multiprocessing
 
 from ballbeam_env.params import ConfigError
+from ballbeam_env.processes import sigint_ignored
 from ballbeam_train.config import TrainConfig, hardware_groups
 from ballbeam_train.envs import TRAIN_SEED_OFFSET, make_train_env
-from ballbeam_train.processes import sigint_ignored
 
 __all__ = ["make_vec_env", "close_vec_env", "VEC_KINDS"]
 
