@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from eval_cli import run, stored_runs
+from helpers import wait_for
 
 from agents.rollout import BadAction, run_episode
 from ballbeam_eval import cli as evaluate
@@ -208,9 +209,7 @@ def test_workers_die_with_a_killed_parent_and_release_its_stdout(tmp_path):
     proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             start_new_session=True)  # fmt: skip
     try:
-        deadline = time.time() + 90
-        while time.time() < deadline and _workers(proc.pid) < 2:
-            time.sleep(0.2)
+        wait_for(lambda: _workers(proc.pid) >= 2, 90)
         assert _workers(proc.pid) == 2, "the workers did not start"
         time.sleep(1.0)  # the workers are in their first run
         eof = threading.Event()
@@ -223,9 +222,7 @@ def test_workers_die_with_a_killed_parent_and_release_its_stdout(tmp_path):
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait(timeout=10)
         assert eof.wait(timeout=10), "a child still holds the parent's stdout"
-        deadline = time.time() + 10
-        while time.time() < deadline and _session_members(proc.pid):
-            time.sleep(0.2)
+        wait_for(lambda: not _session_members(proc.pid), 10)
         assert _session_members(proc.pid) == []
     finally:
         for pid in _session_members(proc.pid):

@@ -8,14 +8,13 @@ import math
 import os
 import signal
 import sqlite3
-import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 from eval_cli import run, stored_runs
+from helpers import signal_when
 
 from ballbeam_env.scoring import episode_cost
 from ballbeam_eval import store as store_mod
@@ -249,30 +248,17 @@ def test_a_signal_to_a_parallel_evaluation(tmp_path, sig):
         "--jobs",
         "2",
     ]
-    proc = subprocess.Popen(
-        cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True
-    )
-    try:
-        deadline = time.time() + 60
-        n = 0
-        while time.time() < deadline and n < 2:
-            time.sleep(0.2)
-            if db.exists():
-                try:
-                    with sqlite3.connect(db, timeout=1) as conn:
-                        n = conn.execute("SELECT count(*) FROM runs").fetchone()[0]
-                except sqlite3.Error:
-                    n = 0
-        assert n >= 2, "no run finished in time"
-        if sig == signal.SIGINT:
-            os.killpg(proc.pid, sig)
-        else:
-            os.kill(proc.pid, sig)
-        out, err = proc.communicate(timeout=30)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
+
+    def two_runs_stored() -> bool:
+        if not db.exists():
+            return False
+        try:
+            with sqlite3.connect(db, timeout=1) as conn:
+                return conn.execute("SELECT count(*) FROM runs").fetchone()[0] >= 2
+        except sqlite3.Error:
+            return False
+
+    proc, out, err = signal_when(cmd, tmp_path, two_runs_stored, sig, "no run finished in time")
     assert proc.returncode == 130, err
     assert "Traceback" not in err
     stored = stored_runs(db)

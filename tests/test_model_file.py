@@ -24,6 +24,7 @@ import yaml
 pytest.importorskip("stable_baselines3")
 pytest.importorskip("torch")
 
+from helpers import tiny_ppo  # noqa: E402
 from train_cli import train_argv  # noqa: E402
 
 import agents  # noqa: E402
@@ -33,22 +34,7 @@ from ballbeam_eval import cli as evaluate  # noqa: E402
 from ballbeam_train import cli as train  # noqa: E402
 
 F32 = {"rtol": 1e-5, "atol": 1e-5}  # float32 inference: see tests/test_train.py
-CFG = {
-    "BallBeam-v0": {
-        "n_timesteps": 128,
-        "n_envs": 2,
-        "n_steps": 64,
-        "batch_size": 64,
-        "n_epochs": 1,
-        "policy_kwargs": {"net_arch": [16]},
-        "env_kwargs": {"duration": 1.0, "termination_penalty": 1.0, "preview_points": 10},
-        "ballbeam": {
-            "reward_scale": 100.0,
-            "eval": {"freq": 10**9, "episodes": 1, "seed": 9000, "duration": 1.0},
-            "checkpoint_freq": 64,
-        },
-    }
-}
+CFG = {"BallBeam-v0": tiny_ppo(timesteps=128, n_steps=64, net=16, eval_freq=10**9, reward_scale=100.0)}
 
 
 class _Payload:

@@ -15,6 +15,8 @@ import yaml
 pytest.importorskip("stable_baselines3")
 optuna = pytest.importorskip("optuna")
 
+from helpers import tiny_ppo, wait_for  # noqa: E402
+
 import agents  # noqa: E402
 from ballbeam_env.params import ConfigError  # noqa: E402
 from ballbeam_train import cli as train  # noqa: E402
@@ -32,22 +34,10 @@ REPO = Path(__file__).resolve().parent.parent
 
 
 def tiny_config(eval_freq: int = 64) -> dict:
-    return {
-        "BallBeam-v0": {
-            "n_timesteps": 256,
-            "n_envs": 2,
-            "policy_kwargs": {"net_arch": [16]},
-            "env_kwargs": {"duration": 1.0, "termination_penalty": 1.0, "preview_points": 10},
-            "n_steps": 64,
-            "batch_size": 64,
-            "n_epochs": 1,
-            "ballbeam": {
-                "reward_scale": 100.0,
-                "eval": {"freq": eval_freq, "episodes": 1, "seed": 9000, "duration": 1.0},
-                "checkpoint_freq": 10**6,
-            },
-        }
-    }
+    body = tiny_ppo(
+        timesteps=256, n_steps=64, net=16, eval_freq=eval_freq, checkpoint_freq=10**6, reward_scale=100.0
+    )
+    return {"BallBeam-v0": body}
 
 
 def tiny_space(**extra) -> dict:
@@ -265,17 +255,6 @@ def _pg(url: str) -> str:
     return "postgresql+psycopg" + url[len("postgresql") :]
 
 
-def _wait_for(predicate, timeout: float, what: str, proc=None) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return
-        if proc is not None and proc.poll() is not None:
-            pytest.fail(f"the worker ended (exit code {proc.returncode}) before {what}")
-        time.sleep(0.5)
-    pytest.fail(f"{what}: not after {timeout} s")
-
-
 def test_killed_worker_does_not_block_the_study(tmp_path, pg_server):
     """A worker SIGKILLed mid-trial: its trial ends failed (no heartbeat), is retried with the same
     parameters by the next worker, and the study finishes where it stopped."""
@@ -305,7 +284,10 @@ def test_killed_worker_does_not_block_the_study(tmp_path, pg_server):
                 t.intermediate_values for t in study.get_trials(states=[optuna.trial.TrialState.RUNNING])
             )
 
-        _wait_for(reported, 240, "a validation reported by the running trial", proc)
+        what = "a validation reported by the running trial"
+        if not wait_for(reported, 240, interval=0.5, proc=proc):
+            ended = f"the worker ended (exit code {proc.returncode}) before {what}"
+            pytest.fail(ended if proc.poll() is not None else f"{what}: not after 240 s")
     finally:
         os.killpg(proc.pid, signal.SIGKILL)
         proc.wait()

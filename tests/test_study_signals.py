@@ -9,7 +9,6 @@ import signal
 import sqlite3
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -18,26 +17,15 @@ import yaml
 pytest.importorskip("stable_baselines3")
 optuna = pytest.importorskip("optuna")
 
+from helpers import alive, tiny_ppo, wait_for, write_config  # noqa: E402
+
 REPO = Path(__file__).resolve().parent.parent
 pytestmark = pytest.mark.skipif(not Path("/proc/self/stat").is_file(), reason="reads process states in /proc")
 
 
 def tiny_study(tmp_path: Path) -> Path:
     """A search space on a tiny PPO config (trials of 128 timesteps, one validation each)."""
-    body = {
-        "n_timesteps": 128,
-        "n_envs": 2,
-        "policy_kwargs": {"net_arch": [8]},
-        "env_kwargs": {"duration": 1.0, "termination_penalty": 1.0, "preview_points": 10},
-        "n_steps": 64,
-        "batch_size": 64,
-        "n_epochs": 1,
-        "ballbeam": {
-            "eval": {"freq": 128, "episodes": 1, "seed": 9000, "duration": 1.0},
-            "checkpoint_freq": 64,
-        },
-    }
-    (tmp_path / "base.yaml").write_text(yaml.safe_dump({"BallBeam-v0": body}))
+    write_config(tmp_path / "base.yaml", tiny_ppo(timesteps=128, n_steps=64, net=8, eval_freq=128))
     space = {
         "base": "base.yaml",
         "pruner": {"type": "none"},
@@ -46,24 +34,6 @@ def tiny_study(tmp_path: Path) -> Path:
     path = tmp_path / "space.yaml"
     path.write_text(yaml.safe_dump(space))
     return path
-
-
-def alive(pid: int) -> bool:
-    """Whether ``pid`` is a live process (a zombie nobody reaped yet counts as gone)."""
-    try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
-    except OSError:
-        return False
-    return stat.rpartition(")")[2].split()[0] not in ("Z", "X")
-
-
-def wait_for(predicate, timeout: float) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.2)
-    return predicate()
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL])

@@ -8,11 +8,11 @@ import math
 from pathlib import Path
 
 import pytest
-import yaml
 
 pytest.importorskip("stable_baselines3")
 pytest.importorskip("torch")
 
+from helpers import tiny_ppo, write_config  # noqa: E402
 from train_cli import train_argv  # noqa: E402
 
 from ballbeam_train import callbacks  # noqa: E402
@@ -44,22 +44,8 @@ def stopped_course(agent, env_kwargs, seeds, duration):
 
 
 def config(tmp_path: Path) -> Path:
-    body = {
-        "n_timesteps": 128,
-        "n_envs": 2,
-        "n_steps": 32,
-        "batch_size": 64,
-        "n_epochs": 1,
-        "policy_kwargs": {"net_arch": [8]},
-        "env_kwargs": {"duration": 1.0, "termination_penalty": 1.0, "preview_points": 10},
-        "ballbeam": {
-            "eval": {"freq": 64, "episodes": 2, "seed": 9000, "duration": 1.0},
-            "checkpoint_freq": 64,
-        },
-    }
-    path = tmp_path / "ppo.yaml"
-    path.write_text(yaml.safe_dump({"BallBeam-v0": body}))
-    return path
+    body = tiny_ppo(timesteps=128, n_steps=32, net=8, eval_freq=64, eval_episodes=2)
+    return write_config(tmp_path / "ppo.yaml", body)
 
 
 def test_failed_validations_are_strict_json_and_resume_keeps_them_worst(tmp_path, monkeypatch):
