@@ -69,13 +69,10 @@ from numpy.typing import NDArray
 import ballbeam_env
 from agents.features import Normalizer, PolicyInterface
 from agents.learned import LearnedAgent, make_base_agent, split_voltage_stage
-from agents.model_file import save_model
-from agents.run_record import NORM_FILE, RUN_FILE
 from ballbeam_env.params import ConfigError
 from ballbeam_env.vector_env import BallBeamVectorEnv
 from ballbeam_env.yaml_io import read_yaml
 from ballbeam_train import jsonio
-from ballbeam_train.callbacks import _score_key
 from ballbeam_train.config import (
     ENV_ID,
     TrainConfig,
@@ -89,9 +86,9 @@ from ballbeam_train.run import (
     EXIT_INTERRUPTED,
     EXIT_OK,
     RunOptions,
+    TrainerRun,
     _clear_run,
     _now,
-    _write_json,
     check_fresh_folder,
     check_options,
     fresh_record_fields,
@@ -487,7 +484,7 @@ def set_policy(policy: Any, theta: NDArray, shape: PolicyShape | None = None) ->
 
 
 @dataclass
-class ARSRun:
+class ARSRun(TrainerRun):
     """One ARS run's folder, model, search state and bookkeeping."""
 
     opts: RunOptions
@@ -502,10 +499,6 @@ class ARSRun:
     episodes: int = 0
     wall0: float = dataclasses.field(default_factory=time.perf_counter)
     cpu0: float = dataclasses.field(default_factory=time.process_time)
-
-    @property
-    def iface(self) -> PolicyInterface:
-        return make_interface(self.cfg.train)
 
     @property
     def normalizer(self) -> Normalizer:
@@ -524,19 +517,12 @@ class ARSRun:
             self.model.policy, "ppo", self.iface, self.normalizer, base, env_kwargs, self.meta["name"]
         )
 
-    def update(self, **extra: Any) -> None:
-        self.meta["timesteps"] = int(self.model.num_timesteps)
-        self.meta["iterations_done"] = self.iteration
-        self.meta["episodes"] = self.episodes
-        self.meta["wall_seconds"] = round(time.perf_counter() - self.wall0, 1)
-        self.meta["cpu_seconds"] = round(time.process_time() - self.cpu0, 1)
-        self.meta.update(extra)
-        _write_json(self.out / RUN_FILE, self.meta)
+    def progress(self) -> dict[str, Any]:
+        return {"iterations_done": self.iteration, "episodes": self.episodes}
 
     def save_policy(self, folder: Path) -> None:
         set_policy(self.model.policy, self.theta, self.shape)
-        save_model(self.model, folder)
-        _write_json(folder / NORM_FILE, self.normalizer.to_dict())
+        super().save_policy(folder)
 
     def validate(self, rollouts: Sequence[ResidualRollout]) -> dict[str, Any]:
         """Score the current policy on the validation runs; keep it in ``best/`` if it is the best."""
@@ -563,13 +549,7 @@ class ARSRun:
             "theta_norm": float(np.linalg.norm(self.theta)),
             "seconds": time.perf_counter() - t0,
         }
-        new_best = self.best is None or _score_key(s) < _score_key(self.best)
-        if new_best and np.all(np.isfinite(self.theta)):
-            keys = ("iteration", "timesteps", "mean", "std", "failed", "finite_mean", "totals")
-            self.best = {k: s[k] for k in keys}
-            self.save_policy(self.out / "best")
-            _write_json(self.out / "best" / "score.json", self.best)
-            self.meta["best"] = self.best
+        new_best = self.keep_if_best(s, finite=bool(np.all(np.isfinite(self.theta))))
         self.save_policy(self.out)  # the latest validated policy: what an interrupted run keeps
         _csv_row(self.out / "evaluations.csv", {**s, "best": int(new_best), "totals": jsonio.dumps(totals)})
         return s

@@ -50,12 +50,10 @@ from numpy.typing import NDArray
 import ballbeam_env
 from agents.features import Normalizer, PolicyInterface
 from agents.learned import LearnedAgent, make_base_agent
-from agents.model_file import save_model
-from agents.run_record import NORM_FILE, RUN_FILE
 from ballbeam_env.params import ConfigError
 from ballbeam_env.yaml_io import read_yaml
 from ballbeam_train import jsonio
-from ballbeam_train.callbacks import _score_key, params_finite
+from ballbeam_train.callbacks import params_finite
 from ballbeam_train.config import (
     ENV_ID,
     EvalSettings,
@@ -73,10 +71,10 @@ from ballbeam_train.run import (
     EXIT_INTERRUPTED,
     EXIT_OK,
     RunOptions,
+    TrainerRun,
     _clear_run,
     _now,
     _policy_kwargs,
-    _write_json,
     check_fresh_folder,
     check_options,
     fresh_record_fields,
@@ -367,7 +365,7 @@ def resolve_dagger_config(opts: RunOptions) -> DaggerConfig:
 
 
 @dataclass
-class DaggerRun:
+class DaggerRun(TrainerRun):
     """One DAgger run's folder, model and bookkeeping."""
 
     opts: RunOptions
@@ -380,26 +378,11 @@ class DaggerRun:
     wall0: float = dataclasses.field(default_factory=time.perf_counter)
     cpu0: float = dataclasses.field(default_factory=time.process_time)
 
-    @property
-    def iface(self) -> PolicyInterface:
-        return make_interface(self.cfg.train)
-
     def agent(self) -> LearnedAgent:
         env_kwargs = self.meta["env_kwargs"]
         return LearnedAgent(
             self.model.policy, "ppo", self.iface, self.normalizer, None, env_kwargs, self.meta["name"]
         )
-
-    def update(self, **extra: Any) -> None:
-        self.meta["timesteps"] = int(self.model.num_timesteps)
-        self.meta["wall_seconds"] = round(time.perf_counter() - self.wall0, 1)
-        self.meta["cpu_seconds"] = round(time.process_time() - self.cpu0, 1)
-        self.meta.update(extra)
-        _write_json(self.out / RUN_FILE, self.meta)
-
-    def save_policy(self, folder: Path) -> None:
-        save_model(self.model, folder)
-        _write_json(folder / NORM_FILE, self.normalizer.to_dict())
 
     def validate(self, iteration: int, loss: float, beta: float) -> dict[str, Any]:
         """Score the policy on the validation runs; keep it in ``best/`` if it is the best so far."""
@@ -416,13 +399,7 @@ class DaggerRun:
             beta=beta,
             seconds=time.perf_counter() - t0,
         )
-        new_best = self.best is None or _score_key(s) < _score_key(self.best)
-        if new_best and params_finite(self.model):
-            keys = ("iteration", "timesteps", "mean", "std", "failed", "finite_mean", "totals")
-            self.best = {k: s[k] for k in keys}
-            self.save_policy(self.out / "best")
-            _write_json(self.out / "best" / "score.json", self.best)
-            self.meta["best"] = self.best
+        new_best = self.keep_if_best(s, finite=params_finite(self.model))
         self._row(s, new_best)
         return s
 

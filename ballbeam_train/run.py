@@ -48,6 +48,7 @@ from ballbeam_train.callbacks import (
     DivergenceGuard,
     ProgressCallback,
     TrainingDiverged,
+    _score_key,
     params_finite,
 )
 from ballbeam_train.checkpoint import (
@@ -502,6 +503,56 @@ class RunFiles:
         state = {"timesteps": int(self.model.num_timesteps), "last_eval": ev.last_eval, "best": ev.best}
         write_checkpoint(self.out, self.model, self.vecnorm, state, replay=self.plan.opts.algo != "ppo")
         self.update(checkpoint_timesteps=int(self.model.num_timesteps))
+
+
+class TrainerRun:
+    """The bookkeeping of a run of the project's own trainers (:mod:`ballbeam_train.ars`,
+    :mod:`ballbeam_train.imitation`), shared by their run dataclasses, which hold the attributes
+    below (``normalizer`` as a field or a property) and may add progress to the record
+    (:meth:`progress`)."""
+
+    cfg: Any  # an ARSConfig or a DaggerConfig: the TrainConfig in cfg.train
+    out: Path
+    model: Any
+    meta: dict[str, Any]
+    normalizer: Normalizer | None
+    best: dict[str, Any] | None
+    wall0: float
+    cpu0: float
+
+    @property
+    def iface(self) -> PolicyInterface:
+        return make_interface(self.cfg.train)
+
+    def progress(self) -> dict[str, Any]:
+        """The trainer's own counters in the record, written after ``timesteps``."""
+        return {}
+
+    def update(self, **extra: Any) -> None:
+        """Write ``run.json``: the timesteps, :meth:`progress`, the wall and CPU seconds, ``extra``."""
+        self.meta["timesteps"] = int(self.model.num_timesteps)
+        self.meta.update(self.progress())
+        self.meta["wall_seconds"] = round(time.perf_counter() - self.wall0, 1)
+        self.meta["cpu_seconds"] = round(time.process_time() - self.cpu0, 1)
+        self.meta.update(extra)
+        _write_json(self.out / RUN_FILE, self.meta)
+
+    def save_policy(self, folder: Path) -> None:
+        save_model(self.model, folder)
+        _write_json(folder / NORM_FILE, self.normalizer.to_dict())
+
+    def keep_if_best(self, summary: dict[str, Any], finite: bool) -> bool:
+        """Whether the validation ``summary`` beats the best so far (fewer runs stopped, then a
+        lower mean of the others); if so and the policy's parameters are ``finite``, it becomes
+        the best: its policy in ``best/`` with ``best/score.json``, and ``best`` in the record."""
+        new_best = self.best is None or _score_key(summary) < _score_key(self.best)
+        if new_best and finite:
+            keys = ("iteration", "timesteps", "mean", "std", "failed", "finite_mean", "totals")
+            self.best = {k: summary[k] for k in keys}
+            self.save_policy(self.out / "best")
+            _write_json(self.out / "best" / "score.json", self.best)
+            self.meta["best"] = self.best
+        return new_best
 
 
 def _normalized(plan: RunPlan, venv: Any) -> tuple[Any, Any]:

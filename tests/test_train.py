@@ -605,6 +605,35 @@ def test_randomised_run_trains_reloads_and_evaluates(tmp_path, vec):
     assert len(res) == 2 and all(set(r) >= {"tracking", "energy", "total"} for r in res)
 
 
+def test_a_trainer_run_keeps_a_better_finite_policy_as_its_best(tmp_path):
+    """ARS's and DAgger's runs (:class:`ballbeam_train.run.TrainerRun`): fewer stopped runs first,
+    then a lower mean of the others; a policy with non-finite parameters is never kept."""
+    from ballbeam_train.run import TrainerRun
+
+    saved: list[Path] = []
+
+    class Run(TrainerRun):
+        def __init__(self) -> None:
+            self.out, self.meta, self.best = tmp_path, {}, None
+
+        def save_policy(self, folder: Path) -> None:
+            folder.mkdir(exist_ok=True)
+            saved.append(folder)
+
+    def summary(iteration: int, failed: int, finite_mean: float) -> dict:
+        return {"iteration": iteration, "timesteps": 10 * iteration, "mean": finite_mean, "std": 0.0,
+                "failed": failed, "finite_mean": finite_mean, "totals": [finite_mean], "seconds": 1.0}  # fmt: skip
+
+    run = Run()
+    assert run.keep_if_best(summary(0, 1, 5.0), finite=True)  # the first is the best so far
+    assert not run.keep_if_best(summary(1, 1, 6.0), finite=True)  # a higher mean
+    assert run.keep_if_best(summary(2, 0, 9.0), finite=True)  # fewer stopped beats a lower mean
+    assert run.keep_if_best(summary(3, 0, 8.0), finite=False)  # better, but not kept
+    assert run.best == {k: v for k, v in summary(2, 0, 9.0).items() if k != "seconds"}
+    assert run.meta["best"] == run.best and saved == [tmp_path / "best"] * 2
+    assert json.loads((tmp_path / "best" / "score.json").read_text()) == run.best
+
+
 def test_a_wrong_configs_folder_is_a_usage_error(tmp_path, monkeypatch, capsys):
     """`$BALLBEAM_CONFIGS` pointing nowhere: train.py says so (exit 2), no traceback."""
     from ballbeam_train import cli as train_cli
