@@ -39,6 +39,15 @@ def _plt():
     return plt
 
 
+def _save(plt: Any, fig: Any, path: str | Path) -> Path:
+    """Write ``fig`` to ``path`` (its folder made if missing) and close it; returns the path."""
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
 def _safe(text: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.-]+", "_", text).strip("_") or "run"
 
@@ -134,12 +143,7 @@ def plot_run(
     )
     # A fixed layout: tight_layout would draw the figure once more just to measure it.
     fig.subplots_adjust(left=0.08, right=0.985, top=0.92, bottom=0.06, hspace=0.12)
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    path = out / f"{run_stem(run)}.{fmt}"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, Path(out_dir) / f"{run_stem(run)}.{fmt}")
 
 
 def _window(run: Mapping[str, Any], window: tuple[float, float] | None) -> tuple[float, float]:
@@ -219,11 +223,7 @@ def plot_comparison(
         fontsize=11,
     )
     fig.subplots_adjust(left=0.065, right=0.8, top=0.94, bottom=0.07, hspace=0.1)
-    out = Path(out_path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+    return _save(plt, fig, out_path)
 
 
 def plot_oracle_comparison(
@@ -276,11 +276,7 @@ def plot_oracle_comparison(
     rows = math.ceil(len(traces) / 3)
     fig.suptitle(title or "the oracle and agents", fontsize=11)
     fig.subplots_adjust(left=0.065, right=0.985, top=0.93 - 0.025 * rows, bottom=0.07, hspace=0.1)
-    out = Path(out_path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+    return _save(plt, fig, out_path)
 
 
 def animate_run(
@@ -398,8 +394,4 @@ def plot_leaderboard(entries: Sequence[Any], out_path: str | Path, title: str | 
         fontsize=11,
     )
     fig.tight_layout()
-    out = Path(out_path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+    return _save(plt, fig, out_path)
