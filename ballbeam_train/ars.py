@@ -35,7 +35,8 @@ approach to reinforcement learning", algorithm V2-t). Each iteration:
 Every ``ars.eval_every`` iterations (and at iteration 0) the current policy is scored on the
 validation runs (``ballbeam.eval``: seeds 9000-9999 only, on every configuration, from the
 training start ``x0``); the best (fewest early stops, then lowest mean score) is kept in ``best/``,
-which ``agents.load`` prefers.
+which ``agents.load`` prefers (a better one whose parameters are not finite is refused:
+:meth:`~ballbeam_train.run.TrainerRun.keep_if_best`).
 
 The policy is saved as PPO's ``MlpPolicy`` with no hidden layer (``net_arch: {pi: [], vf: []}``;
 ``pi: ars.hidden`` for an MLP), whose deterministic action is exactly the search's; the run
@@ -43,8 +44,9 @@ record says ``algo: ppo, trainer: ars``, as DAgger's does, so that ``agents.load
 ppo:RUN`` read it like any other run (the safe format of :mod:`agents.model_file`: JSON and
 tensors loaded with ``weights_only``). The run folder holds ``run.json``, ``config.yaml``,
 ``model.json`` + ``model.pt`` + ``normalization.json`` (the last validated policy, rewritten at
-every validation), ``best/``, ``evaluations.csv`` (one row per validation) and
-``iterations.csv`` (one row per iteration), all written as the run goes. A run is not resumable.
+every validation), ``best/``, ``evaluations.csv`` (one row per validation; ``best`` 1 where it
+was saved in ``best/``) and ``iterations.csv`` (one row per iteration), all written as the run
+goes. A run is not resumable.
 
 The config is a residual PPO config (:mod:`ballbeam_train.config`: env, features, residual,
 validation) without PPO's hyperparameters, ``policy_kwargs``, ``n_timesteps``, ``n_envs`` and
@@ -549,9 +551,9 @@ class ARSRun(TrainerRun):
             "theta_norm": float(np.linalg.norm(self.theta)),
             "seconds": time.perf_counter() - t0,
         }
-        new_best = self.keep_if_best(s, finite=bool(np.all(np.isfinite(self.theta))))
+        kept = self.keep_if_best(s, finite=bool(np.all(np.isfinite(self.theta))))
         self.save_policy(self.out)  # the latest validated policy: what an interrupted run keeps
-        _csv_row(self.out / "evaluations.csv", {**s, "best": int(new_best), "totals": jsonio.dumps(totals)})
+        _csv_row(self.out / "evaluations.csv", {**s, "best": int(kept), "totals": jsonio.dumps(totals)})
         return s
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import math
+import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -24,7 +25,12 @@ __all__ = [
     "DivergenceGuard",
     "ProgressCallback",
     "params_finite",
+    "is_better",
+    "note_refused",
+    "NON_FINITE",
 ]
+
+NON_FINITE = "non-finite policy parameters"  # why a better validation's policy was not kept
 
 
 class TrainingDiverged(RuntimeError):
@@ -44,13 +50,35 @@ def _score_key(summary: dict[str, float]) -> tuple[float, float]:
     return (summary["failed"], summary["finite_mean"])
 
 
+def is_better(summary: dict[str, Any], best: dict[str, Any] | None) -> bool:
+    """Whether the validation ``summary`` beats ``best`` (the best so far, None before the first)."""
+    return best is None or _score_key(summary) < _score_key(best)
+
+
+def note_refused(meta: dict[str, Any], summary: dict[str, Any], reason: str) -> None:
+    """Record a validation that beat the best so far but whose policy was not kept in ``best/``:
+    appended to the run record's ``best_refused`` (its iteration where it has one, timesteps,
+    scores and ``reason``), and said on stderr."""
+    keys = ("iteration", "timesteps", "mean", "failed", "finite_mean")
+    record = {k: summary[k] for k in keys if k in summary}
+    meta.setdefault("best_refused", []).append({**record, "reason": reason})
+    print(
+        f"validation at {summary['timesteps']} timesteps: better than the best so far "
+        f"({summary['finite_mean']:.4g}, {summary['failed']} runs stopped) but not kept in best/: {reason}",
+        file=sys.stderr,
+        flush=True,
+    )
+
+
 class CourseEvalCallback(BaseCallback):
     """Every ``settings.freq`` timesteps, score the deterministic policy on the validation runs.
 
     The runs are the course's (``random`` reference, 90 s, ``[0, 0, -55 deg, 0]``) on seeds
     ``settings.seed + i``. The best model so far (fewest runs stopped, then lowest mean total) is
-    saved by ``save_best(folder)``; each evaluation is a row of ``evaluations.csv`` and goes to
-    TensorBoard as ``eval/course_total`` etc.
+    saved by ``save_best(folder, best)``; a better one whose parameters are not finite is not
+    saved but passed to ``refuse_best(summary, reason)``. Each evaluation is a row of
+    ``evaluations.csv`` (``best`` 1 when it was saved) and goes to TensorBoard as
+    ``eval/course_total`` etc.
     """
 
     def __init__(
@@ -61,6 +89,7 @@ class CourseEvalCallback(BaseCallback):
         settings: EvalSettings,
         out: Path,
         save_best: Callable[[Path, dict[str, Any]], None],
+        refuse_best: Callable[[dict[str, Any], str], None],
         best: dict[str, Any] | None = None,
         last_eval: int = 0,
         on_evaluation: Callable[[dict[str, Any]], str | None] | None = None,
@@ -75,6 +104,7 @@ class CourseEvalCallback(BaseCallback):
         self.settings = settings
         self.out = Path(out)
         self.save_best = save_best
+        self.refuse_best = refuse_best
         self.best = best  # {"timesteps", "mean", "std", "failed", "finite_mean", "totals"}
         self.last_eval = last_eval
         self.last_summary: dict[str, Any] | None = None
@@ -113,18 +143,21 @@ class CourseEvalCallback(BaseCallback):
         self.logger.record("eval/runs_stopped", summary["failed"])
         self.logger.record("eval/tracking", summary["tracking"])
         self.logger.record("eval/energy", summary["energy"])
-        new_best = self.best is None or _score_key(summary) < _score_key(self.best)
-        if new_best and params_finite(self.model):
+        kept = is_better(summary, self.best)
+        if kept and not params_finite(self.model):
+            kept = False
+            self.refuse_best(summary, NON_FINITE)
+        if kept:
             self.best = {
                 k: summary[k] for k in ("timesteps", "mean", "std", "failed", "finite_mean", "totals")
             }
             self.save_best(self.out / "best", self.best)
-        self._write_row(summary, new_best)
+        self._write_row(summary, kept)
         if self.on_evaluation is not None and self.stopped is None:
             self.stopped = self.on_evaluation(summary)
         return summary
 
-    def _write_row(self, s: dict[str, Any], new_best: bool) -> None:
+    def _write_row(self, s: dict[str, Any], kept: bool) -> None:
         first = not self.csv_path.exists()
         with self.csv_path.open("a", newline="") as f:
             w = csv.writer(f)
@@ -151,7 +184,7 @@ class CourseEvalCallback(BaseCallback):
                     s["finite_mean"],
                     s["tracking"],
                     s["energy"],
-                    int(new_best),
+                    int(kept),
                     jsonio.dumps(s["totals"]),
                 ]
             )

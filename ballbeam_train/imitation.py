@@ -20,13 +20,14 @@ The expert must be a function of the observation the env gives (``preview_lqr`` 
 estimate, the reference and its preview; see :mod:`agents.preview`), otherwise the labels are not
 something the policy can learn. After each iteration the policy is scored on the validation runs
 (``ballbeam.eval``: ``random`` references on seeds 9000+, from the course's start); the best
-is kept in ``best/``, which ``agents.load`` prefers.
+is kept in ``best/``, which ``agents.load`` prefers (a better one whose parameters are not finite
+is refused: :meth:`~ballbeam_train.run.TrainerRun.keep_if_best`).
 
 The run folder is a ``train.py`` run folder: ``run.json`` (``algo: ppo``, ``trainer: dagger``),
 ``config.yaml``, ``model.json`` + ``model.pt`` + ``normalization.json`` (the safe format of
-:mod:`agents.model_file`), ``best/``, ``evaluations.csv`` (one row per iteration), all written as
-the run goes. ``n_timesteps`` is the number of env samples collected in all, split evenly over
-``imitation.iterations``.
+:mod:`agents.model_file`), ``best/``, ``evaluations.csv`` (one row per iteration; ``best`` 1 where
+it was saved in ``best/``), all written as the run goes. ``n_timesteps`` is the number of env
+samples collected in all, split evenly over ``imitation.iterations``.
 
 The config is a PPO config (the same keys, validated by :mod:`ballbeam_train.config`) without
 PPO's own hyperparameters, plus an ``imitation:`` section (:class:`ImitationSettings`).
@@ -399,11 +400,11 @@ class DaggerRun(TrainerRun):
             beta=beta,
             seconds=time.perf_counter() - t0,
         )
-        new_best = self.keep_if_best(s, finite=params_finite(self.model))
-        self._row(s, new_best)
+        kept = self.keep_if_best(s, finite=params_finite(self.model))
+        self._row(s, kept)
         return s
 
-    def _row(self, s: dict[str, Any], new_best: bool) -> None:
+    def _row(self, s: dict[str, Any], kept: bool) -> None:
         path = self.out / "evaluations.csv"
         first = not path.exists()
         with path.open("a", newline="") as f:
@@ -412,7 +413,7 @@ class DaggerRun(TrainerRun):
                 w.writerow(["iteration", "timesteps", "beta", "loss", "mean_total", "runs_stopped",
                             "mean_total_finite", "best", "totals"])  # fmt: skip
             w.writerow([s["iteration"], s["timesteps"], s["beta"], s["loss"], s["mean"], s["failed"],
-                        s["finite_mean"], int(new_best), jsonio.dumps(s["totals"])])  # fmt: skip
+                        s["finite_mean"], int(kept), jsonio.dumps(s["totals"])])  # fmt: skip
 
 
 def _new_record(opts: RunOptions, cfg: DaggerConfig, out: Path, identity: dict[str, Any]) -> dict[str, Any]:

@@ -8,8 +8,12 @@ A run folder holds::
     model.json, model.pt the final policy (agents.model_file; normalization.json beside it)
     best/                the best policy on the validation runs (model files, normalization.json, score.json)
     checkpoint/          the last checkpoint, for --resume (ballbeam_train.checkpoint)
-    evaluations.csv      one row per periodic course evaluation
+    evaluations.csv      one row per periodic course evaluation; best = 1 where it was saved in best/
     tb/                  TensorBoard logs
+
+A validation better than the best so far whose policy has non-finite parameters is not saved:
+its row has best = 0, and it is appended to ``run.json``'s ``best_refused`` (with the reason)
+and said on stderr; ``best`` in ``run.json`` stays the one in ``best/``.
 
 :func:`train` reads as three steps: :func:`plan_run` checks every input and the folder and
 writes nothing; :func:`start_run` builds the envs and the model (restoring a checkpoint) and
@@ -43,12 +47,14 @@ from ballbeam_env.params import ConfigError
 from ballbeam_env.provenance import git_state
 from ballbeam_train import jsonio
 from ballbeam_train.callbacks import (
+    NON_FINITE,
     CheckpointCallback,
     CourseEvalCallback,
     DivergenceGuard,
     ProgressCallback,
     TrainingDiverged,
-    _score_key,
+    is_better,
+    note_refused,
     params_finite,
 )
 from ballbeam_train.checkpoint import (
@@ -498,6 +504,10 @@ class RunFiles:
         self.meta["best"] = best
         self.update()
 
+    def refuse_best(self, summary: dict[str, Any], reason: str) -> None:
+        note_refused(self.meta, summary, reason)
+        self.update()
+
     def save_checkpoint(self) -> None:
         ev = self.evaluator
         state = {"timesteps": int(self.model.num_timesteps), "last_eval": ev.last_eval, "best": ev.best}
@@ -542,17 +552,21 @@ class TrainerRun:
         _write_json(folder / NORM_FILE, self.normalizer.to_dict())
 
     def keep_if_best(self, summary: dict[str, Any], finite: bool) -> bool:
-        """Whether the validation ``summary`` beats the best so far (fewer runs stopped, then a
-        lower mean of the others); if so and the policy's parameters are ``finite``, it becomes
-        the best: its policy in ``best/`` with ``best/score.json``, and ``best`` in the record."""
-        new_best = self.best is None or _score_key(summary) < _score_key(self.best)
-        if new_best and finite:
-            keys = ("iteration", "timesteps", "mean", "std", "failed", "finite_mean", "totals")
-            self.best = {k: summary[k] for k in keys}
-            self.save_policy(self.out / "best")
-            _write_json(self.out / "best" / "score.json", self.best)
-            self.meta["best"] = self.best
-        return new_best
+        """Whether the validation ``summary`` became the best: it beats the best so far (fewer runs
+        stopped, then a lower mean of the others) and the policy's parameters are ``finite``. Its
+        policy is then in ``best/`` with ``best/score.json``, and ``best`` in the record; a better
+        one with non-finite parameters is refused (:func:`~ballbeam_train.callbacks.note_refused`)."""
+        if not is_better(summary, self.best):
+            return False
+        if not finite:
+            note_refused(self.meta, summary, NON_FINITE)
+            return False
+        keys = ("iteration", "timesteps", "mean", "std", "failed", "finite_mean", "totals")
+        self.best = {k: summary[k] for k in keys}
+        self.save_policy(self.out / "best")
+        _write_json(self.out / "best" / "score.json", self.best)
+        self.meta["best"] = self.best
+        return True
 
 
 def _normalized(plan: RunPlan, venv: Any) -> tuple[Any, Any]:
@@ -650,6 +664,7 @@ def _callbacks(files: RunFiles) -> list[Any]:
         plan.cfg.ballbeam.eval,
         plan.out,
         files.save_best,
+        files.refuse_best,
         best=jsonio.summary_from_json(
             ckpt.best if ckpt is not None and ckpt.best is not None else files.meta.get("best")
         ),

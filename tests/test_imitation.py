@@ -128,6 +128,47 @@ def test_collector_labels_with_the_expert_on_the_learners_path():
 
 
 # ---------------------------------------------------------------------------- a tiny run
+def test_a_better_validation_with_non_finite_parameters_is_refused(tmp_path, monkeypatch, capsys):
+    """The second (last) iteration's policy scores better than the first, then its parameters are
+    NaN: its row of evaluations.csv says best 0, best/ and run.json keep the first, and run.json's
+    best_refused and stderr say what was refused and why."""
+    import csv
+
+    import torch
+
+    from ballbeam_train import imitation
+    from ballbeam_train.callbacks import NON_FINITE
+
+    totals = iter([3.0, 2.0])
+
+    def course(agent, env_kwargs, seeds, duration):
+        total = next(totals)
+        if total == 2.0:  # scored well, then the parameters are NaN
+            with torch.no_grad():
+                for p in agent.model.parameters():
+                    p.fill_(math.nan)
+        return [{"total": total, "tracking": 1.0, "energy": 2.0} for _ in seeds]
+
+    monkeypatch.setattr(imitation, "course_scores", course)
+    assert dagger(tmp_path, tiny()) == 0
+    out = tmp_path / "run"
+    with (out / "evaluations.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert [(r["iteration"], r["mean_total"], r["best"]) for r in rows] == [
+        ("0", "3.0", "1"),
+        ("1", "2.0", "0"),
+    ]
+    meta = json.loads((out / "run.json").read_text())
+    score = json.loads((out / "best" / "score.json").read_text())
+    assert meta["best"] == score and score["iteration"] == 0 and score["finite_mean"] == 3.0
+    assert meta["best_refused"] == [
+        {"iteration": 1, "timesteps": meta["timesteps"], "mean": 2.0, "failed": 0, "finite_mean": 2.0,
+         "reason": NON_FINITE}
+    ]  # fmt: skip
+    assert f"but not kept in best/: {NON_FINITE}" in capsys.readouterr().err
+    assert all(bool(torch.isfinite(p).all()) for p in agents.load(out / "best").model.parameters())
+
+
 def test_tiny_run_trains_saves_reloads_and_evaluates(tmp_path, capsys):
     assert dagger(tmp_path, tiny()) == 0
     out = tmp_path / "run"

@@ -7,6 +7,7 @@ import math
 import re
 import shutil
 from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -605,9 +606,11 @@ def test_randomised_run_trains_reloads_and_evaluates(tmp_path, vec):
     assert len(res) == 2 and all(set(r) >= {"tracking", "energy", "total"} for r in res)
 
 
-def test_a_trainer_run_keeps_a_better_finite_policy_as_its_best(tmp_path):
+def test_a_trainer_run_keeps_a_better_finite_policy_as_its_best(tmp_path, capsys):
     """ARS's and DAgger's runs (:class:`ballbeam_train.run.TrainerRun`): fewer stopped runs first,
-    then a lower mean of the others; a policy with non-finite parameters is never kept."""
+    then a lower mean of the others; a policy with non-finite parameters is never kept, and
+    keep_if_best says so (False) and records it in the run's ``best_refused``."""
+    from ballbeam_train.callbacks import NON_FINITE
     from ballbeam_train.run import TrainerRun
 
     saved: list[Path] = []
@@ -628,10 +631,77 @@ def test_a_trainer_run_keeps_a_better_finite_policy_as_its_best(tmp_path):
     assert run.keep_if_best(summary(0, 1, 5.0), finite=True)  # the first is the best so far
     assert not run.keep_if_best(summary(1, 1, 6.0), finite=True)  # a higher mean
     assert run.keep_if_best(summary(2, 0, 9.0), finite=True)  # fewer stopped beats a lower mean
-    assert run.keep_if_best(summary(3, 0, 8.0), finite=False)  # better, but not kept
+    capsys.readouterr()
+    assert not run.keep_if_best(summary(3, 0, 8.0), finite=False)  # better, but refused
+    said = "at 30 timesteps: better than the best so far (8, 0 runs stopped) but not kept in best/"
+    assert f"{said}: {NON_FINITE}" in capsys.readouterr().err
+    assert not run.keep_if_best(summary(4, 0, 9.5), finite=False)  # not better: not refused either
     assert run.best == {k: v for k, v in summary(2, 0, 9.0).items() if k != "seconds"}
     assert run.meta["best"] == run.best and saved == [tmp_path / "best"] * 2
     assert json.loads((tmp_path / "best" / "score.json").read_text()) == run.best
+    assert run.meta["best_refused"] == [
+        {"iteration": 3, "timesteps": 30, "mean": 8.0, "failed": 0, "finite_mean": 8.0, "reason": NON_FINITE}
+    ]
+
+
+@pytest.mark.parametrize("algo", ["ppo", "sac", "td3"])
+def test_a_better_validation_with_non_finite_parameters_is_refused(tmp_path, monkeypatch, capsys, algo):
+    """The SB3 trainers' validation (CourseEvalCallback): the second of four validations scores
+    best so far, but the policy's parameters are NaN when it is checked (the validation hook puts
+    them back, so training goes on). Its row says best 0, best/ and run.json keep the first until
+    the third (better than the first) is kept, and run.json and stderr say what was refused."""
+    import csv
+
+    import torch
+
+    from ballbeam_train import callbacks
+    from ballbeam_train.callbacks import NON_FINITE
+    from ballbeam_train.run import RunOptions
+    from ballbeam_train.run import train as run_train
+
+    totals = iter([3.0, 2.0, 2.5, 4.0])  # the validations at 64, 128, 192 and 256 timesteps
+    calls: list[Any] = []  # the model of each validation
+    saved: list[torch.Tensor] = []
+
+    def course(agent, env_kwargs, seeds, duration):
+        calls.append(agent.model)
+        if len(calls) == 2:  # scored well, then the parameters are NaN
+            saved.extend(p.detach().clone() for p in agent.model.policy.parameters())
+            with torch.no_grad():
+                for p in agent.model.policy.parameters():
+                    p.fill_(math.nan)
+        return [{"total": next(totals), "tracking": 1.0, "energy": 2.0} for _ in seeds]
+
+    def restore(summary: dict) -> None:
+        if saved:
+            with torch.no_grad():
+                for p, v in zip(calls[-1].policy.parameters(), saved, strict=True):
+                    p.copy_(v)
+            saved.clear()
+
+    monkeypatch.setattr(callbacks, "course_scores", course)
+    cfg = tiny(algo)
+    cfg["BallBeam-v0"]["ballbeam"]["eval"] = {**EVAL, "freq": 64}
+    out = tmp_path / "run"
+    opts = RunOptions(algo=algo, config=write(tmp_path, f"{algo}.yaml", cfg), out=out, vec="dummy",
+                      progress=False, argv=[], on_evaluation=restore)  # fmt: skip
+    assert run_train(opts) == 0 and len(calls) == 4
+    with (out / "evaluations.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert [(r["timesteps"], r["mean_total"], r["best"]) for r in rows] == [
+        ("64", "3.0", "1"), ("128", "2.0", "0"), ("192", "2.5", "1"), ("256", "4.0", "0")
+    ]  # fmt: skip
+    meta = json.loads((out / "run.json").read_text())
+    score = json.loads((out / "best" / "score.json").read_text())
+    state = json.loads((out / "checkpoint" / "state.json").read_text())
+    assert meta["status"] == "finished" and meta["best"] == score == state["best"]
+    assert score["timesteps"] == 192 and score["finite_mean"] == 2.5
+    assert meta["best_refused"] == [
+        {"timesteps": 128, "mean": 2.0, "failed": 0, "finite_mean": 2.0, "reason": NON_FINITE}
+    ]
+    said = "validation at 128 timesteps: better than the best so far (2, 0 runs stopped) but not kept"
+    assert f"{said} in best/: {NON_FINITE}" in capsys.readouterr().err
+    assert all(bool(torch.isfinite(p).all()) for p in agents.load(out / "best", algo=algo).model.parameters())
 
 
 def test_a_wrong_configs_folder_is_a_usage_error(tmp_path, monkeypatch, capsys):
