@@ -46,7 +46,10 @@ tensors loaded with ``weights_only``). The run folder holds ``run.json``, ``conf
 ``model.json`` + ``model.pt`` + ``normalization.json`` (the last validated policy, rewritten at
 every validation), ``best/``, ``evaluations.csv`` (one row per validation; ``best`` 1 where it
 was saved in ``best/``) and ``iterations.csv`` (one row per iteration), all written as the run
-goes. A run is not resumable.
+goes. A run is not resumable. An update that makes ``theta`` or the feature statistics
+non-finite stops the run as diverged, before that policy is validated or written
+(:meth:`~ballbeam_train.run.TrainerRun.diverged`: exit code 3, ``status: diverged`` in
+``run.json``, ``best/`` kept and the last validated policy removed: no final model, as PPO's).
 
 The config is a residual PPO config (:mod:`ballbeam_train.config`: env, features, residual,
 validation) without PPO's hyperparameters, ``policy_kwargs``, ``n_timesteps``, ``n_envs`` and
@@ -75,6 +78,7 @@ from ballbeam_env.params import ConfigError
 from ballbeam_env.vector_env import BallBeamVectorEnv
 from ballbeam_env.yaml_io import read_yaml
 from ballbeam_train import jsonio
+from ballbeam_train.callbacks import TrainingDiverged
 from ballbeam_train.config import (
     ENV_ID,
     TrainConfig,
@@ -85,6 +89,7 @@ from ballbeam_train.config import (
 )
 from ballbeam_train.envs import TRAIN_SEED_OFFSET, agent_env_kwargs, make_interface
 from ballbeam_train.run import (
+    EXIT_DIVERGED,
     EXIT_INTERRUPTED,
     EXIT_OK,
     RunOptions,
@@ -522,6 +527,11 @@ class ARSRun(TrainerRun):
     def progress(self) -> dict[str, Any]:
         return {"iterations_done": self.iteration, "episodes": self.episodes}
 
+    def finite(self) -> bool:
+        """Whether the search's parameters and the feature statistics are all finite."""
+        nz = self.normalizer
+        return all(bool(np.isfinite(a).all()) for a in (self.theta, nz.mean, nz.var))
+
     def save_policy(self, folder: Path) -> None:
         set_policy(self.model.policy, self.theta, self.shape)
         super().save_policy(folder)
@@ -551,7 +561,7 @@ class ARSRun(TrainerRun):
             "theta_norm": float(np.linalg.norm(self.theta)),
             "seconds": time.perf_counter() - t0,
         }
-        kept = self.keep_if_best(s, finite=bool(np.all(np.isfinite(self.theta))))
+        kept = self.keep_if_best(s, finite=self.finite())
         self.save_policy(self.out)  # the latest validated policy: what an interrupted run keeps
         _csv_row(self.out / "evaluations.csv", {**s, "best": int(kept), "totals": jsonio.dumps(totals)})
         return s
@@ -649,7 +659,9 @@ def _rollouts(cfg: ARSConfig, iface: PolicyInterface) -> tuple[list[ResidualRoll
 
 
 def _iteration(run: ARSRun, rollouts: Sequence[ResidualRollout], rng: np.random.Generator) -> dict[str, Any]:
-    """One ARS iteration (module docstring, steps 1-4); returns its summary."""
+    """One ARS iteration (module docstring, steps 1-4); returns its summary. Raises
+    :class:`~ballbeam_train.callbacks.TrainingDiverged` if its update made the parameters or the
+    statistics non-finite (before anything is written)."""
     s = run.cfg.ars
     N, m, p = s.directions, s.episodes, run.theta.size
     deltas = rng.standard_normal((N, p))
@@ -674,6 +686,7 @@ def _iteration(run: ARSRun, rollouts: Sequence[ResidualRollout], rng: np.random.
     run.stats.sum += new_stats.sum
     run.stats.sumsq += new_stats.sumsq
     run.iteration += 1
+    run.check_finite(f"after the update of iteration {run.iteration} (timestep {run.model.num_timesteps})")
     return {
         "iteration": run.iteration,
         "mean_return": float(returns.mean()),
@@ -730,7 +743,8 @@ def _iteration_stats_only(run: ARSRun, rollouts: Sequence[ResidualRollout]) -> N
 
 
 def run_ars(opts: RunOptions) -> ARSRun:
-    """One ARS run (module docstring); returns it finished (or interrupted, its policy saved).
+    """One ARS run (module docstring); returns it finished, interrupted (its last validated policy
+    kept) or diverged (``status`` in ``run.meta``; :meth:`~ballbeam_train.run.TrainerRun.diverged`).
 
     Bad options and configs raise :class:`ConfigError` before anything in ``--out`` changes.
     """
@@ -741,23 +755,28 @@ def run_ars(opts: RunOptions) -> ARSRun:
     train, val = _rollouts(run.cfg, run.iface)
     try:
         _iterate(run, train, val)
+        run.save_policy(run.out)
     except KeyboardInterrupt:
         run.update(status="interrupted")
         print(f"\ninterrupted: the last validated policy is in {run.out}, the best in {run.out / 'best'}")
         return run
+    except TrainingDiverged as exc:
+        run.diverged(exc)
+        return run
     finally:
         for ro in (*train, *val):
             ro.close()
-    run.save_policy(run.out)
     run.update(status="finished", finished=_now())
     return run
 
 
 def train_ars(opts: RunOptions) -> int:
-    """``train.py --algo ars``: :func:`run_ars`; returns the exit code (0, or 130 on Ctrl-C)."""
+    """``train.py --algo ars``: :func:`run_ars`; returns the exit code (0, 3 diverged, 130 on Ctrl-C)."""
     run = run_ars(opts)
     if run.meta["status"] == "interrupted":
         return EXIT_INTERRUPTED
+    if run.meta["status"] == "diverged":
+        return EXIT_DIVERGED
     best = run.best or {}
     print(
         f"{run.out}: {run.iteration} iterations, {run.episodes} episodes, {run.model.num_timesteps} steps "

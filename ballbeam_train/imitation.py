@@ -27,7 +27,10 @@ The run folder is a ``train.py`` run folder: ``run.json`` (``algo: ppo``, ``trai
 ``config.yaml``, ``model.json`` + ``model.pt`` + ``normalization.json`` (the safe format of
 :mod:`agents.model_file`), ``best/``, ``evaluations.csv`` (one row per iteration; ``best`` 1 where
 it was saved in ``best/``), all written as the run goes. ``n_timesteps`` is the number of env
-samples collected in all, split evenly over ``imitation.iterations``.
+samples collected in all, split evenly over ``imitation.iterations``. A fit that makes the
+policy's parameters non-finite stops the run as diverged, before that policy is validated or
+written (:meth:`~ballbeam_train.run.TrainerRun.diverged`: exit code 3, ``status: diverged`` in
+``run.json``, ``best/`` kept, no final model, as PPO's).
 
 The config is a PPO config (the same keys, validated by :mod:`ballbeam_train.config`) without
 PPO's own hyperparameters, plus an ``imitation:`` section (:class:`ImitationSettings`).
@@ -54,7 +57,7 @@ from agents.learned import LearnedAgent, make_base_agent
 from ballbeam_env.params import ConfigError
 from ballbeam_env.yaml_io import read_yaml
 from ballbeam_train import jsonio
-from ballbeam_train.callbacks import params_finite
+from ballbeam_train.callbacks import TrainingDiverged
 from ballbeam_train.config import (
     ENV_ID,
     EvalSettings,
@@ -400,7 +403,7 @@ class DaggerRun(TrainerRun):
             beta=beta,
             seconds=time.perf_counter() - t0,
         )
-        kept = self.keep_if_best(s, finite=params_finite(self.model))
+        kept = self.keep_if_best(s, finite=self.finite())
         self._row(s, kept)
         return s
 
@@ -461,7 +464,8 @@ def start_dagger(opts: RunOptions) -> DaggerRun:
 
 
 def _iterate(run: DaggerRun, collector: ExpertCollector, rng: np.random.Generator) -> None:
-    """The DAgger iterations (module docstring), each validated and written."""
+    """The DAgger iterations (module docstring), each validated and written; raises
+    :class:`~ballbeam_train.callbacks.TrainingDiverged` as soon as a fit makes the policy non-finite."""
     s = run.cfg.imitation
     total = run.cfg.train.n_timesteps
     per_iter = max(1, total // s.iterations)
@@ -483,6 +487,7 @@ def _iterate(run: DaggerRun, collector: ExpertCollector, rng: np.random.Generato
             xs.pop(0), ys.pop(0)
         run.model.num_timesteps += len(x)
         loss = fit_actor(fit, np.concatenate(xs), np.concatenate(ys), s.gradient_steps, rng)
+        run.check_finite(f"after the fit of iteration {it} ({run.model.num_timesteps} samples)")
         summary = run.validate(it, loss, beta)
         run.update(iterations_done=it + 1, episodes_stopped_in_training=collector.episodes_stopped)
         best = run.best or {}
@@ -496,7 +501,7 @@ def _iterate(run: DaggerRun, collector: ExpertCollector, rng: np.random.Generato
 
 
 def train_dagger(opts: RunOptions) -> int:
-    """One DAgger run (module docstring); returns the exit code (0, or 130 on Ctrl-C).
+    """One DAgger run (module docstring); returns the exit code (0, 3 diverged, 130 on Ctrl-C).
 
     Bad options and configs raise :class:`ConfigError` before anything in ``--out`` changes.
     """
@@ -510,15 +515,20 @@ def train_dagger(opts: RunOptions) -> int:
     rng = np.random.default_rng(opts.seed)
     try:
         _iterate(run, collector, rng)
+        run.save_policy(run.out)
     except KeyboardInterrupt:
-        if run.normalizer is not None:
+        said = f"the policy so far is saved in {run.out}"
+        if run.normalizer is not None and not run.finite():  # Ctrl-C within a fit gone non-finite
+            said = "the policy so far has non-finite parameters and was not saved"
+        elif run.normalizer is not None:
             run.save_policy(run.out)
         run.update(status="interrupted")
-        print(f"\ninterrupted: the policy so far is saved in {run.out}", flush=True)
+        print(f"\ninterrupted: {said}", flush=True)
         return EXIT_INTERRUPTED
+    except TrainingDiverged as exc:
+        return run.diverged(exc)
     finally:
         collector.close()
-    run.save_policy(run.out)
     run.update(status="finished", finished=_now())
     best = run.best or {}
     print(

@@ -15,6 +15,11 @@ A validation better than the best so far whose policy has non-finite parameters 
 its row has best = 0, and it is appended to ``run.json``'s ``best_refused`` (with the reason)
 and said on stderr; ``best`` in ``run.json`` stays the one in ``best/``.
 
+Non-finite parameters, losses or actions stop a run as diverged (:class:`DivergenceGuard`): exit
+code 3, ``status: diverged`` and the reason (``diverged``) in ``run.json``, a line on stderr, the
+last good checkpoint and ``best/`` kept, no final model. ARS's and DAgger's runs
+(:class:`TrainerRun`) end the same way (:meth:`TrainerRun.diverged`), checked after every update.
+
 :func:`train` reads as three steps: :func:`plan_run` checks every input and the folder and
 writes nothing; :func:`start_run` builds the envs and the model (restoring a checkpoint) and
 only then marks the folder ``running``; :func:`run_training` learns and :func:`report` says how
@@ -36,6 +41,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import yaml
 
 import ballbeam_env
@@ -547,9 +553,42 @@ class TrainerRun:
         self.meta.update(extra)
         _write_json(self.out / RUN_FILE, self.meta)
 
+    def finite(self) -> bool:
+        """Whether the policy's parameters and its normalisation statistics are all finite."""
+        nz = self.normalizer
+        stats = () if nz is None else (nz.mean, nz.var)
+        return params_finite(self.model) and all(bool(np.isfinite(a).all()) for a in stats)
+
+    def check_finite(self, where: str) -> None:
+        """Raise :class:`~ballbeam_train.callbacks.TrainingDiverged` (``NON_FINITE`` and ``where``)
+        unless the policy is :meth:`finite`."""
+        if not self.finite():
+            raise TrainingDiverged(f"{NON_FINITE} {where}")
+
     def save_policy(self, folder: Path) -> None:
+        """Write the policy (model files, ``normalization.json``) into ``folder``; a non-finite one
+        is never written (:meth:`check_finite` raises first)."""
+        self.check_finite(f"when saving the policy in {folder}")
         save_model(self.model, folder)
         _write_json(folder / NORM_FILE, self.normalizer.to_dict())
+
+    def diverged(self, exc: TrainingDiverged) -> int:
+        """End a run whose policy became non-finite, as :func:`run_training` ends a diverged PPO,
+        SAC or TD3 run: ``status: diverged`` and the reason in ``run.json``, a line on stderr, no
+        final model in the folder (the last validated policy ARS keeps there is removed) and
+        ``best/`` as it was; returns :data:`EXIT_DIVERGED`."""
+        for name in (MODEL_JSON, MODEL_PT, NORM_FILE):
+            if (self.out / name).is_file():
+                (self.out / name).unlink()
+        self.update(status="diverged", diverged=str(exc))
+        best = self.out / "best"
+        kept = f"the best model is in {best}" if self.best is not None else "no validation was kept in best/"
+        print(
+            f"training diverged: {exc}. Stopped; no final model was saved, {kept}",
+            file=sys.stderr,
+            flush=True,
+        )
+        return EXIT_DIVERGED
 
     def keep_if_best(self, summary: dict[str, Any], finite: bool) -> bool:
         """Whether the validation ``summary`` became the best: it beats the best so far (fewer runs

@@ -165,44 +165,46 @@ def test_tiny_run_writes_its_folder_as_it_goes(tiny_run):
     assert np.linalg.norm(tiny_run.theta) > 0  # the search moved
 
 
-def test_a_better_validation_with_non_finite_parameters_is_refused(tmp_path, monkeypatch, capsys):
-    """The last step makes the search's parameters NaN and that policy scores best (a rollout
-    that scores NaN rows 0): its row of evaluations.csv says best 0, best/ and run.json keep the
-    earlier best, and run.json's best_refused and stderr say what was refused and why."""
+def test_an_update_to_non_finite_parameters_stops_the_run_as_diverged(tmp_path, monkeypatch, capsys):
+    """The second (last) step makes the search's parameters NaN: the run stops there as PPO's does
+    (exit code 3, run.json's status and reason, a line on stderr), before that policy is
+    validated or written anywhere; best/ keeps the earlier best and there is no final model."""
     import csv
 
     from ballbeam_train import ars
     from ballbeam_train.callbacks import NON_FINITE
 
-    real_step, real_run = ars.ars_step, ars.ResidualRollout.run
+    real_step = ars.ars_step
     steps: list[int] = []
 
     def step(theta, *args):
         steps.append(len(steps))
         new, sigma = real_step(theta, *args)
-        return (np.full_like(new, np.nan) if len(steps) == 2 else new), sigma  # the 2nd (last) step
-
-    def rollout(self, thetas, normalizer, seeds, stats=None):
-        if np.isnan(thetas).any():
-            return np.zeros(self.n), np.zeros(self.n, bool)
-        return real_run(self, thetas, normalizer, seeds, stats)
+        return (np.full_like(new, np.nan) if len(steps) == 2 else new), sigma
 
     monkeypatch.setattr(ars, "ars_step", step)
-    monkeypatch.setattr(ars.ResidualRollout, "run", rollout)
-    run = run_ars(RunOptions(algo="ars", config=write(tmp_path, tiny()), out=tmp_path / "run", seed=3))
-    with (run.out / "evaluations.csv").open() as fh:
+    out = tmp_path / "run"
+    argv = ["--algo", "ars", "--config", str(write(tmp_path, tiny())), "--out", str(out), "--seed", "3"]
+    assert train.main(argv) == 3
+    err = capsys.readouterr().err
+    assert f"training diverged: {NON_FINITE} after the update of iteration 2" in err
+    assert f"no final model was saved, the best model is in {out / 'best'}" in err
+    rec = json.loads((out / "run.json").read_text())
+    assert rec["status"] == "diverged" and rec["iterations_done"] == 2 and "finished" not in rec
+    assert rec["diverged"].startswith(f"{NON_FINITE} after the update of iteration 2 (timestep ")
+    with (out / "evaluations.csv").open() as fh:
         rows = list(csv.DictReader(fh))
-    assert [r["iteration"] for r in rows] == ["0", "1", "2"] and rows[2]["best"] == "0"
-    assert float(rows[2]["mean"]) == 0.0 < min(float(r["mean"]) for r in rows[:2])
-    rec = json.loads((run.out / "run.json").read_text())
-    score = json.loads((run.out / "best" / "score.json").read_text())
-    kept = [int(r["iteration"]) for r in rows if r["best"] == "1"]
-    assert rec["best"] == score and score["iteration"] == kept[-1] < 2
-    assert rec["best_refused"] == [
-        {"iteration": 2, "timesteps": rec["timesteps"], "mean": 0.0, "failed": 0, "finite_mean": 0.0,
-         "reason": NON_FINITE}
-    ]  # fmt: skip
-    assert f"but not kept in best/: {NON_FINITE}" in capsys.readouterr().err
+    assert [r["iteration"] for r in rows] == ["0", "1"]  # the NaN policy was never validated
+    assert len((out / "iterations.csv").read_text().splitlines()) == 1 + 1
+    score = json.loads((out / "best" / "score.json").read_text())
+    assert rec["best"] == score and score["iteration"] == max(
+        int(r["iteration"]) for r in rows if r["best"] == "1"
+    )
+    for name in ("model.json", "model.pt", "normalization.json"):
+        assert not (out / name).exists(), name  # no final model (the last validated one removed)
+    loaded = agents.load(out)  # best/
+    assert all(bool(np.isfinite(p.detach().numpy()).all()) for p in loaded.model.parameters())
+    assert np.isfinite(loaded.normalizer.mean).all() and np.isfinite(loaded.normalizer.var).all()
 
 
 def test_loaded_model_acts_identically(tiny_run):

@@ -17,7 +17,7 @@ pytest.importorskip("torch")
 import agents  # noqa: E402
 import ballbeam_env  # noqa: E402
 from agents.base import AgentContext  # noqa: E402
-from agents.learned import LearnedAgent  # noqa: E402
+from agents.learned import LearnedAgent, ModelFileError  # noqa: E402
 from ballbeam_env.params import ConfigError  # noqa: E402
 from ballbeam_train import cli as train  # noqa: E402
 from ballbeam_train.evaluation import course_scores, summarize  # noqa: E402
@@ -131,7 +131,8 @@ def test_collector_labels_with_the_expert_on_the_learners_path():
 def test_a_better_validation_with_non_finite_parameters_is_refused(tmp_path, monkeypatch, capsys):
     """The second (last) iteration's policy scores better than the first, then its parameters are
     NaN: its row of evaluations.csv says best 0, best/ and run.json keep the first, and run.json's
-    best_refused and stderr say what was refused and why."""
+    best_refused and stderr say what was refused and why; the final model is not written (the run
+    ends as diverged)."""
     import csv
 
     import torch
@@ -150,8 +151,9 @@ def test_a_better_validation_with_non_finite_parameters_is_refused(tmp_path, mon
         return [{"total": total, "tracking": 1.0, "energy": 2.0} for _ in seeds]
 
     monkeypatch.setattr(imitation, "course_scores", course)
-    assert dagger(tmp_path, tiny()) == 0
+    assert dagger(tmp_path, tiny()) == 3
     out = tmp_path / "run"
+    assert not (out / "model.json").exists() and not (out / "model.pt").exists()
     with (out / "evaluations.csv").open() as fh:
         rows = list(csv.DictReader(fh))
     assert [(r["iteration"], r["mean_total"], r["best"]) for r in rows] == [
@@ -161,12 +163,62 @@ def test_a_better_validation_with_non_finite_parameters_is_refused(tmp_path, mon
     meta = json.loads((out / "run.json").read_text())
     score = json.loads((out / "best" / "score.json").read_text())
     assert meta["best"] == score and score["iteration"] == 0 and score["finite_mean"] == 3.0
+    assert meta["status"] == "diverged" and meta["diverged"].startswith(
+        f"{NON_FINITE} when saving the policy"
+    )
     assert meta["best_refused"] == [
         {"iteration": 1, "timesteps": meta["timesteps"], "mean": 2.0, "failed": 0, "finite_mean": 2.0,
          "reason": NON_FINITE}
     ]  # fmt: skip
     assert f"but not kept in best/: {NON_FINITE}" in capsys.readouterr().err
     assert all(bool(torch.isfinite(p).all()) for p in agents.load(out / "best").model.parameters())
+
+
+@pytest.mark.parametrize("at", [0, 1])
+def test_a_fit_to_non_finite_parameters_stops_the_run_as_diverged(tmp_path, monkeypatch, capsys, at):
+    """The fit of iteration ``at`` makes the actor's parameters NaN: the run stops there as PPO's
+    does (exit code 3, run.json's status and reason, a line on stderr), before that policy is
+    validated or written anywhere; best/ keeps the earlier best (none if there was none) and there
+    is no final model."""
+    import csv
+
+    import torch
+
+    from ballbeam_train import imitation
+    from ballbeam_train.callbacks import NON_FINITE
+
+    real_fit = imitation.fit_actor
+    fits: list[int] = []
+
+    def fit(f, x, y, steps, rng):
+        loss = real_fit(f, x, y, steps, rng)
+        if len(fits) == at:
+            with torch.no_grad():
+                next(iter(imitation.actor_parameters(f.policy))).fill_(math.inf)
+        fits.append(len(fits))
+        return loss
+
+    monkeypatch.setattr(imitation, "fit_actor", fit)
+    assert dagger(tmp_path, tiny()) == 3
+    out = tmp_path / "run"
+    err = capsys.readouterr().err
+    assert f"training diverged: {NON_FINITE} after the fit of iteration {at}" in err
+    meta = json.loads((out / "run.json").read_text())
+    assert meta["status"] == "diverged" and "finished" not in meta
+    assert meta["diverged"].startswith(f"{NON_FINITE} after the fit of iteration {at} (")
+    assert not (out / "model.json").exists() and not (out / "model.pt").exists()
+    if at == 0:  # nothing was validated: nothing to load
+        assert "no validation was kept in best/" in err
+        assert meta["best"] is None and not (out / "best").exists() and not (out / "evaluations.csv").exists()
+        with pytest.raises(ModelFileError, match="holds no trained model"):
+            agents.load(out)
+        return
+    with (out / "evaluations.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert [(r["iteration"], r["best"]) for r in rows] == [("0", "1")]  # the NaN policy never validated
+    assert meta["best"] == json.loads((out / "best" / "score.json").read_text())
+    assert f"the best model is in {out / 'best'}" in err
+    assert all(bool(torch.isfinite(p).all()) for p in agents.load(out).model.parameters())
 
 
 def test_tiny_run_trains_saves_reloads_and_evaluates(tmp_path, capsys):

@@ -373,3 +373,13 @@ def test_shipped_search_spaces_pass_the_trial_checks(tmp_path):
     for algo in ("ppo", "sac", "td3"):
         space = load_search_space(REPO / "configs" / "search" / f"{algo}.yaml", algo)
         check_trial_options(space, StudyOptions(algo=algo, out=tmp_path / algo, timesteps=1000))
+
+
+@pytest.mark.parametrize("algo", ["ars", "dagger"])
+def test_a_study_of_the_projects_own_trainers_is_refused(tmp_path, capsys, algo):
+    """A study trains through ballbeam_train.run.train (PPO, SAC, TD3 only): ARS and DAgger, whose
+    runs can end as diverged too, are refused by the command line before any trial."""
+    with pytest.raises(SystemExit) as exc:
+        train.main(["optimize", "--algo", algo, "--out", str(tmp_path / "s")])
+    assert exc.value.code == 2 and f"invalid choice: '{algo}'" in capsys.readouterr().err
+    assert not (tmp_path / "s").exists()

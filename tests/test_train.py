@@ -714,3 +714,52 @@ def test_a_wrong_configs_folder_is_a_usage_error(tmp_path, monkeypatch, capsys):
     assert code == 2
     assert "BALLBEAM_CONFIGS" in err and "nowhere" in err
     assert not (tmp_path / "run").exists()
+
+
+def test_a_trainer_run_never_saves_a_non_finite_policy_and_ends_as_diverged(tmp_path, capsys):
+    """TrainerRun (ARS, DAgger): non-finite parameters or normalisation statistics are refused by
+    save_policy before anything is written; diverged() records the reason, removes the final
+    model and leaves best/ alone, and returns PPO's exit code for a diverged run."""
+    import time
+    from types import SimpleNamespace
+
+    import torch
+
+    from agents.features import Normalizer
+    from ballbeam_train.callbacks import NON_FINITE, TrainingDiverged
+    from ballbeam_train.run import EXIT_DIVERGED, TrainerRun
+
+    class Run(TrainerRun):
+        def __init__(self) -> None:
+            self.out, self.meta, self.best = tmp_path, {}, None
+            self.model = SimpleNamespace(policy=torch.nn.Linear(2, 1), num_timesteps=7)
+            self.normalizer = Normalizer(np.zeros(2), np.ones(2))
+            self.wall0, self.cpu0 = time.perf_counter(), time.process_time()
+
+    run = Run()
+    assert run.finite()
+    run.normalizer = Normalizer(np.zeros(2), np.array([1.0, math.inf]))
+    assert not run.finite()
+    with pytest.raises(TrainingDiverged, match=f"^{NON_FINITE} when saving the policy in "):
+        run.save_policy(tmp_path / "best")
+    run.normalizer = Normalizer(np.zeros(2), np.ones(2))
+    with torch.no_grad():
+        run.model.policy.bias.fill_(math.nan)
+    with pytest.raises(TrainingDiverged):
+        run.check_finite("after the update of iteration 1")
+    assert not (tmp_path / "best").exists()
+    for name in ("model.json", "model.pt", "normalization.json"):
+        (tmp_path / name).write_text("{}")
+    (tmp_path / "best").mkdir()
+    (tmp_path / "best" / "model.json").write_text("{}")
+    assert run.diverged(TrainingDiverged(f"{NON_FINITE} after the update of iteration 1")) == EXIT_DIVERGED
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["best", "run.json"]
+    assert (tmp_path / "best" / "model.json").read_text() == "{}"
+    meta = json.loads((tmp_path / "run.json").read_text())
+    assert (
+        meta["status"] == "diverged" and meta["diverged"] == f"{NON_FINITE} after the update of iteration 1"
+    )
+    assert meta["timesteps"] == 7
+    err = capsys.readouterr().err
+    assert "training diverged: non-finite policy parameters after the update of iteration 1" in err
+    assert "no validation was kept in best/" in err
