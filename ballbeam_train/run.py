@@ -17,7 +17,10 @@ and said on stderr; ``best`` in ``run.json`` stays the one in ``best/``.
 
 Non-finite parameters, losses or actions stop a run as diverged (:class:`DivergenceGuard`): exit
 code 3, ``status: diverged`` and the reason (``diverged``) in ``run.json``, a line on stderr, the
-last good checkpoint and ``best/`` kept, no final model. ARS's and DAgger's runs
+last good checkpoint and ``best/`` kept, no final model. So does the ``ValueError`` torch raises
+when NaN parameters reach the policy's distribution within an update, before the guard's check
+after it (PPO's next minibatch, SAC's next gradient step); one raised while the parameters are
+finite is a defect and propagates. ARS's and DAgger's runs
 (:class:`TrainerRun`) end the same way (:meth:`TrainerRun.diverged`), checked after every update.
 
 :func:`train` reads as three steps: :func:`plan_run` checks every input and the folder and
@@ -753,14 +756,14 @@ def run_training(files: RunFiles) -> int:
         )
         return EXIT_INTERRUPTED
     except TrainingDiverged as exc:
-        files.update(status="diverged", diverged=str(exc))
-        print(
-            f"training diverged: {exc}. Stopped; the last good checkpoint "
-            f"({files.meta.get('checkpoint_timesteps')} timesteps) is kept in {plan.out / CKPT}, "
-            f"the best model in {plan.out / 'best'}",
-            file=sys.stderr,
-        )
-        return EXIT_DIVERGED
+        return _diverged(files, str(exc))
+    except ValueError as exc:
+        if params_finite(model):  # a defect, not a divergence: it surfaces
+            raise
+        # torch's Normal refuses NaN parameters within an update, before DivergenceGuard checks
+        # them after it: at PPO's next minibatch, at SAC's next gradient step
+        why = str(exc).split("\n")[0]
+        return _diverged(files, f"{NON_FINITE} at timestep {model.num_timesteps} ({why})")
     files.save_policy(plan.out)
     files.save_checkpoint()
     stopped = files.evaluator.stopped
@@ -770,6 +773,20 @@ def run_training(files: RunFiles) -> int:
     else:
         report(files)
     return EXIT_OK
+
+
+def _diverged(files: RunFiles, reason: str) -> int:
+    """End a diverged PPO, SAC or TD3 run: ``status: diverged`` and ``reason`` in ``run.json``,
+    a line on stderr, the last good checkpoint and ``best/`` kept; returns :data:`EXIT_DIVERGED`."""
+    out = files.plan.out
+    files.update(status="diverged", diverged=reason)
+    print(
+        f"training diverged: {reason}. Stopped; the last good checkpoint "
+        f"({files.meta.get('checkpoint_timesteps')} timesteps) is kept in {out / CKPT}, "
+        f"the best model in {out / 'best'}",
+        file=sys.stderr,
+    )
+    return EXIT_DIVERGED
 
 
 def report(files: RunFiles) -> None:

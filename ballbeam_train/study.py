@@ -27,6 +27,19 @@ ending in ``.log`` or ``.journal``). On SQL storages every running trial sends a
 worker that died leaves its trial marked failed after the grace period, and the trial is retried
 once with the same parameters (Optuna's ``RetryHeartbeatStaleTrialCallback``).
 
+What fails one trial and what ends the study: a trial whose training diverged (``train``
+returned exit code 3: non-finite parameters, losses or actions, ``status: diverged`` in its
+``run.json``) or whose sampled values the training config rejects (:class:`ConfigError`) is
+recorded as failed in Optuna (a diverged one with user attrs ``failed: diverged`` and
+``diverged``, the reason), its run folder kept as the run left it and named in the study's log,
+and the worker goes on to the next trial (:data:`TRIAL_FAILURES`); failed trials do not count in
+``--n-trials``, and the final summary counts the diverged ones. Any other exception (an exit code
+``train`` never returns, a run without a validation, an error of the code, the disk, the
+database) is recorded as a failed trial too but then ends that worker, with its traceback: it is
+a defect to fix, not a property of the sampled values. A worker that is killed is not seen by
+its trial at all: on SQL storages its heartbeat stops and the trial is failed and retried
+(above). Ctrl-C and SIGTERM end the trial in progress and the worker (:func:`run_worker`).
+
 Seeds come from the trial number, which the storage makes unique in the study: trial ``n`` trains
 with seed ``--seed + n``, and the sampler draws trial ``n``'s values from a generator seeded with
 ``(--seed, n)``. Workers started several times with the same ``--seed`` therefore neither train
@@ -69,6 +82,9 @@ __all__ = [
     "optimize",
     "open_storage",
     "trial_seed",
+    "TrialFailed",
+    "TRIAL_FAILURES",
+    "diverged_trials",
 ]
 
 STOPPED_COST = 1000.0  # one validation run stopped early weighs more than any finished run's total
@@ -442,6 +458,14 @@ def check_trial_options(space: SearchSpace, opts: StudyOptions) -> None:
     refuse_history(apply_options(cfg, run), f"train.py optimize --algo {opts.algo}")
 
 
+class TrialFailed(Exception):
+    """One trial's own failure (its training diverged): Optuna records the trial as failed and
+    the study goes on (``catch``); an exception of any other class ends the worker."""
+
+
+TRIAL_FAILURES = (ConfigError, TrialFailed)  # what fails one trial rather than the study
+
+
 class Objective:
     """Train one run folder per trial; report its validations to the trial; prune on request."""
 
@@ -452,7 +476,7 @@ class Objective:
     def __call__(self, trial: Any) -> float:
         import optuna
 
-        from ballbeam_train.run import EXIT_INTERRUPTED, RunOptions, train
+        from ballbeam_train.run import EXIT_DIVERGED, EXIT_INTERRUPTED, RunOptions, train
 
         values = {p.name: p.suggest(trial) for p in self.space.params}
         out = Path(self.opts.out)
@@ -492,10 +516,15 @@ class Objective:
             )
         if code == EXIT_INTERRUPTED:  # Ctrl-C or SIGTERM: the trial fails, the worker stops
             raise KeyboardInterrupt(f"trial {trial.number} interrupted ({run_dir})")
-        if code != 0:
-            raise RuntimeError(f"trial {trial.number}: train.py ended with exit code {code} ({run_dir})")
         from agents.run_record import RUN_FILE, read_json
 
+        if code == EXIT_DIVERGED:  # this trial's failure, not the study's: the next trial runs
+            reason = str(read_json(run_dir / RUN_FILE, "run record").get("diverged", "unknown"))
+            trial.set_user_attr("failed", "diverged")
+            trial.set_user_attr("diverged", reason)
+            raise TrialFailed(f"trial {trial.number} diverged ({run_dir}): {reason}")
+        if code != 0:
+            raise RuntimeError(f"trial {trial.number}: train.py ended with exit code {code} ({run_dir})")
         if read_json(run_dir / RUN_FILE, "run record").get("status") == "pruned":
             raise optuna.TrialPruned(f"pruned at {best[-1] if best else math.nan:.4g}")
         if not best:
@@ -513,9 +542,35 @@ def _progress(study: Any, trial: Any) -> None:
     except ValueError:
         best = "no trial finished yet"
     value = f" {trial.value:.4g}" if trial.state == optuna.trial.TrialState.COMPLETE else ""
+    if trial.state == optuna.trial.TrialState.FAIL and trial.user_attrs.get("failed") == "diverged":
+        value = f": diverged ({trial.user_attrs['run']}): {trial.user_attrs.get('diverged')}"
     print(
         f"[study {study.study_name}] trial {trial.number} {trial.state.name.lower()}{value} ({len(done)} done; {best})",
         flush=True,
+    )
+
+
+def diverged_trials(study: Any) -> list[Any]:
+    """The study's trials that failed because their training diverged (their run folders kept)."""
+    from optuna.trial import TrialState
+
+    return [
+        t
+        for t in study.get_trials(deepcopy=False, states=(TrialState.FAIL,))
+        if t.user_attrs.get("failed") == "diverged"
+    ]
+
+
+def _diverged_note(study: Any) -> str:
+    """``"; K of N trials diverged (trial_0003, ...; ...)"`` for the final summary, or ``""``."""
+    bad = diverged_trials(study)
+    if not bad:
+        return ""
+    names = ", ".join(Path(t.user_attrs["run"]).name for t in bad)
+    total = len(study.get_trials(deepcopy=False))
+    return (
+        f"; {len(bad)} of {total} trials diverged ({names}: their run folders kept, the reason in "
+        "their run.json's 'diverged'; not counted in --n-trials, so the same command runs others)"
     )
 
 
@@ -579,13 +634,14 @@ def _run_trials(opts: StudyOptions, space: SearchSpace, gate: InterruptGate) -> 
         Objective(space, opts, gate),
         n_trials=opts.n_trials,
         callbacks=[stop, _progress, interrupted],
-        catch=(ConfigError,),
+        catch=TRIAL_FAILURES,
     )
 
 
 def _no_interrupt_traceback(record: logging.LogRecord) -> bool:
-    """Optuna's warning on a trial failed by Ctrl-C or SIGTERM, without its traceback."""
-    if record.exc_info and isinstance(record.exc_info[1], KeyboardInterrupt):
+    """Optuna's warning on a trial failed by Ctrl-C or SIGTERM, or by a diverged training,
+    without its traceback (the message names the trial, its run folder and the reason)."""
+    if record.exc_info and isinstance(record.exc_info[1], (KeyboardInterrupt, TrialFailed)):
         record.exc_info, record.exc_text = None, None
     return True
 
@@ -699,14 +755,19 @@ def optimize(opts: StudyOptions) -> int:
         print(
             f"study {study.study_name}: interrupted; its {len(done)} finished trial(s) stay in the study"
             + (f" (best config so far in {dest})" if dest is not None else "")
+            + _diverged_note(study)
             + "; run the same command to continue it",
             file=sys.stderr,
         )
         return EXIT_INTERRUPTED
     if dest is None:
-        print(f"study {study.study_name}: no trial finished; nothing exported", file=sys.stderr)
+        print(
+            f"study {study.study_name}: no trial finished; nothing exported{_diverged_note(study)}",
+            file=sys.stderr,
+        )
         return 1
     print(
-        f"study {study.study_name}: best trial {study.best_trial.number} ({study.best_value:.4g}); config in {dest}"
+        f"study {study.study_name}: best trial {study.best_trial.number} ({study.best_value:.4g}); "
+        f"config in {dest}{_diverged_note(study)}"
     )
     return 0

@@ -383,3 +383,68 @@ def test_a_study_of_the_projects_own_trainers_is_refused(tmp_path, capsys, algo)
         train.main(["optimize", "--algo", algo, "--out", str(tmp_path / "s")])
     assert exc.value.code == 2 and f"invalid choice: '{algo}'" in capsys.readouterr().err
     assert not (tmp_path / "s").exists()
+
+
+def test_a_diverged_trial_fails_alone_and_the_study_goes_on(tmp_path, monkeypatch, capsys):
+    """Trial 0's first PPO update makes its parameters NaN: that trial ends failed with the
+    reason, its run folder kept (status diverged) and named in the study's log; trials 1 and 2
+    run, the best config is exported and the summary counts the diverged trial."""
+    import torch
+    from stable_baselines3 import PPO
+
+    orig = PPO.train
+    poisoned_runs: list[str] = []
+
+    def poisoned(self):
+        orig(self)
+        if not poisoned_runs:  # the first update of the study (trial 0's) only
+            poisoned_runs.append(self.tensorboard_log)
+            with torch.no_grad():
+                for p in self.policy.parameters():
+                    p.fill_(float("nan"))
+
+    monkeypatch.setattr(PPO, "train", poisoned)
+    space = write_space(tmp_path, tiny_space(pruner={"type": "none"}))
+    out = tmp_path / "study"
+    argv = ["optimize", "--algo", "ppo", "--n-trials", "3", "--search", str(space), "--out", str(out)]
+    assert train.main([*argv, "--study-name", "nan", "--vec", "dummy"]) == 0
+    printed = capsys.readouterr()
+    study = optuna.load_study(study_name="nan", storage=f"sqlite:///{out / 'study.db'}")
+    states = [t.state for t in study.trials]
+    assert states == [optuna.trial.TrialState.FAIL] + [optuna.trial.TrialState.COMPLETE] * 2
+    failed = study.trials[0]
+    run = Path(failed.user_attrs["run"])
+    assert failed.user_attrs["failed"] == "diverged"
+    assert failed.user_attrs["diverged"].startswith("non-finite policy parameters after the update")
+    meta = agents.run_record.read_json(run / "run.json", "run")
+    assert meta["status"] == "diverged" and meta["diverged"] == failed.user_attrs["diverged"]
+    assert (run / "checkpoint").is_dir()  # the run folder is kept as the diverged run left it
+    assert f"trial 0 fail: diverged ({run}): non-finite policy parameters" in printed.out
+    assert "1 of 3 trials diverged" in printed.out and "Traceback" not in printed.err
+    assert study.best_trial.number in (1, 2) and (out / "best.yaml").is_file()
+
+
+@pytest.mark.parametrize(
+    ("outcome", "error"),
+    [(ZeroDivisionError("a defect of the code"), ZeroDivisionError), (1, RuntimeError)],
+)
+def test_a_defect_in_a_trial_still_ends_the_study(tmp_path, monkeypatch, outcome, error):
+    """Only a diverged training (or a config the sampled values make invalid) fails one trial:
+    an exception of another class, or an exit code train() never returns, ends the worker,
+    the trial recorded failed."""
+    import ballbeam_train.run
+
+    def broken(opts):
+        if isinstance(outcome, Exception):
+            raise outcome
+        return outcome
+
+    monkeypatch.setattr(ballbeam_train.run, "train", broken)
+    space = write_space(tmp_path, tiny_space())
+    out = tmp_path / "study"
+    argv = ["optimize", "--algo", "ppo", "--n-trials", "3", "--search", str(space), "--out", str(out)]
+    with pytest.raises(error):
+        train.main([*argv, "--study-name", "defect", "--vec", "dummy"])
+    trials = optuna.load_study(study_name="defect", storage=f"sqlite:///{out / 'study.db'}").trials
+    assert [t.state for t in trials] == [optuna.trial.TrialState.FAIL]
+    assert "failed" not in trials[0].user_attrs

@@ -348,6 +348,49 @@ def test_nan_loss_stops_with_last_good_checkpoint(tmp_path, monkeypatch, capsys)
     assert all(torch.isfinite(p).all() for p in policy.parameters())
 
 
+@pytest.mark.parametrize("algo", ["ppo", "sac"])
+def test_nan_parameters_within_an_update_stop_as_diverged(tmp_path, monkeypatch, capsys, algo):
+    """An optimizer step makes its parameters NaN (PPO's first; SAC's third, the actor's after
+    the entropy coefficient's and the critic's): torch's Normal refuses them (a
+    ValueError) at PPO's next minibatch or SAC's next gradient step of the same update, before
+    DivergenceGuard looks (after the update). The
+    run ends as diverged (exit 3, the reason in run.json) all the same; a ValueError with finite
+    parameters is a defect and surfaces."""
+    import torch
+
+    orig = torch.optim.Adam.step
+    calls = {"n": 0}
+    nth = 1 if algo == "ppo" else 3
+
+    def poisoned(self, *args, **kwargs):
+        loss = orig(self, *args, **kwargs)
+        calls["n"] += 1
+        if calls["n"] == nth:
+            with torch.no_grad():
+                for group in self.param_groups:
+                    for p in group["params"]:
+                        p.fill_(float("nan"))
+        return loss
+
+    monkeypatch.setattr(torch.optim.Adam, "step", poisoned)
+    cfg = tiny(algo) if algo == "ppo" else tiny(algo, gradient_steps=2)
+    assert run(tmp_path, algo, "r", cfg=cfg) == 3
+    meta = json.loads((tmp_path / "r" / "run.json").read_text())
+    assert meta["status"] == "diverged"
+    assert re.fullmatch(
+        r"non-finite policy parameters at timestep \d+ \(Expected parameter .*\)", meta["diverged"]
+    )
+    assert f"training diverged: {meta['diverged']}" in capsys.readouterr().err
+    assert not (tmp_path / "r" / "model.json").exists()
+
+    def defect(self, *args, **kwargs):
+        raise ValueError("a defect of the code")
+
+    monkeypatch.setattr(torch.optim.Adam, "step", defect)
+    with pytest.raises(ValueError, match="a defect of the code"):
+        run(tmp_path, algo, "d", cfg=cfg)
+
+
 def test_native_vector_env_training(tmp_path):
     pytest.importorskip("ballbeam_train.sb3")
     from ballbeam_train.native import StartStateVectorEnv
