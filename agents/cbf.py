@@ -97,6 +97,28 @@ friction margin charged everywhere (before), the rows were exact, and a ball at 
 was charged ``F`` on top of its push: it was held where ``h >= (1 + (l1 + l2) / l3)(push + F) /
 (l1 l2)`` (``docs/agents.md``).
 
+The credit. Friction also *helps*: a ball rolling towards a wall (a) is slowed by
+``mu_r n >= mu_r a cos(theta_max) = Fc`` (``n`` at its least inside the angle wall; the filter
+takes ``mu_r`` from its context, times ``SafetyConfig.friction_credit``, 1 by default). The rows
+credit ``Fc`` to a wall where every speed of the error set approaches it (``s dz - spread > 0``):
+there they are those of a plant that pulls the ball back by ``Fc`` (``h'' >= -s zeta3 + Fc``,
+exact for the nominal plant in (a)), elsewhere as above. Without it the cascade is blind to the
+friction that stops a ball near a wall: at rest (``h' = 0``, servo still) its third level lets the
+beam push the ball towards the wall by at most ``l1 l2 l3 h / (l1 + l2 + l3)`` (5.6 ``h`` with the
+default rates), so a ball pushed towards a wall stops where that falls below rolling friction,
+about 6 mm inside it on the fitted plants (``tests/test_safety.py``: 6.2 mm; 2.7 mm with the
+credit). What the credit changes in the bound: a credited row is ``B_C = B_0 + q3 Fc``, so every
+row as enforced (credited, frictionless or charged, ``B_0 - q3 F``) implies ``B_0 + q3 Fc >= 0``,
+the row of the frictionless plant pulled back by a constant ``Fc``, whose levels are those of
+``B_0`` raised by ``Fc`` and ``(l1 + l2 + l3) Fc``; the true ball accelerates towards the wall by
+at most ``F + Fc`` more than that plant (a ball at rest or leaving that the estimate has
+approaching included), and the comparison lemma above with ``e_max = F + Fc`` gives that the ball
+passes the wall by at most ``0.197 (F + Fc)``, 9.7 mm on the fitted plants (``Fc = 0.0177
+m/s^2``), still inside the 1 cm to 0.19 m (17.0 mm for ``mu_s = 0.15, mu_r = 0.1``, beyond it as
+the 12.4 mm without the credit were). A plant with less rolling friction than the credit
+(below 0.56 of the nominal ``mu_r`` near a level beam: the held-out group's lowest is 0.5) adds
+the difference to ``e_max`` (0.002 m/s^2 there).
+
 The filter's input is the closest voltage to the nominal one that meets every row
 ``A_u u + B >= 0`` within ``|u| <= u_max`` (:func:`safe_interval`): a one-dimensional quadratic
 programme, solved exactly. When the rows cannot all be met, they are kept in the priority order
@@ -172,12 +194,15 @@ class Constants(NamedTuple):
     F: float = 0.0  # bound on a further ball acceleration of either sign (friction), m/s^2
     c1F: float = 0.0  # c1 F
     offset: float = 0.0  # the ball feels the beam at theta + offset (PlantParams.theta_offset), rad
+    Fc: float = 0.0  # friction credited against a ball surely approaching a wall (<= F), m/s^2
 
     @classmethod
-    def build(cls, p, cfg, u_max: float, F: float = 0.0) -> Constants:
+    def build(cls, p, cfg, u_max: float, F: float = 0.0, Fc: float = 0.0) -> Constants:
         """From the plant ``p`` (its ``theta_offset`` included), a config with ``z_max, rate_max,
         rates, theta_rates, rate_gain, theta_max`` (:class:`agents.safety.SafetyConfig`), the
-        input bound and ``F``."""
+        input bound, ``F`` and the credit ``Fc`` (module docstring, "Friction")."""
+        if not 0.0 <= Fc <= F:
+            raise ValueError(f"the friction credit Fc = {Fc} must lie in [0, F = {F}]")
         l1, l2, l3, l4 = cfg.rates
         m1, m2 = cfg.theta_rates
         c1 = l1 + l2
@@ -186,7 +211,7 @@ class Constants(NamedTuple):
         return cls(
             cfg.z_max, l1, c1, l1 * l2, l3, l4, D, c1 * D, p.gain, p.K, p.tau, k_tau,
             cfg.rate_max, cfg.rate_gain, cfg.theta_max, m1 + m2, m1 * m2, float(u_max),
-            float(F), c1 * float(F), float(getattr(p, "theta_offset", 0.0)),
+            float(F), c1 * float(F), float(getattr(p, "theta_offset", 0.0)), float(Fc),
         )  # fmt: skip
 
 
@@ -202,14 +227,19 @@ def barrier_terms(k: Constants, z, dz, th, w, ops, spread=0.0):
     The friction margin ``F`` is charged to a wall only where the ball may be leaving it
     (``s dz - spread < 0``; ``spread`` >= 0 is the half-width of the ball speed's error set, so
     every speed the set allows is covered): friction opposes the motion, so a ball at rest or
-    moving towards a wall is not pushed towards it (module docstring, "Friction").
+    moving towards a wall is not pushed towards it; where every speed approaches the wall
+    (``s dz - spread > 0``) the credit ``Fc`` is counted for it instead (module docstring,
+    "Friction").
     """
-    (z_max, l1, c1, c0, l3, l4, D, c1D, a, K, tau, k_tau, rate_max, rate_gain, theta_max, m_sum, m_prod, _, F, c1F, offset) = k  # fmt: skip
+    (z_max, l1, c1, c0, l3, l4, D, c1D, a, K, tau, k_tau, rate_max, rate_gain, theta_max, m_sum, m_prod, _, F, c1F, offset, Fc) = k  # fmt: skip
     F_u = F_l = F
     c1F_u = c1F_l = c1F
     if F:  # (a frictionless context keeps the exact expressions of the ideal plant)
         F_u = ops.where(dz - spread < 0.0, F, 0.0)
         F_l = ops.where(dz + spread > 0.0, F, 0.0)
+        if Fc:  # a ball surely rolling towards a wall is slowed by at least Fc: credited
+            F_u = ops.where(dz - spread > 0.0, -Fc, F_u)
+            F_l = ops.where(dz + spread < 0.0, -Fc, F_l)
         c1F_u, c1F_l = c1 * F_u, c1 * F_l
     # The worse approximation's chain (worse_chain): z'' = zeta3 - d, d zeta4/dt = lf + lg u,
     # at the angle the ball feels (the servo's plus a beam offset).
@@ -348,7 +378,7 @@ def row_margins_components(k: Constants, x, S, ops) -> list:
     """:func:`row_margins` on components: ``x`` 4 components, ``S`` 4x4 nested components, each
     a float (one state, ``ops`` = :data:`SCALAR`) or an array (:data:`ARRAY`); returns the 6
     margins as components."""
-    (_, l1, c1, c0, l3, l4, _, _, a, K, tau, k_tau, _, rate_gain, _, m_sum, m_prod, u_max, _, _, offset) = k  # fmt: skip
+    (_, l1, c1, c0, l3, l4, _, _, a, K, tau, k_tau, _, rate_gain, _, m_sum, m_prod, u_max, _, _, offset, _) = k  # fmt: skip
     q4 = c1 + l3 + l4
     q3 = c0 + l3 * c1 + l4 * (c1 + l3)
     g_v = l3 * c0 + l4 * (c0 + l3 * c1)

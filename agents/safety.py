@@ -34,7 +34,9 @@ the zero-order hold (the 1 cm between 0.18 m and 0.19 m absorbs it), input delay
 friction unless ``friction_in_bound``, mismatched parameters (``docs/agents.md``). The rows charge
 the friction margin to a wall only where the ball may be leaving it (for every speed of the error
 set): with the true state that is exact where charged and where friction opposes the approach,
-and leaves two gaps with a bounded excursion (:mod:`agents.cbf`, "Friction"). On a plant
+and leaves two gaps with a bounded excursion; where every speed of the set approaches a wall they
+credit the least rolling friction of the nominal plant (``friction_credit``, :mod:`agents.cbf`,
+"Friction"), which lets a ball come to rest nearer the wall. On a plant
 with friction the bound carries its centre with the context's friction model, which removes the
 EKF's friction bias from the filter's estimate (:mod:`agents.estimate_bound`, "Friction in the
 centre").
@@ -97,6 +99,7 @@ class SafetyConfig:
     start_rate: float = 2.0  # W0 of the start set, rad/s
     noise: tuple[float, float] = (0.0, 0.0)  # bounds on the z (m) and theta (rad) measurement errors
     friction_in_bound: bool = False  # count friction as EKF model error in the bound (conservative)
+    friction_credit: float = 1.0  # share of the least nominal rolling friction credited (agents.cbf)
 
     def __post_init__(self) -> None:
         o = "safety"
@@ -114,6 +117,7 @@ class SafetyConfig:
         check_number(o, "start_speed", self.start_speed, 0.0, 10.0)
         check_number(o, "start_rate", self.start_rate, 0.0, 100.0)
         object.__setattr__(self, "noise", check_vector(o, "noise", self.noise, 2, 0.0, 1.0))
+        check_number(o, "friction_credit", self.friction_credit, 0.0, 1.0)
 
     @classmethod
     def from_options(cls, options: Mapping[str, Any]) -> SafetyConfig:
@@ -208,7 +212,12 @@ class SafetyFilter(Agent):
         # Friction (eqs. 17-18) is a ball acceleration of either sign up to mu a |cos(theta)|.
         friction = ctx.plant_model == "friction"
         F = max(ctx.plant.mu_s, ctx.plant.mu_r) * ctx.plant.gain if friction else 0.0
-        self._k = cbf.Constants.build(ctx.plant, self.config, ctx.u_max, F)
+        # A ball rolling towards a wall is slowed by mu_r (5 g / 7)(r_g / L) |cos(theta)|, at least
+        # its value at the angle wall: that much, times friction_credit, is credited (agents.cbf).
+        least = ctx.plant.mu_r * ctx.plant.gain * math.cos(self.config.theta_max) if friction else 0.0
+        self._k = cbf.Constants.build(
+            ctx.plant, self.config, ctx.u_max, F, self.config.friction_credit * least
+        )
         self._bound = None
         if self.config.estimate_bound and ctx.obs.kind == "estimate":
             cfg, hw = self.config, ctx.hardware

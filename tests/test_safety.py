@@ -228,6 +228,82 @@ def test_a_ball_at_rest_near_the_wall_is_not_charged_friction():
     assert f.safe_input(np.array([0.175, -0.001, th, 0.0]), 0.0)[0] < -0.1
 
 
+def test_friction_is_credited_where_the_ball_surely_approaches_the_wall():
+    """With the credit ``Fc`` a wall's rows rise by ``Fc`` where every speed of the error set
+    approaches it (``s dz - spread > 0``: rolling friction slows the ball), carry ``F`` where it
+    may leave it, and neither in between; floats and arrays give the same rows; ``Fc`` outside
+    ``[0, F]`` is refused."""
+    from agents import cbf
+
+    cfg, F, Fc = SafetyConfig(), 0.03, 0.012
+    free = cbf.Constants.build(CTX.plant, cfg, 10.0, 0.0)
+    k = cbf.Constants.build(CTX.plant, cfg, 10.0, F, Fc)
+    l1, l2, l3, l4 = cfg.rates
+    q3 = l1 * l2 + l3 * (l1 + l2) + l4 * (l1 + l2 + l3)
+    rng = np.random.default_rng(7)
+    X = rng.uniform([-0.18, -0.2, -0.9, -8.0, 0.0], [0.18, 0.2, 0.9, 8.0, 0.1], (60, 5))
+    X[:5, 1], X[:5, 4] = 0.0, 0.0  # at rest, exactly: neither charged nor credited
+    seen = set()
+    for z, dz, th, w, spread in X:
+        t = cbf.barrier_terms(k, z, dz, th, w, cbf.SCALAR, spread)
+        t0 = cbf.barrier_terms(free, z, dz, th, w, cbf.SCALAR)
+        for first, v in ((0, dz), (6, -dz)):  # upper wall (s = +1), lower wall (s = -1): s dz
+            charge = F if v - spread < 0.0 else -Fc if v - spread > 0.0 else 0.0
+            seen.add(charge)
+            drops = np.subtract(t0[first : first + 6], t[first : first + 6])
+            want = [0.0, 0.0, charge, (l1 + l2 + l3) * charge, 0.0, q3 * charge]
+            np.testing.assert_allclose(drops, want, rtol=1e-9, atol=1e-12)
+        assert t[12:] == t0[12:]
+    assert seen == {F, -Fc, 0.0}
+    rows = cbf.barrier_terms(k, *X.T[:4], cbf.ARRAY, X[:, 4])
+    for i, (z, dz, th, w, spread) in enumerate(X):
+        one = cbf.barrier_terms(k, z, dz, th, w, cbf.SCALAR, spread)
+        np.testing.assert_allclose([np.broadcast_to(r, (60,))[i] for r in rows], one, rtol=1e-13, atol=1e-15)
+    for bad in (-0.001, F * 1.01):
+        with pytest.raises(ValueError, match="friction credit"):
+            cbf.Constants.build(CTX.plant, cfg, 10.0, F, bad)
+
+
+def test_the_filter_credits_the_least_nominal_rolling_friction():
+    """On a friction plant the credit is ``friction_credit mu_r a cos(theta_max)`` of the
+    context's nominal plant (the least rolling friction in the angle wall); none on the ideal
+    plant."""
+    env = gym.make("BallBeam-v0", plant="friction", plant_params=FITTED_FRICTION, observation="state")
+    ctx = AgentContext.from_env_config(env.unwrapped.config)
+    least = ctx.plant.mu_r * ctx.plant.gain * math.cos(SafetyConfig().theta_max)
+    assert SafetyFilter(ConstantPolicy(0.0), ctx)._k.Fc == pytest.approx(least, rel=1e-12)
+    assert SafetyFilter(ConstantPolicy(0.0), ctx, friction_credit=0.25)._k.Fc == pytest.approx(0.25 * least)
+    assert SafetyFilter(ConstantPolicy(0.0), ctx, friction_credit=0.0)._k.Fc == 0.0
+    assert SafetyFilter(ConstantPolicy(0.0), CTX)._k.Fc == 0.0
+
+
+@pytest.mark.parametrize("u", [1.0, 10.0, -10.0])
+def test_with_the_credit_a_pushed_ball_rests_nearer_the_wall_and_not_beyond_it(u):
+    """Pushed towards a wall from rest at the centre on the fitted friction plant, the true state
+    observed: without the credit the ball comes to rest where the cascade no longer lets the beam
+    lean past rolling friction (about 6 mm inside the upper wall; the lower one also charges the
+    centripetal bound ``D``); with it, at least 3 mm nearer (less than half as far from the upper
+    wall); never beyond the wall plus the documented bound (``0.197 s^2 (F + Fc)``,
+    :mod:`agents.cbf`)."""
+    rest = {}
+    for credit in (0.0, 1.0):
+        env = gym.make(
+            "BallBeam-v0", plant="friction", plant_params=FITTED_FRICTION, observation="state",
+            reference="constant", level=math.copysign(0.19, u), duration=15.0, x0=[0.0, 0.0, 0.0, 0.0],
+        )  # fmt: skip
+        ctx = AgentContext.from_env_config(env.unwrapped.config)
+        f = SafetyFilter(ConstantPolicy(u), ctx, friction_credit=credit)
+        ep = run_episode(f, env, seed=0)
+        assert not ep.terminated and f.stats["infeasible"] == 0
+        assert max_z_after(ep, 0.0) <= 0.18 + 0.197 * (f._k.F + f._k.Fc)
+        late = np.abs(ep.z[ep.t > 12.0])
+        assert np.ptp(late) < 1e-4  # (as good as) at rest
+        rest[credit] = 0.18 - float(late[-1])
+    assert 0.0 < rest[1.0] < rest[0.0] - 0.003
+    if u > 0:
+        assert 0.004 < rest[0.0] < 0.008 and rest[1.0] < 0.5 * rest[0.0]
+
+
 @pytest.mark.parametrize("u", [10.0, -10.0])
 def test_a_push_on_the_friction_plant_stays_within_the_documented_bound(u):
     """+-10 V behind the filter on the fitted friction plant, the true state observed: the ball
@@ -282,6 +358,7 @@ def test_unknown_option_is_named():
         ("rates", [1, 2, 3], ["safety.rates", "4 entries"]),
         ("rates", [1, 2, 3, -4], ["safety.rates[3]"]),
         ("theta_max", 2.0, ["safety.theta_max"]),
+        ("friction_credit", 1.5, ["safety.friction_credit", "1.0"]),
     ],
 )
 def test_out_of_range_option_names_field_and_range(opt, value, words):
