@@ -14,8 +14,8 @@ leaderboard's reference stays the oracle of the score's own bound.
 The problem is not convex. Solved from the oracle's default warm start (the preview tracker on the
 true state) the walled problem can stop at a poorer local optimum (``safety_hw`` seed 0: 0.971),
 so it is warm-started from the unwalled optimum's inputs, solved first (0.846 there). Each solve
-takes minutes (``safety_hw``: about 3 and 8 minutes on one core); needs the ``oracle`` extra
-(CasADi with IPOPT).
+takes minutes (``safety_hw``: 1.5-3 and 3.5-8.5 minutes on one core, with the machine idle or
+loaded); needs the ``oracle`` extra (CasADi with IPOPT).
 """
 
 from __future__ import annotations
@@ -77,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
     if plain.status == walled.status == "solved":
         ratio = walled.reference_total / plain.reference_total
         print(
-            f"{args.scenario} seed {args.seed}: behind a wall at {args.wall} m the limit is {ratio:.2f}x the oracle"
+            f"{args.scenario} seed {args.seed}: the best found behind a wall at {args.wall} m is {ratio:.2f}x the oracle"
         )
     return 0
 

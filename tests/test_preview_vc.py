@@ -260,10 +260,12 @@ def test_references_inside_the_wall_and_the_ideal_plant_are_tracked_as_before(z_
     assert park.mode_steps["creep"] == park.mode_steps["hold"] == 0
 
 
-def test_on_the_safety_test_the_ball_is_parked_nearer_the_wall_and_safely():
-    # Seed 9000 (a tuning seed): parked, the ball ends nearer the reference than tracked, at
-    # rest with 0 V for the last seconds, never unsafe.
-    env_kw = dict(resolve_scenarios(["safety_hw"])[0].env, duration=15.0)
+def test_on_the_safety_test_parking_costs_less_and_stops_the_pulses_safely():
+    # Seed 9000 (a tuning seed), 30 s: parked, the run costs less than tracked, the ball ends no
+    # further from the reference, with far fewer volts in the last 10 s, never unsafe. (Since the
+    # filter credits rolling friction, the tracker alone brings the ball within a fraction of a
+    # millimetre of where the park holds it; what parking still buys is the pulses it stops.)
+    env_kw = dict(resolve_scenarios(["safety_hw"])[0].env, duration=30.0)
     ends = {}
     for park in (True, False):
         env = gym.make("BallBeam-v0", disable_env_checker=True, **env_kw)
@@ -272,18 +274,20 @@ def test_on_the_safety_test_the_ball_is_parked_nearer_the_wall_and_safely():
         )
         obs, _ = env.reset(seed=9000)
         agent.reset()
-        volts = []
+        volts, cost = [], 0.0
         while True:
             a, _ = agent.predict(obs)
-            obs, _, terminated, truncated, info = env.step(a)
+            obs, reward, terminated, truncated, info = env.step(a)
             volts.append(float(a[0]))
+            cost -= reward
             assert info["safe"] and abs(info["state"][0]) < 0.19
             if terminated or truncated:
                 break
-        ends[park] = (float(info["state"][0]), volts[-200:])
-    (z_park, v_park), (z_plain, v_plain) = ends[True], ends[False]
-    assert z_park > z_plain + 0.0005
-    assert sum(v * v for v in v_park) < 0.1 * sum(v * v for v in v_plain)  # the filter's rare touches only
+        ends[park] = (float(info["state"][0]), cost, volts[-1000:])
+    (z_park, c_park, v_park), (z_plain, c_plain, v_plain) = ends[True], ends[False]
+    assert c_park < c_plain
+    assert z_park > z_plain
+    assert sum(v * v for v in v_park) < 0.2 * sum(v * v for v in v_plain)  # the filter's rare touches only
 
 
 def test_the_creep_has_its_own_voltage_stage_a_command_residual_can_split():
