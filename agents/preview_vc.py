@@ -26,7 +26,8 @@ plants (``docs/agents.md``, "Hardware-like plants"); nominal parameters only, as
 - **A ball held short of the filter's wall is parked.** Where the reference is one level at or
   beyond ``park_limit`` (the safety filter's wall, 0.18 m: the safety test's 0.19 m) the tracker
   cannot reach it, and near it its proportional action is below static friction: the ball stops
-  about 1 cm short of the wall while the tracker keeps firing small pulses. There, once the ball
+  short of the wall (about 1 cm; 6-8 mm since the filter credits rolling friction) while the
+  tracker keeps firing small pulses. There, once the ball
   has been at rest (``rest_speed``, ``rest_time``) within ``park_reach`` of the target (the wall
   less ``park_gap``), the agent *creeps*: a servo angle loop (``servo_gain``, ``servo_damping``,
   through the nominal deadzone) leans the beam to ``max(mu_s, mu_r) + park_margin`` (nominal
