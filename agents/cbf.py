@@ -98,26 +98,31 @@ was charged ``F`` on top of its push: it was held where ``h >= (1 + (l1 + l2) / 
 (l1 l2)`` (``docs/agents.md``).
 
 The credit. Friction also *helps*: a ball rolling towards a wall (a) is slowed by
-``mu_r n >= mu_r a cos(theta_max) = Fc`` (``n`` at its least inside the angle wall; the filter
-takes ``mu_r`` from its context, times ``SafetyConfig.friction_credit``, 1 by default). The rows
-credit ``Fc`` to a wall where every speed of the error set approaches it (``s dz - spread > 0``):
-there they are those of a plant that pulls the ball back by ``Fc`` (``h'' >= -s zeta3 + Fc``,
-exact for the nominal plant in (a)), elsewhere as above. Without it the cascade is blind to the
+``mu_r n``, where ``n = a |cos(theta + offset)|`` follows the angle the ball feels, so by at least
+``Fc = mu_r a cos(theta_max + |offset|)`` inside the angle wall (the filter takes ``mu_r`` and the
+offset from its context, times ``SafetyConfig.friction_credit``, 1 by default). The rows credit
+``Fc`` to a wall where every speed of the error set approaches it (``s dz - spread > 0``): there
+they are those of a plant that pulls the ball back by ``Fc`` (``h'' >= -s zeta3 + Fc``, a lower
+bound for the nominal plant in (a)), elsewhere as above. Without it the cascade is blind to the
 friction that stops a ball near a wall: at rest (``h' = 0``, servo still) its third level lets the
 beam push the ball towards the wall by at most ``l1 l2 l3 h / (l1 + l2 + l3)`` (5.6 ``h`` with the
 default rates), so a ball pushed towards a wall stops where that falls below rolling friction,
-about 6 mm inside it on the fitted plants (``tests/test_safety.py``: 6.2 mm; 2.7 mm with the
+about 6 mm inside it on the fitted plants (``tests/test_safety.py``: 6.2 mm; 2.9 mm with the
 credit). What the credit changes in the bound: a credited row is ``B_C = B_0 + q3 Fc``, so every
 row as enforced (credited, frictionless or charged, ``B_0 - q3 F``) implies ``B_0 + q3 Fc >= 0``,
 the row of the frictionless plant pulled back by a constant ``Fc``, whose levels are those of
 ``B_0`` raised by ``Fc`` and ``(l1 + l2 + l3) Fc``; the true ball accelerates towards the wall by
 at most ``F + Fc`` more than that plant (a ball at rest or leaving that the estimate has
-approaching included), and the comparison lemma above with ``e_max = F + Fc`` gives that the ball
-passes the wall by at most ``0.197 (F + Fc)``, 9.7 mm on the fitted plants (``Fc = 0.0177
-m/s^2``), still inside the 1 cm to 0.19 m (17.0 mm for ``mu_s = 0.15, mu_r = 0.1``, beyond it as
-the 12.4 mm without the credit were). A plant with less rolling friction than the credit
-(below 0.56 of the nominal ``mu_r`` near a level beam: the held-out group's lowest is 0.5) adds
-the difference to ``e_max`` (0.002 m/s^2 there).
+approaching included; a plant with less rolling friction than the credit too, as its shortfall
+on the credited rows is at most ``Fc``), and the comparison lemma above with ``e_max = F + Fc``
+gives that the ball passes the wall by at most ``0.197 (F + Fc)``, 9.5 mm on the fitted plants
+(``Fc = 0.0166 m/s^2``), still inside the 1 cm to 0.19 m (17.0 mm for ``mu_s = 0.15, mu_r =
+0.1``, beyond it as the 12.4 mm without the credit were). A plant with more friction than the
+nominal ``F`` adds its excess: the held-out group's draws up to 1.5 times the fitted coefficients
+give 12.0-12.6 mm (8.7-9.3 mm without the credit), beyond the 1 cm. The per-event figures above
+are without the credit; with it the switch from approaching to leaving drops ``psi_2`` by
+``F + Fc`` instead of ``F``, and a ball that stops while approaching loses the credit (a drop of
+``Fc``): both bounded events of the same kind, inside the uniform bound.
 
 The filter's input is the closest voltage to the nominal one that meets every row
 ``A_u u + B >= 0`` within ``|u| <= u_max`` (:func:`safe_interval`): a one-dimensional quadratic

@@ -212,9 +212,11 @@ class SafetyFilter(Agent):
         # Friction (eqs. 17-18) is a ball acceleration of either sign up to mu a |cos(theta)|.
         friction = ctx.plant_model == "friction"
         F = max(ctx.plant.mu_s, ctx.plant.mu_r) * ctx.plant.gain if friction else 0.0
-        # A ball rolling towards a wall is slowed by mu_r (5 g / 7)(r_g / L) |cos(theta)|, at least
-        # its value at the angle wall: that much, times friction_credit, is credited (agents.cbf).
-        least = ctx.plant.mu_r * ctx.plant.gain * math.cos(self.config.theta_max) if friction else 0.0
+        # A ball rolling towards a wall is slowed by mu_r (5 g / 7)(r_g / L) |cos(theta + offset)|
+        # (the angle the ball feels), at least its value at the angle wall plus the offset's size:
+        # that much, times friction_credit, is credited (agents.cbf, "Friction").
+        tilt = self.config.theta_max + abs(float(getattr(ctx.plant, "theta_offset", 0.0)))
+        least = ctx.plant.mu_r * ctx.plant.gain * math.cos(tilt) if friction else 0.0
         self._k = cbf.Constants.build(
             ctx.plant, self.config, ctx.u_max, F, self.config.friction_credit * least
         )

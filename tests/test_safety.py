@@ -265,16 +265,29 @@ def test_friction_is_credited_where_the_ball_surely_approaches_the_wall():
 
 
 def test_the_filter_credits_the_least_nominal_rolling_friction():
-    """On a friction plant the credit is ``friction_credit mu_r a cos(theta_max)`` of the
-    context's nominal plant (the least rolling friction in the angle wall); none on the ideal
-    plant."""
+    """On a friction plant the credit is ``friction_credit mu_r a cos(theta_max + |offset|)`` of
+    the context's nominal plant, and no more than the rolling friction the plant's own model
+    (:func:`ballbeam_env.dynamics.continuous_dynamics`) puts on a ball rolling towards either wall
+    anywhere inside the angle wall (the normal force follows the angle the ball feels, the servo's
+    plus the beam offset); none on the ideal plant."""
     env = gym.make("BallBeam-v0", plant="friction", plant_params=FITTED_FRICTION, observation="state")
     ctx = AgentContext.from_env_config(env.unwrapped.config)
-    least = ctx.plant.mu_r * ctx.plant.gain * math.cos(SafetyConfig().theta_max)
-    assert SafetyFilter(ConstantPolicy(0.0), ctx)._k.Fc == pytest.approx(least, rel=1e-12)
+    theta_max = SafetyConfig().theta_max
+    least = ctx.plant.mu_r * ctx.plant.gain * math.cos(theta_max + abs(ctx.plant.theta_offset))
+    Fc = SafetyFilter(ConstantPolicy(0.0), ctx)._k.Fc
+    assert Fc == pytest.approx(least, rel=1e-12)
     assert SafetyFilter(ConstantPolicy(0.0), ctx, friction_credit=0.25)._k.Fc == pytest.approx(0.25 * least)
     assert SafetyFilter(ConstantPolicy(0.0), ctx, friction_credit=0.0)._k.Fc == 0.0
     assert SafetyFilter(ConstantPolicy(0.0), CTX)._k.Fc == 0.0
+    slowed = []
+    for th in np.linspace(-theta_max, theta_max, 801):
+        for v in (0.05, -0.05):  # rolling towards the upper, the lower wall
+            x = np.array([0.1 * np.sign(v), v, th, 0.0])
+            a_f = dynamics.continuous_dynamics(x, 0.0, ctx.plant, "friction")[1]
+            a_0 = dynamics.continuous_dynamics(x, 0.0, ctx.plant, "ideal")[1]
+            slowed.append(-np.sign(v) * (a_f - a_0))  # friction's pull away from the wall
+    assert min(slowed) >= Fc * (1.0 - 1e-9)
+    assert min(slowed) == pytest.approx(Fc, rel=1e-3)  # the least, at the angle wall
 
 
 @pytest.mark.parametrize("u", [1.0, 10.0, -10.0])
@@ -282,8 +295,8 @@ def test_with_the_credit_a_pushed_ball_rests_nearer_the_wall_and_not_beyond_it(u
     """Pushed towards a wall from rest at the centre on the fitted friction plant, the true state
     observed: without the credit the ball comes to rest where the cascade no longer lets the beam
     lean past rolling friction (about 6 mm inside the upper wall; the lower one also charges the
-    centripetal bound ``D``); with it, at least 3 mm nearer (less than half as far from the upper
-    wall); never beyond the wall plus the documented bound (``0.197 s^2 (F + Fc)``,
+    centripetal bound ``D``); with it, at least 2.5 mm nearer (under 60 % as far from the upper
+    wall: 2.9 mm against 6.2 mm); never beyond the wall plus the documented bound (``0.197 s^2 (F + Fc)``,
     :mod:`agents.cbf`)."""
     rest = {}
     for credit in (0.0, 1.0):
@@ -299,9 +312,9 @@ def test_with_the_credit_a_pushed_ball_rests_nearer_the_wall_and_not_beyond_it(u
         late = np.abs(ep.z[ep.t > 12.0])
         assert np.ptp(late) < 1e-4  # (as good as) at rest
         rest[credit] = 0.18 - float(late[-1])
-    assert 0.0 < rest[1.0] < rest[0.0] - 0.003
+    assert 0.0 < rest[1.0] < rest[0.0] - 0.0025
     if u > 0:
-        assert 0.004 < rest[0.0] < 0.008 and rest[1.0] < 0.5 * rest[0.0]
+        assert 0.004 < rest[0.0] < 0.008 and rest[1.0] < 0.6 * rest[0.0]
 
 
 @pytest.mark.parametrize("u", [10.0, -10.0])
