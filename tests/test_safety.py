@@ -320,8 +320,10 @@ def test_with_the_credit_a_pushed_ball_rests_nearer_the_wall_and_not_beyond_it(u
 @pytest.mark.parametrize("u", [10.0, -10.0])
 def test_a_push_on_the_friction_plant_stays_within_the_documented_bound(u):
     """+-10 V behind the filter on the fitted friction plant, the true state observed: the ball
-    stays within the wall plus the documented bound for uncharged friction (``0.197 s^2 F``,
-    :mod:`agents.cbf`, "Friction"), from rest and from the issue's moving start."""
+    stays within the wall plus ``0.197 s^2 F``, from rest and from the issue's moving start. That
+    is tighter than the documented uniform bound with the friction credit, ``0.197 s^2 (F + Fc)``
+    (:mod:`agents.cbf`, "Friction"), which covers any friction sequence; these pushes stay well
+    inside both."""
     for x0 in ([0.0, 0.0, 0.0, 0.0], [0.1, 0.05, 0.2, 0.0]):
         env = gym.make(
             "BallBeam-v0", plant="friction", plant_params=FITTED_FRICTION, observation="state",
