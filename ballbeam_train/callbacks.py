@@ -210,9 +210,10 @@ class CheckpointCallback(BaseCallback):
 class DivergenceGuard(BaseCallback):
     """Raise :class:`TrainingDiverged` on NaN/inf parameters, losses or actions.
 
-    Parameters are checked at the start of each rollout (after each PPO update) and every
-    ``check_every`` steps (off-policy algorithms update between steps); the training envs flag a
-    non-finite action in ``info["nonfinite_action"]`` (and apply 0 V instead).
+    Parameters are checked at the start of each rollout, which follows every update (PPO's after
+    each collection; SAC's and TD3's after every ``train_freq`` steps, whose collections are as
+    short), and every ``check_every`` steps besides; the training envs flag a non-finite action in
+    ``info["nonfinite_action"]`` (and apply 0 V instead).
     """
 
     def __init__(self, check_every: int = 256):

@@ -517,11 +517,13 @@ def train_dagger(opts: RunOptions) -> int:
         _iterate(run, collector, rng)
         run.save_policy(run.out)
     except KeyboardInterrupt:
-        said = f"the policy so far is saved in {run.out}"
-        if run.normalizer is not None and not run.finite():  # Ctrl-C within a fit gone non-finite
+        if run.normalizer is None:  # before the first fit: no policy to save
+            said = "no policy was fitted yet, nothing was saved"
+        elif not run.finite():  # Ctrl-C within a fit gone non-finite
             said = "the policy so far has non-finite parameters and was not saved"
-        elif run.normalizer is not None:
+        else:
             run.save_policy(run.out)
+            said = f"the policy so far is saved in {run.out}"
         run.update(status="interrupted")
         print(f"\ninterrupted: {said}", flush=True)
         return EXIT_INTERRUPTED

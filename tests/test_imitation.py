@@ -221,6 +221,25 @@ def test_a_fit_to_non_finite_parameters_stops_the_run_as_diverged(tmp_path, monk
     assert all(bool(torch.isfinite(p).all()) for p in agents.load(out).model.parameters())
 
 
+def test_ctrl_c_before_the_first_fit_says_nothing_was_saved(tmp_path, monkeypatch, capsys):
+    """Interrupted while collecting the first samples, the run is marked interrupted, says that no
+    policy was saved (it used to say "the policy so far is saved") and leaves no model file."""
+    from ballbeam_train import imitation
+    from ballbeam_train.run import EXIT_INTERRUPTED
+
+    def interrupted(self, *args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(imitation.ExpertCollector, "collect", interrupted)
+    assert dagger(tmp_path, tiny()) == EXIT_INTERRUPTED
+    out = tmp_path / "run"
+    said = capsys.readouterr().out
+    assert "interrupted: no policy was fitted yet, nothing was saved" in said
+    assert "is saved in" not in said
+    assert json.loads((out / "run.json").read_text())["status"] == "interrupted"
+    assert not (out / "model.json").exists() and not (out / "model.pt").exists()
+
+
 def test_tiny_run_trains_saves_reloads_and_evaluates(tmp_path, capsys):
     assert dagger(tmp_path, tiny()) == 0
     out = tmp_path / "run"
