@@ -177,6 +177,15 @@ def test_a_beam_offset_shifts_the_wall_rows_and_leaves_the_servo_rows():
 FITTED_FRICTION = {"mu_s": 0.0708, "mu_r": 0.0755, "theta_offset": -0.0397}  # the _hw scenarios' plant
 
 
+def fitted_friction_env(**kwargs):
+    """The fitted friction plant with the true state observed (``kwargs``: further env options),
+    and the agents' context read from it."""
+    env = gym.make(
+        "BallBeam-v0", plant="friction", plant_params=FITTED_FRICTION, observation="state", **kwargs
+    )
+    return env, AgentContext.from_env_config(env.unwrapped.config)
+
+
 def test_the_friction_margin_is_charged_only_where_the_ball_may_leave_the_wall():
     """A wall's rows carry ``F`` only where the ball may be leaving it (``s dz - spread < 0``):
     elsewhere they are the frictionless rows, there the rows with ``F`` on that wall alone (the
@@ -216,8 +225,7 @@ def test_a_ball_at_rest_near_the_wall_is_not_charged_friction():
     (``F`` = 0.032 m/s^2) the rows would need ``h >= (1 + (l1 + l2) / l3)(push + F) / (l1 l2)`` =
     9.2 mm and tilted back. Leaving the wall at 1 mm/s, friction does push towards it: charged,
     the filter tilts back. The lower wall is the mirror."""
-    env = gym.make("BallBeam-v0", plant="friction", plant_params=FITTED_FRICTION, observation="state")
-    ctx = AgentContext.from_env_config(env.unwrapped.config)
+    env, ctx = fitted_friction_env()
     f = SafetyFilter(ConstantPolicy(0.0), ctx)
     a = ctx.plant.gain
     beam = math.asin(0.02 / a)  # the angle the ball feels
@@ -270,8 +278,7 @@ def test_the_filter_credits_the_least_nominal_rolling_friction():
     (:func:`ballbeam_env.dynamics.continuous_dynamics`) puts on a ball rolling towards either wall
     anywhere inside the angle wall (the normal force follows the angle the ball feels, the servo's
     plus the beam offset); none on the ideal plant."""
-    env = gym.make("BallBeam-v0", plant="friction", plant_params=FITTED_FRICTION, observation="state")
-    ctx = AgentContext.from_env_config(env.unwrapped.config)
+    env, ctx = fitted_friction_env()
     theta_max = SafetyConfig().theta_max
     least = ctx.plant.mu_r * ctx.plant.gain * math.cos(theta_max + abs(ctx.plant.theta_offset))
     Fc = SafetyFilter(ConstantPolicy(0.0), ctx)._k.Fc
@@ -300,11 +307,9 @@ def test_with_the_credit_a_pushed_ball_rests_nearer_the_wall_and_not_beyond_it(u
     :mod:`agents.cbf`)."""
     rest = {}
     for credit in (0.0, 1.0):
-        env = gym.make(
-            "BallBeam-v0", plant="friction", plant_params=FITTED_FRICTION, observation="state",
-            reference="constant", level=math.copysign(0.19, u), duration=15.0, x0=[0.0, 0.0, 0.0, 0.0],
-        )  # fmt: skip
-        ctx = AgentContext.from_env_config(env.unwrapped.config)
+        env, ctx = fitted_friction_env(
+            reference="constant", level=math.copysign(0.19, u), duration=15.0, x0=[0.0, 0.0, 0.0, 0.0]
+        )
         f = SafetyFilter(ConstantPolicy(u), ctx, friction_credit=credit)
         ep = run_episode(f, env, seed=0)
         assert not ep.terminated and f.stats["infeasible"] == 0
@@ -325,11 +330,8 @@ def test_a_push_on_the_friction_plant_stays_within_the_documented_bound(u):
     (:mod:`agents.cbf`, "Friction"), which covers any friction sequence; these pushes stay well
     inside both."""
     for x0 in ([0.0, 0.0, 0.0, 0.0], [0.1, 0.05, 0.2, 0.0]):
-        env = gym.make(
-            "BallBeam-v0", plant="friction", plant_params=FITTED_FRICTION, observation="state",
-            reference="constant", level=0.0, duration=4.0, x0=[math.copysign(v, u) if i == 0 else v for i, v in enumerate(x0)],
-        )  # fmt: skip
-        ctx = AgentContext.from_env_config(env.unwrapped.config)
+        start = [math.copysign(v, u) if i == 0 else v for i, v in enumerate(x0)]
+        env, ctx = fitted_friction_env(reference="constant", level=0.0, duration=4.0, x0=start)
         f = SafetyFilter(ConstantPolicy(u), ctx)
         ep = run_episode(f, env, seed=0)
         assert not ep.terminated and f.stats["infeasible"] == 0
