@@ -423,5 +423,8 @@ def build_agent(spec: AgentSpec, env_config: Any, safety: bool, loaded: Any = No
             raise AgentError(
                 f"--safety-filter on needs agents.safety ({exc}); use --safety-filter off"
             ) from None
-        agent = SafetyFilter(agent, ctx)
+        # A factory that returns an agent already behind the filter chose its settings: a second,
+        # default filter around it would override them (the outer one decides the voltage).
+        if not isinstance(agent, SafetyFilter):
+            agent = SafetyFilter(agent, ctx)
     return agent

@@ -187,6 +187,14 @@ def crash(ctx):
     return Crash(ctx)
 
 
+def push_behind_own_filter(ctx):
+    """:class:`Push` behind a safety filter of its own, with its wall at 0.24 m (beyond the score's
+    0.19 m): the evaluator must not wrap it in a second, default filter."""
+    from agents.safety import SafetyFilter
+
+    return SafetyFilter(Push(ctx), ctx, z_max=0.24)
+
+
 def interrupt(ctx):
     return Interrupt(ctx)
 

@@ -603,6 +603,18 @@ def test_module_callable_from_the_current_folder(tmp_path, capsys, monkeypatch):
     assert len(r["agent_config"]["source_sha256"]) == 64
 
 
+def test_a_factory_behind_its_own_filter_is_not_filtered_again(tmp_path, capsys):
+    # The factory's filter lets the push take the ball to 0.24 m; a second, default filter around
+    # it (the old behaviour) held the ball at its own 0.18 m wall, overriding the user's settings.
+    args = ["--db", tmp_path / "lb.sqlite", "--no-progress", "--no-oracle", "--safety-filter", "on"]
+    code, _, err = run(capsys, *args, "--agents", f"{AGENTS}:push_behind_own_filter",
+                       "--scenarios", "sine", "--duration", "4", "--no-plots", "--jobs", "0")  # fmt: skip
+    assert code == 0, err
+    (r,) = stored_runs(tmp_path / "lb.sqlite")
+    assert r["status"] == "completed" and r["safety_filter"] == 1
+    assert r["safety"] > 0.0  # the ball passed 0.19 m, as the factory's own wall allows
+
+
 def test_no_trajectories(tmp_path, capsys):
     code, _, err = run(capsys, *base(tmp_path), "--agents", LQR, "--scenarios", "sine", "--duration", "1",
                        "--no-plots", "--jobs", "0", "--no-trajectories")  # fmt: skip
