@@ -46,6 +46,7 @@ from ballbeam_env.params import ConfigError
 __all__ = [
     "LearnedAgent",
     "load",
+    "base_safety_options",
     "make_base_agent",
     "split_voltage_stage",
     "load_sb3_zip",
@@ -70,6 +71,15 @@ def make_base_agent(name: str, env_config: EnvConfig) -> Agent:
     if name not in known:
         raise ConfigError(f"residual agent {name!r} is not a classical agent preset; available: {known}")
     return make(name, context=AgentContext.from_env_config(env_config), safety=False)
+
+
+def base_safety_options(name: str) -> dict[str, Any]:
+    """The filter settings of the classical preset ``name`` (``{}`` when it has none or refuses the
+    filter), which a residual policy on it runs behind by default."""
+    from agents.presets import load_preset
+
+    opts = load_preset(name).get("safety", {})
+    return dict(opts) if isinstance(opts, Mapping) else {}
 
 
 def _command(u: float) -> float:
@@ -114,6 +124,13 @@ class LearnedAgent(Agent):
         The classical agent of a residual policy.
     env_kwargs : Mapping, optional
         The ``BallBeam-v0`` settings the agent expects.
+    name : str, optional
+        The name on the leaderboard (default: ``algo``).
+    meta : Mapping, optional
+        The run record's data.
+    safety_options : Mapping, optional
+        The safety filter's settings for this agent (:class:`agents.safety.SafetyConfig` fields;
+        :func:`load` gives a residual its base preset's).
     """
 
     def __init__(
@@ -126,6 +143,7 @@ class LearnedAgent(Agent):
         env_kwargs: Mapping[str, Any] | None = None,
         name: str | None = None,
         meta: Mapping[str, Any] | None = None,
+        safety_options: Mapping[str, Any] | None = None,
     ):
         if interface.residual and base_agent is None:
             raise ValueError("a residual policy needs its base agent")
@@ -137,6 +155,9 @@ class LearnedAgent(Agent):
         self.env_kwargs: dict[str, Any] = dict(env_kwargs or {})
         self.name = name or algo
         self.meta = dict(meta or {})
+        # The filter settings it runs behind by default: a residual's base preset's (a residual on
+        # a _hw preset is built for the rig, as its base is: the rig's start set); none for a plain policy.
+        self.safety_options: dict[str, Any] = dict(safety_options or {})
         self.obs_spec: ObservationSpec = interface.obs
         self._stage = split_voltage_stage(base_agent) if interface.residual_on == "command" else None
         self._history = None  # the history features' memory (agents.features.FeatureHistory)
@@ -351,8 +372,8 @@ def load(
     algo : str, optional
         The algorithm the file must hold (also given by the ``algo:`` prefix).
     safety : bool or Mapping
-        Wrap the agent in the CBF safety filter (``agents.safety.SafetyFilter``); a mapping gives
-        the filter's options.
+        Wrap the agent in the CBF safety filter (``agents.safety.SafetyFilter``), with the
+        agent's ``safety_options`` (a residual's base preset's settings); a mapping overrides them.
     device : str
         Torch device for the policy.
     trusted : bool
@@ -382,13 +403,16 @@ def load(
     env_kwargs = record.env_kwargs
     base = make_base_agent(record.residual, EnvConfig.from_kwargs(**env_kwargs)) if record.residual else None
     name = record.name or f"{found}:{Path(path)}"
-    agent: Agent = LearnedAgent(
-        policy, found, record.interface, normalizer, base, env_kwargs, name=name, meta=record.data
-    )
+    agent = LearnedAgent(
+        policy, found, record.interface, normalizer, base, env_kwargs, name=name, meta=record.data,
+        safety_options=base_safety_options(record.residual) if record.residual else None,
+    )  # fmt: skip
     if safety:
         from agents.safety import SafetyFilter
 
-        opts = dict(safety) if isinstance(safety, Mapping) else {}
+        opts = dict(agent.safety_options)
+        if isinstance(safety, Mapping):
+            opts.update(safety)
         wrapped = SafetyFilter(agent, agent.context, **opts)
         wrapped.env_kwargs = agent.env_kwargs
         return wrapped

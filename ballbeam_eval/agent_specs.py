@@ -425,6 +425,6 @@ def build_agent(spec: AgentSpec, env_config: Any, safety: bool, loaded: Any = No
             ) from None
         # A factory that returns an agent already behind the filter chose its settings: a second,
         # default filter around it would override them (the outer one decides the voltage).
-        if not isinstance(agent, SafetyFilter):
-            agent = SafetyFilter(agent, ctx)
+        if not isinstance(agent, SafetyFilter):  # (a learned residual: its base preset's settings)
+            agent = SafetyFilter(agent, ctx, **dict(getattr(agent, "safety_options", None) or {}))
     return agent

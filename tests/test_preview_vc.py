@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -262,9 +263,11 @@ def test_references_inside_the_wall_and_the_ideal_plant_are_tracked_as_before(z_
 
 def test_on_the_safety_test_parking_costs_less_and_stops_the_pulses_safely():
     # Seed 9000 (a tuning seed), 30 s: parked, the run costs less than tracked, the ball ends no
-    # further from the reference, with far fewer volts in the last 10 s, never unsafe. (Since the
+    # further from the reference, with fewer volts in the last 10 s, never unsafe. (Since the
     # filter credits rolling friction, the tracker alone brings the ball within a fraction of a
-    # millimetre of where the park holds it; what parking still buys is the pulses it stops.)
+    # millimetre of where the park holds it; what parking still buys is fewer pulses. With the
+    # rig's start set the park ends nearer the wall, 0.1758 m, and the filter's pulses there are
+    # 0.42 of the tracker's in the last 10 s, where they were under 0.2 with the generic set.)
     env_kw = dict(resolve_scenarios(["safety_hw"])[0].env, duration=30.0)
     ends = {}
     for park in (True, False):
@@ -287,7 +290,7 @@ def test_on_the_safety_test_parking_costs_less_and_stops_the_pulses_safely():
     (z_park, c_park, v_park), (z_plain, c_plain, v_plain) = ends[True], ends[False]
     assert c_park < c_plain
     assert z_park > z_plain
-    assert sum(v * v for v in v_park) < 0.2 * sum(v * v for v in v_plain)  # the filter's rare touches only
+    assert sum(v * v for v in v_park) < 0.7 * sum(v * v for v in v_plain)  # the filter's touches only
 
 
 def test_the_creep_has_its_own_voltage_stage_a_command_residual_can_split():
@@ -304,3 +307,76 @@ def test_the_creep_has_its_own_voltage_stage_a_command_residual_can_split():
     got = [float(stage(split.predict(obs)[0])[0]) for _ in range(60)]
     assert split.mode_steps["creep"] > 0
     assert got == pytest.approx(want, abs=1e-6)
+
+
+HW_PRESETS = ("preview_vc_hw", "preview_hw", "preview_lqr_hw", "pid_lqr_hw", "fl_hw")
+
+
+@pytest.mark.parametrize("name", HW_PRESETS)
+def test_the_hw_presets_filter_assumes_the_rigs_start_at_rest(name):
+    # The _hw presets are built for the rig, where a run starts with the ball released at rest and
+    # the servo at its stop: their filter's start set is that start (2 cm/s, 0.2 rad/s), and every
+    # hardware-like and held-out scenario starts inside it (the whole set on every one but
+    # tester_hw, whose start is beyond the 0.18 m wall as the course's tester's is; its speeds are).
+    from agents.cbf import start_set_margin
+
+    ctx = _safety_hw_context()
+    filt = agents.make(name, context=ctx)
+    assert (filt.config.start_speed, filt.config.start_rate) == (0.02, 0.2)
+    scenarios = resolve_scenarios(["hardware", "robust"])
+    assert len(scenarios) == 6
+    for sc in scenarios:
+        z, dz, th, w = sc.env["x0"]
+        assert (dz / 0.02) ** 2 + (w / 0.2) ** 2 <= 1.0, sc.name
+        if sc.name != "tester_hw":
+            assert start_set_margin(filt._k, sc.env["x0"], 0.02, 0.2) >= 0.0, sc.name
+
+
+def test_on_the_safety_test_the_rigs_start_set_lets_the_approach_go_further():
+    # With the generic start set (0.1 m/s, 2 rad/s: moving starts included) the estimation bound
+    # holds the start's unknown speeds for seconds on a noisy plant, and the filter brakes the
+    # approach for them; with the rig's start at rest the ball is centimetres nearer the reference
+    # at 1.5 s (seed 9000, a tuning seed), and neither run is unsafe.
+    env_kw = dict(resolve_scenarios(["safety_hw"])[0].env, duration=1.5)
+    z = {}
+    for start in ({}, {"start_speed": 0.1, "start_rate": 2.0}):
+        env = gym.make("BallBeam-v0", disable_env_checker=True, **env_kw)
+        agent = agents.make(
+            "preview_vc_hw", context=AgentContext.from_env_config(env.unwrapped.config), safety=start
+        )
+        obs, _ = env.reset(seed=9000)
+        agent.reset()
+        while True:
+            obs, _, terminated, truncated, info = env.step(agent.predict(obs)[0])
+            assert info["safe"]
+            if terminated or truncated:
+                break
+        z[bool(start)] = float(info["state"][0])
+    assert z[False] > z[True] + 0.015
+
+
+def test_a_residual_on_a_hw_preset_runs_behind_its_base_presets_filter(tmp_path):
+    # A residual policy on a _hw preset is built for the rig as its base is: agents.load and the
+    # evaluator put it behind the base preset's filter settings (the rig's start set); a plain
+    # policy gets the generic filter; a mapping given to load overrides.
+    pytest.importorskip("stable_baselines3")
+    from agents.learned import base_safety_options
+    from agents.safety import SafetyConfig
+    from ballbeam_env.config import EnvConfig
+    from ballbeam_eval.agent_specs import build_agent, parse_agent
+
+    assert base_safety_options("preview_vc_hw") == {"start_speed": 0.02, "start_rate": 0.2}
+    assert base_safety_options("preview_lqr") == {}
+    cfg = EnvConfig.from_kwargs(**resolve_scenarios(["safety_hw"])[0].env)
+    generic = SafetyConfig()
+    repo = Path(__file__).resolve().parent.parent
+    for model, start in (("ars_vc_hw", (0.02, 0.2)), ("dagger", (generic.start_speed, generic.start_rate))):
+        path = repo / "pretrained" / model
+        if not (path / "run.json").is_file():
+            pytest.skip(f"pretrained/{model} is not there")
+        filt = build_agent(parse_agent(f"ppo:{path}"), cfg, safety=True)
+        assert (filt.config.start_speed, filt.config.start_rate) == start
+        loaded = agents.load(path, safety=True)
+        assert (loaded.config.start_speed, loaded.config.start_rate) == start
+    over = agents.load(repo / "pretrained" / "ars_vc_hw", safety={"start_speed": 0.1})
+    assert (over.config.start_speed, over.config.start_rate) == (0.1, 0.2)
