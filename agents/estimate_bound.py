@@ -261,6 +261,7 @@ class ErrorBound:
         self.started = np.zeros(n, dtype=bool)
         zero = 0.0 if n == 1 else np.zeros(n)  # one env on floats, a batch on arrays
         self._x = [zero] * 4  # the last estimate
+        self._y_z = zero  # the last ball measurement, recovered from the EKF's update (measurement)
         self._P = [zero] * 10  # the EKF's covariance, observer.P_UPPER order
         self._c = [zero] * 4
         self._S = [[zero] * 4 for _ in _R4]
@@ -285,6 +286,12 @@ class ErrorBound:
         """The shape ``S`` as 4x4 nested components (floats for one env)."""
         return self._S
 
+    def measurement_z(self):
+        """The last ball-position measurement ``y_z`` (a float for one env, an array for a batch),
+        recovered from the EKF's update (``x_hat = x_p + K nu``, ``y = H x_p + nu``; exact up to
+        rounding): what :class:`agents.rest_estimate.RestEstimate` averages."""
+        return self._y_z
+
     def centre(self) -> list:
         """The centre ``c`` as 4 components (floats for one env)."""
         return self._c
@@ -299,17 +306,20 @@ class ErrorBound:
         if one:
             if start:
                 self._start_one(x_hat)
+                self._y_z = x_hat[0]  # the first estimate is [y_z, 0, y_theta, 0]
             else:
                 ua = self._applied(0, u_cmd)
-                self._c, self._S, self._P, bad = self._step(u_cmd, ua, x_hat, dynamics._ScalarOps)
+                self._c, self._S, self._P, bad, self._y_z = self._step(u_cmd, ua, x_hat, dynamics._ScalarOps)
                 self.inconsistent += int(bad)
             self._x = list(x_hat)
             self.started[0] = True
             return
         go = ~start
+        y_z = np.array(x_hat[0], dtype=float)  # (the first estimate of a start is [y_z, 0, y_theta, 0])
         if go.any():
             ua = np.array([self._applied(i, float(u_cmd[i])) if go[i] else 0.0 for i in range(self.n)])
-            c, S, P, bad = self._step(u_cmd, ua, x_hat, dynamics._ArrayOps)
+            c, S, P, bad, y_step = self._step(u_cmd, ua, x_hat, dynamics._ArrayOps)
+            y_z = np.where(go, y_step, y_z)
             self.inconsistent += int((bad & go).sum())
             keep = lambda new, old: np.where(go, new, old)  # noqa: E731
             self._c = [keep(a, b) for a, b in zip(c, self._c, strict=True)]
@@ -318,6 +328,7 @@ class ErrorBound:
         if start.any():
             self._start_rows(start)
         self._x = [np.array(v, dtype=float) for v in x_hat]
+        self._y_z = y_z
         self.started[:] = True
 
     def _first_set(self):
@@ -384,17 +395,17 @@ class ErrorBound:
             ]
             S = minkowski_components(S, N, ops)
         bad = zero != zero  # False, in the batch's shape
+        # The innovation from x_hat - x_p = K nu (rows z and theta), then m = y - H x_hat.
+        d0, d2 = x_hat[0] - x_p[0], x_hat[2] - x_p[2]
+        a, b_, c_, d = k_z[0], k_th[0], k_z[2], k_th[2]
+        det = a * d - b_ * c_
+        nu0 = (d * d0 - b_ * d2) / det
         if self.measured:
-            # The innovation from x_hat - x_p = K nu (rows z and theta), then m = y - H x_hat.
-            d0, d2 = x_hat[0] - x_p[0], x_hat[2] - x_p[2]
-            a, b_, c_, d = k_z[0], k_th[0], k_z[2], k_th[2]
-            det = a * d - b_ * c_
-            nu0 = (d * d0 - b_ * d2) / det
             nu2 = (a * d2 - c_ * d0) / det
             for i, m, n in ((0, nu0 - d0, nz), (2, nu2 - d2, nth)):
                 c, S, cut_bad = section_components(c, S, m, n + _RECON, i, ops)
                 bad = bad | cut_bad
-        return c, S, list(P_new), bad
+        return c, S, list(P_new), bad, x_p[0] + nu0  # (y_z = H x_p + nu)
 
     def _flow(self, xp, ua, ops):
         """The exact flow ``Phi(xp, u~)`` (4 components) of the bound's ``model`` and the

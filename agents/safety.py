@@ -41,6 +41,15 @@ with friction the bound carries its centre with the context's friction model, wh
 EKF's friction bias from the filter's estimate (:mod:`agents.estimate_bound`, "Friction in the
 centre").
 
+*A ball held at rest* (``rest_estimate``, off by default; on in the ``_hw`` presets). On a plant
+with static friction, while the beam is inside half the nominal static-friction cone and the servo
+is still, the filter takes the ball's position from the mean of its measurements (recovered from
+the EKF's update) and its speed as zero, instead of the EKF's estimate, whose noise at rest
+crosses a near wall and turns the friction margin's side: each crossing was a pulse
+(:mod:`agents.rest_estimate`: when it enters and leaves, what it assumes). Nothing bounds that
+mean, as nothing bounds Gaussian noise in the EKF's estimate: the 1 cm between the wall and the
+score's bound covers both.
+
 If the estimate is not finite the filter propagates its last finite estimate with the model
 (``dynamics.step``) and filters 0 V against it, with a warning.
 
@@ -70,6 +79,7 @@ from agents.cbf import centripetal_bound as _centripetal_bound
 from agents.cbf import position_cascade, worse_chain
 from agents.common import check_number, check_vector
 from agents.estimate_bound import ErrorBound
+from agents.rest_estimate import RestEstimate
 from ballbeam_env import dynamics
 from ballbeam_env.params import ConfigError
 from ballbeam_env.validation import check_keys
@@ -100,6 +110,9 @@ class SafetyConfig:
     noise: tuple[float, float] = (0.0, 0.0)  # bounds on the z (m) and theta (rad) measurement errors
     friction_in_bound: bool = False  # count friction as EKF model error in the bound (conservative)
     friction_credit: float = 1.0  # share of the least nominal rolling friction credited (agents.cbf)
+    rest_estimate: bool = (
+        False  # a ball held by static friction: the mean of its measurements (agents.rest_estimate)
+    )
 
     def __post_init__(self) -> None:
         o = "safety"
@@ -111,7 +124,7 @@ class SafetyConfig:
             self, "theta_rates", check_vector(o, "theta_rates", self.theta_rates, 2, 0.0, 1e4, lo_open=True)
         )
         check_number(o, "rate_gain", self.rate_gain, 0.0, 1e4, lo_open=True)
-        for name in ("estimate_bound", "friction_in_bound"):
+        for name in ("estimate_bound", "friction_in_bound", "rest_estimate"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"safety.{name} must be true or false, got {getattr(self, name)!r}")
         check_number(o, "start_speed", self.start_speed, 0.0, 10.0)
@@ -231,6 +244,12 @@ class SafetyFilter(Agent):
                 2.0 * F if cfg.friction_in_bound else 0.0, hw.input_delay_steps, ctx.u_max,
                 exact or any(cfg.noise), ctx.plant_model, ctx.z_stop,
             )  # fmt: skip
+        self._rest = None
+        if self._bound is not None and self.config.rest_estimate and friction and ctx.plant.mu_s > 0.0:
+            # The sensor's smallest standard deviation (sensors: z_std + a sigmoid >= 0 on top).
+            self._rest = RestEstimate(
+                ctx.plant.mu_s, float(getattr(ctx.plant, "theta_offset", 0.0)), ctx.hardware.z_std, ctx.dt
+            )
         self._i_u, self._i_t = ctx.obs.u_prev, ctx.obs.time
         self._d = ctx.obs.size
         self._forget(0)
@@ -250,6 +269,7 @@ class SafetyFilter(Agent):
             "infeasible": 0,
             "max_correction": 0.0,
             "bound_inconsistent": 0,
+            "at_rest": 0,
         }
 
     def _forget(self, n: int) -> None:
@@ -261,6 +281,8 @@ class SafetyFilter(Agent):
         self._has_last = np.zeros(n, dtype=bool) if n > 1 else None
         if self._bound is not None:
             self._bound.resize(n)
+        if self._rest is not None:
+            self._rest.resize(n)
 
     def predict(
         self,
@@ -337,20 +359,37 @@ class SafetyFilter(Agent):
         xc = x + b.c
         S = b.shape_entries()
         m = cbf.row_margins_components(self._k, [xc[:, j] for j in range(4)], S, cbf.ARRAY)
-        return xc, np.stack(np.broadcast_arrays(*m), axis=-1), np.sqrt(np.maximum(S[1][1], 0.0))
+        spread = np.sqrt(np.maximum(S[1][1], 0.0))
+        if self._rest is not None:  # (rows without a finite estimate start again)
+            gone = start | ~np.isfinite(obs[:, 0:4]).all(axis=1)
+            zr, _, rest = self._rest.step(xc[:, 0], xc[:, 1], xc[:, 2], xc[:, 3], b.measurement_z(), gone)
+            xc[:, 0] = np.where(rest, zr, xc[:, 0])
+            xc[:, 1] = np.where(rest, 0.0, xc[:, 1])
+            spread = np.where(rest, 0.0, spread)
+            self.stats["at_rest"] += int(rest.sum())
+        return xc, np.stack(np.broadcast_arrays(*m), axis=-1), spread
 
     def _bounded_one(self, z: float, dz: float, th: float, w: float, obs: NDArray, restart: bool):
         """:meth:`_bounded` for one env on floats: the corrected estimate, its 6 margins and the
         ball speed's half-width."""
         b = self._bound
         t, u_prev = obs[self._i_t].item(), obs[self._i_u].item()
+        start = bool(restart or not b.started[0] or t <= 0.5 * self.context.dt)
         before = b.inconsistent
-        b.advance((z, dz, th, w), u_prev, restart or not b.started[0] or t <= 0.5 * self.context.dt)
+        b.advance((z, dz, th, w), u_prev, start)
         self.stats["bound_inconsistent"] += b.inconsistent - before
         c = b.centre()
         xc = (z + c[0], dz + c[1], th + c[2], w + c[3])
         S = b.shape_entries()
-        return (*xc, cbf.row_margins_components(self._k, xc, S, cbf.SCALAR), math.sqrt(max(S[1][1], 0.0)))
+        margins = cbf.row_margins_components(self._k, xc, S, cbf.SCALAR)
+        spread = math.sqrt(max(S[1][1], 0.0))
+        if self._rest is not None:
+            zr, _, rest = self._rest.step(*xc, b.measurement_z(), start)
+            if rest:
+                xc = (zr, 0.0, xc[2], xc[3])
+                spread = 0.0
+                self.stats["at_rest"] += 1
+        return (*xc, margins, spread)
 
     # ------------------------------------------------------------------ the filter
     def safe_input(self, x: NDArray, u_nom: float) -> tuple[float, bool]:

@@ -197,13 +197,14 @@ class Outcome:
     infeasible: int
 
 
-def run(adversary: str, plant: str, x0, seed: int = 0, duration: float = 6.0) -> Outcome:
-    """One filtered run of ``adversary`` on ``plant`` from ``x0``; the largest true |z| after 1 s."""
+def run(adversary: str, plant: str, x0, seed: int = 0, duration: float = 6.0, **options) -> Outcome:
+    """One filtered run of ``adversary`` on ``plant`` from ``x0``; the largest true |z| after 1 s
+    (``options``: the filter's settings, :class:`agents.safety.SafetyConfig` fields)."""
     env = gym.make(
         "BallBeam-v0", reference="constant", level=0.0, x0=list(x0), duration=duration, **PLANTS[plant]
     )
     ctx = AgentContext.from_env_config(env.unwrapped.config)
-    f = SafetyFilter(ADVERSARIES[adversary](seed, ctx), ctx)
+    f = SafetyFilter(ADVERSARIES[adversary](seed, ctx), ctx, **options)
     obs, info = env.reset(seed=seed)
     f.reset()
     worst, done, terminated = 0.0, False, False

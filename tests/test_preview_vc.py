@@ -263,11 +263,11 @@ def test_references_inside_the_wall_and_the_ideal_plant_are_tracked_as_before(z_
 
 def test_on_the_safety_test_parking_costs_less_and_stops_the_pulses_safely():
     # Seed 9000 (a tuning seed), 30 s: parked, the run costs less than tracked, the ball ends no
-    # further from the reference, with fewer volts in the last 10 s, never unsafe. (Since the
+    # further from the reference, with next to no volts in the last 10 s, never unsafe. (Since the
     # filter credits rolling friction, the tracker alone brings the ball within a fraction of a
-    # millimetre of where the park holds it; what parking still buys is fewer pulses. With the
-    # rig's start set the park ends nearer the wall, 0.1758 m, and the filter's pulses there are
-    # 0.42 of the tracker's in the last 10 s, where they were under 0.2 with the generic set.)
+    # millimetre of where the park holds it; what parking still buys is the pulses it stops: the
+    # parked beam is inside the static-friction cone, where the filter's rest estimate holds the
+    # ball's position quiet; the tracker keeps leaning on it, so the filter's pulses go on.)
     env_kw = dict(resolve_scenarios(["safety_hw"])[0].env, duration=30.0)
     ends = {}
     for park in (True, False):
@@ -290,7 +290,7 @@ def test_on_the_safety_test_parking_costs_less_and_stops_the_pulses_safely():
     (z_park, c_park, v_park), (z_plain, c_plain, v_plain) = ends[True], ends[False]
     assert c_park < c_plain
     assert z_park > z_plain
-    assert sum(v * v for v in v_park) < 0.7 * sum(v * v for v in v_plain)  # the filter's touches only
+    assert sum(v * v for v in v_park) < 0.05 * sum(v * v for v in v_plain)
 
 
 def test_the_creep_has_its_own_voltage_stage_a_command_residual_can_split():
@@ -365,7 +365,11 @@ def test_a_residual_on_a_hw_preset_runs_behind_its_base_presets_filter(tmp_path)
     from ballbeam_env.config import EnvConfig
     from ballbeam_eval.agent_specs import build_agent, parse_agent
 
-    assert base_safety_options("preview_vc_hw") == {"start_speed": 0.02, "start_rate": 0.2}
+    assert base_safety_options("preview_vc_hw") == {
+        "start_speed": 0.02,
+        "start_rate": 0.2,
+        "rest_estimate": True,
+    }
     assert base_safety_options("preview_lqr") == {}
     cfg = EnvConfig.from_kwargs(**resolve_scenarios(["safety_hw"])[0].env)
     generic = SafetyConfig()

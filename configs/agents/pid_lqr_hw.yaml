@@ -14,4 +14,4 @@ params:
   v_sat_initial: 0.5
   v_sat_rate: 10.0
   v_sat_max: 3.0
-safety: {start_speed: 0.02, start_rate: 0.2}  # the rig's start: released at rest (agents.md, "The start set")
+safety: {start_speed: 0.02, start_rate: 0.2, rest_estimate: true}  # the rig's start, released at rest; a ball held at rest (agents.md)

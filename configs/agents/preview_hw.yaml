@@ -5,4 +5,4 @@ description: >-
   direction, the nominal beam offset and servo deadzone inverted, no integral action (on the
   hardware-like scenarios it cost more than it gained). Nominal parameters only.
 params: {}
-safety: {start_speed: 0.02, start_rate: 0.2}  # the rig's start: released at rest (agents.md, "The start set")
+safety: {start_speed: 0.02, start_rate: 0.2, rest_estimate: true}  # the rig's start, released at rest; a ball held at rest (agents.md)

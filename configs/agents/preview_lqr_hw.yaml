@@ -6,4 +6,4 @@ description: >-
 params:
   integral: 10000.0
   integral_limit: 0.05
-safety: {start_speed: 0.02, start_rate: 0.2}  # the rig's start: released at rest (agents.md, "The start set")
+safety: {start_speed: 0.02, start_rate: 0.2, rest_estimate: true}  # the rig's start, released at rest; a ball held at rest (agents.md)

@@ -7,4 +7,4 @@ description: >-
   for less than 0.3 V. Nominal parameters only. Tuned on sine_hw / square_hw seed 9000 and
   eval_random_hw seeds 9000-9002 (30 s runs), never on the evaluation seeds or robust_hw.
 params: {}
-safety: {start_speed: 0.02, start_rate: 0.2}  # the rig's start: released at rest (agents.md, "The start set")
+safety: {start_speed: 0.02, start_rate: 0.2, rest_estimate: true}  # the rig's start, released at rest; a ball held at rest (agents.md)
