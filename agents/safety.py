@@ -343,7 +343,9 @@ class SafetyFilter(Agent):
             xs = np.where(known[:, None], x, 0.0)
             xc, m, spread = self._bounded(xs, obs, restart)
             x = np.where(known[:, None], xc, x)
-            margins = m.T
+            margins = np.where(known, m.T, 0.0)  # (a row without an estimate: no margins, as one env)
+            spread = np.where(known, spread, 0.0)
+            self._bound.started[~known] = False  # ... and its bound restarts at its next finite estimate
         return self._filter_batch(x, u_nom, margins, spread), state
 
     def _bounded(self, x: NDArray, obs: NDArray, restart: NDArray) -> tuple[NDArray, NDArray, NDArray]:

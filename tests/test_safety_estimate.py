@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import warnings
 
 import gymnasium as gym
 import numpy as np
@@ -188,6 +189,54 @@ def test_on_a_friction_plant_one_env_and_a_batch_charge_friction_alike():
             obs[i] = env.step(a)[0]
     assert signs == {True, False}  # both sides of the charge were met
     assert batch.stats["interventions"] == sum(f.stats["interventions"] for f in singles) > 0
+
+
+def test_a_batch_row_without_an_estimate_restarts_its_bound_and_rest_as_one_env_does():
+    """A non-finite estimate in one row of a batch: the row is filtered without margins against the
+    prediction, and its bound (and rest estimate) start again at its next finite estimate, as for
+    one env; the batch gives the single envs' voltages and rest steps exactly. (The batch used to
+    start the row's bound from a zero estimate at the non-finite step and carry it on: up to 2.3 V
+    apart at that step and a few mV for seconds after, and one rest step more.)"""
+    level = 0.0397  # the servo angle at which the ball feels a level beam (the offset's opposite)
+    kw = dict(
+        reference="constant", level=0.19, duration=8.0, plant="friction",
+        plant_params={"mu_s": 0.0708, "mu_r": 0.0755, "theta_offset": -level},
+        hardware={"z_std": 0.00267, "encoder_counts": 4096},
+    )  # fmt: skip
+    starts = [[0.17, 0.0, level, 0.0], [-0.17, 0.0, level + 0.02, 0.0], [0.1, 0.0, level, 0.0]]
+    envs = [gym.make("BallBeam-v0", x0=x0, **kw) for x0 in starts]
+    ctx = AgentContext.from_env_config(envs[0].unwrapped.config)
+
+    class Level:
+        def predict(self, observation, state=None, episode_start=None, deterministic=True):
+            o = np.asarray(observation, dtype=float)
+            rows = np.nan_to_num(o.reshape(-1, o.shape[-1]))
+            u = 3.0 * (level - rows[:, 2]) - 0.1 * rows[:, 3]
+            return (u if o.ndim == 1 else u.reshape(-1, 1)).astype(np.float32), state
+
+    seqs = []  # the observations of each env under the policy alone (the filter sees the same ones)
+    for i, env in enumerate(envs):
+        o = env.reset(seed=i)[0]
+        seq = [o]
+        for _ in range(500):
+            o = env.step(Level().predict(o)[0])[0]
+            seq.append(o)
+        seqs.append(seq)
+    obs = np.stack([np.array(s) for s in seqs], axis=1)
+    obs[300, 1, 0:4] = np.nan  # a row without an estimate, during the rest
+    obs[301:303, 0, 0:4] = np.nan
+    opts = dict(rest_estimate=True, start_speed=0.02, start_rate=0.2)
+    batch = SafetyFilter(Level(), ctx, **opts)
+    singles = [SafetyFilter(Level(), ctx, **opts) for _ in starts]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # (the non-finite estimates' warnings)
+        for k in range(obs.shape[0]):
+            a_batch, _ = batch.predict(obs[k], episode_start=np.full(3, k == 0))
+            for i, f in enumerate(singles):
+                a, _ = f.predict(obs[k, i], episode_start=np.array([k == 0]))
+                assert a[0] == a_batch[i, 0], (k, i)
+    assert batch.stats["at_rest"] == sum(f.stats["at_rest"] for f in singles)
+    assert all(f.stats["at_rest"] > 50 for f in singles)
 
 
 def test_the_bound_replicates_the_ekf_covariance():
