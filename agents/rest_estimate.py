@@ -17,9 +17,12 @@ ball is at rest, and then gives the filter the mean with zero speed:
 *Entry.* The beam the ball feels (``theta + offset``) is inside half the nominal static-friction
 cone (``|tan(theta + offset)| <= mu_s / 2``: friction holds a ball at rest there even with half
 the nominal ``mu_s``) and the servo is still (``|dtheta| <= 0.05 rad/s``) for ``0.5 s``, and the
-corrected speed estimate was below ``2 cm/s`` when that began (a ball moving that slowly inside
-the cone is stopped by rolling friction within the half second). The mean starts from the
-corrected position estimate, weighted as two samples.
+corrected speed estimate was below ``2 cm/s`` when that began. (Rolling friction does not always
+stop such a ball within the half second: on the fitted plant a ball at ``2 cm/s`` takes 0.63 s on
+a level beam and 1.2 s at the half cone's edge tilted along its motion, and where the true ``mu_r``
+is half the nominal, as ``robust_hw`` may draw, it hardly slows. A ball still rolling when the
+mean is taken is left to the exit test below: at a steady ``2 cm/s`` it has then moved at most
+about 6 mm unseen.) The mean starts from the corrected position estimate, weighted as two samples.
 
 *Exit.* The beam leaves the cone or the servo moves, or the measurements say the ball moved: an
 exponential average of the residuals ``y_z - mean`` (25 samples) passes 4 of its standard

@@ -35,6 +35,11 @@ def _feed(r: RestEstimate, ys, th=LEVEL, w=0.0, dz=0.0, z_hat=None):
     return out
 
 
+def _feed_on(r: RestEstimate, ys):
+    """:func:`_feed` without an episode start."""
+    return [r.step(y, 0.0, LEVEL, 0.0, y, False) for y in ys]
+
+
 def test_the_filter_recovers_the_ball_measurement_from_the_ekf_update():
     env = gym.make("BallBeam-v0", **resolve_scenarios(["safety_hw"])[0].env)
     ctx = AgentContext.from_env_config(env.unwrapped.config)
@@ -89,6 +94,20 @@ def test_no_rest_outside_the_cone_with_the_servo_moving_or_a_fast_ball(kw):
     ys = 0.1 + SIGMA * rng.standard_normal(200)
     z_hat = None if "dz" not in kw else 0.1
     assert not any(o[2] for o in _feed(_rest(), ys, z_hat=z_hat, **kw))
+
+
+def test_the_entry_speed_is_the_one_when_the_hold_began():
+    # A ball that entered the cone at 5 cm/s and whose estimate then reads zero is not taken at rest
+    # while that hold lasts (it may still be rolling: nothing said it stopped); once the servo
+    # moves and a new hold begins at a low speed, it is, after the entry time.
+    rng = np.random.default_rng(5)
+    r = _rest()
+    out = [r.step(0.1, 0.05 if k == 1 else 0.0, LEVEL, 0.0, 0.1 + SIGMA * rng.standard_normal(), k == 0)
+           for k in range(200)]  # fmt: skip
+    assert not any(o[2] for o in out)
+    r.step(0.1, 0.0, LEVEL, 0.2, 0.1, False)  # the servo moves: the hold ends
+    out = _feed_on(r, 0.1 + SIGMA * rng.standard_normal(100))
+    assert out[-1][2] and not out[round(ENTRY_TIME / DT) - 2][2]
 
 
 def test_leaving_the_cone_ends_the_rest_at_once_and_a_start_forgets_it():
