@@ -198,9 +198,10 @@ class SafetyFilter(Agent):
     ----------
     stats : dict
         ``steps``, ``interventions`` (steps where the output differs from the nominal),
-        ``infeasible`` (steps where not every constraint could be met), ``max_correction`` (V) and
+        ``infeasible`` (steps where not every constraint could be met), ``max_correction`` (V),
         ``bound_inconsistent`` (measurements that contradicted the estimation bound: its
-        assumptions failed, :mod:`agents.estimate_bound`) since the last :meth:`reset`.
+        assumptions failed, :mod:`agents.estimate_bound`) and ``at_rest`` (steps filtered at the
+        rest estimate's mean, ``rest_estimate``) since the last :meth:`reset`.
 
     Notes
     -----
