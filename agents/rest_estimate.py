@@ -14,23 +14,27 @@ decides from what the filter has (its corrected estimate and the ball measuremen
 :meth:`agents.estimate_bound.ErrorBound.measurement_z` recovers from the EKF's update) when the
 ball is at rest, and then gives the filter the mean with zero speed:
 
-*Entry.* The beam the ball feels (``theta + offset``) is inside half the nominal static-friction
-cone (``|tan(theta + offset)| <= mu_s / 2``: friction holds a ball at rest there even with half
-the nominal ``mu_s``) and the servo is still (``|dtheta| <= 0.05 rad/s``) for ``0.5 s``, and the
+*Entry.* The beam the ball feels (``theta + offset``) is inside a quarter of the nominal
+static-friction cone (``|tan(theta + offset)| <= mu_s / 4``: friction holds a ball at rest there
+with a margin of two even where the true ``mu_s`` is half the nominal, as ``robust_hw`` may draw,
+and a rolling ball slows down unless the true ``mu_r`` is below a quarter of the nominal
+``mu_s``; with the fitted coefficients and ``robust_hw``'s range, ``mu_r >= 0.038`` against
+``0.018``) and the servo is still (``|dtheta| <= 0.05 rad/s``) for ``0.5 s``, and the
 corrected speed estimate was below ``2 cm/s`` when that began. (Rolling friction does not always
 stop such a ball within the half second: on the fitted plant a ball at ``2 cm/s`` takes 0.63 s on
-a level beam and 1.2 s at the half cone's edge tilted along its motion, and where the true ``mu_r``
-is half the nominal, as ``robust_hw`` may draw, it hardly slows. A ball still rolling when the
+a level beam, longer on a beam tilted along its motion, and longer still where the true ``mu_r``
+is half the nominal. A ball still rolling when the
 mean is taken is left to the exit test below: at a steady ``2 cm/s`` it has then moved at most
 about 6 mm unseen.) The mean starts from the corrected position estimate, weighted as two samples.
 
 *Exit.* The beam leaves the cone or the servo moves, or the measurements say the ball moved: an
 exponential average of the residuals ``y_z - mean`` (25 samples) passes 4 of its standard
-deviations (``sigma_z sqrt(alpha / (2 - alpha))``, ``sigma_z`` the sensor's smallest standard
-deviation). The filter is then back on the EKF's estimate at once.
+deviations (``sigma_z(mean) sqrt(alpha / (2 - alpha))``, ``sigma_z`` the sensor's standard
+deviation at the mean, :func:`ballbeam_env.sensors.ball_noise_std`, larger towards the servo
+end). The filter is then back on the EKF's estimate at once.
 
 What it assumes, and what it is not: the sensor noise is white with the context's standard
-deviation, and a beam inside half the nominal cone holds a ball at rest. Nothing bounds the mean
+deviation, and a beam inside a quarter of the nominal cone holds a ball at rest. Nothing bounds the mean
 as :class:`~agents.estimate_bound.ErrorBound` bounds the EKF's error (the filter's guarantee does
 not cover Gaussian noise either way: the 1 cm between the wall and the score's bound absorbs it).
 A ball that starts to move while the mean is used is seen by the exit test after it has moved a few
@@ -48,10 +52,12 @@ import math
 import numpy as np
 
 from ballbeam_env import dynamics
+from ballbeam_env.params import HardwareParams
+from ballbeam_env.sensors import ball_noise_std
 
 __all__ = ["RestEstimate"]
 
-CONE_SHARE = 0.5  # share of the nominal static-friction cone the beam must stay inside
+CONE_SHARE = 0.25  # share of the nominal static-friction cone the beam must stay inside
 RATE_STILL = 0.05  # servo rate below which the servo is still, rad/s
 ENTRY_TIME = 0.5  # s inside the cone, servo still, before the mean is used
 ENTRY_SPEED = 0.02  # the largest corrected speed estimate when the hold began, m/s
@@ -70,18 +76,19 @@ class RestEstimate:
         The nominal static-friction coefficient.
     theta_offset : float
         The nominal beam offset, rad (the ball feels ``theta + offset``).
-    sigma_z : float
-        The ball sensor's smallest standard deviation, m.
+    hardware : HardwareParams
+        The ball sensor's noise (its standard deviation at each position).
     dt : float
         The control period, s.
     """
 
-    def __init__(self, mu_s: float, theta_offset: float, sigma_z: float, dt: float):
+    def __init__(self, mu_s: float, theta_offset: float, hardware: HardwareParams, dt: float):
         self.tan_max = CONE_SHARE * float(mu_s)
         self.offset = float(theta_offset)
         self.dt = float(dt)
-        self.exit = EXIT_SIGMAS * float(sigma_z) * math.sqrt(EXIT_ALPHA / (2.0 - EXIT_ALPHA))
-        self.active = self.tan_max > 0.0 and sigma_z > 0.0
+        self.hardware = hardware
+        self.exit = EXIT_SIGMAS * math.sqrt(EXIT_ALPHA / (2.0 - EXIT_ALPHA))  # times sigma_z(mean)
+        self.active = self.tan_max > 0.0 and (hardware.z_std > 0.0 or hardware.z_std_servo_end > 0.0)
         self.resize(0)
 
     def resize(self, n: int) -> None:
@@ -116,7 +123,8 @@ class RestEstimate:
         enter = inside & ops.logical_not(was_on) & (hold >= ENTRY_TIME - 1e-9) & (v0 <= ENTRY_SPEED)
         mean = self._sum / ops.where(self._w > 0.0, self._w, 1.0)
         ema = ops.where(was_on, self._ema + EXIT_ALPHA * (y_z - mean - self._ema), 0.0)
-        moved = was_on & (abs(ema) > self.exit)
+        sigma = ball_noise_std(mean, self.hardware, math.exp if self.n == 1 else np.exp)
+        moved = was_on & (abs(ema) > self.exit * sigma)
         stay = was_on & ops.logical_not(moved)
         # The mean: kept and extended where it stays (an exponential average past MAX_SAMPLES),
         # started from the corrected estimate where the ball enters rest, dropped elsewhere.

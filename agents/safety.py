@@ -42,7 +42,7 @@ EKF's friction bias from the filter's estimate (:mod:`agents.estimate_bound`, "F
 centre").
 
 *A ball held at rest* (``rest_estimate``, off by default; on in the ``_hw`` presets). On a plant
-with static friction, while the beam is inside half the nominal static-friction cone and the servo
+with static friction, while the beam is inside a quarter of the nominal static-friction cone and the servo
 is still, the filter takes the ball's position from the mean of its measurements (recovered from
 the EKF's update) and its speed as zero, instead of the EKF's estimate, whose noise at rest
 crosses a near wall and turns the friction margin's side: each crossing was a pulse
@@ -247,9 +247,8 @@ class SafetyFilter(Agent):
             )  # fmt: skip
         self._rest = None
         if self._bound is not None and self.config.rest_estimate and friction and ctx.plant.mu_s > 0.0:
-            # The sensor's smallest standard deviation (sensors: z_std + a sigmoid >= 0 on top).
             self._rest = RestEstimate(
-                ctx.plant.mu_s, float(getattr(ctx.plant, "theta_offset", 0.0)), ctx.hardware.z_std, ctx.dt
+                ctx.plant.mu_s, float(getattr(ctx.plant, "theta_offset", 0.0)), ctx.hardware, ctx.dt
             )
         self._i_u, self._i_t = ctx.obs.u_prev, ctx.obs.time
         self._d = ctx.obs.size

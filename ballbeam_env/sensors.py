@@ -30,6 +30,7 @@ from ballbeam_env.params import HardwareParams, PlantParams, RandomizationParams
 
 __all__ = [
     "RANDOMIZED_FIELDS",
+    "ball_noise_std",
     "measure",
     "measure_rows",
     "randomized_params",
@@ -70,6 +71,13 @@ def randomize_rows(
             getattr(plant, f)[i] = getattr(p, f)
 
 
+def ball_noise_std(z, hw: HardwareParams, exp=np.exp):
+    """The ball sensor's standard deviation at ``z`` (float or array), m:
+    ``z_std + z_std_servo_end / (1 + exp(steepness (z + offset)))`` (``exp``: ``math.exp`` for a
+    float, the default ``np.exp`` for either)."""
+    return hw.z_std + hw.z_std_servo_end / (1.0 + exp(hw.steepness * (z + hw.offset)))
+
+
 def measure(x: NDArray, hw: HardwareParams, rng: np.random.Generator | None) -> NDArray:
     """The measurement ``[z, theta]`` of the state ``x`` (batch-shaped), with noise and the
     encoder's quantisation when ``hw`` asks for them (``rng`` may be None when it does not)."""
@@ -77,8 +85,7 @@ def measure(x: NDArray, hw: HardwareParams, rng: np.random.Generator | None) -> 
     z = x[..., 0]
     th = x[..., 2]
     if hw.z_std or hw.z_std_servo_end:
-        std = hw.z_std + hw.z_std_servo_end / (1.0 + np.exp(hw.steepness * (z + hw.offset)))
-        z = z + std * rng.standard_normal(np.shape(z))
+        z = z + ball_noise_std(z, hw) * rng.standard_normal(np.shape(z))
     if hw.theta_std:
         th = th + hw.theta_std * rng.standard_normal(np.shape(th))
     if hw.encoder_counts:

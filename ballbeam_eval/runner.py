@@ -7,6 +7,7 @@ and in any process; :func:`run_tasks` runs many, in parallel when ``jobs > 1``.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import time
@@ -200,6 +201,8 @@ def _play(run: _Recording) -> None:
         run.status, run.reason = "failed", episode.stop_reason
     else:
         run.status = "completed"
+    if run.filtered:  # the filter's settings: a preset's or a factory's own, not only the default
+        run.extra["safety_filter_config"] = _jsonable_config(agent.config)
     stats = getattr(agent, "stats", None)  # the safety filter's interventions
     if isinstance(stats, Mapping):
         run.extra["safety_filter_stats"] = {
@@ -311,6 +314,15 @@ def error_result(task: RunTask, message: str) -> RunResult:
         wall_time=0.0,
         safety_filter=task.safety,
     )
+
+
+def _jsonable_config(cfg: Any) -> dict[str, Any]:
+    """A dataclass config as JSON data (tuples as lists)."""
+    out = {}
+    for f in dataclasses.fields(cfg):
+        v = getattr(cfg, f.name)
+        out[f.name] = list(v) if isinstance(v, tuple) else v
+    return out
 
 
 def is_filtered(agent: Any) -> bool:

@@ -613,6 +613,7 @@ def test_a_factory_behind_its_own_filter_is_not_filtered_again(tmp_path, capsys)
     (r,) = stored_runs(tmp_path / "lb.sqlite")
     assert r["status"] == "completed" and r["safety_filter"] == 1
     assert r["safety"] > 0.0  # the ball passed 0.19 m, as the factory's own wall allows
+    assert r["extra"]["safety_filter_config"]["z_max"] == 0.24  # and the run records that wall
 
 
 def test_no_trajectories(tmp_path, capsys):

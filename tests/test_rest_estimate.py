@@ -15,14 +15,16 @@ import ballbeam_env  # noqa: F401 - registers BallBeam-v0
 from agents.base import AgentContext
 from agents.rest_estimate import ENTRY_TIME, RestEstimate
 from agents.safety import SafetyFilter
+from ballbeam_env.params import HardwareParams
 from ballbeam_eval.scenarios import resolve_scenarios
 
 MU_S, OFFSET, SIGMA, DT = 0.0708, -0.0397, 0.00267, 0.01  # the fitted plant's
+HW = HardwareParams(z_std=SIGMA)  # the fitted sensor far from the servo end
 LEVEL = -OFFSET  # the servo angle at which the ball feels a level beam
 
 
 def _rest(n: int = 1) -> RestEstimate:
-    r = RestEstimate(MU_S, OFFSET, SIGMA, DT)
+    r = RestEstimate(MU_S, OFFSET, HW, DT)
     r.resize(n)
     return r
 
@@ -84,7 +86,7 @@ def test_a_ball_that_starts_to_roll_is_seen_within_a_second():
 @pytest.mark.parametrize(
     "kw",
     [
-        {"th": LEVEL + 0.05},  # the beam outside half the static-friction cone (tan 0.05 > 0.035)
+        {"th": LEVEL + 0.05},  # the beam outside a quarter of the static-friction cone (tan 0.05 > 0.018)
         {"w": 0.2},  # the servo moving
         {"dz": 0.05},  # a ball that entered the cone at 5 cm/s
     ],
@@ -123,7 +125,7 @@ def test_leaving_the_cone_ends_the_rest_at_once_and_a_start_forgets_it():
 
 def test_it_is_off_without_static_friction_or_sensor_noise():
     for mu_s, sigma in ((0.0, SIGMA), (MU_S, 0.0)):
-        r = RestEstimate(mu_s, OFFSET, sigma, DT)
+        r = RestEstimate(mu_s, OFFSET, HardwareParams(z_std=sigma), DT)
         r.resize(1)
         assert not r.active
         assert not any(o[2] for o in _feed(r, np.full(200, 0.1)))
@@ -134,7 +136,7 @@ def test_one_env_on_floats_and_a_batch_on_arrays_give_the_same_numbers():
     n, steps = 4, 400
     singles = [_rest() for _ in range(n)]
     batch = _rest(n)
-    th = LEVEL + np.array([0.0, 0.02, 0.06, 0.0])  # inside, inside, outside the cone, inside
+    th = LEVEL + np.array([0.0, 0.01, 0.06, 0.0])  # inside, inside, outside the cone, inside
     dz0 = np.array([0.0, 0.01, 0.0, 0.04])
     seen = set()
     for k in range(steps):
@@ -159,7 +161,7 @@ def test_the_filter_with_it_one_env_and_a_batch_agree():
     """On the fitted friction plant, balls at rest and a policy that holds the beam level: the single
     envs and a batch give the same voltages and rest steps, and every ball is taken at rest."""
     kw = dict(reference="constant", level=0.19, duration=6.0, **fitted_plant())
-    starts = [[0.15, 0.0, LEVEL, 0.0], [-0.12, 0.0, LEVEL + 0.02, 0.0], [0.1, 0.0, LEVEL, 0.0]]
+    starts = [[0.15, 0.0, LEVEL, 0.0], [-0.12, 0.0, LEVEL + 0.01, 0.0], [0.1, 0.0, LEVEL, 0.0]]
     envs = [gym.make("BallBeam-v0", x0=x0, **kw) for x0 in starts]
     ctx = AgentContext.from_env_config(envs[0].unwrapped.config)
 
