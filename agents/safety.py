@@ -42,10 +42,10 @@ EKF's friction bias from the filter's estimate (:mod:`agents.estimate_bound`, "F
 centre").
 
 *A ball held at rest* (``rest_estimate``, off by default; on in the ``_hw`` presets). On a plant
-with static friction, while the beam is inside a quarter of the nominal static-friction cone and the servo
-is still, the filter takes the ball's position from the mean of its measurements (recovered from
-the EKF's update) and its speed as zero, instead of the EKF's estimate, whose noise at rest
-crosses a near wall and turns the friction margin's side: each crossing was a pulse
+with static friction, while the beam is inside a quarter of the nominal static-friction cone and
+the servo is still, the filter takes the ball's position from the mean of its measurements
+(recovered from the EKF's update) and its speed as zero, instead of the EKF's estimate, whose
+noise at rest crosses a near wall and turns the friction margin's side: each crossing was a pulse
 (:mod:`agents.rest_estimate`: when it enters and leaves, what it assumes). Nothing bounds that
 mean, as nothing bounds Gaussian noise in the EKF's estimate: the 1 cm between the wall and the
 score's bound covers both.
@@ -110,9 +110,7 @@ class SafetyConfig:
     noise: tuple[float, float] = (0.0, 0.0)  # bounds on the z (m) and theta (rad) measurement errors
     friction_in_bound: bool = False  # count friction as EKF model error in the bound (conservative)
     friction_credit: float = 1.0  # share of the least nominal rolling friction credited (agents.cbf)
-    rest_estimate: bool = (
-        False  # a ball held by static friction: the mean of its measurements (agents.rest_estimate)
-    )
+    rest_estimate: bool = False  # a ball at rest: the mean of its measurements (agents.rest_estimate)
 
     def __post_init__(self) -> None:
         o = "safety"
