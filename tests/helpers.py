@@ -96,7 +96,8 @@ def signal_when(
     """Run ``cmd`` in a session of its own, wait until ``ready()`` (failing the test with ``what``
     after ``timeout`` s), then send ``sig``: SIGINT to the whole process group (a real Ctrl-C),
     any other signal to the process alone (``kill PID``). Returns the process and its stdout and
-    stderr once it ended (within 30 s; a process still running then is SIGKILLed with its group)."""
+    stderr once it ended (within 90 s: it takes 1-3 s, but a full suite beside other loads once
+    took over 30 s twice; a process still running then is SIGKILLed with its group)."""
     proc = subprocess.Popen(
         cmd, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True
     )
@@ -106,7 +107,7 @@ def signal_when(
             os.killpg(proc.pid, sig)
         else:
             os.kill(proc.pid, sig)
-        out, err = proc.communicate(timeout=30)
+        out, err = proc.communicate(timeout=90)
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
