@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -422,6 +423,57 @@ def test_a_diverged_trial_fails_alone_and_the_study_goes_on(tmp_path, monkeypatc
     assert f"trial 0 fail: diverged ({run}): non-finite policy parameters" in printed.out
     assert "1 of 3 trials diverged" in printed.out and "Traceback" not in printed.err
     assert study.best_trial.number in (1, 2) and (out / "best.yaml").is_file()
+
+
+POISON_SITECUSTOMIZE = """
+import os
+if os.environ.get("BALLBEAM_TEST_POISON_FIRST_UPDATE"):
+    import torch
+    from stable_baselines3 import PPO
+
+    _train, _done = PPO.train, []
+
+    def _poisoned(self):
+        _train(self)
+        if not _done:  # the first update in this process: its worker's first trial
+            _done.append(True)
+            with torch.no_grad():
+                for p in self.policy.parameters():
+                    p.fill_(float("nan"))
+
+    PPO.train = _poisoned
+"""
+
+
+def test_diverged_trials_fail_alone_under_two_workers(tmp_path, monkeypatch, capsys):
+    """Two worker processes on one SQLite study, each of whose first trial diverges (its first PPO
+    update made NaN, injected into the spawned workers by a sitecustomize on their path): those two
+    trials end failed as diverged, the study still finishes its 4 trials (the failed ones do not
+    count, and two workers may finish a few more), exports its best config and the summary counts
+    both diverged ones. About 30 s of CPU (two spawned workers import torch and SB3)."""
+    hook = tmp_path / "hook"
+    hook.mkdir()
+    (hook / "sitecustomize.py").write_text(POISON_SITECUSTOMIZE)
+    monkeypatch.setenv(
+        "PYTHONPATH", os.pathsep.join([str(hook), *filter(None, [os.environ.get("PYTHONPATH")])])
+    )
+    monkeypatch.setenv("BALLBEAM_TEST_POISON_FIRST_UPDATE", "1")
+    space = write_space(tmp_path, tiny_space(pruner={"type": "none"}))
+    out = tmp_path / "study"
+    argv = ["optimize", "--algo", "ppo", "--n-trials", "4", "--search", str(space), "--out", str(out)]
+    assert train.main([*argv, "--study-name", "nan2", "--n-workers", "2", "--vec", "dummy"]) == 0
+    printed = capsys.readouterr()
+    study = optuna.load_study(study_name="nan2", storage=f"sqlite:///{out / 'study.db'}")
+    failed = [t for t in study.trials if t.state == optuna.trial.TrialState.FAIL]
+    complete = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
+    assert len(failed) == 2 and len(complete) >= 4, [t.state for t in study.trials]
+    assert {t.user_attrs["worker"] for t in failed} == {t.user_attrs["worker"] for t in study.trials}
+    for t in failed:
+        assert t.user_attrs["failed"] == "diverged"
+        meta = agents.run_record.read_json(Path(t.user_attrs["run"]) / "run.json", "run")
+        assert meta["status"] == "diverged"
+    assert re.search(rf"2 of {len(study.trials)} trials diverged", printed.out)
+    assert "Traceback" not in printed.err and (out / "best.yaml").is_file()
 
 
 @pytest.mark.parametrize(
