@@ -1132,8 +1132,12 @@ class OracleJobs:
         """Stop the background solves (Ctrl-C, an error, an overrun)."""
         ex, self._executor = self._executor, None
         if ex is not None:
-            ex.shutdown(wait=False, cancel_futures=True)
+            # The solver process and the pool's manager thread, taken before shutdown(), which
+            # drops the executor's references to both even with wait=False (so a later
+            # shutdown(wait=True) joined nothing, and the solver went on with its problem).
             procs = list((getattr(ex, "_processes", None) or {}).values())
+            manager = getattr(ex, "_executor_manager_thread", None)
+            ex.shutdown(wait=False, cancel_futures=True)
             for p in procs:
                 if p.is_alive():
                     p.terminate()
@@ -1142,10 +1146,12 @@ class OracleJobs:
                 if p.is_alive():
                     p.kill()
                     p.join(5.0)
-            # The solver is gone: let the pool's manager thread finish now, so that its wake-up pipe
-            # is not left to the interpreter's exit (a closed pipe there printed "Exception
-            # ignored ... Bad file descriptor" after Ctrl-C).
-            ex.shutdown(wait=True)
+            # The solver is gone: the manager thread sees it and ends; join it now, so that the
+            # interpreter's exit neither waits for it (it used to wait for the solve in progress,
+            # up to its budget, after Ctrl-C) nor races it for its wake-up pipe ("Exception
+            # ignored ... Bad file descriptor").
+            if manager is not None:
+                manager.join(10.0)
 
 
 def _stopped(task: OracleTask, budget: float) -> OracleResult:

@@ -461,3 +461,28 @@ def test_the_warm_start_holds_a_reference_at_the_wall_just_inside_it():
     rest = np.ones(spec.size, dtype=bool)
     rest[spec.ref] = rest[spec.preview] = False
     assert np.array_equal(held[rest], obs[rest])
+
+
+def test_closing_the_background_solves_stops_the_solver_and_its_thread_at_once(tmp_path):
+    """Ctrl-C during an evaluation closes the oracle jobs while a solve runs: the solver process is
+    stopped and the pool's manager thread has ended when close() returns, so the interpreter's exit
+    neither waits for the solve (up to its budget) nor races that thread for its pipe. (Before, the
+    executor's references to both were dropped by shutdown(wait=False) before they were taken: the
+    solve went on and the thread was left to the exit.)"""
+    import threading
+    import time
+
+    from ballbeam_eval.scenarios import resolve_scenarios
+
+    (sine_hw,) = resolve_scenarios(["sine_hw"])  # 30 s of it is neither stored nor shipped
+    with Store(tmp_path / "a.sqlite") as store:
+        jobs = oracle.OracleJobs(store, [sine_hw], (0,), 30.0, parallel=True, budget=20.0)
+        assert len(jobs.tasks) == 1 and jobs._executor is not None
+        procs = list(jobs._executor._processes.values())
+        time.sleep(3.0)  # the solver process has started and is solving
+        assert any(p.is_alive() for p in procs)
+        start = time.perf_counter()
+        jobs.close()
+        assert time.perf_counter() - start < 15.0
+    assert not any(p.is_alive() for p in procs)
+    assert not [t for t in threading.enumerate() if "ExecutorManager" in type(t).__name__ and t.is_alive()]
