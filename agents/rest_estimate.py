@@ -138,4 +138,4 @@ class RestEstimate:
         self._on = on
         self._sum, self._w, self._ema = s, wt, ema
         z_rest = s / ops.where(wt > 0.0, wt, 1.0)
-        return ops.where(on, z_rest, z), ops.where(on, 0.0 * dz, dz), on
+        return ops.where(on, z_rest, z), ops.where(on, 0.0, dz), on

@@ -227,7 +227,8 @@ class SafetyFilter(Agent):
         # A ball rolling towards a wall is slowed by mu_r (5 g / 7)(r_g / L) |cos(theta + offset)|
         # (the angle the ball feels), at least its value at the angle wall plus the offset's size:
         # that much, times friction_credit, is credited (agents.cbf, "Friction").
-        tilt = self.config.theta_max + abs(float(getattr(ctx.plant, "theta_offset", 0.0)))
+        offset = float(getattr(ctx.plant, "theta_offset", 0.0))
+        tilt = self.config.theta_max + abs(offset)
         least = ctx.plant.mu_r * ctx.plant.gain * math.cos(tilt) if friction else 0.0
         self._k = cbf.Constants.build(
             ctx.plant, self.config, ctx.u_max, F, self.config.friction_credit * least
@@ -245,9 +246,7 @@ class SafetyFilter(Agent):
             )  # fmt: skip
         self._rest = None
         if self._bound is not None and self.config.rest_estimate and friction and ctx.plant.mu_s > 0.0:
-            self._rest = RestEstimate(
-                ctx.plant.mu_s, float(getattr(ctx.plant, "theta_offset", 0.0)), ctx.hardware, ctx.dt
-            )
+            self._rest = RestEstimate(ctx.plant.mu_s, offset, ctx.hardware, ctx.dt)
         self._i_u, self._i_t = ctx.obs.u_prev, ctx.obs.time
         self._d = ctx.obs.size
         self._forget(0)
@@ -362,9 +361,7 @@ class SafetyFilter(Agent):
         spread = np.sqrt(np.maximum(S[1][1], 0.0))
         if self._rest is not None:  # (rows without a finite estimate start again)
             gone = start | ~np.isfinite(obs[:, 0:4]).all(axis=1)
-            zr, _, rest = self._rest.step(xc[:, 0], xc[:, 1], xc[:, 2], xc[:, 3], b.measurement_z(), gone)
-            xc[:, 0] = np.where(rest, zr, xc[:, 0])
-            xc[:, 1] = np.where(rest, 0.0, xc[:, 1])
+            xc[:, 0], xc[:, 1], rest = self._rest.step(*xc.T, b.measurement_z(), gone)
             spread = np.where(rest, 0.0, spread)
             self.stats["at_rest"] += int(rest.sum())
         return xc, np.stack(np.broadcast_arrays(*m), axis=-1), spread
@@ -384,9 +381,9 @@ class SafetyFilter(Agent):
         margins = cbf.row_margins_components(self._k, xc, S, cbf.SCALAR)
         spread = math.sqrt(max(S[1][1], 0.0))
         if self._rest is not None:
-            zr, _, rest = self._rest.step(*xc, b.measurement_z(), start)
+            z_r, dz_r, rest = self._rest.step(*xc, b.measurement_z(), start)
             if rest:
-                xc = (zr, 0.0, xc[2], xc[3])
+                xc = (z_r, dz_r, xc[2], xc[3])
                 spread = 0.0
                 self.stats["at_rest"] += 1
         return (*xc, margins, spread)

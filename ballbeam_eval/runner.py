@@ -7,7 +7,6 @@ and in any process; :func:`run_tasks` runs many, in parallel when ``jobs > 1``.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import os
 import time
@@ -18,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from ballbeam_eval.agent_specs import LEARNED, AgentError, AgentSpec, build_agent, env_kwargs_for
+from ballbeam_eval.agent_specs import LEARNED, AgentError, AgentSpec, _jsonable, build_agent, env_kwargs_for
 from ballbeam_eval.scenarios import Scenario
 from ballbeam_eval.workers import WorkerDied, Workers
 
@@ -202,7 +201,7 @@ def _play(run: _Recording) -> None:
     else:
         run.status = "completed"
     if run.filtered:  # the filter's settings: a preset's or a factory's own, not only the default
-        run.extra["safety_filter_config"] = _jsonable_config(agent.config)
+        run.extra["safety_filter_config"] = _jsonable(agent.config)
     stats = getattr(agent, "stats", None)  # the safety filter's interventions
     if isinstance(stats, Mapping):
         run.extra["safety_filter_stats"] = {
@@ -314,15 +313,6 @@ def error_result(task: RunTask, message: str) -> RunResult:
         wall_time=0.0,
         safety_filter=task.safety,
     )
-
-
-def _jsonable_config(cfg: Any) -> dict[str, Any]:
-    """A dataclass config as JSON data (tuples as lists)."""
-    out = {}
-    for f in dataclasses.fields(cfg):
-        v = getattr(cfg, f.name)
-        out[f.name] = list(v) if isinstance(v, tuple) else v
-    return out
 
 
 def is_filtered(agent: Any) -> bool:

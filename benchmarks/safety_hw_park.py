@@ -20,12 +20,13 @@ import numpy as np
 
 
 def run(seed: int, duration: float, rest: bool) -> dict[str, np.ndarray]:
-    """One run; its samples (time, true and estimated position, voltage) and cost."""
+    """One run; its samples (time, true and estimated position, voltage), cost and rest steps."""
     import gymnasium as gym
 
     import agents
     import ballbeam_env  # noqa: F401 - registers BallBeam-v0
     from agents.base import AgentContext
+    from agents.rollout import run_episode
     from ballbeam_eval.scenarios import resolve_scenarios
 
     env = gym.make("BallBeam-v0", **dict(resolve_scenarios(["safety_hw"])[0].env, duration=duration))
@@ -34,24 +35,17 @@ def run(seed: int, duration: float, rest: bool) -> dict[str, np.ndarray]:
         context=AgentContext.from_env_config(env.unwrapped.config),
         safety={"rest_estimate": rest},
     )
-    obs, info = env.reset(seed=seed)
-    agent.reset()
-    t, z, z_hat, u, cost = [], [], [], [], 0.0
-    while True:
-        a, _ = agent.predict(obs)
-        t.append(info["time"])
-        z.append(info["state"][0])
-        z_hat.append(info["estimate"][0])
-        u.append(float(a[0]))
-        obs, reward, terminated, truncated, info = env.step(a)
-        cost -= reward
-        if terminated or truncated:
-            break
+    z_hat: list[float] = []
+    episode = run_episode(agent, env, seed=seed, on_sample=lambda info: z_hat.append(info["estimate"][0]))
     env.close()
-    out = {k: np.array(v) for k, v in (("t", t), ("z", z), ("z_hat", z_hat), ("u", u))}
-    out["cost"] = np.array(cost)
-    out["at_rest"] = np.array(agent.stats["at_rest"])
-    return out
+    return {
+        "t": episode.t,
+        "z": episode.z,
+        "z_hat": np.array(z_hat),
+        "u": episode.u,
+        "cost": np.array(episode.cost["total"]),
+        "at_rest": np.array(agent.stats["at_rest"]),
+    }
 
 
 def main(argv: Sequence[str] | None = None) -> int:
